@@ -1,0 +1,263 @@
+"""The environment construction shared by the three systems.
+
+:class:`ManifoldSafetyEnv` is a thin Gymnasium adapter around a
+:class:`~geocbf_gym.systems.ManifoldSystem` and a
+:class:`~geocbf_gym.envs.scenarios.Scenario`; the env files only choose the system and
+document it.  One control period Δ (``control_period``, default 0.02 s) holds the action fixed
+(zero-order hold) and integrates ``substeps`` RK4 steps of Δ/substeps (more when the body turns
+fast: no substep turns it by more than 0.1 rad); the constraints are checked after every
+substep, which is the resolution at which violations are counted.
+
+Observation (float32, the same layout for every scenario of an env, so an agent trained on
+random scenarios can be evaluated on the paper's):
+
+================================  ===============================================================
+slice                             content
+================================  ===============================================================
+state                             q (R³, S²: 3; SO(3): R row-major, 9) and v (q̇ or Ω, 3)
+reference                         q_d(t) and its rate (q̇_d, or Ω_d for SO(3))
+per region slot (3 slots)         centre c_i(t) and its rate, b_i, ḃ_i, s_i, active flag (1/0), g_i
+time                              t / horizon
+================================  ===============================================================
+
+Unused region slots are zero (active flag 0).  Reward per step:
+``−(Ψ(q, q_d) + 0.1 |e_v|² + 0.01 |a|²) · Δ`` at the end of the step, with a the action in
+[−1, 1]³: a tracking cost integrated over time, so episode returns are comparable across
+control periods.  Safety is not in the reward; it is reported in ``info`` (safe-RL convention:
+``info["cost"]``) and enforced by the shield.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Scenario, make_scenario
+from geocbf_gym.systems import ManifoldSystem
+
+__all__ = ["ManifoldSafetyEnv"]
+
+_TRACKING_WEIGHTS = (1.0, 0.1, 0.01)  # Ψ, |e_v|², |a|² (module docstring)
+# Largest rotation (rad) one RK4 substep may make; RK4's local error is then ~(0.1)⁵/120 ≈ 1e-7
+# relative, and the Newton–Schulz projection converges in one step.
+_MAX_TURN_PER_SUBSTEP = 0.1
+
+
+class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Gymnasium env for one manifold system under 1–3 (moving) safety regions.
+
+    Subclasses set ``system`` construction (:meth:`_make_system`) and ``default_substeps``.
+    ``env.unwrapped`` exposes the model that a shield needs: :attr:`system`, :attr:`scenario`
+    (regions with exact time derivatives, reference, gains, action limit), :attr:`time`,
+    :attr:`state`, :attr:`control_period`, :attr:`substeps`.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    max_regions: ClassVar[int] = 3
+    default_substeps: ClassVar[int] = 2
+
+    def __init__(
+        self,
+        scenario: str | Scenario = "paper-static",
+        *,
+        control_period: float = 0.02,
+        substeps: int | None = None,
+        terminate_on_violation: bool = False,
+        render_mode: str | None = None,
+    ) -> None:
+        self.system: ManifoldSystem = self._make_system()
+        if isinstance(scenario, Scenario):
+            if scenario.manifold != self.system.manifold:
+                raise ValueError(f"scenario is for {scenario.manifold}, this env is {self.system.manifold}")
+            self.system.validate_state(scenario.initial_configuration, scenario.initial_velocity)
+            self._scenario_name = "custom"
+            self._fixed_scenario: Scenario | None = scenario
+        elif scenario in SCENARIO_NAMES:
+            self._scenario_name = scenario
+            # Paper scenarios are fixed: build them once. Random ones are drawn at every reset.
+            self._fixed_scenario = None if scenario == "random" else make_scenario(self.system, scenario, None)
+        else:
+            raise ValueError(f"unknown scenario {scenario!r}, expected one of {SCENARIO_NAMES} or a Scenario")
+        if not (isinstance(control_period, (int, float)) and np.isfinite(control_period) and control_period > 0):
+            raise ValueError(f"control_period must be a positive number of seconds, got {control_period!r}")
+        substeps = self.default_substeps if substeps is None else substeps
+        if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.control_period = float(control_period)
+        self.substeps = int(substeps)
+        self.dt = self.control_period / self.substeps
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.render_mode = render_mode
+
+        self.action_space = spaces.Box(-1.0, 1.0, (self.system.input_dim,), np.float32)
+        q_size = int(np.prod(self.system.configuration_shape))
+        self._point_size = q_size + self.system.velocity_dim  # a moving point: value and rate
+        self._region_size = self._point_size + 5
+        obs_size = self._point_size * 2 + self.max_regions * self._region_size + 1
+        self.observation_space = spaces.Box(-np.inf, np.inf, (obs_size,), np.float32)
+
+        self.scenario: Scenario = self._fixed_scenario  # type: ignore[assignment]  # set at reset for random
+        self._x: list[float] | None = None  # flat state [q, v] (systems/base.py, scalar fast path)
+        self._padding = [[0.0] * (self._region_size * (self.max_regions - k)) for k in range(self.max_regions + 1)]
+        self._step_count = 0
+        self._renderer = None
+        self._trace: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _make_system(self) -> ManifoldSystem:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ public model
+    @property
+    def time(self) -> float:
+        """Current time t in seconds."""
+        return self._step_count * self.control_period
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the current configuration and velocity ``(q, v)``."""
+        self._require_reset()
+        return self.system.unflatten_state(self._x)
+
+    @property
+    def action_limit(self) -> float:
+        """Physical input per unit action (N, normalised input or N·m)."""
+        return self.scenario.action_limit
+
+    def constraint_values(self, q: np.ndarray, t: float) -> np.ndarray:
+        """g_i(t, q) for every region of the current scenario, shape (k,)."""
+        return np.array([region.g(self.system, q, t) for region in self.scenario.regions])
+
+    def _constraints_flat(self, x: list[float], t: float) -> tuple[list[float], list]:
+        """g_i(t, x) on the flat state, with the regions' centre and radius samples reused by the observation."""
+        psi = self.system.psi_flat
+        values, samples = [], []
+        for region in self.scenario.regions:
+            centre, radius = region.centre.flat(t), region.radius.flat(t)
+            values.append(region.sign * (radius[0] - psi(x, centre[0])))
+            samples.append((centre, radius))
+        return values, samples
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode.
+
+        ``options={"state": (q, v)}`` starts from a given state (validated; it need not be safe).
+        """
+        super().reset(seed=seed)
+        unknown = set(options or {}) - {"state"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}, expected only 'state'")
+        scenario = self._fixed_scenario or make_scenario(self.system, "random", self.np_random)
+        if options and "state" in options:
+            q, v = self.system.validate_state(*options["state"])
+        else:
+            q, v = scenario.initial_configuration.copy(), scenario.initial_velocity.copy()
+        self.scenario = scenario
+        self._x = self.system.flatten_state(q, v)
+        self._step_count = 0
+        self._steps_per_episode = max(1, round(scenario.horizon / self.control_period))
+        g, samples = self._constraints_flat(self._x, 0.0)
+        self._trace = [q] if self.render_mode is not None else []
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(0.0, g, samples), {"g": np.array(g), "t": 0.0}
+
+    def step(self, action):
+        self._require_reset()
+        a = self._validated_action(action)
+        u = self.scenario.action_limit * a
+        u_flat = tuple(u.tolist())
+        x = self._x
+        # At high angular speed take more, shorter RK4 steps, so every step turns by at most
+        # _MAX_TURN_PER_SUBSTEP (accuracy and the projection's convergence both need it).
+        substeps = max(self.substeps, math.ceil(self.system.rate_flat(x) * self.control_period / _MAX_TURN_PER_SUBSTEP))
+        dt = self.control_period / substeps
+        t0, step = self.time, self.system.step_flat
+        g_min = None
+        for i in range(1, substeps + 1):
+            x = step(x, u_flat, dt)
+            g, samples = self._constraints_flat(x, t0 + i * dt)
+            g_min = g if g_min is None else [min(a_, b_) for a_, b_ in zip(g_min, g)]
+        # Commit only after the whole step succeeded: a failure above leaves the state as it was.
+        self._x = x
+        self._step_count += 1
+        t = self.time
+        violation = min(g_min) < 0.0
+        psi, ev_sq = self.system.tracking_errors_flat(x, self.scenario.reference.flat(t))
+        w_psi, w_ev, w_a = _TRACKING_WEIGHTS
+        reward = -(w_psi * psi + w_ev * ev_sq + w_a * float(a @ a)) * self.control_period
+        terminated = self.terminate_on_violation and violation
+        # The episode length depends on the scenario (10, 20 or 48 s), so the env truncates
+        # itself at the scenario horizon rather than relying on a registered TimeLimit.
+        truncated = self._step_count >= self._steps_per_episode
+        info = {
+            "g": np.array(g),
+            "g_min": np.array(g_min),
+            "violation": violation,
+            "cost": 1.0 if violation else 0.0,
+            "u": u,
+            "t": t,
+        }
+        if self.render_mode is not None:
+            self._trace.append(self.system.unflatten_state(x)[0])
+            if self.render_mode == "human":
+                self.render()
+        return self._observation(t, g, samples), reward, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
+            return None
+        self._require_reset()
+        from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
+
+        if self._renderer is None:
+            self._renderer = rendering.Renderer(self.system.manifold, human=self.render_mode == "human")
+        frame = self._renderer.draw(self)
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ internals
+    def _require_reset(self) -> None:
+        if self._x is None:
+            raise ResetNeeded("call reset() before step() or render()")
+
+    def _validated_action(self, action) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"action must be a numeric array of shape {self.action_space.shape}, got {action!r}"
+            ) from exc
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        # Finite actions outside [-1, 1] are clipped, as Box-action envs conventionally do.
+        return np.clip(a, -1.0, 1.0)
+
+    def _observation(self, t: float, g: list[float], samples: list) -> np.ndarray:
+        """The observation of the module docstring, from the flat state and this time's samples."""
+        ref_value, ref_rate, _ = self.scenario.reference.flat(t)
+        obs = list(self._x)
+        obs += ref_value
+        obs += ref_rate
+        for region, g_i, ((c, c_rate, _), (b, b_rate, _)) in zip(self.scenario.regions, g, samples):
+            obs += c
+            obs += c_rate
+            obs += (b, b_rate, region.sign, 1.0, g_i)
+        obs += self._padding[len(samples)]
+        obs.append(t / self.scenario.horizon)
+        return np.array(obs, dtype=np.float32)

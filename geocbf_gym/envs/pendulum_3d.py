@@ -1,0 +1,64 @@
+"""``geocbf/Pendulum3D-v0``: a 3D rigid-body pendulum on SO(3) with attitude constraints."""
+
+from __future__ import annotations
+
+from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.systems import RigidBodyPendulum
+
+__all__ = ["Pendulum3DEnv"]
+
+
+class Pendulum3DEnv(ManifoldSafetyEnv):
+    """
+    ## Description
+
+    A rigid body with inertia J = diag(0.1, 0.2, 0.5) turns under a body torque:
+    Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (SPEC.md §4).  It should track a reference attitude R_d(t)
+    while keeping (moving) attitude constraints g_i = s_i (b_i(t) − ½ tr(I − R_c(t)ᵀ R)) ≥ 0.
+
+    ## Action Space
+
+    `Box(-1, 1, (3,), float32)`, scaled to a torque `τ = 4 · a` N·m per body axis.
+
+    | Num | Action   | Min | Max |
+    |-----|----------|-----|-----|
+    | 0   | torque 1 | -1  | 1   |
+    | 1   | torque 2 | -1  | 1   |
+    | 2   | torque 3 | -1  | 1   |
+
+    ## Observation Space
+
+    `Box(-inf, inf, (76,), float32)`: R (9, row-major), Ω (3), R_d (9), Ω_d (3), then for each of
+    3 region slots R_c (9), Ω_c (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`).
+
+    ## Rewards
+
+    `−(½ tr(I − R_dᵀR) + 0.1 |e_Ω|² + 0.01 |a|²) · Δ` per step, e_Ω = Ω − RᵀR_d Ω_d.
+
+    ## Starting State
+
+    R = I (`paper-static`) or R = exp(hat([0, 2.2, 0])) (`paper-moving`), Ω = 0;
+    `random`: strictly safe, at rest.
+
+    ## Episode End
+
+    Truncation at the horizon (10 s for `paper-static`, 20 s otherwise).  Termination only on
+    a violation with `terminate_on_violation=True`.
+
+    ## Arguments
+
+    ```python
+    env = gym.make("geocbf/Pendulum3D-v0", scenario="paper-static")
+    ```
+
+    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    default_substeps = 2
+
+    def _make_system(self) -> RigidBodyPendulum:
+        return RigidBodyPendulum()

@@ -1,0 +1,66 @@
+"""``geocbf/SphericalPendulum-v0``: a spherical pendulum on S² between two cones."""
+
+from __future__ import annotations
+
+from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.systems import SphericalPendulum
+
+__all__ = ["SphericalPendulumEnv"]
+
+
+class SphericalPendulumEnv(ManifoldSafetyEnv):
+    """
+    ## Description
+
+    A unit spherical pendulum q ∈ S² driven by a normalised input, q̈ = −|q̇|² q + P_q u
+    (SPEC.md §3).  It should track a reference curve q_d(t) on the sphere while staying in
+    the safe set of (moving) caps: g_i = s_i (b_i(t) − 1 + q·c_i(t)) ≥ 0.  In the paper
+    scenarios the safe set is the band between two cones about c (15°–45° from +z).
+
+    ## Action Space
+
+    `Box(-1, 1, (3,), float32)`, scaled to `u = 20 · a` per component; only the part of u
+    tangent to the sphere acts.
+
+    | Num | Action | Min | Max |
+    |-----|--------|-----|-----|
+    | 0   | u_x    | -1  | 1   |
+    | 1   | u_y    | -1  | 1   |
+    | 2   | u_z    | -1  | 1   |
+
+    ## Observation Space
+
+    `Box(-inf, inf, (46,), float32)`: q (3), q̇ (3), q_d (3), q̇_d (3), then for each of 3 region
+    slots c_i (3), ċ_i (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`).
+
+    ## Rewards
+
+    `−((1 − q·q_d) + 0.1 |e_v|² + 0.01 |a|²) · Δ` per step, e_v = q̇ − (q_d × q̇_d) × q.
+
+    ## Starting State
+
+    At rest at polar angle 0.45, azimuth −0.3 (`paper-static`) or at
+    [−sin(π/5 − π/6), 0, cos(π/5 − π/6)] (`paper-moving`); `random`: strictly safe, at rest.
+
+    ## Episode End
+
+    Truncation at the horizon (20 s; 48 s for `paper-moving`).  Termination only on a violation
+    with `terminate_on_violation=True`.
+
+    ## Arguments
+
+    ```python
+    env = gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving")
+    ```
+
+    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    default_substeps = 2
+
+    def _make_system(self) -> SphericalPendulum:
+        return SphericalPendulum()

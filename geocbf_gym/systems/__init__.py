@@ -1,0 +1,35 @@
+"""The three simple mechanical systems of SPEC.md §2–4 and their moving data.
+
+``PointMass`` (R³), ``SphericalPendulum`` (S²) and ``RigidBodyPendulum`` (SO(3)) share the
+interface of :class:`ManifoldSystem`: dynamics, a manifold-preserving RK4 step and the
+configuration-error interface from which ``control/`` builds every CBF and CLF.
+"""
+
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.curves import (
+    HarmonicPoint,
+    MovingPoint,
+    PointSample,
+    RotationCurve,
+    ScalarCurve,
+    SphericalCurve,
+)
+from geocbf_gym.systems.pendulum3d import RigidBodyPendulum
+from geocbf_gym.systems.point_mass import PointMass
+from geocbf_gym.systems.regions import SafetyRegion
+from geocbf_gym.systems.spherical_pendulum import SphericalPendulum
+
+__all__ = [
+    "ErrorKinematics",
+    "HarmonicPoint",
+    "ManifoldSystem",
+    "MovingPoint",
+    "PointMass",
+    "PointSample",
+    "RigidBodyPendulum",
+    "RotationCurve",
+    "SafetyRegion",
+    "ScalarCurve",
+    "SphericalCurve",
+    "SphericalPendulum",
+]

@@ -1,0 +1,197 @@
+"""The interface every manifold system provides, and the integrator they share.
+
+A fully actuated simple mechanical system (SPEC.md §1) has a configuration ``q`` on a manifold
+M, a velocity ``v`` (R³ coordinates of the tangent space: q̇ on R³ and S², the body rate Ω on
+SO(3)) and an input ``u ∈ R³``.  Each system supplies
+
+* its dynamics ``(q̇, v̇) = f(q, v, u)`` and a projection back onto M after each step;
+* its **configuration-error interface** (:meth:`ManifoldSystem.error_kinematics`): for the
+  state and a moving point ``c(t)`` on M (a reference or a region centre, given with its
+  first two derivatives), the quantities of SPEC.md §1 that every CBF and CLF is built from:
+
+  ======================  ====================================================================
+  ``psi``                 configuration error Ψ(q, c) ≥ 0
+  ``e_q``                 position error d₁Ψ(q, c), in velocity coordinates
+  ``e_v``                 velocity error e_v = v − T ċ
+  ``e_q_dot``             time derivative of e_q along the motion
+  ``input_matrix`` (B)    ė_v = B u + ``drift``: the input enters the velocity error
+  ``drift``               the input-free part of ė_v
+  ``feedforward``         u_ff with B u_ff + drift = 0: the input that makes c an exact
+                          trajectory (tangential part only)
+  ======================  ====================================================================
+
+  so that ``Ψ̇ = e_q · e_v`` and ``Ψ̈ = e_q_dot · e_v + e_q · (B u + drift)``, affine in u.
+  ``metric`` (M) is the kinetic-energy matrix used in ⟪e_v, e_v⟫ = e_vᵀ M e_v (eq. 4).
+
+Everything above takes a leading batch axis (``q`` of shape ``(...,) + configuration_shape``,
+vectors ``(..., 3)``), so control code and vector envs share one implementation.
+
+**Scalar fast path.**  A single env steps one 6- or 12-dimensional state; there numpy's
+per-call overhead (about 0.5 µs per operation on a 3-vector) makes an RK4 step cost ten times
+the same arithmetic on Python floats (``benchmarks/bench_env_step.py``).  So each system also
+implements its dynamics, projection and Ψ on a flat list of floats ``x = [q (row-major), v]``
+(the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.  The
+tests hold the two paths equal to rounding.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from geocbf_gym.systems.curves import PointSample
+
+__all__ = ["ErrorKinematics", "ManifoldSystem"]
+
+
+@dataclass(frozen=True)
+class ErrorKinematics:
+    """Configuration and velocity errors with respect to a moving point (see module docstring)."""
+
+    psi: np.ndarray
+    e_q: np.ndarray
+    e_v: np.ndarray
+    e_q_dot: np.ndarray
+    input_matrix: np.ndarray
+    drift: np.ndarray
+    feedforward: np.ndarray
+
+    @property
+    def psi_dot(self) -> np.ndarray:
+        """dΨ/dt = ⟨d₁Ψ, e_v⟩ (SPEC.md §1)."""
+        return np.vecdot(self.e_q, self.e_v)
+
+
+class ManifoldSystem(abc.ABC):
+    """A fully actuated mechanical system on a manifold, with its configuration errors."""
+
+    #: Short name used in scenarios and reports ("R3", "S2", "SO3").
+    manifold: ClassVar[str]
+    #: Shape of one configuration: (3,) for a point in R³ or S², (3, 3) for a rotation.
+    configuration_shape: ClassVar[tuple[int, ...]]
+    velocity_dim: ClassVar[int] = 3
+    input_dim: ClassVar[int] = 3
+
+    # ------------------------------------------------------------------ dynamics
+    @abc.abstractmethod
+    def dynamics(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Time derivatives ``(q̇, v̇)`` of the state under input ``u``."""
+
+    @abc.abstractmethod
+    def project(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the state moved back onto the manifold (and v onto its tangent space)."""
+
+    def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One classical Runge–Kutta (RK4) step in the embedding, then :meth:`project`.
+
+        The input is held constant over the step (zero-order hold).  RK4 alone leaves the
+        manifold by O(dt⁵) per step; the projection removes that, so the drift stays at
+        rounding level however many steps are taken, and the local error stays O(dt⁵)
+        (the projection moves the state by no more than the RK4 error).
+        """
+        half = 0.5 * dt
+        k1q, k1v = self.dynamics(q, v, u)
+        k2q, k2v = self.dynamics(q + half * k1q, v + half * k1v, u)
+        k3q, k3v = self.dynamics(q + half * k2q, v + half * k2v, u)
+        k4q, k4v = self.dynamics(q + dt * k3q, v + dt * k3v, u)
+        sixth = dt / 6.0
+        q_next = q + sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
+        v_next = v + sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
+        return self.project(q_next, v_next)
+
+    # ------------------------------------------------------------------ scalar fast path
+    @property
+    def state_size(self) -> int:
+        """Length of the flat state ``x = [q (row-major), v]``."""
+        return int(np.prod(self.configuration_shape)) + self.velocity_dim
+
+    def flatten_state(self, q: np.ndarray, v: np.ndarray) -> list[float]:
+        return np.ravel(q).tolist() + np.ravel(v).tolist()
+
+    def unflatten_state(self, x: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        n = self.state_size - self.velocity_dim
+        return np.array(x[:n]).reshape(self.configuration_shape), np.array(x[n:])
+
+    @abc.abstractmethod
+    def derivative_flat(self, x: list[float], u: tuple[float, float, float]) -> tuple[float, ...]:
+        """:meth:`dynamics` on the flat state: ``ẋ`` as a tuple of floats."""
+
+    @abc.abstractmethod
+    def project_flat(self, x: list[float]) -> list[float]:
+        """:meth:`project` on the flat state."""
+
+    @abc.abstractmethod
+    def psi_flat(self, x: list[float], c: tuple[float, ...]) -> float:
+        """Ψ(q, c) with ``c`` flat (a curve's ``flat(t)[0]``)."""
+
+    @abc.abstractmethod
+    def tracking_errors_flat(self, x: list[float], point) -> tuple[float, float]:
+        """``(Ψ, |e_v|²)`` with respect to ``point = curve.flat(t)``, for the env's reward."""
+
+    def rate_flat(self, x: list[float]) -> float:
+        """Angular speed (rad/s) of the flat state; it sets how long an accurate RK4 step may be.
+
+        Zero for systems whose step is exact (the point mass)."""
+        v0, v1, v2 = x[-3:]
+        return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+
+    def step_flat(self, x: list[float], u: tuple[float, float, float], dt: float) -> list[float]:
+        """:meth:`step` (RK4, then projection) on the flat state."""
+        f = self.derivative_flat
+        half = 0.5 * dt
+        k1 = f(x, u)
+        k2 = f([a + half * b for a, b in zip(x, k1)], u)
+        k3 = f([a + half * b for a, b in zip(x, k2)], u)
+        k4 = f([a + dt * b for a, b in zip(x, k3)], u)
+        sixth = dt / 6.0
+        return self.project_flat([a + sixth * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)])
+
+    @abc.abstractmethod
+    def manifold_drift(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Distance of the state from the manifold (|‖q‖ − 1| on S², ‖RᵀR − I‖ on SO(3))."""
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    @abc.abstractmethod
+    def metric(self) -> np.ndarray:
+        """Kinetic-energy matrix M (3×3): ⟪e_v, e_v⟫ = e_vᵀ M e_v."""
+
+    @abc.abstractmethod
+    def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Configuration error Ψ(q, c) ≥ 0, zero iff q = c."""
+
+    @abc.abstractmethod
+    def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample) -> ErrorKinematics:
+        """Errors of the state ``(q, v)`` with respect to the moving point ``point`` (see module)."""
+
+    @abc.abstractmethod
+    def region_measure(self, b: float) -> float:
+        """Volume (R³) or measure of the set ``{q : Ψ(q, c) ≤ b}`` (independent of c)."""
+
+    @abc.abstractmethod
+    def random_configuration(self, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+        """A configuration drawn from ``rng`` (uniform on S² and SO(3); a ball of radius ``scale`` in R³)."""
+
+    # ------------------------------------------------------------------ helpers
+    def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """½ vᵀ M v."""
+        return 0.5 * np.einsum("...i,ij,...j->...", v, self.metric, v)
+
+    def validate_state(self, q: np.ndarray, v: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+        """Check shapes, finiteness and that the state lies on the manifold; return float copies."""
+        q = np.array(q, dtype=float)
+        v = np.array(v, dtype=float)
+        if q.shape != self.configuration_shape:
+            raise ValueError(f"{self.manifold} configuration must have shape {self.configuration_shape}, got {q.shape}")
+        if v.shape != (self.velocity_dim,):
+            raise ValueError(f"{self.manifold} velocity must have shape ({self.velocity_dim},), got {v.shape}")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            raise ValueError(f"{self.manifold} state must be finite, got q={q}, v={v}")
+        drift = float(self.manifold_drift(q, v))
+        if drift > tol:
+            raise ValueError(f"{self.manifold} state is off the manifold by {drift:.3g}, expected <= {tol:g}")
+        return q, v

@@ -1,0 +1,172 @@
+"""3D rigid-body pendulum on SO(3) (SPEC.md §4).
+
+State ``R ∈ SO(3)`` and body angular velocity ``Ω``; input torque ``τ``:
+Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ, with J = diag(0.1, 0.2, 0.5).  For a moving rotation R_c(t)
+with body rate Ω_c and Ω̇_c, and R̃ = R_cᵀ R:
+
+* Ψ = ½ tr(I − R̃), e_q = e_R = ½ vee(R̃ − R̃ᵀ),
+* transport: e_v = e_Ω = Ω − R̃ᵀ Ω_c,
+* ė_R = C e_Ω with C = ½(tr(R̃) I − R̃ᵀ),
+* ė_Ω = J⁻¹τ + J⁻¹(JΩ × Ω) + Ω × R̃ᵀΩ_c − R̃ᵀΩ̇_c, so B = J⁻¹ and
+  τ_ff = Ω × JΩ + J(−Ω × R̃ᵀΩ_c + R̃ᵀΩ̇_c).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geocbf_gym.geometry import so3
+from geocbf_gym.geometry.so3 import cross
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.curves import PointSample
+
+__all__ = ["RigidBodyPendulum"]
+
+# Newton–Schulz projection: below this drift one step reaches rounding level (¾ε² < 1e-16).
+_ONE_STEP_DRIFT = 1e-8
+_MAX_PROJECTION_STEPS = 4
+
+
+class RigidBodyPendulum(ManifoldSystem):
+    manifold = "SO3"
+    configuration_shape = (3, 3)
+
+    def __init__(self, inertia=(0.1, 0.2, 0.5)) -> None:
+        inertia = np.array(inertia, dtype=float)
+        if inertia.shape != (3,) or not np.all(np.isfinite(inertia)) or np.any(inertia <= 0):
+            raise ValueError(f"inertia must be 3 positive principal moments, got {inertia}")
+        self.inertia = inertia
+        self._inverse_inertia = 1.0 / inertia
+        self._metric = np.diag(inertia)
+        self._inertia_flat = tuple(inertia.tolist())
+
+    def dynamics(self, q, v, u):
+        omega = v
+        # R hat(Ω) column by column: R hat(Ω) = [R (Ω × e_k)]_k, written as products with R's columns.
+        w0, w1, w2 = omega[..., 0, None], omega[..., 1, None], omega[..., 2, None]
+        r0, r1, r2 = q[..., :, 0], q[..., :, 1], q[..., :, 2]
+        q_dot = np.stack((w2 * r1 - w1 * r2, w0 * r2 - w2 * r0, w1 * r0 - w0 * r1), axis=-1)
+        omega_dot = self._inverse_inertia * (cross(self.inertia * omega, omega) + u)
+        return q_dot, omega_dot
+
+    def project(self, q, v):
+        # Newton–Schulz steps R ← R(3I − RᵀR)/2 toward the polar factor.  Convergence is
+        # quadratic (error ε → about ¾ε²), so one step takes an RK4 drift of ε ≤ 1e-8 to rounding;
+        # a second is taken only after a fast, coarse step left a larger drift.
+        eye = np.eye(3)
+        for _ in range(_MAX_PROJECTION_STEPS):
+            M = np.swapaxes(q, -1, -2) @ q
+            q = 0.5 * q @ (3.0 * eye - M)
+            if np.max(np.abs(M - eye)) < _ONE_STEP_DRIFT:
+                break
+        return q, v
+
+    def derivative_flat(self, x, u):
+        r00, r01, r02, r10, r11, r12, r20, r21, r22, w0, w1, w2 = x
+        J0, J1, J2 = self._inertia_flat
+        j0, j1, j2 = J0 * w0, J1 * w1, J2 * w2
+        return (
+            r01 * w2 - r02 * w1,
+            r02 * w0 - r00 * w2,
+            r00 * w1 - r01 * w0,
+            r11 * w2 - r12 * w1,
+            r12 * w0 - r10 * w2,
+            r10 * w1 - r11 * w0,
+            r21 * w2 - r22 * w1,
+            r22 * w0 - r20 * w2,
+            r20 * w1 - r21 * w0,
+            (j1 * w2 - j2 * w1 + u[0]) / J0,
+            (j2 * w0 - j0 * w2 + u[1]) / J1,
+            (j0 * w1 - j1 * w0 + u[2]) / J2,
+        )
+
+    def project_flat(self, x):
+        # The Newton–Schulz steps of project(), on floats; M = RᵀR is symmetric.
+        a, b, c, d, e, f, g, h, i = x[:9]
+        for _ in range(_MAX_PROJECTION_STEPS):
+            m00 = a * a + d * d + g * g
+            m11 = b * b + e * e + h * h
+            m22 = c * c + f * f + i * i
+            m01 = a * b + d * e + g * h
+            m02 = a * c + d * f + g * i
+            m12 = b * c + e * f + h * i
+            n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
+            n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
+            a, b, c, d, e, f, g, h, i = (
+                a * n00 + b * n01 + c * n02,
+                a * n01 + b * n11 + c * n12,
+                a * n02 + b * n12 + c * n22,
+                d * n00 + e * n01 + f * n02,
+                d * n01 + e * n11 + f * n12,
+                d * n02 + e * n12 + f * n22,
+                g * n00 + h * n01 + i * n02,
+                g * n01 + h * n11 + i * n12,
+                g * n02 + h * n12 + i * n22,
+            )
+            if max(abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)) < _ONE_STEP_DRIFT:
+                break
+        return [a, b, c, d, e, f, g, h, i, x[9], x[10], x[11]]
+
+    def psi_flat(self, x, c):
+        return 0.5 * (3.0 - sum(a * b for a, b in zip(x[:9], c)))
+
+    def tracking_errors_flat(self, x, point):
+        # e_Ω = Ω − R̃ᵀΩ_c = Ω − Rᵀ (R_c Ω_c).
+        Rc, wc, _ = point
+        y0 = Rc[0] * wc[0] + Rc[1] * wc[1] + Rc[2] * wc[2]
+        y1 = Rc[3] * wc[0] + Rc[4] * wc[1] + Rc[5] * wc[2]
+        y2 = Rc[6] * wc[0] + Rc[7] * wc[1] + Rc[8] * wc[2]
+        e0 = x[9] - (x[0] * y0 + x[3] * y1 + x[6] * y2)
+        e1 = x[10] - (x[1] * y0 + x[4] * y1 + x[7] * y2)
+        e2 = x[11] - (x[2] * y0 + x[5] * y1 + x[8] * y2)
+        return self.psi_flat(x, Rc), e0 * e0 + e1 * e1 + e2 * e2
+
+    def manifold_drift(self, q, v):
+        return so3.orthogonality_error(q)
+
+    @property
+    def metric(self):
+        return self._metric
+
+    def psi(self, q, c):
+        # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2.
+        return 0.5 * (3.0 - np.einsum("...ij,...ij->...", c, q))
+
+    def error_kinematics(self, q, v, point: PointSample) -> ErrorKinematics:
+        Rc, omega_c, omega_c_dot = point
+        R_err = np.swapaxes(Rc, -1, -2) @ q
+        R_err_T = np.swapaxes(R_err, -1, -2)
+        trace = np.trace(R_err, axis1=-2, axis2=-1)
+        e_R = so3.vee(R_err)  # vee reads the skew part, = ½ vee(R̃ − R̃ᵀ)
+        transported = np.matvec(R_err_T, omega_c)
+        e_omega = v - transported
+        C = 0.5 * (trace[..., None, None] * np.eye(3) - R_err_T)
+        transported_accel = np.matvec(R_err_T, omega_c_dot)
+        gyro = cross(self.inertia * v, v)
+        drift = self._inverse_inertia * gyro + cross(v, transported) - transported_accel
+        return ErrorKinematics(
+            psi=0.5 * (3.0 - trace),
+            e_q=e_R,
+            e_v=e_omega,
+            e_q_dot=np.matvec(C, e_omega),
+            input_matrix=np.broadcast_to(np.diag(self._inverse_inertia), np.shape(q)),
+            drift=drift,
+            feedforward=-self.inertia * drift,
+        )
+
+    def region_measure(self, b: float) -> float:
+        # Ψ = 1 − cos θ (θ the angle of R̃); the Haar measure of {angle ≤ θ} is (θ − sin θ)/π.
+        theta = np.arccos(np.clip(1.0 - b, -1.0, 1.0))
+        return float((theta - np.sin(theta)) / np.pi)
+
+    def random_configuration(self, rng, scale: float = 1.0):
+        # A uniform unit quaternion gives a Haar-uniform rotation.
+        x = rng.normal(size=4)
+        w, a, b, c = x / np.linalg.norm(x)
+        return np.array(
+            [
+                [1 - 2 * (b * b + c * c), 2 * (a * b - c * w), 2 * (a * c + b * w)],
+                [2 * (a * b + c * w), 1 - 2 * (a * a + c * c), 2 * (b * c - a * w)],
+                [2 * (a * c - b * w), 2 * (b * c + a * w), 1 - 2 * (a * a + b * b)],
+            ]
+        )

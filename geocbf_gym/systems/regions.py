@@ -1,0 +1,33 @@
+"""Safety regions: g(t, q) = s (b(t) − Ψ(q, c(t))) ≥ 0 (SPEC.md §1, eq. 9).
+
+``s = +1`` (``keep_out=False``) makes the inside of the Ψ-ball of "radius" b around the
+centre c safe; ``s = −1`` (``keep_out=True``) makes the outside safe.  The centre is any
+:class:`~geocbf_gym.systems.curves.MovingPoint` on the system's manifold and the radius a
+:class:`~geocbf_gym.systems.curves.ScalarCurve`, both with exact derivatives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geocbf_gym.systems.curves import MovingPoint, ScalarCurve
+
+__all__ = ["SafetyRegion"]
+
+
+@dataclass(frozen=True)
+class SafetyRegion:
+    centre: MovingPoint
+    radius: ScalarCurve
+    keep_out: bool = False
+
+    @property
+    def sign(self) -> float:
+        """s = (−1)^δ with δ = 1 for a keep-out region."""
+        return -1.0 if self.keep_out else 1.0
+
+    def g(self, system, q: np.ndarray, t: float) -> np.ndarray:
+        """Constraint value g(t, q); negative means the state is unsafe."""
+        return self.sign * (self.radius.sample(t).value - system.psi(q, self.centre.sample(t).value))

@@ -1,0 +1,103 @@
+"""Spherical pendulum on S² (SPEC.md §3).
+
+State ``q ∈ S²`` (unit vector), ``v = q̇ ∈ T_q S²``; input ``u ∈ R³`` whose tangential part
+acts: q̈ = −|q̇|² q + P_q u (unit mass and length).  For a moving point c(t) ∈ S² with
+``ω_c = c × ċ`` and ``ω̇_c = c × c̈``:
+
+* Ψ = 1 − q·c, e_q = d₁Ψ = (q·c) q − c,
+* transport T ċ = ω_c × q, e_v = q̇ − ω_c × q,
+* ė_q = (q̇·c + q·ċ) q + (q·c) q̇ − ċ,
+* ė_v = P_q u − |q̇|² q − ω̇_c × q − ω_c × q̇, so B = P_q and u_ff = P_q(ω̇_c × q + ω_c × q̇).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from geocbf_gym.geometry import s2
+from geocbf_gym.geometry.so3 import cross
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.curves import PointSample
+
+__all__ = ["SphericalPendulum"]
+
+
+_dot = np.vecdot
+
+
+class SphericalPendulum(ManifoldSystem):
+    manifold = "S2"
+    configuration_shape = (3,)
+
+    def dynamics(self, q, v, u):
+        # −|q̇|² q is the centripetal term; using the instantaneous |q|² keeps the embedded ODE
+        # consistent with the constraint |q| = 1 even at the off-manifold RK4 stages.
+        v_dot = u - (_dot(q, u) / _dot(q, q))[..., None] * q - _dot(v, v)[..., None] * q
+        return v, v_dot
+
+    def project(self, q, v):
+        q = q / np.sqrt(_dot(q, q))[..., None]
+        return q, v - _dot(q, v)[..., None] * q
+
+    def derivative_flat(self, x, u):
+        q0, q1, q2, v0, v1, v2 = x
+        k = (q0 * u[0] + q1 * u[1] + q2 * u[2]) / (q0 * q0 + q1 * q1 + q2 * q2) + (v0 * v0 + v1 * v1 + v2 * v2)
+        return (v0, v1, v2, u[0] - k * q0, u[1] - k * q1, u[2] - k * q2)
+
+    def project_flat(self, x):
+        q0, q1, q2, v0, v1, v2 = x
+        inv = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        q0, q1, q2 = q0 * inv, q1 * inv, q2 * inv
+        n = q0 * v0 + q1 * v1 + q2 * v2
+        return [q0, q1, q2, v0 - n * q0, v1 - n * q1, v2 - n * q2]
+
+    def psi_flat(self, x, c):
+        return 1.0 - (x[0] * c[0] + x[1] * c[1] + x[2] * c[2])
+
+    def tracking_errors_flat(self, x, point):
+        # e_v = q̇ − (c × ċ) × q = q̇ − (c·q) ċ + (ċ·q) c.
+        c, c_dot, _ = point
+        q0, q1, q2, v0, v1, v2 = x
+        cq = c[0] * q0 + c[1] * q1 + c[2] * q2
+        dq = c_dot[0] * q0 + c_dot[1] * q1 + c_dot[2] * q2
+        e0 = v0 - cq * c_dot[0] + dq * c[0]
+        e1 = v1 - cq * c_dot[1] + dq * c[1]
+        e2 = v2 - cq * c_dot[2] + dq * c[2]
+        return 1.0 - cq, e0 * e0 + e1 * e1 + e2 * e2
+
+    def manifold_drift(self, q, v):
+        return np.abs(np.sqrt(_dot(q, q)) - 1.0) + np.abs(_dot(q, v))
+
+    @property
+    def metric(self):
+        return np.eye(3)
+
+    def psi(self, q, c):
+        return 1.0 - _dot(q, c)
+
+    def error_kinematics(self, q, v, point: PointSample) -> ErrorKinematics:
+        c, c_dot, c_ddot = point
+        qc = _dot(q, c)
+        omega = cross(c, c_dot)
+        omega_dot = cross(c, c_ddot)
+        e_v = v - cross(omega, q)
+        e_q_dot = (_dot(v, c) + _dot(q, c_dot))[..., None] * q + qc[..., None] * v - c_dot
+        reference_accel = cross(omega_dot, q) + cross(omega, v)
+        return ErrorKinematics(
+            psi=1.0 - qc,
+            e_q=qc[..., None] * q - c,
+            e_v=e_v,
+            e_q_dot=e_q_dot,
+            input_matrix=s2.tangent_projection(q),
+            drift=-_dot(v, v)[..., None] * q - reference_accel,
+            feedforward=s2.to_tangent(q, reference_accel),
+        )
+
+    def region_measure(self, b: float) -> float:
+        # A cap {1 − q·c ≤ b} has area 2π(1 − cos θ) = 2π b (b ≤ 2).
+        return 2.0 * np.pi * min(b, 2.0)
+
+    def random_configuration(self, rng, scale: float = 1.0):
+        return s2.normalize(rng.normal(size=3))
