@@ -100,8 +100,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         q_size = int(np.prod(self.system.configuration_shape))
         self._point_size = q_size + self.system.velocity_dim  # a moving point: value and rate
         self._region_size = self._point_size + 5
-        obs_size = self._point_size * 2 + self.max_regions * self._region_size + 1
-        self.observation_space = spaces.Box(-np.inf, np.inf, (obs_size,), np.float32)
+        self.observation_space = self._observation_space(q_size)
 
         self.scenario: Scenario = self._fixed_scenario  # type: ignore[assignment]  # set at reset for random
         self._x: list[float] | None = None  # flat state [q, v] (systems/base.py, scalar fast path)
@@ -109,6 +108,20 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._step_count = 0
         self._renderer = None
         self._trace: list[np.ndarray] = []
+
+    def _observation_space(self, q_size: int) -> spaces.Box:
+        """Bounds per component: ±1 for points of S² and entries of rotations, [0, 1] for the
+        active flags, ±1 for s, t/T ≥ 0; the rest is unbounded, written as float32's largest
+        value (gymnasium warns on infinite bounds)."""
+        big = float(np.finfo(np.float32).max)
+        q_bound = 1.0 if self.system.manifold in ("S2", "SO3") else big
+        v = self.system.velocity_dim
+        point_low, point_high = [-q_bound] * q_size + [-big] * v, [q_bound] * q_size + [big] * v
+        region_low = [*point_low, -big, -big, -1.0, 0.0, -big]  # c, ċ, b, ḃ, s, active, g
+        region_high = [*point_high, big, big, 1.0, 1.0, big]
+        low = point_low * 2 + region_low * self.max_regions + [0.0]
+        high = point_high * 2 + region_high * self.max_regions + [big]
+        return spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
 
     # ------------------------------------------------------------------ subclass hooks
     def _make_system(self) -> ManifoldSystem:
@@ -236,6 +249,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _validated_action(self, action) -> np.ndarray:
         try:
+            if action is None:  # np.asarray would turn it into NaN
+                raise TypeError
             a = np.asarray(action, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ValueError(

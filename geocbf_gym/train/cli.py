@@ -1,0 +1,43 @@
+"""Command-line interface: ``geocbf <command> --help`` (or ``python -m geocbf_gym``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _progress(items):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm comes with the train extra; without it, no bar
+        return items
+    return tqdm(items, desc="episodes", unit="ep")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from geocbf_gym.train import demo
+
+    table = demo.main(Path(args.output), seed=args.seed, progress=_progress)
+    print(table)
+    print(f"\nwrote {Path(args.output) / 'demo.md'} and frames in {Path(args.output) / 'frames'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    demo = commands.add_parser("demo", help="one episode per env x scenario; a table and rendered frames")
+    demo.add_argument("--output", default="results", help="folder for demo.md and frames/ (default: results)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the random policy and random scenarios")
+    demo.set_defaults(run=_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,342 @@
+"""The Gymnasium contract of every env id × scenario (DESIGN.md, public contract)."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import geocbf_gym
+from geocbf_gym.envs.rendering import FRAME_SIZE
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES
+
+CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIO_NAMES]
+IDS = [f"{env_id.split('/')[1]}-{scenario}" for env_id, scenario in CASES]
+
+
+def make(env_id, scenario, **kwargs):
+    return gym.make(env_id, scenario=scenario, **kwargs)
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES, ids=IDS)
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id, scenario):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = make(env_id, scenario)
+        gym_check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(make(env_id, scenario), warn=True)
+        gym_check_env(make(env_id, scenario, render_mode="rgb_array").unwrapped)
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES, ids=IDS)
+def test_same_seed_gives_identical_data_at_every_step(env_id, scenario):
+    envs = [make(env_id, scenario) for _ in range(2)]
+    for env in envs:
+        env.action_space.seed(123)
+    first = [env.reset(seed=42) for env in envs]
+    np.testing.assert_array_equal(first[0][0], first[1][0])
+    for _ in range(300):
+        actions = [env.action_space.sample() for env in envs]
+        results = [env.step(a) for env, a in zip(envs, actions)]
+        (o1, r1, te1, tr1, i1), (o2, r2, te2, tr2, i2) = results
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2 and te1 == te2 and tr1 == tr2
+        for key in ("g", "g_min", "u"):
+            np.testing.assert_array_equal(i1[key], i2[key])
+        assert i1["t"] == i2["t"] and i1["violation"] == i2["violation"]
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_random_scenarios_differ_between_seeds(env_id):
+    env = make(env_id, "random")
+    observations = {env.reset(seed=seed)[0].tobytes() for seed in range(10)}
+    assert len(observations) == 10
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES, ids=IDS)
+def test_info_keys_and_observation(env_id, scenario):
+    env = make(env_id, scenario)
+    obs, info = env.reset(seed=0)
+    k = len(env.unwrapped.scenario.regions)
+    assert set(info) == {"g", "t"} and info["g"].shape == (k,) and info["t"] == 0.0
+    assert obs in env.observation_space and obs.dtype == np.float32
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert set(info) >= {"g", "g_min", "violation", "cost", "u", "t"}
+    assert info["g"].shape == info["g_min"].shape == (k,)
+    assert np.all(info["g_min"] <= info["g"])
+    assert info["violation"] == bool(np.any(info["g_min"] < 0)) and info["cost"] == float(info["violation"])
+    assert info["t"] == pytest.approx(env.unwrapped.control_period)
+    assert isinstance(reward, float) and reward <= 0.0
+    assert obs in env.observation_space
+
+
+def test_reward_is_the_documented_tracking_cost():
+    env = make("geocbf/Pendulum3D-v0", "paper-moving").unwrapped
+    env.reset(seed=0)
+    action = np.array([0.5, -0.2, 0.1], dtype=np.float32)
+    _, reward, *_ = env.step(action)
+    q, v = env.state
+    kin = env.system.error_kinematics(q, v, env.scenario.reference.sample(env.time))
+    a = action.astype(float)
+    expected = -(kin.psi + 0.1 * kin.e_v @ kin.e_v + 0.01 * a @ a) * env.control_period
+    assert reward == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES, ids=IDS)
+def test_episode_truncates_at_the_scenario_horizon(env_id, scenario):
+    env = make(env_id, scenario)
+    env.reset(seed=1)
+    expected = round(env.unwrapped.scenario.horizon / env.unwrapped.control_period)
+    steps, truncated = 0, False
+    zero = np.zeros(3, dtype=np.float32)
+    while not truncated:
+        *_, terminated, truncated, info = env.step(zero)
+        steps += 1
+        assert not terminated
+    assert steps == expected and info["t"] == pytest.approx(env.unwrapped.scenario.horizon)
+
+
+def test_violation_is_reported_and_can_terminate():
+    # Full force at the keep-out sphere centred at [0, 0, 0.5] from q0 = [1.5, 0, 1.6].
+    toward_obstacle = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
+    for terminate in (False, True):
+        env = make("geocbf/PointMass3D-v0", "paper-static", terminate_on_violation=terminate)
+        env.reset(seed=0)
+        for step in range(200):
+            obs, reward, terminated, truncated, info = env.step(toward_obstacle.astype(np.float32))
+            if info["violation"]:
+                break
+        assert info["violation"] and info["cost"] == 1.0 and info["g_min"][1] < 0
+        assert terminated == terminate
+
+
+def test_out_of_range_actions_are_clipped_to_the_limit():
+    env = make("geocbf/PointMass3D-v0", "paper-static")
+    env.reset(seed=0)
+    *_, info = env.step(np.array([5.0, -3.0, 0.5], dtype=np.float32))
+    limit = env.unwrapped.action_limit
+    np.testing.assert_allclose(info["u"], [limit, -limit, 0.5 * limit])
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        (np.array([np.nan, 0, 0]), "finite"),
+        (np.array([np.inf, 0, 0]), "finite"),
+        (np.zeros(2), "shape"),
+        (np.zeros((3, 1)), "shape"),
+        ("left", "numeric"),
+        (None, "numeric"),
+    ],
+)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_bad_actions_raise_and_leave_the_state_unchanged(env_id, action, message):
+    env = make(env_id, "paper-moving").unwrapped
+    env.reset(seed=0)
+    env.step(np.full(3, 0.3, dtype=np.float32))
+    before = (*env.state, env.time)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    after = (*env.state, env.time)
+    for a, b in zip(before, after):
+        np.testing.assert_array_equal(a, b)
+    env.step(np.zeros(3, dtype=np.float32))  # still usable
+    assert env.time == pytest.approx(2 * env.control_period)
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_step_before_reset_raises(env_id):
+    env = gym.make(env_id).unwrapped
+    with pytest.raises(ResetNeeded, match="reset"):
+        env.step(np.zeros(3, dtype=np.float32))
+    with pytest.raises(ResetNeeded):
+        _ = env.state
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"scenario": "paper-dynamic"}, "unknown scenario"),
+        ({"control_period": 0.0}, "control_period"),
+        ({"control_period": float("nan")}, "control_period"),
+        ({"substeps": 0}, "substeps"),
+        ({"substeps": 2.5}, "substeps"),
+        ({"render_mode": "ansi"}, "render_mode"),
+    ],
+)
+def test_invalid_constructor_arguments_raise(kwargs, message):
+    from geocbf_gym.envs import SphericalPendulumEnv
+
+    with pytest.raises(ValueError, match=message):
+        SphericalPendulumEnv(**kwargs)
+
+
+def test_reset_from_a_given_state_is_validated():
+    env = make("geocbf/SphericalPendulum-v0", "paper-static").unwrapped
+    q = np.array([0.0, 0.6, 0.8])
+    obs, info = env.reset(seed=0, options={"state": (q, np.array([0.1, 0.0, 0.0]))})
+    np.testing.assert_allclose(env.state[0], q)
+    with pytest.raises(ValueError, match="off the manifold"):
+        env.reset(options={"state": (2 * q, np.zeros(3))})
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(options={"start": q})
+    np.testing.assert_allclose(env.state[0], q)  # the rejected resets changed nothing
+
+
+# ----------------------------------------------------------------------------- scenario data (SPEC.md §6)
+def _at(env_id, scenario, t):
+    env = make(env_id, scenario).unwrapped
+    env.reset(seed=0)
+    return env, env.scenario
+
+
+def test_paper_r3_scenarios_match_spec():
+    env, sc = _at("geocbf/PointMass3D-v0", "paper-static", 0)
+    q0 = np.array([1.5, 0.0, 1.6])
+    np.testing.assert_array_equal(sc.initial_configuration, q0)
+    assert sc.horizon == 20.0
+    for t in (0.0, 1.3, 7.7):
+        qd = [-0.5 * np.sin(1.5 * t), 1.25 * np.cos(1.25 * t + np.pi / 4), 0.75 * np.cos(0.75 * t + np.pi / 6)]
+        np.testing.assert_allclose(sc.reference.sample(t).value, qd, atol=1e-15)
+        q = np.array([0.3, -0.2, 1.0])
+        expected = [2.5**2 - q @ q, -(0.85**2 - (q - [0, 0, 0.5]) @ (q - [0, 0, 0.5]))]
+        np.testing.assert_allclose(env.constraint_values(q, t), expected, atol=1e-15)
+    env, sc = _at("geocbf/PointMass3D-v0", "paper-moving", 0)
+    np.testing.assert_array_equal(sc.initial_configuration, [0.0, 0.5, 0.3])
+    for t in (0.0, 2.0, 9.1):
+        q = np.array([0.4, 0.1, -0.2])
+        c1, c2 = np.array([np.cos(0.5 * t), np.sin(0.5 * t), 0]), np.array([np.sin(0.8 * t), np.cos(0.8 * t), 0])
+        expected = [9 - q @ q, -(0.0225 - (q - c1) @ (q - c1)), -(0.0225 - (q - c2) @ (q - c2))]
+        np.testing.assert_allclose(env.constraint_values(q, t), expected, atol=1e-15)
+        np.testing.assert_allclose(sc.reference.sample(t).value, [-np.sin(1.25 * t), np.cos(1.25 * t), 0], atol=1e-15)
+
+
+def test_paper_s2_scenarios_match_spec():
+    env, sc = _at("geocbf/SphericalPendulum-v0", "paper-static", 0)
+    np.testing.assert_allclose(sc.initial_configuration, [np.sin(0.45) * np.cos(-0.3), np.sin(0.45) * np.sin(-0.3),
+                                                          np.cos(0.45)])
+    q = np.array([0.2, 0.3, np.sqrt(1 - 0.13)])
+    c = np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(env.constraint_values(q, 4.0),
+                               [np.cos(np.pi / 12) + 1 - (1 - q @ c), -(np.cos(np.pi / 4) + 1 - (1 - q @ c))], atol=1e-15)
+    for t in (0.0, 3.3):
+        th, ph = 0.52 + 0.34 * np.sin(0.6 * t), 0.8 * t
+        np.testing.assert_allclose(sc.reference.sample(t).value,
+                                   [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], atol=1e-15)
+    env, sc = _at("geocbf/SphericalPendulum-v0", "paper-moving", 0)
+    assert sc.horizon == 48.0
+    a = np.pi / 5 - np.pi / 6
+    np.testing.assert_allclose(sc.initial_configuration, [-np.sin(a), 0, np.cos(a)], atol=1e-15)
+    for t in (0.0, 5.0, 30.0):
+        s5 = np.sin(np.pi / 5)
+        c = np.array([s5 * np.cos(0.25 * t), s5 * np.sin(0.25 * t), -np.cos(np.pi / 5)])
+        np.testing.assert_allclose(sc.regions[0].centre.sample(t).value, c, atol=1e-15)
+        expected = [np.cos(np.pi / 12) + 1 - (1 - q @ c), -(np.cos(np.pi / 4) + 1 - (1 - q @ c))]
+        np.testing.assert_allclose(env.constraint_values(q, t), expected, atol=1e-15)
+
+
+def test_paper_so3_scenarios_match_spec():
+    from scipy.linalg import expm
+
+    from geocbf_gym.geometry import so3
+
+    env, sc = _at("geocbf/Pendulum3D-v0", "paper-static", 0)
+    R = expm(so3.hat(np.array([0.2, -0.4, 0.3])))
+    np.testing.assert_allclose(env.constraint_values(R, 3.0), [0.75 - 0.5 * np.trace(np.eye(3) - R)], atol=1e-15)
+    np.testing.assert_allclose(sc.reference.sample(2.0).value, expm(so3.hat(np.array([0.5, 1.5, 0.0]))), atol=1e-14)
+    assert sc.horizon == 10.0
+    env, sc = _at("geocbf/Pendulum3D-v0", "paper-moving", 0)
+    np.testing.assert_allclose(sc.initial_configuration, expm(so3.hat(np.array([0.0, 2.2, 0.0]))), atol=1e-14)
+    np.testing.assert_allclose(sc.reference.sample(1.0).value, [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], atol=0)
+    w = np.array([0.5, 0.0, np.sqrt(3) / 2])
+    for t in (0.0, 1.0, 6.5):
+        Rc = expm(t * so3.hat(w))
+        b = 0.8 + 0.4 * np.cos(2 * t)
+        expected = -(b - 0.5 * np.trace(np.eye(3) - Rc.T @ R))
+        np.testing.assert_allclose(env.constraint_values(R, t), [expected], atol=1e-14)
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_random_scenarios_are_strictly_safe_with_nonempty_free_space(env_id):
+    env = make(env_id, "random").unwrapped
+    counts = set()
+    for seed in range(50):
+        env.reset(seed=seed)
+        sc, system = env.scenario, env.system
+        counts.add(len(sc.regions))
+        keep_in = [r for r in sc.regions if not r.keep_out]
+        keep_out = [r for r in sc.regions if r.keep_out]
+        assert len(keep_in) == 1
+        free = system.region_measure(keep_in[0].radius.bounds(sc.horizon)[0])
+        assert 2 * sum(system.region_measure(r.radius.bounds(sc.horizon)[1]) for r in keep_out) < free
+        q, v = env.state
+        for region in sc.regions:
+            kin = system.error_kinematics(q, v, region.centre.sample(0.0))
+            b = region.radius.sample(0.0)
+            g = region.sign * (b.value - kin.psi)
+            h = sc.gains.gamma * g + region.sign * (b.rate - kin.psi_dot)
+            assert g >= 0.1 * b.value and h > 0
+    assert counts == {1, 2, 3}
+
+
+# ----------------------------------------------------------------------------- rendering
+def _colour_counts(frame):
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    return np.sum((r > 150) & (g < 110) & (b < 110)), np.sum((g > 120) & (r < 120) & (b < 120))
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_render_shows_the_regions(env_id):
+    env = make(env_id, "paper-static", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (*FRAME_SIZE, 3) and frame.dtype == np.uint8
+    red, green = _colour_counts(frame)
+    # Keep-out spheres and caps are red and keep-in caps green; on SO(3) the region circles and
+    # traces are drawn in the body axes' colours.
+    assert red > 100
+    if env_id != "geocbf/PointMass3D-v0":
+        assert green > 100
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_render_draws_moving_regions_at_the_current_time(env_id):
+    env = make(env_id, "paper-moving", render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    for _ in range(100):
+        env.step(np.zeros(3, dtype=np.float32))
+    later = env.render()
+    # Below the title (whose time stamp changes anyway): with zero input the state barely
+    # moves, so what changes is the regions and the reference.
+    changed = np.any(first[60:] != later[60:], axis=-1)
+    assert np.sum(changed) > 100
+    env.close()
+
+
+def test_render_without_mode_warns_and_returns_none():
+    env = make("geocbf/PointMass3D-v0", "paper-static").unwrapped
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert env.render() is None
+
+
+# ----------------------------------------------------------------------------- substeps
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_default_substeps_match_a_fine_step_reference(env_id):
+    # One second of a random action sequence: the default substeps against 64 per period.
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(50, 3)).astype(np.float32)
+    finals = []
+    for substeps in (None, 64):
+        env = make(env_id, "paper-moving", substeps=substeps).unwrapped
+        env.reset(seed=0)
+        for a in actions:
+            env.step(a)
+        finals.append(np.concatenate([np.ravel(x) for x in env.state]))
+    assert np.linalg.norm(finals[0] - finals[1]) < 1e-6 * max(1.0, np.linalg.norm(finals[1]))
