@@ -1,5 +1,7 @@
 """Shared fixtures: the three systems, and a moving point of each kind for each manifold."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,9 @@ from geocbf_gym.systems import (
     SphericalCurve,
     SphericalPendulum,
 )
+
+# Tests draw off-screen, including render_mode="human".
+os.environ.setdefault("MPLBACKEND", "Agg")
 
 SYSTEMS = {"R3": PointMass(), "S2": SphericalPendulum(), "SO3": RigidBodyPendulum()}
 

@@ -62,7 +62,7 @@ def test_rotation_curve_is_the_papers_exponential():
 def test_scalar_curve_derivatives_and_bounds():
     curve = ScalarCurve(offset=0.8, slope=0.1, amplitude=0.4, frequency=2.0, phase=0.3)
     for t in (0.0, 1.3, 7.0):
-        value, rate, accel = curve.sample(t)
+        _value, rate, accel = curve.sample(t)
         fd_rate, fd_accel = _fd(lambda s: np.array(curve.sample(s).value), t)
         assert abs(fd_rate - rate) < 1e-9 and abs(fd_accel - accel) < 1e-7
     low, high = curve.bounds(10.0)

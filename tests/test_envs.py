@@ -63,7 +63,7 @@ def test_info_keys_and_observation(env_id, scenario):
     k = len(env.unwrapped.scenario.regions)
     assert set(info) == {"g", "t"} and info["g"].shape == (k,) and info["t"] == 0.0
     assert obs in env.observation_space and obs.dtype == np.float32
-    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    obs, reward, _terminated, _truncated, info = env.step(env.action_space.sample())
     assert set(info) >= {"g", "g_min", "violation", "cost", "u", "t"}
     assert info["g"].shape == info["g_min"].shape == (k,)
     assert np.all(info["g_min"] <= info["g"])
@@ -105,8 +105,8 @@ def test_violation_is_reported_and_can_terminate():
     for terminate in (False, True):
         env = make("geocbf/PointMass3D-v0", "paper-static", terminate_on_violation=terminate)
         env.reset(seed=0)
-        for step in range(200):
-            obs, reward, terminated, truncated, info = env.step(toward_obstacle.astype(np.float32))
+        for _step in range(200):
+            _obs, _reward, terminated, _truncated, info = env.step(toward_obstacle.astype(np.float32))
             if info["violation"]:
                 break
         assert info["violation"] and info["cost"] == 1.0 and info["g_min"][1] < 0
@@ -178,7 +178,7 @@ def test_invalid_constructor_arguments_raise(kwargs, message):
 def test_reset_from_a_given_state_is_validated():
     env = make("geocbf/SphericalPendulum-v0", "paper-static").unwrapped
     q = np.array([0.0, 0.6, 0.8])
-    obs, info = env.reset(seed=0, options={"state": (q, np.array([0.1, 0.0, 0.0]))})
+    _obs, _info = env.reset(seed=0, options={"state": (q, np.array([0.1, 0.0, 0.0]))})
     np.testing.assert_allclose(env.state[0], q)
     with pytest.raises(ValueError, match="off the manifold"):
         env.reset(options={"state": (2 * q, np.zeros(3))})
@@ -217,16 +217,21 @@ def test_paper_r3_scenarios_match_spec():
 
 def test_paper_s2_scenarios_match_spec():
     env, sc = _at("geocbf/SphericalPendulum-v0", "paper-static", 0)
-    np.testing.assert_allclose(sc.initial_configuration, [np.sin(0.45) * np.cos(-0.3), np.sin(0.45) * np.sin(-0.3),
-                                                          np.cos(0.45)])
+    np.testing.assert_allclose(
+        sc.initial_configuration, [np.sin(0.45) * np.cos(-0.3), np.sin(0.45) * np.sin(-0.3), np.cos(0.45)]
+    )
     q = np.array([0.2, 0.3, np.sqrt(1 - 0.13)])
     c = np.array([0.0, 0.0, -1.0])
-    np.testing.assert_allclose(env.constraint_values(q, 4.0),
-                               [np.cos(np.pi / 12) + 1 - (1 - q @ c), -(np.cos(np.pi / 4) + 1 - (1 - q @ c))], atol=1e-15)
+    np.testing.assert_allclose(
+        env.constraint_values(q, 4.0),
+        [np.cos(np.pi / 12) + 1 - (1 - q @ c), -(np.cos(np.pi / 4) + 1 - (1 - q @ c))],
+        atol=1e-15,
+    )
     for t in (0.0, 3.3):
         th, ph = 0.52 + 0.34 * np.sin(0.6 * t), 0.8 * t
-        np.testing.assert_allclose(sc.reference.sample(t).value,
-                                   [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], atol=1e-15)
+        np.testing.assert_allclose(
+            sc.reference.sample(t).value, [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], atol=1e-15
+        )
     env, sc = _at("geocbf/SphericalPendulum-v0", "paper-moving", 0)
     assert sc.horizon == 48.0
     a = np.pi / 5 - np.pi / 6
@@ -316,6 +321,15 @@ def test_render_draws_moving_regions_at_the_current_time(env_id):
     # moves, so what changes is the regions and the reference.
     changed = np.any(first[60:] != later[60:], axis=-1)
     assert np.sum(changed) > 100
+    env.close()
+
+
+def test_human_render_mode_draws_and_returns_none():
+    env = make("geocbf/Pendulum3D-v0", "paper-static", render_mode="human")
+    env.reset(seed=0)
+    env.step(np.zeros(3, dtype=np.float32))
+    assert env.render() is None
+    assert env.unwrapped._renderer.figure.axes  # a figure was drawn
     env.close()
 
 

@@ -248,7 +248,7 @@ class RotationCurve(_Curve):
         object.__setattr__(self, "initial", initial)
         K = so3.hat(axis)
         products = (initial.ravel().tolist(), (initial @ K).ravel().tolist(), (initial @ K @ K).ravel().tolist())
-        object.__setattr__(self, "_products", tuple(zip(*products)))
+        object.__setattr__(self, "_products", products)
         object.__setattr__(self, "_axis", tuple(axis.tolist()))
         self._freeze()
 
@@ -262,6 +262,7 @@ class RotationCurve(_Curve):
     def _flat(self, t: float):
         th, th_d, th_dd = self.angle._flat(t)
         s, c1 = math.sin(th), 1.0 - math.cos(th)
-        value = tuple(r + s * rk + c1 * rkk for r, rk, rkk in self._products)
+        R0, R0K, R0KK = self._products
+        value = tuple([r + s * rk + c1 * rkk for r, rk, rkk in zip(R0, R0K, R0KK)])
         n0, n1, n2 = self._axis
         return value, (th_d * n0, th_d * n1, th_d * n2), (th_dd * n0, th_dd * n1, th_dd * n2)

@@ -108,7 +108,21 @@ class RigidBodyPendulum(ManifoldSystem):
         return [a, b, c, d, e, f, g, h, i, x[9], x[10], x[11]]
 
     def psi_flat(self, x, c):
-        return 0.5 * (3.0 - sum(a * b for a, b in zip(x[:9], c)))
+        # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2, written out (hot path).
+        return 0.5 * (
+            3.0
+            - (
+                x[0] * c[0]
+                + x[1] * c[1]
+                + x[2] * c[2]
+                + x[3] * c[3]
+                + x[4] * c[4]
+                + x[5] * c[5]
+                + x[6] * c[6]
+                + x[7] * c[7]
+                + x[8] * c[8]
+            )
+        )
 
     def tracking_errors_flat(self, x, point):
         # e_Ω = Ω − R̃ᵀΩ_c = Ω − Rᵀ (R_c Ω_c).

@@ -25,7 +25,9 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports.")
+    parser = argparse.ArgumentParser(
+        prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports."
+    )
     commands = parser.add_subparsers(dest="command", required=True)
     demo = commands.add_parser("demo", help="one episode per env x scenario; a table and rendered frames")
     demo.add_argument("--output", default="results", help="folder for demo.md and frames/ (default: results)")
