@@ -2,7 +2,8 @@
 
 Each episode runs a fixed, seeded random policy (no controller: the shield and baselines come
 with ``control/``), records min g over all substeps, violations and the episode return, and
-saves the final rendered frame of each env to ``<output>/frames/``.
+saves a rendered frame of each env's paper-moving episode at t = 4 s to ``<output>/frames/``
+(later the random walk of the policy fills the picture).
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ import geocbf_gym
 SCENARIOS = ("paper-static", "paper-moving", "random")
 
 
+FRAME_TIME = 4.0  # seconds into the episode at which the frame is taken
+
+
 def run_episode(env_id: str, scenario: str, seed: int, render: bool = False):
     env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if render else None)
     env.action_space.seed(seed)
@@ -25,6 +29,8 @@ def run_episode(env_id: str, scenario: str, seed: int, render: bool = False):
     violations = steps = 0
     episode_return = 0.0
     done = False
+    frame = None
+    frame_step = round(FRAME_TIME / env.unwrapped.control_period)
     while not done:
         _, reward, terminated, truncated, info = env.step(0.3 * env.action_space.sample())
         g_min = min(g_min, float(np.min(info["g_min"])))
@@ -32,7 +38,8 @@ def run_episode(env_id: str, scenario: str, seed: int, render: bool = False):
         episode_return += reward
         steps += 1
         done = terminated or truncated
-    frame = env.render() if render else None
+        if render and steps == frame_step:
+            frame = env.render()
     env.close()
     return {"steps": steps, "g_min": g_min, "violations": violations, "return": episode_return}, frame
 
@@ -61,7 +68,7 @@ def main(output: Path, seed: int = 0, progress=None) -> str:
     intro = (
         "# Environment tour\n\nOne episode per env and scenario under a seeded random policy "
         f"(uniform actions scaled by 0.3, seed {seed}); no safety filter, so violations are expected.\n"
-        "Frames: the last step of each paper-moving episode, in `frames/`.\n\n"
+        f"Frames: each paper-moving episode at t = {FRAME_TIME:g} s, in `frames/`.\n\n"
     )
     (output / "demo.md").write_text(intro + table + "\n")
     return table
