@@ -161,6 +161,10 @@ class ManifoldSystem(abc.ABC):
         """Kinetic-energy matrix M (3×3): ⟪e_v, e_v⟫ = e_vᵀ M e_v."""
 
     @abc.abstractmethod
+    def clf_weights(self, alpha: float, epsilon: float) -> tuple[float, float]:
+        """(a_Ψ, a_c) of V = a_Ψ Ψ + ½⟪e_v, e_v⟫ + a_c e_q·e_v that give the paper's CLF with gains α, ε."""
+
+    @abc.abstractmethod
     def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
         """Configuration error Ψ(q, c) ≥ 0, zero iff q = c."""
 

@@ -138,6 +138,10 @@ class RigidBodyPendulum(ManifoldSystem):
     def manifold_drift(self, q, v):
         return so3.orthogonality_error(q)
 
+    def clf_weights(self, alpha, epsilon):
+        # The paper's CLF, eq. 28: V = ½e_ΩᵀJe_Ω + αΨ + ε e_R·e_Ω.
+        return (alpha, epsilon)
+
     @property
     def metric(self):
         return self._metric

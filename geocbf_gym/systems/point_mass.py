@@ -71,6 +71,10 @@ class PointMass(ManifoldSystem):
     def manifold_drift(self, q, v):
         return np.zeros(np.shape(q)[:-1])
 
+    def clf_weights(self, alpha, epsilon):
+        # The paper's CLF, eq. 21: V = ½m|ė|² + ½α|e|² + ε e·ė with Ψ = |e|², d₁Ψ = 2e.
+        return (0.5 * alpha, 0.5 * epsilon)
+
     @property
     def metric(self):
         return self._metric

@@ -70,6 +70,10 @@ class SphericalPendulum(ManifoldSystem):
     def manifold_drift(self, q, v):
         return np.abs(np.sqrt(_dot(q, q)) - 1.0) + np.abs(_dot(q, v))
 
+    def clf_weights(self, alpha, epsilon):
+        # The paper's CLF, eq. 25: V = ½|e_v|² + ½αΨ + ε e_q·e_v.
+        return (0.5 * alpha, epsilon)
+
     @property
     def metric(self):
         return np.eye(3)

@@ -1,0 +1,25 @@
+"""Control: the generic CBF and CLF (``certificates``), the QP and its exact solver (``qp``),
+the safety filter that assembles them (``safety_filter``) and the baseline policies
+(``policies``).  Pure numpy; never imports gymnasium (DESIGN.md)."""
+
+from geocbf_gym.control.certificates import BarrierRows, LyapunovRow, barrier_rows, lyapunov_row
+from geocbf_gym.control.policies import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, filter_for
+from geocbf_gym.control.qp import QPProblem, QPResult
+from geocbf_gym.control.safety_filter import BACKENDS, FilterResult, SafetyFilter
+
+__all__ = [
+    "BACKENDS",
+    "CBFCLFQP",
+    "Adversarial",
+    "BarrierRows",
+    "CLFMinNorm",
+    "FilterResult",
+    "GeometricPD",
+    "LyapunovRow",
+    "QPProblem",
+    "QPResult",
+    "SafetyFilter",
+    "barrier_rows",
+    "filter_for",
+    "lyapunov_row",
+]

@@ -1,0 +1,114 @@
+"""Baseline policies of SPEC.md §5, and a hostile one, for the envs' model.
+
+A policy is called as ``policy(env) -> action``: ``env`` is any object with the model that
+``env.unwrapped`` of a geocbf env exposes (``system``, ``scenario``, ``state``, ``time``,
+``action_limit``), and the action lies in [-1, 1]³ (the physical input divided by the limit).
+Gains default to the scenario's (SPEC.md §6).
+
+* :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller).
+* :class:`CLFMinNorm` — the QP without CBF rows: the input nearest u_ff with V̇ + ηV ≤ δ.
+* :class:`CBFCLFQP` — the full QP of eq. 20 (u_ff proposed, CLF row on, CBF rows hard).
+* :class:`Adversarial` — full force into the nearest unsafe region (least g): the action that
+  decreases ḣ fastest within the bounds, −sign(φ0); it exists to test the shield.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geocbf_gym.control.safety_filter import SafetyFilter
+
+__all__ = ["CBFCLFQP", "Adversarial", "CLFMinNorm", "GeometricPD", "filter_for"]
+
+
+def _model(env):
+    return getattr(env, "unwrapped", env)
+
+
+def _to_action(u: np.ndarray, limit: float) -> np.ndarray:
+    return np.clip(u / limit, -1.0, 1.0)
+
+
+def filter_for(env, *, use_clf: bool, **overrides) -> SafetyFilter:
+    """A :class:`SafetyFilter` with the gains of ``env``'s scenario, overridden by keyword."""
+    model = _model(env)
+    gains = model.scenario.gains
+    options = {
+        "gamma": gains.gamma,
+        "mu": gains.mu,
+        "alpha": gains.alpha,
+        "epsilon": gains.epsilon,
+        "eta": gains.eta,
+        "slack_weight": gains.slack_weight,
+    } | overrides
+    return SafetyFilter(model.system, use_clf=use_clf, **options)
+
+
+class GeometricPD:
+    """u = u_ff − k_p d₁Ψ − k_d e_v (SO(3): τ = τ_ff − k_R e_R − k_Ω e_Ω), clipped to the bounds."""
+
+    def __init__(self, kp: float | None = None, kd: float | None = None) -> None:
+        self.kp, self.kd = kp, kd
+
+    def __call__(self, env) -> np.ndarray:
+        model = _model(env)
+        gains = model.scenario.gains
+        kp = gains.kp if self.kp is None else self.kp
+        kd = gains.kd if self.kd is None else self.kd
+        q, v = model.state
+        kin = model.system.error_kinematics(q, v, model.scenario.reference.sample(model.time))
+        return _to_action(kin.feedforward - kp * kin.e_q - kd * kin.e_v, model.action_limit)
+
+
+class _QPPolicy:
+    use_clf = True
+    with_barriers = True
+
+    def __init__(self, **filter_options) -> None:
+        self.filter_options = filter_options
+        self._filter: SafetyFilter | None = None
+        self._scenario = None
+        self.last_result = None
+
+    def __call__(self, env) -> np.ndarray:
+        model = _model(env)
+        if self._filter is None or self._scenario is not model.scenario:  # gains follow the scenario
+            self._filter = filter_for(model, use_clf=self.use_clf, **self.filter_options)
+            self._scenario = model.scenario
+        q, v = model.state
+        regions = model.scenario.regions if self.with_barriers else ()
+        result = self._filter.solve(q, v, model.time, regions, model.scenario.reference, None, model.action_limit)
+        self.last_result = result
+        return _to_action(result.qp.u, model.action_limit)
+
+
+class CLFMinNorm(_QPPolicy):
+    """The geometric CLF min-norm controller: eq. 20 without CBF rows, within the bounds."""
+
+    with_barriers = False
+
+
+class CBFCLFQP(_QPPolicy):
+    """The paper's CBF-CLF-QP (eq. 20): u_ff proposed, CLF row soft, CBF rows hard, bounds."""
+
+
+class Adversarial:
+    """Full force toward the nearest unsafe region (the region of least g): a = −sign(φ0)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._filter: SafetyFilter | None = None
+        self._scenario = None
+
+    def __call__(self, env) -> np.ndarray:
+        model = _model(env)
+        if self._filter is None or self._scenario is not model.scenario:
+            self._filter = filter_for(model, use_clf=False)
+            self._scenario = model.scenario
+        q, v = model.state
+        barriers, _, _ = self._filter.certificates(q, v, model.time, model.scenario.regions, model.scenario.reference)
+        nearest = int(np.argmin(barriers.g))
+        direction = -np.sign(barriers.phi0[nearest])
+        if not np.any(direction):  # at a region's centre φ0 = 0: any direction is as bad
+            direction = self._rng.choice([-1.0, 1.0], size=3)
+        return direction.astype(float)

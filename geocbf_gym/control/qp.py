@@ -1,0 +1,336 @@
+"""The CBF-CLF-QP of SPEC.md §1 (eq. 20) with input bounds, and its exact solver.
+
+Problem, over the input u ∈ R³ and the CLF slack δ:
+
+    minimise   ½ (u − u_p)ᵀ H (u − u_p) + ½ λ δ²
+    subject to ψ0·u + ψ1 + η V ≤ δ                  (CLF row, soft; optional)
+               φ0_i·u + φ1_i + μ h_i³ ≥ 0           (CBF rows, hard, one per region)
+               −ū ≤ u_j ≤ ū                         (input bounds, hard)
+
+With u_p = u_ff this is exactly eq. 20; a shield puts the policy's action in u_p.
+
+**Solver.**  With H = L Lᵀ and u = u_p + L⁻ᵀ w, δ = δ'/√λ the cost becomes ½|(w, δ')|², so the
+problem is the projection of the origin onto a polyhedron {z : A z ≤ b}.  It is solved exactly
+by the dual active-set method of Goldfarb and Idnani (1983) specialised to an identity Hessian:
+start from z = 0, add the most violated row, step along the part of its normal orthogonal to
+the active rows, drop an active row whose multiplier would turn negative, repeat.  It ends in
+at most a few iterations at the exact optimum, or proves the hard rows infeasible (a violated
+row whose normal lies in the span of the active ones with no multiplier to give way).  Rows are
+normalised first; a zero row (φ0 = 0 at a region's centre) is satisfied or infeasible outright.
+The arithmetic is on Python floats: for these sizes numpy's per-call overhead would dominate.
+Every answer carries its KKT residual (stationarity, primal and dual feasibility,
+complementarity), so it can be certified.
+
+**Infeasible hard rows** (the bounds cannot achieve every CBF condition): the documented
+*least-violation rule* solves the same problem with each CBF row relaxed by σ_i ≥ 0 at a cost
+½ρσ_i², ρ = 1e8 (relative to unit input error): within the input bounds the sum of squared CBF
+violations is minimised first and closeness to u_p second (to within 1/ρ).  The result is
+flagged ``feasible=False``; the proposed action is never passed through silently.
+
+The cvxpy/Clarabel backend (``backend="cvxpy"``) solves the same problem as a parametrised,
+reused cvxpy problem; it is the reference the exact solver is tested against.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from operator import mul
+
+import numpy as np
+
+__all__ = ["QPProblem", "QPResult", "solve", "solve_cvxpy"]
+
+_ROW_TOL = 1e-12  # a normalised row counts as violated beyond this (absolute, in units of z)
+_ZERO_ROW = 1e-14  # rows with a smaller normal are constant
+_MAX_ITERATIONS = 60
+_RELAXATION_WEIGHT = 1e8  # ρ of the least-violation rule
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """One instance of the QP in the module docstring (physical units).
+
+    ``cbf_a`` (k, 3) and ``cbf_b`` (k,) encode φ0_i·u + (φ1_i + μ h_i³) ≥ 0 as ``cbf_a @ u + cbf_b >= 0``;
+    ``clf_a`` (3,) and ``clf_b`` encode ψ0·u + (ψ1 + η V) ≤ δ, or are None without a CLF row.
+    """
+
+    u_proposed: np.ndarray
+    cbf_a: np.ndarray
+    cbf_b: np.ndarray
+    limit: float
+    clf_a: np.ndarray | None = None
+    clf_b: float = 0.0
+    H: np.ndarray | None = None  # None means the identity
+    slack_weight: float = 100.0
+
+
+@dataclass(frozen=True)
+class QPResult:
+    u: np.ndarray  # the safe input (physical units)
+    slack: float  # δ (0 without a CLF row)
+    feasible: bool  # False: the hard rows could not all hold; u follows the least-violation rule
+    active: tuple[str, ...]  # labels of the rows active at the solution: "clf", "cbf:i", "u_max:j", "u_min:j"
+    kkt_residual: float  # max of the KKT violations of the problem that was solved
+    iterations: int
+
+
+# ----------------------------------------------------------------------------- small dense algebra
+def _dot(a, b):
+    return sum(map(mul, a, b))
+
+
+def _solve_spd(G, rhs):
+    """Solve G x = rhs for a small symmetric positive definite G (Gaussian elimination)."""
+    n = len(rhs)
+    if n == 1:
+        return [rhs[0] / G[0][0]]
+    M = [row[:] + [r] for row, r in zip(G, rhs)]
+    for col in range(n):
+        pivot = max(range(col, n), key=lambda i: abs(M[i][col]))
+        M[col], M[pivot] = M[pivot], M[col]
+        p = M[col][col]
+        for i in range(col + 1, n):
+            f = M[i][col] / p
+            if f:
+                Mi, Mc = M[i], M[col]
+                for j in range(col, n + 1):
+                    Mi[j] -= f * Mc[j]
+    x = [0.0] * n
+    for i in range(n - 1, -1, -1):
+        x[i] = (M[i][n] - sum(M[i][j] * x[j] for j in range(i + 1, n))) / M[i][i]
+    return x
+
+
+def _min_norm_point(A, b):
+    """Goldfarb–Idnani for min ½|z|² s.t. A z ≤ b with unit-norm rows.
+
+    Returns ``(z, multipliers {row: y}, feasible, iterations, max_violation)``; the last is
+    max_i (a_i·z − b_i) at the returned point (≤ the tolerance when feasible)."""
+    n = len(A[0])
+    z = [0.0] * n
+    y: dict[int, float] = {}
+    active: list[int] = []
+    iterations = 0
+    violations = [-bi for bi in b]  # at z = 0 no products are needed
+    while True:
+        p, worst = -1, _ROW_TOL
+        for i, violation in enumerate(violations):
+            if violation > worst and i not in y:
+                p, worst = i, violation
+        if p < 0:
+            return z, y, True, iterations, max(violations, default=0.0)
+        a_p, y_p = A[p], 0.0
+        while True:
+            iterations += 1
+            if iterations > _MAX_ITERATIONS:
+                raise RuntimeError(f"active-set QP did not converge in {_MAX_ITERATIONS} iterations")
+            if active:
+                N = [A[i] for i in active]
+                r = _solve_spd([[_dot(u, w) for w in N] for u in N], [_dot(u, a_p) for u in N])
+                d = list(a_p)
+                for rj, row in zip(r, N):
+                    d = [dk - rj * x for dk, x in zip(d, row)]
+            else:
+                r, d = [], a_p
+            dd = _dot(d, d)
+            full = (_dot(a_p, z) - b[p]) / dd if dd > 1e-20 else math.inf
+            partial, drop = math.inf, -1
+            for j, rj in enumerate(r):
+                if rj > 1e-14 and y[active[j]] / rj < partial:
+                    partial, drop = y[active[j]] / rj, j
+            if full == math.inf and partial == math.inf:
+                return z, y, False, iterations, worst  # row p cannot hold together with the active rows
+            step = min(full, partial)
+            for j, rj in enumerate(r):
+                y[active[j]] -= step * rj
+            y_p += step
+            if dd > 1e-20:
+                z = [zk - step * dk for zk, dk in zip(z, d)]
+            if full <= partial:
+                active.append(p)
+                y[p] = y_p
+                break
+            del y[active.pop(drop)]
+        violations = [_dot(a, z) - bi for a, bi in zip(A, b)]
+
+
+def _kkt_residual(A, b, z, y, max_violation):
+    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b: primal feasibility (given as
+    ``max_violation``), dual sign, complementarity and stationarity z + Aᵀy = 0.  Rows outside
+    ``y`` have multiplier 0, so only the active rows enter the last three."""
+    worst = max(max_violation, 0.0)
+    stationarity = list(z)
+    for i, yi in y.items():
+        a = A[i]
+        worst = max(worst, -yi, abs(yi * (_dot(a, z) - b[i])))
+        stationarity = [s + yi * ak for s, ak in zip(stationarity, a)]
+    return max(worst, max(abs(s) for s in stationarity))
+
+
+# ----------------------------------------------------------------------------- the QP
+def _transform(H):
+    """T = L⁻ᵀ with H = L Lᵀ, so that u = u_p + T w turns ½(u−u_p)ᵀH(u−u_p) into ½|w|²."""
+    L = np.linalg.cholesky(H)
+    return np.linalg.inv(L).T
+
+
+def _unit(row, rhs, label, A, b, labels) -> bool:
+    """Append the row normalised; a constant row is only checked.  Returns False if it fails."""
+    norm = math.sqrt(_dot(row, row))
+    if norm < _ZERO_ROW:
+        return rhs >= -_ROW_TOL
+    inv = 1.0 / norm
+    A.append([x * inv for x in row])
+    b.append(rhs * inv)
+    labels.append(label)
+    return True
+
+
+_BOX_LABELS = tuple(label for j in range(3) for label in (f"u_max:{j}", f"u_min:{j}"))
+
+
+@functools.lru_cache(maxsize=16)
+def _identity_box_rows(extra: int):
+    return _box_rows(None, extra)
+
+
+def _box_rows(T, extra: int):
+    """Unit normals of the six bound rows in w, padded with zeros for the other variables
+    (never mutated, so the identity case is cached)."""
+    pad = [0.0] * extra
+    rows, norms = [], []
+    for j in range(3):
+        column = [1.0 if i == j else 0.0 for i in range(3)] if T is None else T[j].tolist()
+        norm = math.sqrt(_dot(column, column))
+        rows += [[x / norm for x in column] + pad, [-x / norm for x in column] + pad]
+        norms.append(norm)
+    return rows, norms
+
+
+def _rows(problem: QPProblem, T, relax: bool):
+    """Unit rows (A, b) with labels in the scaled variables z = (w, δ', σ'...), and whether the
+    constant rows hold."""
+    up = problem.u_proposed.tolist()
+    cbf_a, cbf_b = problem.cbf_a.tolist(), problem.cbf_b.tolist()
+    k = len(cbf_b)
+    use_clf = problem.clf_a is not None
+    extra = (1 if use_clf else 0) + (k if relax else 0)
+    Tt = None if T is None else T.T
+
+    def in_w(a):  # a·u = a·u_p + (Tᵀa)·w
+        return a if Tt is None else (Tt @ np.asarray(a)).tolist()
+
+    A, b, labels = [], [], []
+    constant_ok = True
+    if use_clf:
+        # ψ0·u − δ ≤ −c  →  (Tᵀψ0)·w − δ'/√λ ≤ −c − ψ0·u_p
+        a = problem.clf_a.tolist()
+        tail = [-1.0 / math.sqrt(problem.slack_weight)] + [0.0] * (extra - 1)
+        constant_ok &= _unit(in_w(a) + tail, -float(problem.clf_b) - _dot(a, up), "clf", A, b, labels)
+    offset = 1 if use_clf else 0
+    for i, (a, bi) in enumerate(zip(cbf_a, cbf_b)):
+        # a·u + b_i ≥ 0  →  −(Tᵀa)·w (− σ'_i/√ρ) ≤ b_i + a·u_p
+        tail = [0.0] * extra
+        if relax:
+            tail[offset + i] = -1.0 / math.sqrt(_RELAXATION_WEIGHT)
+        constant_ok &= _unit([-x for x in in_w(a)] + tail, bi + _dot(a, up), f"cbf:{i}", A, b, labels)
+    box, norms = _identity_box_rows(extra) if T is None else _box_rows(T, extra)
+    limit = problem.limit
+    A += box
+    for j in range(3):
+        b += [(limit - up[j]) / norms[j], (limit + up[j]) / norms[j]]
+    labels += _BOX_LABELS
+    return A, b, labels, constant_ok
+
+
+def _recover(problem: QPProblem, T, z):
+    w = np.array(z[:3])
+    u = problem.u_proposed + (w if T is None else T @ w)
+    slack = z[3] / math.sqrt(problem.slack_weight) if problem.clf_a is not None else 0.0
+    return u, slack
+
+
+def _proposal_is_optimal(problem: QPProblem) -> bool:
+    """Whether u = u_p, δ = 0 satisfies every row: then it is the optimum (the cost is zero)."""
+    up = problem.u_proposed.tolist()
+    limit = problem.limit
+    if not (-limit <= up[0] <= limit and -limit <= up[1] <= limit and -limit <= up[2] <= limit):
+        return False
+    if problem.clf_a is not None and _dot(problem.clf_a.tolist(), up) + problem.clf_b > 0.0:
+        return False
+    return all(_dot(a, up) + bi >= 0.0 for a, bi in zip(problem.cbf_a.tolist(), problem.cbf_b.tolist()))
+
+
+def solve(problem: QPProblem) -> QPResult:
+    """Exact solution of ``problem`` by the dual active-set method (module docstring)."""
+    if _proposal_is_optimal(problem):
+        # The common case of a shield: nothing to correct (z = 0 satisfies the KKT conditions exactly).
+        return QPResult(problem.u_proposed.copy(), 0.0, True, (), 0.0, 0)
+    T = None if problem.H is None else _transform(problem.H)
+    iterations = 0
+    for relax in (False, True):
+        A, b, labels, constant_ok = _rows(problem, T, relax)
+        z, y, feasible, its, max_violation = _min_norm_point(A, b)
+        iterations += its
+        if feasible and (constant_ok or relax):
+            u, slack = _recover(problem, T, z)
+            active = tuple(labels[i] for i, yi in y.items() if yi > 0.0)
+            return QPResult(u, slack, not relax, active, _kkt_residual(A, b, z, y, max_violation), iterations)
+    # The relaxed problem keeps only the input box hard, which is never empty.
+    raise RuntimeError("the least-violation problem was infeasible; the input bound must be positive")
+
+
+# ----------------------------------------------------------------------------- cvxpy reference
+_CVXPY_CACHE: dict = {}
+
+
+def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, str]:
+    """The same QP through cvxpy + Clarabel (parametrised, built once per shape and reused).
+
+    Returns ``(result, status)``; the result is None unless Clarabel reports it solved.  The
+    rows are normalised (Clarabel's accuracy needs it) and the tolerances default to 1e-10.
+    """
+    import cvxpy as cp
+
+    k = len(problem.cbf_b)
+    use_clf = problem.clf_a is not None
+    H = np.eye(3) if problem.H is None else problem.H
+    key = (k, use_clf, H.tobytes(), problem.slack_weight)
+    if key not in _CVXPY_CACHE:
+        u, delta = cp.Variable(3), cp.Variable()
+        params = {"u_p": cp.Parameter(3), "limit": cp.Parameter(nonneg=True)}
+        objective = 0.5 * cp.quad_form(u - params["u_p"], H, assume_PSD=True) + 0.5 * problem.slack_weight * cp.square(
+            delta
+        )
+        constraints = [u <= params["limit"], -u <= params["limit"]]
+        if k:
+            params["cbf_a"], params["cbf_b"] = cp.Parameter((k, 3)), cp.Parameter(k)
+            constraints.append(params["cbf_a"] @ u + params["cbf_b"] >= 0)
+        if use_clf:
+            params["clf_a"], params["clf_b"] = cp.Parameter(3), cp.Parameter()
+            constraints.append(params["clf_a"] @ u + params["clf_b"] <= delta)
+        else:
+            constraints.append(delta == 0)
+        _CVXPY_CACHE[key] = (cp.Problem(cp.Minimize(objective), constraints), u, delta, params)
+    prob, u, delta, params = _CVXPY_CACHE[key]
+    params["u_p"].value = problem.u_proposed
+    params["limit"].value = problem.limit
+    if k:
+        norms = np.maximum(np.linalg.norm(problem.cbf_a, axis=1), 1e-300)
+        params["cbf_a"].value = problem.cbf_a / norms[:, None]
+        params["cbf_b"].value = problem.cbf_b / norms
+    if use_clf:
+        # The soft CLF row is left as it is: scaling it would rescale δ and change the cost.
+        params["clf_a"].value = problem.clf_a
+        params["clf_b"].value = problem.clf_b
+    options = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200} | solver_options
+    try:
+        prob.solve(solver="CLARABEL", **options)
+    except Exception as exc:  # cvxpy raises SolverError when Clarabel stalls numerically
+        return None, f"error: {type(exc).__name__}"
+    status = prob.status
+    if status not in ("optimal",):
+        return None, status
+    return QPResult(np.array(u.value), float(delta.value), True, (), float("nan"), 0), status

@@ -1,0 +1,140 @@
+"""The safety filter: CBF and CLF rows for the current state, assembled into the QP and solved.
+
+:class:`SafetyFilter` is what the shield and the baseline policies share.  Given the state, the
+time, the regions and the reference it evaluates every configuration error in one batched call
+(the k region centres and the reference stacked on a leading axis), builds the rows of
+:mod:`~geocbf_gym.control.certificates` and solves the QP of :mod:`~geocbf_gym.control.qp`:
+
+* CBF row i: φ0_i·u + φ1_i + μ h_i³ ≥ 0 (hard), with h_i from the margin-tightened g_i − m;
+* CLF row (``use_clf=True``): ψ0·u + ψ1 + η V ≤ δ (soft, cost ½λδ²);
+* bounds |u_j| ≤ ū.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from geocbf_gym.control import qp
+from geocbf_gym.control.certificates import (
+    BarrierRows,
+    LyapunovRow,
+    _lyapunov_from_kinematics,
+    _rows_from_kinematics,
+    stack_samples,
+)
+from geocbf_gym.systems import ErrorKinematics, ManifoldSystem, MovingPoint, SafetyRegion
+
+__all__ = ["BACKENDS", "FilterResult", "SafetyFilter"]
+
+BACKENDS = ("active-set", "cvxpy")
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    qp: qp.QPResult
+    barriers: BarrierRows
+    lyapunov: LyapunovRow
+    feedforward: np.ndarray  # u_ff of the reference at this state
+    solve_seconds: float
+
+
+def _positive(name: str, value) -> float:
+    if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _take(kin: ErrorKinematics, index) -> ErrorKinematics:
+    return ErrorKinematics(**{f.name: getattr(kin, f.name)[index] for f in fields(kin)})
+
+
+class SafetyFilter:
+    """CBF-CLF-QP for one system (see module docstring); the gains are validated here.
+
+    ``gamma``, ``mu`` (CBF), ``alpha``, ``epsilon``, ``eta`` (CLF), ``slack_weight`` (λ), ``H``
+    (3×3 symmetric positive definite cost, None for the identity), ``margin`` (m ≥ 0),
+    ``use_clf`` and ``backend`` ("active-set" or "cvxpy").
+    """
+
+    def __init__(
+        self,
+        system: ManifoldSystem,
+        *,
+        gamma: float,
+        mu: float,
+        alpha: float,
+        epsilon: float,
+        eta: float = 1.0,
+        slack_weight: float = 100.0,
+        H=None,
+        margin: float = 0.0,
+        use_clf: bool = False,
+        backend: str = "active-set",
+    ) -> None:
+        self.system = system
+        self.gamma = _positive("gamma", gamma)
+        self.mu = _positive("mu", mu)
+        self.alpha = _positive("alpha", alpha)
+        self.epsilon = _positive("epsilon", epsilon)
+        self.eta = _positive("eta", eta)
+        self.slack_weight = _positive("slack_weight (lambda)", slack_weight)
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a non-negative finite number, got {margin!r}")
+        self.margin = float(margin)
+        if H is not None:
+            H = np.array(H, dtype=float)
+            if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+                raise ValueError(f"H must be a finite 3x3 matrix, got shape {H.shape}")
+            if not np.allclose(H, H.T, atol=1e-12) or np.min(np.linalg.eigvalsh(H)) <= 0:
+                raise ValueError(f"H must be symmetric positive definite, got eigenvalues {np.linalg.eigvalsh(H)}")
+            if np.array_equal(H, np.eye(3)):
+                H = None  # the identity has the fastest path
+        self.H = H
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
+        self.use_clf = bool(use_clf)
+
+    def certificates(
+        self, q, v, t: float, regions: Sequence[SafetyRegion], reference: MovingPoint
+    ) -> tuple[BarrierRows, LyapunovRow, np.ndarray]:
+        """CBF rows of every region, the CLF row of the reference and u_ff, from one batched call."""
+        k = len(regions)
+        points = stack_samples([region.centre.sample(t) for region in regions] + [reference.sample(t)])
+        kin = self.system.error_kinematics(
+            np.broadcast_to(q, (k + 1, *np.shape(q))), np.broadcast_to(v, (k + 1, 3)), points
+        )
+        radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)
+        sign = np.array([region.sign for region in regions], dtype=float)
+        barriers = _rows_from_kinematics(_take(kin, slice(0, k)), radii, sign, self.gamma, self.margin)
+        ref = _take(kin, k)
+        return barriers, _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon), ref.feedforward
+
+    def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
+        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly)."""
+        barriers, lyapunov, u_ff = self.certificates(q, v, t, regions, reference)
+        u_p = u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float)
+        problem = qp.QPProblem(
+            u_proposed=u_p,
+            cbf_a=barriers.phi0,
+            cbf_b=barriers.phi1 + self.mu * barriers.h**3,
+            limit=float(limit),
+            clf_a=lyapunov.psi0 if self.use_clf else None,
+            clf_b=lyapunov.psi1 + self.eta * lyapunov.V,
+            H=self.H,
+            slack_weight=self.slack_weight,
+        )
+        start = time.perf_counter()
+        if self.backend == "active-set":
+            result = qp.solve(problem)
+        else:
+            result, status = qp.solve_cvxpy(problem)
+            if result is None:  # Clarabel gave no solution: fall back to the exact solver, flagged
+                exact = qp.solve(problem)
+                result = qp.QPResult(exact.u, exact.slack, False, exact.active, exact.kkt_residual, exact.iterations)
+        elapsed = time.perf_counter() - start
+        return FilterResult(result, barriers, lyapunov, u_ff, elapsed)
