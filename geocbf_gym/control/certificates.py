@@ -73,10 +73,10 @@ def barrier_rows(
     margin: float = 0.0,
 ) -> BarrierRows:
     """g, ġ, h and the affine form of ḣ for every region at time t (module docstring)."""
-    centres = stack_samples([region.centre.sample(t) for region in regions])
-    radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)  # (k, 3): b, ḃ, b̈
-    sign = np.array([region.sign for region in regions], dtype=float)
     k = len(regions)
+    centres = stack_samples([region.centre.sample(t) for region in regions])
+    radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)  # b, ḃ, b̈
+    sign = np.array([region.sign for region in regions], dtype=float)
     kin = system.error_kinematics(np.broadcast_to(q, (k, *np.shape(q))), np.broadcast_to(v, (k, 3)), centres)
     return _rows_from_kinematics(kin, radii, sign, gamma, margin)
 

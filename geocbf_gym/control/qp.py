@@ -22,10 +22,12 @@ Every answer carries its KKT residual (stationarity, primal and dual feasibility
 complementarity), so it can be certified.
 
 **Infeasible hard rows** (the bounds cannot achieve every CBF condition): the documented
-*least-violation rule* solves the same problem with each CBF row relaxed by σ_i ≥ 0 at a cost
-½ρσ_i², ρ = 1e8 (relative to unit input error): within the input bounds the sum of squared CBF
-violations is minimised first and closeness to u_p second (to within 1/ρ).  The result is
-flagged ``feasible=False``; the proposed action is never passed through silently.
+*least-violation rule* keeps the input bounds hard and relaxes every CBF row by σ_i ≥ 0, its
+violation measured as a distance in the H-metric (the row normalised in w), at a cost ½ρσ_i²
+with ρ = 1e4: it returns the input in the box that minimises ½|u − u_p|²_H + ½ρ Σσ_i², i.e.
+violations weigh 100 times more than distance from the proposal.  (A larger ρ approaches the
+strictly least violating input but makes the problem ill-conditioned.)  The result is flagged
+``feasible=False``; the proposed action is never passed through silently.
 
 The cvxpy/Clarabel backend (``backend="cvxpy"``) solves the same problem as a parametrised,
 reused cvxpy problem; it is the reference the exact solver is tested against.
@@ -45,7 +47,8 @@ __all__ = ["QPProblem", "QPResult", "solve", "solve_cvxpy"]
 _ROW_TOL = 1e-12  # a normalised row counts as violated beyond this (absolute, in units of z)
 _ZERO_ROW = 1e-14  # rows with a smaller normal are constant
 _MAX_ITERATIONS = 60
-_RELAXATION_WEIGHT = 1e8  # ρ of the least-violation rule
+_DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
+_RELAXATION_WEIGHT = 1e4  # ρ of the least-violation rule
 
 
 @dataclass(frozen=True)
@@ -72,7 +75,7 @@ class QPResult:
     slack: float  # δ (0 without a CLF row)
     feasible: bool  # False: the hard rows could not all hold; u follows the least-violation rule
     active: tuple[str, ...]  # labels of the rows active at the solution: "clf", "cbf:i", "u_max:j", "u_min:j"
-    kkt_residual: float  # max of the KKT violations of the problem that was solved
+    kkt_residual: float  # max of the KKT violations of the problem solved, relative to its scale
     iterations: int
 
 
@@ -86,7 +89,7 @@ def _solve_spd(G, rhs):
     n = len(rhs)
     if n == 1:
         return [rhs[0] / G[0][0]]
-    M = [row[:] + [r] for row, r in zip(G, rhs)]
+    M = [[*row, r] for row, r in zip(G, rhs)]
     for col in range(n):
         pivot = max(range(col, n), key=lambda i: abs(M[i][col]))
         M[col], M[pivot] = M[pivot], M[col]
@@ -134,8 +137,11 @@ def _min_norm_point(A, b):
                     d = [dk - rj * x for dk, x in zip(d, row)]
             else:
                 r, d = [], a_p
+            # Rows are unit vectors, so dd = sin² of the angle between a_p and the span of the
+            # active rows; below _DEPENDENT a_p counts as dependent (with n active rows it is).
             dd = _dot(d, d)
-            full = (_dot(a_p, z) - b[p]) / dd if dd > 1e-20 else math.inf
+            independent = dd > _DEPENDENT and len(active) < n
+            full = (_dot(a_p, z) - b[p]) / dd if independent else math.inf
             partial, drop = math.inf, -1
             for j, rj in enumerate(r):
                 if rj > 1e-14 and y[active[j]] / rj < partial:
@@ -146,7 +152,7 @@ def _min_norm_point(A, b):
             for j, rj in enumerate(r):
                 y[active[j]] -= step * rj
             y_p += step
-            if dd > 1e-20:
+            if independent:
                 z = [zk - step * dk for zk, dk in zip(z, d)]
             if full <= partial:
                 active.append(p)
@@ -157,16 +163,19 @@ def _min_norm_point(A, b):
 
 
 def _kkt_residual(A, b, z, y, max_violation):
-    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b: primal feasibility (given as
-    ``max_violation``), dual sign, complementarity and stationarity z + Aᵀy = 0.  Rows outside
-    ``y`` have multiplier 0, so only the active rows enter the last three."""
+    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, relative to the problem's scale
+    max(1, |z|, max|b_i|): primal feasibility (given as ``max_violation``), dual sign,
+    complementarity (a row with a positive multiplier must hold with equality: its |slack|) and
+    stationarity z + Aᵀy = 0.  Rows outside ``y`` have multiplier 0, so only the active rows
+    enter the last three."""
+    scale = max(1.0, math.sqrt(_dot(z, z)), max((abs(x) for x in b), default=0.0))
     worst = max(max_violation, 0.0)
     stationarity = list(z)
     for i, yi in y.items():
         a = A[i]
-        worst = max(worst, -yi, abs(yi * (_dot(a, z) - b[i])))
+        worst = max(worst, -yi, abs(_dot(a, z) - b[i]) if yi > 0.0 else 0.0)
         stationarity = [s + yi * ak for s, ak in zip(stationarity, a)]
-    return max(worst, max(abs(s) for s in stationarity))
+    return max(worst, max(abs(s) for s in stationarity)) / scale
 
 
 # ----------------------------------------------------------------------------- the QP
@@ -231,11 +240,19 @@ def _rows(problem: QPProblem, T, relax: bool):
         constant_ok &= _unit(in_w(a) + tail, -float(problem.clf_b) - _dot(a, up), "clf", A, b, labels)
     offset = 1 if use_clf else 0
     for i, (a, bi) in enumerate(zip(cbf_a, cbf_b)):
-        # a·u + b_i ≥ 0  →  −(Tᵀa)·w (− σ'_i/√ρ) ≤ b_i + a·u_p
-        tail = [0.0] * extra
+        # a·u + b_i ≥ 0  →  −(Tᵀa)·w ≤ b_i + a·u_p.  Relaxed, the row is first normalised in w
+        # and then given −σ'_i/√ρ, so σ_i is the violation in units of w (see the rule above).
+        row, rhs = [-x for x in in_w(a)], bi + _dot(a, up)
         if relax:
+            norm = math.sqrt(_dot(row, row))
+            if norm >= _ZERO_ROW:
+                row, rhs = [x / norm for x in row], rhs / norm
+            tail = [0.0] * extra
             tail[offset + i] = -1.0 / math.sqrt(_RELAXATION_WEIGHT)
-        constant_ok &= _unit([-x for x in in_w(a)] + tail, bi + _dot(a, up), f"cbf:{i}", A, b, labels)
+            row = row + tail
+        else:
+            row = row + [0.0] * extra
+        constant_ok &= _unit(row, rhs, f"cbf:{i}", A, b, labels)
     box, norms = _identity_box_rows(extra) if T is None else _box_rows(T, extra)
     limit = problem.limit
     A += box
@@ -247,7 +264,8 @@ def _rows(problem: QPProblem, T, relax: bool):
 
 def _recover(problem: QPProblem, T, z):
     w = np.array(z[:3])
-    u = problem.u_proposed + (w if T is None else T @ w)
+    # Rows hold to _ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
+    u = np.clip(problem.u_proposed + (w if T is None else T @ w), -problem.limit, problem.limit)
     slack = z[3] / math.sqrt(problem.slack_weight) if problem.clf_a is not None else 0.0
     return u, slack
 
@@ -300,10 +318,10 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
     key = (k, use_clf, H.tobytes(), problem.slack_weight)
     if key not in _CVXPY_CACHE:
         u, delta = cp.Variable(3), cp.Variable()
-        params = {"u_p": cp.Parameter(3), "limit": cp.Parameter(nonneg=True)}
-        objective = 0.5 * cp.quad_form(u - params["u_p"], H, assume_PSD=True) + 0.5 * problem.slack_weight * cp.square(
-            delta
-        )
+        params = {"H_u_p": cp.Parameter(3), "limit": cp.Parameter(nonneg=True)}
+        # ½(u − u_p)ᵀH(u − u_p) up to a constant, written so that the problem is DPP (reusable).
+        objective = 0.5 * cp.quad_form(u, H, assume_PSD=True) - params["H_u_p"] @ u
+        objective += 0.5 * problem.slack_weight * cp.square(delta)
         constraints = [u <= params["limit"], -u <= params["limit"]]
         if k:
             params["cbf_a"], params["cbf_b"] = cp.Parameter((k, 3)), cp.Parameter(k)
@@ -315,10 +333,11 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
             constraints.append(delta == 0)
         _CVXPY_CACHE[key] = (cp.Problem(cp.Minimize(objective), constraints), u, delta, params)
     prob, u, delta, params = _CVXPY_CACHE[key]
-    params["u_p"].value = problem.u_proposed
+    params["H_u_p"].value = H @ problem.u_proposed
     params["limit"].value = problem.limit
     if k:
-        norms = np.maximum(np.linalg.norm(problem.cbf_a, axis=1), 1e-300)
+        norms = np.linalg.norm(problem.cbf_a, axis=1)
+        norms = np.where(norms > _ZERO_ROW, norms, 1.0)  # a zero row stays a constant row
         params["cbf_a"].value = problem.cbf_a / norms[:, None]
         params["cbf_b"].value = problem.cbf_b / norms
     if use_clf:

@@ -132,7 +132,7 @@ class SafetyFilter:
         if self.backend == "active-set":
             result = qp.solve(problem)
         else:
-            result, status = qp.solve_cvxpy(problem)
+            result, _status = qp.solve_cvxpy(problem)
             if result is None:  # Clarabel gave no solution: fall back to the exact solver, flagged
                 exact = qp.solve(problem)
                 result = qp.QPResult(exact.u, exact.slack, False, exact.active, exact.kkt_residual, exact.iterations)
