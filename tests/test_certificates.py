@@ -74,7 +74,7 @@ def test_point_mass_closed_forms(keep_out):
     s, m = (-1.0 if keep_out else 1.0), system.mass
     region = SafetyRegion(moving_points("R3")[2], BREATHING, keep_out=keep_out)
     rows = barrier_rows(system, q, v, 1.9, [region], GAMMA)
-    b, b_dot, b_ddot = BREATHING.sample(1.9)
+    _b, b_dot, b_ddot = BREATHING.sample(1.9)
     r, r_dot = q - c, v - c_dot
     g_dot = s * (b_dot - 2 * r @ r_dot)
     np.testing.assert_allclose(rows.g_dot[0], g_dot, rtol=1e-12)
@@ -96,7 +96,7 @@ def test_spherical_pendulum_closed_forms(keep_out):
     s = -1.0 if keep_out else 1.0
     region = SafetyRegion(moving_points("S2")[2], BREATHING, keep_out=keep_out)
     rows = barrier_rows(system, q, v, 1.9, [region], GAMMA)
-    b, b_dot, b_ddot = BREATHING.sample(1.9)
+    _b, b_dot, b_ddot = BREATHING.sample(1.9)
     g_dot = s * (b_dot + v @ c + q @ c_dot)
     np.testing.assert_allclose(rows.g_dot[0], g_dot, rtol=1e-12)
     np.testing.assert_allclose(rows.phi0[0], s * (c - (q @ c) * q), atol=1e-15)  # projected (SPEC §7.3)
@@ -120,7 +120,7 @@ def test_rigid_body_closed_forms(keep_out):
     J, J_inv = system.metric, np.linalg.inv(system.metric)
     region = SafetyRegion(moving_points("SO3")[2], BREATHING, keep_out=keep_out)
     rows = barrier_rows(system, R, omega, 1.9, [region], GAMMA)
-    b, b_dot, b_ddot = BREATHING.sample(1.9)
+    _b, b_dot, b_ddot = BREATHING.sample(1.9)
     kin = system.error_kinematics(R, omega, point)
     Rt = Rc.T @ R
     C = 0.5 * (np.trace(Rt) * np.eye(3) - Rt.T)
