@@ -67,6 +67,7 @@ class QPProblem:
     clf_b: float = 0.0
     H: np.ndarray | None = None  # None means the identity
     slack_weight: float = 100.0
+    cbf_labels: tuple[str, ...] | None = None  # names of the hard rows (default "cbf:i")
 
 
 @dataclass(frozen=True)
@@ -239,6 +240,7 @@ def _rows(problem: QPProblem, T, relax: bool):
         tail = [-1.0 / math.sqrt(problem.slack_weight)] + [0.0] * (extra - 1)
         constant_ok &= _unit(in_w(a) + tail, -float(problem.clf_b) - _dot(a, up), "clf", A, b, labels)
     offset = 1 if use_clf else 0
+    names = problem.cbf_labels or tuple(f"cbf:{i}" for i in range(k))
     for i, (a, bi) in enumerate(zip(cbf_a, cbf_b)):
         # a·u + b_i ≥ 0  →  −(Tᵀa)·w ≤ b_i + a·u_p.  Relaxed, the row is first normalised in w
         # and then given −σ'_i/√ρ, so σ_i is the violation in units of w (see the rule above).
@@ -252,7 +254,7 @@ def _rows(problem: QPProblem, T, relax: bool):
             row = row + tail
         else:
             row = row + [0.0] * extra
-        constant_ok &= _unit(row, rhs, f"cbf:{i}", A, b, labels)
+        constant_ok &= _unit(row, rhs, names[i], A, b, labels)
     box, norms = _identity_box_rows(extra) if T is None else _box_rows(T, extra)
     limit = problem.limit
     A += box

@@ -5,9 +5,23 @@ time, the regions and the reference it evaluates every configuration error in on
 (the k region centres and the reference stacked on a leading axis), builds the rows of
 :mod:`~geocbf_gym.control.certificates` and solves the QP of :mod:`~geocbf_gym.control.qp`:
 
-* CBF row i: φ0_i·u + φ1_i + μ h_i³ ≥ 0 (hard), with h_i from the margin-tightened g_i − m;
+* CBF row i: φ0_i·u + φ1_i + μ h_i³ + κ h_i ≥ 0 (hard), with h_i from the margin-tightened
+  g_i − m; the paper's condition (eq. 15) is κ = 0.  A linear term κ > 0 (the shield's
+  ``linear_rate``) is still a class-K function of h; it makes h return to the safe side at a
+  rate proportional to its deficit, where h³ alone barely pushes back from small errors of the
+  sampled-data hold, which then accumulate;
 * CLF row (``use_clf=True``): ψ0·u + ψ1 + η V ≤ δ (soft, cost ½λδ²);
+* energy row (``energy_limit`` E_max): Ė ≤ κ (E_max − E) with E = ½ vᵀ M v (hard);
 * bounds |u_j| ≤ ū.
+
+**Why an energy row.**  The CBF rows bound the speed *toward* each boundary but not along it,
+and with bounded inputs a body sliding fast along a curved boundary (the S² band, the R³ ball)
+needs more normal force than it has: the QP turns infeasible and safety is lost.  Capping the
+kinetic energy keeps every state the policy can reach inside the part of the state space where
+the bounded input can still satisfy the CBF rows.  The row is always feasible below the cap
+(u = 0 gives Ė = vᵀM·drift = 0 for these systems), it is generic (E, Ė = (BᵀMv)·u + vᵀM f from
+the error interface at a point held still), and it only applies to the shield; the paper's
+CBF-CLF-QP has none.
 """
 
 from __future__ import annotations
@@ -74,6 +88,9 @@ class SafetyFilter:
         margin: float = 0.0,
         use_clf: bool = False,
         backend: str = "active-set",
+        energy_limit: float | None = None,
+        energy_rate: float = 5.0,
+        linear_rate: float = 0.0,
     ) -> None:
         self.system = system
         self.gamma = _positive("gamma", gamma)
@@ -98,30 +115,56 @@ class SafetyFilter:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.backend = backend
         self.use_clf = bool(use_clf)
+        self.energy_limit = None if energy_limit is None else _positive("energy_limit", energy_limit)
+        self.energy_rate = _positive("energy_rate", energy_rate)
+        if not (np.isfinite(linear_rate) and linear_rate >= 0):
+            raise ValueError(f"linear_rate must be a non-negative finite number, got {linear_rate!r}")
+        self.linear_rate = float(linear_rate)
 
     def certificates(
         self, q, v, t: float, regions: Sequence[SafetyRegion], reference: MovingPoint
     ) -> tuple[BarrierRows, LyapunovRow, np.ndarray]:
         """CBF rows of every region, the CLF row of the reference and u_ff, from one batched call."""
+        barriers, lyapunov, u_ff, _ = self._certificates(q, v, t, regions, reference)
+        return barriers, lyapunov, u_ff
+
+    def _certificates(self, q, v, t, regions, reference):
+        # Points: the k region centres, the reference, and the state's own configuration held
+        # still (its error kinematics give the free dynamics v̇ = B u + f for the energy row).
         k = len(regions)
-        points = stack_samples([region.centre.sample(t) for region in regions] + [reference.sample(t)])
+        still = np.zeros(3)
+        samples = [region.centre.sample(t) for region in regions] + [reference.sample(t), (q, still, still)]
+        points = stack_samples(samples)
         kin = self.system.error_kinematics(
-            np.broadcast_to(q, (k + 1, *np.shape(q))), np.broadcast_to(v, (k + 1, 3)), points
+            np.broadcast_to(q, (k + 2, *np.shape(q))), np.broadcast_to(v, (k + 2, 3)), points
         )
         radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)
         sign = np.array([region.sign for region in regions], dtype=float)
         barriers = _rows_from_kinematics(_take(kin, slice(0, k)), radii, sign, self.gamma, self.margin)
         ref = _take(kin, k)
-        return barriers, _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon), ref.feedforward
+        lyapunov = _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon)
+        free = _take(kin, k + 1)
+        momentum = self.system.metric @ v
+        energy = (0.5 * float(v @ momentum), free.input_matrix.T @ momentum, float(momentum @ free.drift))
+        return barriers, lyapunov, ref.feedforward, energy
 
     def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
         """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly)."""
-        barriers, lyapunov, u_ff = self.certificates(q, v, t, regions, reference)
+        barriers, lyapunov, u_ff, (E, E_dot_a, E_dot_b) = self._certificates(q, v, t, regions, reference)
         u_p = u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float)
+        h = barriers.h
+        cbf_a, cbf_b = barriers.phi0, barriers.phi1 + self.mu * h**3 + self.linear_rate * h
+        labels = tuple(f"cbf:{i}" for i in range(len(regions)))
+        if self.energy_limit is not None:
+            # Ė ≤ κ(E_max − E)  ⇔  −(BᵀMv)·u + κ(E_max − E) − vᵀM f ≥ 0.
+            cbf_a = np.vstack([cbf_a, -E_dot_a])
+            cbf_b = np.append(cbf_b, self.energy_rate * (self.energy_limit - E) - E_dot_b)
+            labels += ("energy",)
         problem = qp.QPProblem(
             u_proposed=u_p,
-            cbf_a=barriers.phi0,
-            cbf_b=barriers.phi1 + self.mu * barriers.h**3,
+            cbf_a=cbf_a,
+            cbf_b=cbf_b,
+            cbf_labels=labels,
             limit=float(limit),
             clf_a=lyapunov.psi0 if self.use_clf else None,
             clf_b=lyapunov.psi1 + self.eta * lyapunov.V,

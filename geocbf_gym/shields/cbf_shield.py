@@ -1,0 +1,191 @@
+"""``CBFShield``: projects any proposed action through the geometric CBF(-CLF)-QP.
+
+At every step the shield reads the model from ``env.unwrapped`` (system, scenario, state,
+time, action limit), builds the CBF rows of every safety region (and, with ``use_clf=True``, the
+CLF row of the reference) and returns the input closest to the proposed one in the H-metric
+that satisfies ḣ_i + μ h_i³ ≥ 0 for every region within the input bounds (SPEC.md §1,
+``control/qp.py``).  The env then applies it for one control period.
+
+**Sampled-data safety.**  The QP certifies the CBF condition at the sampling instant only; the
+input is then held for the control period Δ while the state and the regions move.  The shield
+absorbs what can be lost in between with a *margin* m: every region is tightened to
+g_i − m ≥ 0, so the continuous-time guarantee holds for the tightened set at the samples and
+the true set keeps m of slack for the hold.  The default margins were chosen by measurement
+(``tests/test_shield.py``, and the min-g-versus-period table of the reproduction report): at
+Δ = 20 ms they give zero violations at substep resolution under random, adversarial and
+tracking policies in every paper scenario and in random ones.
+
+**Infeasibility.**  If the input bounds cannot satisfy every CBF row, the QP's least-violation
+rule picks the action (``control/qp.py``), ``info["shield"]["feasible"]`` is False and the
+counter ``infeasible`` grows; the proposed action is never passed through silently.
+
+``info["shield"]`` holds ``u_proposed`` and ``u_safe`` (physical inputs), ``intervened``,
+``correction`` (|u_safe − u_proposed|), ``slack`` (the CLF slack δ), ``feasible``, ``active``
+(labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
+sample), ``kkt_residual`` and ``solve_time`` (seconds).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from geocbf_gym.control import BACKENDS, filter_for
+
+__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_MARGIN", "CBFShield"]
+
+# Tightening of every region, in units of g (SPEC's Ψ units), per manifold (module docstring).
+DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
+# Kinetic-energy cap E_max = ½ vᵀMv (control/safety_filter.py): about 3 m/s for the 2.5 kg mass,
+# 2 rad/s on S², |Ω| of 1.4–3.2 rad/s (by axis) on SO(3).
+DEFAULT_ENERGY_LIMIT = {"R3": 12.0, "S2": 2.0, "SO3": 0.5}
+# κ of the linear class-K term added to μh³ (control/safety_filter.py), in 1/s.
+DEFAULT_LINEAR_RATE = 20.0
+
+_MODEL_ATTRIBUTES = ("system", "scenario", "state", "time", "action_limit")
+
+
+class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Safety shield for the geocbf envs (see the module docstring).
+
+    Args:
+        env: a geocbf env, possibly wrapped.
+        use_clf: add the soft CLF row (with the proposal u_ff this is the paper's CBF-CLF-QP).
+        gamma, mu: CBF gains (default: the scenario's, SPEC.md §6).
+        alpha, epsilon, eta, slack_weight: CLF gains and λ (default: the scenario's).
+        H: 3×3 symmetric positive definite cost metric (default identity).
+        margin: region tightening m ≥ 0 for sampled-data safety (default ``DEFAULT_MARGIN``).
+        energy_limit: kinetic-energy cap E_max that keeps the CBF rows feasible under the input
+            bounds (default ``DEFAULT_ENERGY_LIMIT``; see control/safety_filter.py).
+        backend: "active-set" (exact, default) or "cvxpy" (Clarabel reference).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        *,
+        use_clf: bool = False,
+        gamma: float | None = None,
+        mu: float | None = None,
+        alpha: float | None = None,
+        epsilon: float | None = None,
+        eta: float | None = None,
+        slack_weight: float | None = None,
+        H=None,
+        margin: float | None = None,
+        energy_limit: float | None = None,
+        linear_rate: float | None = None,
+        backend: str = "active-set",
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            use_clf=use_clf,
+            gamma=gamma,
+            mu=mu,
+            alpha=alpha,
+            epsilon=epsilon,
+            eta=eta,
+            slack_weight=slack_weight,
+            H=H,
+            margin=margin,
+            energy_limit=energy_limit,
+            linear_rate=linear_rate,
+            backend=backend,
+        )
+        gym.Wrapper.__init__(self, env)
+        model = env.unwrapped
+        missing = [name for name in _MODEL_ATTRIBUTES if not hasattr(type(model), name) and not hasattr(model, name)]
+        if missing:
+            raise TypeError(
+                f"CBFShield needs a geocbf env exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
+            )
+        space = env.action_space
+        if not (
+            isinstance(space, spaces.Box)
+            and space.shape == (3,)
+            and np.all(space.low == -1)
+            and np.all(space.high == 1)
+        ):
+            raise TypeError(f"CBFShield expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        manifold = model.system.manifold
+        self.margin = DEFAULT_MARGIN[manifold] if margin is None else margin
+        self.energy_limit = DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit
+        self.use_clf = bool(use_clf)
+        self._overrides = {
+            name: value
+            for name, value in dict(
+                gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight
+            ).items()
+            if value is not None
+        } | {
+            "H": H,
+            "margin": self.margin,
+            "backend": backend,
+            "energy_limit": self.energy_limit,
+            "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
+        }
+        # Validate the gains now (a scenario is available for the defaults even before reset
+        # for the paper scenarios; random ones share their gains per manifold).
+        self._filter = None
+        self._scenario = None
+        if model.scenario is not None:
+            self._rebuild_filter(model)
+        self.total_steps = self.total_interventions = self.total_infeasible = 0
+        self.episode_interventions = self.episode_infeasible = 0
+
+    def _rebuild_filter(self, model) -> None:
+        self._filter = filter_for(model, use_clf=self.use_clf, **self._overrides)
+        self._scenario = model.scenario
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        model = self.env.unwrapped
+        if model.scenario is not self._scenario:
+            self._rebuild_filter(model)
+        self.episode_interventions = self.episode_infeasible = 0
+        return obs, info
+
+    def shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
+        """The safe action for ``action`` at the env's current state, and the shield's report."""
+        a = np.asarray(action, dtype=float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"proposed action must be a finite array of shape (3,), got {action!r}")
+        model = self.env.unwrapped
+        limit = model.action_limit
+        u_proposed = limit * np.clip(a, -1.0, 1.0)
+        q, v = model.state
+        scenario = model.scenario
+        result = self._filter.solve(q, v, model.time, scenario.regions, scenario.reference, u_proposed, limit)
+        u_safe = result.qp.u
+        correction = float(np.linalg.norm(u_safe - u_proposed))
+        report = {
+            "u_proposed": u_proposed,
+            "u_safe": u_safe,
+            "intervened": correction > 1e-12 * limit,
+            "correction": correction,
+            "slack": result.qp.slack,
+            "feasible": result.qp.feasible,
+            "active": result.qp.active,
+            "h": result.barriers.h,
+            "kkt_residual": result.qp.kkt_residual,
+            "solve_time": result.solve_seconds,
+        }
+        return np.clip(u_safe / limit, -1.0, 1.0), report
+
+    def step(self, action):
+        if self._filter is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        safe_action, report = self.shield(action)
+        obs, reward, terminated, truncated, info = self.env.step(safe_action)
+        info["shield"] = report
+        self.total_steps += 1
+        self.total_interventions += report["intervened"]
+        self.episode_interventions += report["intervened"]
+        self.total_infeasible += not report["feasible"]
+        self.episode_infeasible += not report["feasible"]
+        return obs, reward, terminated, truncated, info
