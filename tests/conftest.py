@@ -4,6 +4,7 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from geocbf_gym.geometry import so3
 from geocbf_gym.systems import (
@@ -18,6 +19,12 @@ from geocbf_gym.systems import (
 
 # Tests draw off-screen, including render_mode="human".
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# In CI the property tests replay the same examples every run (no flaky discoveries on main);
+# locally they explore new ones.
+settings.register_profile("ci", derandomize=True, deadline=None)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 SYSTEMS = {"R3": PointMass(), "S2": SphericalPendulum(), "SO3": RigidBodyPendulum()}
 

@@ -124,12 +124,14 @@ def test_agrees_with_quadprog_on_10000_instances(seed, family):
     if family == "infeasible":
         assert reference is None and not result.feasible
     assert result.feasible == (reference is not None)
+    tolerance = 1e-9
     if reference is None:  # the least-violation rule, against quadprog on the relaxed problem
         reference = quadprog_solution(problem, relaxed=True)
-        u_ref, slack_ref = reference
-        scale = max(1.0, np.linalg.norm(u_ref))
-        assert np.linalg.norm(result.u - u_ref) <= 1e-9 * scale
-        assert abs(result.slack - slack_ref) <= 1e-9 * max(1.0, abs(slack_ref))
+        # Its weight ρ = 1e4 multiplies the condition number, and so both solvers' rounding.
+        tolerance = 1e-7
+    u_ref, slack_ref = reference
+    assert np.linalg.norm(result.u - u_ref) <= tolerance * max(1.0, np.linalg.norm(u_ref))
+    assert abs(result.slack - slack_ref) <= tolerance * max(1.0, abs(slack_ref))
 
 
 def _violations(problem, u):

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass
 from operator import mul
 
@@ -124,6 +125,9 @@ def _min_norm_point(A, b):
             if violation > worst and i not in y:
                 p, worst = i, violation
         if p < 0:
+            if active:
+                z = _refine(A, b, active, z, y)
+                violations = [_dot(a, z) - bi for a, bi in zip(A, b)]
             return z, y, True, iterations, max(violations, default=0.0)
         a_p, y_p = A[p], 0.0
         while True:
@@ -163,13 +167,34 @@ def _min_norm_point(A, b):
         violations = [_dot(a, z) - bi for a, bi in zip(A, b)]
 
 
+def _refine(A, b, active, z, y, steps: int = 2):
+    """Iterative refinement on the final active set: the active rows hold with equality, z stays
+    in their span (z = −Nᵀy).  The active-set steps solve normal equations, whose condition is
+    cond(N)²; two refinement steps recover the accuracy that nearly parallel rows cost."""
+    N = [A[i] for i in active]
+    G = [[_dot(u, w) for w in N] for u in N]
+    for _ in range(steps):
+        residual = [b[i] - _dot(A[i], z) for i in active]
+        correction = _solve_spd(G, residual)
+        for c, row in zip(correction, N):
+            z = [zk + c * x for zk, x in zip(z, row)]
+        for c, i in zip(correction, active):
+            y[i] -= c
+    return z
+
+
 def _kkt_residual(A, b, z, y, max_violation):
     """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, relative to the problem's scale
-    max(1, |z|, max|b_i|): primal feasibility (given as ``max_violation``), dual sign,
+    max(1, |z|, max|b_i|, max y_i): primal feasibility (given as ``max_violation``), dual sign,
     complementarity (a row with a positive multiplier must hold with equality: its |slack|) and
     stationarity z + Aᵀy = 0.  Rows outside ``y`` have multiplier 0, so only the active rows
     enter the last three."""
-    scale = max(1.0, math.sqrt(_dot(z, z)), max((abs(x) for x in b), default=0.0))
+    scale = max(
+        1.0,
+        math.sqrt(_dot(z, z)),
+        max((abs(x) for x in b), default=0.0),
+        max((abs(x) for x in y.values()), default=0.0),
+    )
     worst = max(max_violation, 0.0)
     stationarity = list(z)
     for i, yi in y.items():
@@ -310,7 +335,7 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
     """The same QP through cvxpy + Clarabel (parametrised, built once per shape and reused).
 
     Returns ``(result, status)``; the result is None unless Clarabel reports it solved.  The
-    rows are normalised (Clarabel's accuracy needs it) and the tolerances default to 1e-10.
+    hard rows are normalised (Clarabel's accuracy needs it) and the tolerances are tightened.
     """
     import cvxpy as cp
 
@@ -346,9 +371,14 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
         # The soft CLF row is left as it is: scaling it would rescale δ and change the cost.
         params["clf_a"].value = problem.clf_a
         params["clf_b"].value = problem.clf_b
-    options = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200} | solver_options
+    # Clarabel's defaults (1e-8 gaps, 1e-6 KKT ratio) leave errors near 1e-5 on these problems.
+    options = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10, "max_iter": 200}
+    options |= solver_options
     try:
-        prob.solve(solver="CLARABEL", **options)
+        with warnings.catch_warnings():
+            # "Solution may be inaccurate" comes with status optimal_inaccurate, reported below.
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+            prob.solve(solver="CLARABEL", **options)
     except Exception as exc:  # cvxpy raises SolverError when Clarabel stalls numerically
         return None, f"error: {type(exc).__name__}"
     status = prob.status

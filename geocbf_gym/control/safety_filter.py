@@ -115,6 +115,8 @@ class SafetyFilter:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.backend = backend
         self.use_clf = bool(use_clf)
+        if energy_limit is not None and energy_limit == float("inf"):
+            energy_limit = None  # an infinite cap is no cap
         self.energy_limit = None if energy_limit is None else _positive("energy_limit", energy_limit)
         self.energy_rate = _positive("energy_rate", energy_rate)
         if not (np.isfinite(linear_rate) and linear_rate >= 0):

@@ -19,10 +19,10 @@ import numpy as np
 
 FRAME_SIZE = (480, 480)  # height, width in pixels
 _DPI = 80
-_AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
+AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
 
 
-def _circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarray:
+def circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarray:
     """Points at geodesic angle ``angle`` from the unit vector ``centre``, shape (n, 3)."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(centre[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(centre, helper)
@@ -34,7 +34,7 @@ def _circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarr
     )
 
 
-def _sphere_mesh(n: int = 24):
+def sphere_mesh(n: int = 24):
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n), np.linspace(0, np.pi, n // 2))
     return np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
 
@@ -79,7 +79,7 @@ class Renderer:
 
     # ------------------------------------------------------------------ per manifold
     def _draw_r3(self, ax, env, t, trace):
-        xs, ys, zs = _sphere_mesh()
+        xs, ys, zs = sphere_mesh()
         extent = 1.0
         for region in env.scenario.regions:
             c = region.centre.sample(t).value
@@ -105,7 +105,7 @@ class Renderer:
         ax.legend(loc="upper left", fontsize=8)
 
     def _unit_sphere(self, ax):
-        xs, ys, zs = _sphere_mesh()
+        xs, ys, zs = sphere_mesh()
         ax.plot_wireframe(xs, ys, zs, color="0.8", linewidth=0.4)
         ax.set_xlim(-1, 1)
         ax.set_ylim(-1, 1)
@@ -119,12 +119,12 @@ class Renderer:
             c = region.centre.sample(t).value
             angle = np.arccos(np.clip(1.0 - region.radius.sample(t).value, -1.0, 1.0))
             colour = "tab:red" if region.keep_out else "tab:green"
-            ax.plot(*_circle_on_sphere(c, angle).T, color=colour, linewidth=2.0)
+            ax.plot(*circle_on_sphere(c, angle).T, color=colour, linewidth=2.0)
             # Hatch the unsafe side of the boundary: inside a keep-out cap, outside a keep-in one.
             unsafe_side = -1.0 if region.keep_out else 1.0
             for k in (1, 2, 3):
                 hatch = np.clip(angle + unsafe_side * np.deg2rad(3.0 * k), 0.0, np.pi)
-                ax.plot(*_circle_on_sphere(c, hatch).T, color=colour, linewidth=0.8, alpha=0.5 - 0.12 * k)
+                ax.plot(*circle_on_sphere(c, hatch).T, color=colour, linewidth=0.8, alpha=0.5 - 0.12 * k)
         ax.plot(*trace.T, color="black", linewidth=1.5)
         ax.scatter(*trace[-1], color="black", s=30)
         ax.scatter(*env.scenario.reference.sample(t).value, color="tab:orange", marker="*", s=120)
@@ -135,10 +135,10 @@ class Renderer:
         for region in env.scenario.regions:
             R_c = region.centre.sample(t).value
             angle = np.arccos(np.clip(1.0 - region.radius.sample(t).value, -1.0, 1.0))
-            for k, colour in enumerate(_AXIS_COLOURS):
+            for k, colour in enumerate(AXIS_COLOURS):
                 style = "--" if region.keep_out else "-"
-                ax.plot(*_circle_on_sphere(R_c[:, k], angle).T, color=colour, linestyle=style, linewidth=1.2, alpha=0.7)
-        for k, colour in enumerate(_AXIS_COLOURS):
+                ax.plot(*circle_on_sphere(R_c[:, k], angle).T, color=colour, linestyle=style, linewidth=1.2, alpha=0.7)
+        for k, colour in enumerate(AXIS_COLOURS):
             axis_path = trace[:, :, k]
             ax.plot(*axis_path.T, color=colour, linewidth=1.8)
             ax.scatter(*axis_path[-1], color=colour, s=30)

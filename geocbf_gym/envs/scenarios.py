@@ -11,6 +11,14 @@ read them from one place).  ``random_scenario`` draws a fresh scenario from a ge
   time the safe set has positive measure (``ManifoldSystem.region_measure``);
 * **the initial state is strictly safe**: it is rejection-sampled (at rest) until every
   g_i ≥ ``_INITIAL_MARGIN`` and every h_i = γ g_i + ġ_i > 0 with the scenario's default γ;
+* **every random scenario is safely controllable**: each obstacle stays a clearance (0.5 m on
+  R³, 0.15 rad on S², 0.2 rad on SO(3)) inside the keep-in boundary and away from every other
+  obstacle at all times (checked on a 0.1 s grid, with the centres' largest move between grid
+  points added to the clearance).  So no pocket of the safe set ever closes around the body: a
+  shielded body squeezed between a moving obstacle and the boundary (seen before this rule,
+  with an adversarial policy on S²) cannot happen.  Obstacles also move slower than the input
+  limits can accelerate the body away (≤ 1.4 m/s against 12 m/s², ≤ 0.3 rad/s on S², ≤ 0.4 rad/s
+  on SO(3));
 * a reference that wanders in and out of the keep-in region and through obstacles, so that a
   tracking controller without a safety filter does violate.
 
@@ -332,6 +340,11 @@ def _so3_random_parts(rng):
 
 _RANDOM_PARTS = {"R3": _r3_random_parts, "S2": _s2_random_parts, "SO3": _so3_random_parts}
 _RANDOM_HORIZON = 20.0
+# Clearance (a distance: m on R³, rad on S² and SO(3)) every obstacle keeps from the keep-in
+# boundary and from the other obstacles, checked every _CHECK_STEP seconds.
+_CLEARANCE = {"R3": 0.5, "S2": 0.15, "SO3": 0.2}
+_CHECK_STEP = 0.1
+_OBSTACLE_DRAWS = 20
 
 
 def _strictly_safe(system: ManifoldSystem, regions, q, v, gamma: float) -> bool:
@@ -346,15 +359,48 @@ def _strictly_safe(system: ManifoldSystem, regions, q, v, gamma: float) -> bool:
     return True
 
 
+class _RegionTrack:
+    """A region's centre and radius (a distance) on a time grid over the horizon, for the checks."""
+
+    def __init__(self, system: ManifoldSystem, region: SafetyRegion, times: np.ndarray) -> None:
+        self.centres = np.array([region.centre.sample(t).value for t in times])
+        self.radii = system.psi_to_distance(np.array([region.radius.sample(t).value for t in times]))
+        # Largest move of the centre between grid points: the checks' allowance for the gaps.
+        steps = system.psi_to_distance(system.psi(self.centres[1:], self.centres[:-1]))
+        self.step = float(np.max(steps, initial=0.0))
+
+
+def _clear_of(system: ManifoldSystem, candidate: _RegionTrack, keep_in: _RegionTrack, others, clearance: float) -> bool:
+    """The candidate keep-out region stays ``clearance`` inside the keep-in boundary and
+    ``clearance`` away from every other obstacle, at every time of the grid (module docstring)."""
+    inside = system.psi_to_distance(system.psi(candidate.centres, keep_in.centres)) + candidate.radii
+    if np.any(inside + clearance + candidate.step + keep_in.step > keep_in.radii):
+        return False
+    for other in others:
+        apart = system.psi_to_distance(system.psi(candidate.centres, other.centres))
+        if np.any(apart - candidate.radii - other.radii < clearance + candidate.step + other.step):
+            return False
+    return True
+
+
 def _random(system: ManifoldSystem, rng: np.random.Generator) -> Scenario:
     keep_in, obstacle, reference, initial, gains = _RANDOM_PARTS[system.manifold](rng)
     smallest_free = system.region_measure(keep_in.radius.bounds(_RANDOM_HORIZON)[0])
-    obstacles = []
+    times = np.arange(0.0, _RANDOM_HORIZON + _CHECK_STEP, _CHECK_STEP)
+    keep_in_track = _RegionTrack(system, keep_in, times)
+    obstacles, tracks = [], []
     for _ in range(rng.integers(0, 3)):
-        candidate = obstacle()
-        largest = sum(system.region_measure(o.radius.bounds(_RANDOM_HORIZON)[1]) for o in (*obstacles, candidate))
-        if 2.0 * largest < smallest_free:  # free space non-empty at all times (module docstring)
-            obstacles.append(candidate)
+        for _ in range(_OBSTACLE_DRAWS):
+            candidate = obstacle()
+            largest = sum(system.region_measure(o.radius.bounds(_RANDOM_HORIZON)[1]) for o in (*obstacles, candidate))
+            track = _RegionTrack(system, candidate, times)
+            # Free space non-empty at all times, and no pocket of it can close (module docstring).
+            if 2.0 * largest < smallest_free and _clear_of(
+                system, track, keep_in_track, tracks, _CLEARANCE[system.manifold]
+            ):
+                obstacles.append(candidate)
+                tracks.append(track)
+                break
     regions = (keep_in, *obstacles)
     v0 = np.zeros(3)
     for _ in range(_MAX_DRAWS):

@@ -35,7 +35,7 @@ from gymnasium import spaces
 
 from geocbf_gym.control import BACKENDS, filter_for
 
-__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_MARGIN", "CBFShield"]
+__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield"]
 
 # Tightening of every region, in units of g (SPEC's Ψ units), per manifold (module docstring).
 DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
@@ -59,7 +59,10 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         H: 3×3 symmetric positive definite cost metric (default identity).
         margin: region tightening m ≥ 0 for sampled-data safety (default ``DEFAULT_MARGIN``).
         energy_limit: kinetic-energy cap E_max that keeps the CBF rows feasible under the input
-            bounds (default ``DEFAULT_ENERGY_LIMIT``; see control/safety_filter.py).
+            bounds (default ``DEFAULT_ENERGY_LIMIT``; ``math.inf`` turns it off; see
+            control/safety_filter.py).
+        linear_rate: κ of the linear class-K term κh added to μh³ (default
+            ``DEFAULT_LINEAR_RATE``; 0 gives the paper's condition).
         backend: "active-set" (exact, default) or "cvxpy" (Clarabel reference).
     """
 

@@ -173,6 +173,11 @@ class ManifoldSystem(abc.ABC):
         """Errors of the state ``(q, v)`` with respect to the moving point ``point`` (see module)."""
 
     @abc.abstractmethod
+    def psi_to_distance(self, psi):
+        """Geodesic distance between q and c as a function of Ψ(q, c): |q − c| on R³, the angle
+        on S² and SO(3).  Applied to b it gives a region's radius."""
+
+    @abc.abstractmethod
     def region_measure(self, b: float) -> float:
         """Volume (R³) or measure of the set ``{q : Ψ(q, c) ≤ b}`` (independent of c)."""
 

@@ -172,6 +172,9 @@ class RigidBodyPendulum(ManifoldSystem):
             feedforward=-self.inertia * drift,
         )
 
+    def psi_to_distance(self, psi):
+        return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(rotation angle of R_cᵀR)
+
     def region_measure(self, b: float) -> float:
         # Ψ = 1 − cos θ (θ the angle of R̃); the Haar measure of {angle ≤ θ} is (θ − sin θ)/π.
         theta = np.arccos(np.clip(1.0 - b, -1.0, 1.0))

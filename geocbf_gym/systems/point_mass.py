@@ -98,6 +98,9 @@ class PointMass(ManifoldSystem):
             feedforward=self.mass * np.broadcast_to(c_ddot, shape),
         )
 
+    def psi_to_distance(self, psi):
+        return np.sqrt(np.maximum(psi, 0.0))  # Ψ = |q − c|²
+
     def region_measure(self, b: float) -> float:
         return 4.0 / 3.0 * np.pi * b**1.5
 

@@ -99,6 +99,9 @@ class SphericalPendulum(ManifoldSystem):
             feedforward=s2.to_tangent(q, reference_accel),
         )
 
+    def psi_to_distance(self, psi):
+        return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(angle between q and c)
+
     def region_measure(self, b: float) -> float:
         # A cap {1 − q·c ≤ b} has area 2π(1 − cos θ) = 2π b (b ≤ 2).
         return 2.0 * np.pi * min(b, 2.0)

@@ -1,0 +1,277 @@
+"""Reproduction of the paper's six scenarios (SPEC.md §6) with the three controllers of §5.
+
+For every env × paper scenario, the geometric CLF min-norm controller, the geometric PD
+controller and the CBF-CLF-QP (eq. 20) run in the env itself (control period 20 ms, the env's
+RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
+
+* ``<system>-<scenario>-constraints.png`` — g_i(t) of each controller, with the intervals where
+  the reference itself is unsafe (g_i(t, q_d(t)) < 0) shaded, and V(t);
+* ``<system>-<scenario>-trajectory.png`` — the paths (R³: in space with the spheres; S²: on the
+  sphere with the cones; SO(3): the body axes on the unit sphere, one panel per controller);
+* ``README.md`` — the table: min g_i over all substeps, final tracking error Ψ(T), max |u|,
+  infeasible QPs and the median QP solve time, next to SPEC.md's numbers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import geocbf_gym
+from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_row
+
+CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
+COLOURS = {"CLF min-norm": "tab:blue", "geometric PD": "tab:orange", "CBF-CLF-QP": "tab:green"}
+SCENARIOS = ("paper-static", "paper-moving")
+# SPEC.md §6, "observed with these settings (RK4, 1 ms)": min g of min-norm / PD.
+SPEC_BASELINE_MIN_G = {
+    ("R3", "paper-static"): "−0.69",
+    ("R3", "paper-moving"): "−0.02",
+    ("S2", "paper-static"): "−0.05",
+    ("S2", "paper-moving"): "−0.63",
+    ("SO3", "paper-static"): "−0.37 / −0.27",
+    ("SO3", "paper-moving"): "−0.21 / −0.20",
+}
+
+
+@dataclass
+class Trace:
+    """One closed-loop run, sampled at the control instants (index 0 is the initial state)."""
+
+    controller: str
+    t: np.ndarray
+    g: np.ndarray  # (n+1, k) at the samples
+    g_min: np.ndarray  # (n, k) min over each step's substeps
+    g_reference: np.ndarray  # (n+1, k) the constraints evaluated on the reference q_d(t)
+    V: np.ndarray  # (n+1,) the CLF of eq. 4 with the scenario's gains
+    psi: np.ndarray  # (n+1,) tracking error Ψ(q, q_d)
+    u: np.ndarray  # (n, 3) applied input
+    configurations: np.ndarray  # (n+1, ...) q or R
+    infeasible: int = 0
+    solve_seconds: list[float] = field(default_factory=list)
+
+
+def simulate(env_id: str, scenario: str, controller: str) -> Trace:
+    env = gym.make(env_id, scenario=scenario).unwrapped
+    env.reset(seed=0)
+    policy = CONTROLLERS[controller]()
+    system, sc = env.system, env.scenario
+    gains = sc.gains
+
+    def sample_state():
+        q, v = env.state
+        ref = sc.reference.sample(env.time)
+        V = lyapunov_row(system, q, v, ref, gains.alpha, gains.epsilon).V
+        return q, V, float(system.psi(q, ref.value)), env.constraint_values(ref.value, env.time)
+
+    q, V, psi, g_ref = sample_state()
+    ts, gs, g_mins, g_refs, Vs, psis, us, qs = [0.0], [env.constraint_values(q, 0.0)], [], [g_ref], [V], [psi], [], [q]
+    infeasible, solves = 0, []
+    done = False
+    while not done:
+        action = policy(env)
+        result = getattr(policy, "last_result", None)
+        if result is not None:
+            infeasible += not result.qp.feasible
+            solves.append(result.solve_seconds)
+        _, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        q, V, psi, g_ref = sample_state()
+        ts.append(info["t"])
+        gs.append(info["g"])
+        g_mins.append(info["g_min"])
+        g_refs.append(g_ref)
+        Vs.append(V)
+        psis.append(psi)
+        us.append(info["u"])
+        qs.append(q)
+    return Trace(
+        controller,
+        np.array(ts),
+        np.array(gs),
+        np.array(g_mins),
+        np.array(g_refs),
+        np.array(Vs),
+        np.array(psis),
+        np.array(us),
+        np.array(qs),
+        infeasible,
+        solves,
+    )
+
+
+# ----------------------------------------------------------------------------- figures
+def _shade_unsafe(ax, t, unsafe):
+    """Shade the time intervals where ``unsafe`` (bool per sample) holds."""
+    edges = np.flatnonzero(np.diff(np.r_[0, unsafe.astype(int), 0]))
+    for start, stop in zip(edges[::2], edges[1::2]):
+        ax.axvspan(t[start], t[min(stop, len(t) - 1)], color="0.85", zorder=0)
+
+
+def constraints_figure(traces: list[Trace], title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = traces[0].g.shape[1]
+    fig, axes = plt.subplots(1, k + 1, figsize=(4.2 * (k + 1), 3.4), constrained_layout=True)
+    for i in range(k):
+        ax = axes[i]
+        _shade_unsafe(ax, traces[0].t, traces[0].g_reference[:, i] < 0)
+        for tr in traces:
+            ax.plot(tr.t, tr.g[:, i], color=COLOURS[tr.controller], label=tr.controller, linewidth=1.4)
+        ax.axhline(0.0, color="black", linewidth=0.8)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"g{i + 1}")
+        ax.set_title(f"constraint {i + 1} (grey: reference unsafe)", fontsize=9)
+    ax = axes[k]
+    for tr in traces:
+        ax.semilogy(tr.t, np.maximum(tr.V, 1e-8), color=COLOURS[tr.controller], label=tr.controller, linewidth=1.4)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("V")
+    ax.set_title("CLF V(t)", fontsize=9)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def trajectory_figure(env_id: str, scenario: str, traces: list[Trace], title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geocbf_gym.envs.rendering import AXIS_COLOURS, circle_on_sphere, sphere_mesh
+
+    env = gym.make(env_id, scenario=scenario).unwrapped
+    env.reset(seed=0)
+    sc, T = env.scenario, traces[0].t[-1]
+    times = np.linspace(0.0, T, 400)
+    manifold = env.system.manifold
+    panels = traces if manifold == "SO3" else [None]
+    fig = plt.figure(figsize=(5.2 * len(panels), 5.0), constrained_layout=True)
+    xs, ys, zs = sphere_mesh()
+    for p, trace in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), p + 1, projection="3d")
+        if manifold == "R3":
+            for region in sc.regions:
+                c, r = region.centre.sample(0.0).value, np.sqrt(region.radius.sample(0.0).value)
+                if region.keep_out:
+                    ax.plot_surface(
+                        c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:red", alpha=0.35, linewidth=0
+                    )
+                    path_c = np.array([region.centre.sample(t).value for t in times])
+                    ax.plot(*path_c.T, color="tab:red", linestyle=":", linewidth=0.8)
+                else:
+                    ax.plot_wireframe(
+                        c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:green", alpha=0.12, linewidth=0.4
+                    )
+            ref = np.array([sc.reference.sample(t).value for t in times])
+            ax.plot(*ref.T, color="black", linestyle="--", linewidth=1.0, label="reference")
+            for tr in traces:
+                ax.plot(*tr.configurations.T, color=COLOURS[tr.controller], linewidth=1.4, label=tr.controller)
+            ax.legend(fontsize=7, loc="upper left")
+        elif manifold == "S2":
+            ax.plot_wireframe(xs, ys, zs, color="0.85", linewidth=0.3)
+            for region in sc.regions:
+                c = region.centre.sample(0.0).value
+                angle = np.arccos(np.clip(1.0 - region.radius.sample(0.0).value, -1, 1))
+                ax.plot(
+                    *circle_on_sphere(c, angle).T, color="tab:red" if region.keep_out else "tab:green", linewidth=1.8
+                )
+            ref = np.array([sc.reference.sample(t).value for t in times])
+            ax.plot(*ref.T, color="black", linestyle="--", linewidth=1.0, label="reference")
+            for tr in traces:
+                ax.plot(*tr.configurations.T, color=COLOURS[tr.controller], linewidth=1.4, label=tr.controller)
+            ax.legend(fontsize=7, loc="upper left")
+        else:
+            ax.plot_wireframe(xs, ys, zs, color="0.85", linewidth=0.3)
+            R_d = sc.reference.sample(T).value
+            for region in sc.regions:
+                R_c = region.centre.sample(0.0).value
+                angle = np.arccos(np.clip(1.0 - region.radius.sample(0.0).value, -1, 1))
+                for j, colour in enumerate(AXIS_COLOURS):
+                    ax.plot(
+                        *circle_on_sphere(R_c[:, j], angle).T,
+                        color=colour,
+                        linestyle="--" if region.keep_out else "-",
+                        linewidth=1.0,
+                        alpha=0.6,
+                    )
+            for j, colour in enumerate(AXIS_COLOURS):
+                ax.plot(*trace.configurations[:, :, j].T, color=colour, linewidth=1.4)
+                ax.scatter(*R_d[:, j], color=colour, marker="*", s=110, edgecolor="black")
+            ax.set_title(trace.controller, fontsize=10)
+        ax.set_box_aspect((1, 1, 1))
+        if manifold != "R3":
+            ax.set_axis_off()
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- report
+def main(output: Path, progress=None) -> str:
+    output.mkdir(parents=True, exist_ok=True)
+    rows = [
+        "| scenario | controller | min g_i over all substeps | final Ψ | max \\|u\\| | infeasible QPs "
+        "| median QP solve (µs) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    checks = []
+    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
+    for env_id, scenario in progress(cases) if progress else cases:
+        start = time.perf_counter()
+        traces = [simulate(env_id, scenario, name) for name in CONTROLLERS]
+        manifold = gym.make(env_id).unwrapped.system.manifold
+        name = f"{manifold}-{scenario.removeprefix('paper-')}"
+        title = f"{manifold} {scenario}"
+        constraints_figure(traces, title, output / f"{name}-constraints.png")
+        trajectory_figure(env_id, scenario, traces, title, output / f"{name}-trajectory.png")
+        for tr in traces:
+            g_min = tr.g_min.min(axis=0)
+            solve = f"{np.median(tr.solve_seconds) * 1e6:.0f}" if tr.solve_seconds else "—"
+            rows.append(
+                f"| {title} | {tr.controller} | {', '.join(f'{x:+.3f}' for x in g_min)} | {tr.psi[-1]:.3g} "
+                f"| {np.abs(tr.u).max():.2f} | {tr.infeasible} | {solve} |"
+            )
+        baselines_violate = all(tr.g_min.min() < 0 for tr in traces[:2])
+        qp_safe = traces[2].g_min.min() >= 0 and traces[2].infeasible == 0
+        checks.append(
+            f"| {title} | {SPEC_BASELINE_MIN_G[(manifold, scenario)]} "
+            f"| {traces[0].g_min.min():+.3f} / {traces[1].g_min.min():+.3f} | {traces[2].g_min.min():+.3f} "
+            f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {time.perf_counter() - start:.1f} |"
+        )
+    table = "\n".join(rows)
+    summary = "\n".join(
+        [
+            "| scenario | SPEC: baselines' min g | here: min-norm / PD | here: CBF-CLF-QP | as SPEC §6 expects "
+            "| seconds |",
+            "|---|---|---|---|---|---|",
+            *checks,
+        ]
+    )
+    text = f"""# The paper's six scenarios
+
+`geocbf reproduce` — Wu & Sreenath's scenarios (SPEC.md §6) in the geocbf envs: control period
+20 ms (zero-order hold), RK4 substeps, the scenario's input limit, gains of SPEC.md §6.
+Controllers: geometric CLF min-norm, geometric PD, and the CBF-CLF-QP of eq. 20 (u_ff proposed,
+CLF row soft, CBF rows hard, input bounds).  Expected (SPEC.md §6): both baselines violate
+wherever the reference is unsafe; the CBF-CLF-QP never does, is never infeasible, and tracks
+when the reference is safe.
+
+{summary}
+
+{table}
+
+Figures: `*-constraints.png` (g_i(t) with the intervals where the reference itself is unsafe
+shaded, and V(t)) and `*-trajectory.png` for each scenario.
+"""
+    (output / "README.md").write_text(text)
+    return summary

@@ -1,0 +1,134 @@
+"""Hostile-policy evaluation of the shield: the runs behind tests/test_shield.py and results/shield/.
+
+``run_episode`` plays one episode of a policy ("random": seeded uniform actions; "adversarial":
+:class:`~geocbf_gym.control.Adversarial`, full force at the nearest unsafe region) with or without
+the shield and returns what a safety claim needs: violating steps (any g_i < 0 at any substep),
+min g over all substeps, interventions and infeasible QPs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import geocbf_gym
+from geocbf_gym.control import Adversarial
+from geocbf_gym.shields import CBFShield
+
+POLICIES = ("random", "adversarial")
+PERIODS = (0.005, 0.01, 0.02, 0.04)  # control periods of the min-g table (s)
+
+
+@dataclass(frozen=True)
+class EpisodeSafety:
+    steps: int
+    violations: int  # steps with a violation at some substep
+    g_min: float
+    interventions: int
+    infeasible: int
+
+
+def run_episode(env_id: str, scenario: str, seed: int, policy: str, shielded: bool, **env_kwargs) -> EpisodeSafety:
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    env = gym.make(env_id, scenario=scenario, **env_kwargs)
+    if shielded:
+        env = CBFShield(env)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    adversary = Adversarial(seed)
+    steps = violations = interventions = infeasible = 0
+    g_min = math.inf
+    done = False
+    while not done:
+        action = env.action_space.sample() if policy == "random" else adversary(env)
+        _, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        steps += 1
+        violations += info["violation"]
+        g_min = min(g_min, float(np.min(info["g_min"])))
+        if shielded:
+            interventions += info["shield"]["intervened"]
+            infeasible += not info["shield"]["feasible"]
+    env.close()
+    return EpisodeSafety(steps, violations, g_min, interventions, infeasible)
+
+
+def scenario_runs(random_seeds: int) -> list[tuple[str, int]]:
+    """The paper's two scenarios and ``random_seeds`` random ones: (scenario, seed) pairs."""
+    return [("paper-static", 0), ("paper-moving", 0)] + [("random", seed) for seed in range(random_seeds)]
+
+
+# ----------------------------------------------------------------------------- report
+def _aggregate(results: list[EpisodeSafety]) -> dict:
+    steps = sum(r.steps for r in results)
+    return {
+        "episodes": len(results),
+        "steps": steps,
+        "violating_episodes": sum(r.violations > 0 for r in results),
+        "violating_steps": sum(r.violations for r in results),
+        "g_min": min(r.g_min for r in results),
+        "intervention_rate": sum(r.interventions for r in results) / steps,
+        "infeasible": sum(r.infeasible for r in results),
+    }
+
+
+def main(output: Path, random_seeds: int = 50, period_seeds: int = 5, progress=None) -> str:
+    """Write ``output/README.md``: hostile policies with and without the shield, and min g
+    against the control period."""
+    output.mkdir(parents=True, exist_ok=True)
+    runs = scenario_runs(random_seeds)
+    rows = [
+        "| env | policy | episodes | shielded: violating steps | shielded: min g | intervention rate "
+        "| infeasible QPs | unshielded: violating episodes | unshielded: min g |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    cases = [(env_id, policy) for env_id in geocbf_gym.ENV_IDS for policy in POLICIES]
+    for env_id, policy in progress(cases) if progress else cases:
+        shielded = _aggregate([run_episode(env_id, sc, seed, policy, True) for sc, seed in runs])
+        unshielded = _aggregate([run_episode(env_id, sc, seed, policy, False) for sc, seed in runs])
+        rows.append(
+            f"| {env_id} | {policy} | {shielded['episodes']} | {shielded['violating_steps']} "
+            f"| {shielded['g_min']:+.4f} | {shielded['intervention_rate']:.2f} | {shielded['infeasible']} "
+            f"| {unshielded['violating_episodes']} / {unshielded['episodes']} | {unshielded['g_min']:+.3g} |"
+        )
+    period_rows = [
+        "| env | control period (ms) | episodes | violating steps | min g | infeasible QPs |",
+        "|---|---|---|---|---|---|",
+    ]
+    period_runs = scenario_runs(period_seeds)
+    cases = [(env_id, period) for env_id in geocbf_gym.ENV_IDS for period in PERIODS]
+    for env_id, period in progress(cases) if progress else cases:
+        agg = _aggregate(
+            [run_episode(env_id, sc, seed, "adversarial", True, control_period=period) for sc, seed in period_runs]
+        )
+        period_rows.append(
+            f"| {env_id} | {period * 1e3:g} | {agg['episodes']} | {agg['violating_steps']} | {agg['g_min']:+.4f} "
+            f"| {agg['infeasible']} |"
+        )
+    from geocbf_gym.shields import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN
+
+    text = f"""# The shield against hostile policies
+
+`geocbf safety` — every env, its two paper scenarios and {random_seeds} random scenarios
+(seeds 0–{random_seeds - 1}), full episodes, control period 20 ms.  Policies: `random` (seeded
+uniform actions) and `adversarial` (full force toward the region of least g, a = −sign(φ0)).
+A violation is g_i < 0 at any physics substep.  Shield defaults: margin {DEFAULT_MARGIN},
+kinetic-energy cap {DEFAULT_ENERGY_LIMIT}, linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
+(how they achieve sampled-data safety: `geocbf_gym/shields/cbf_shield.py`).
+
+{chr(10).join(rows)}
+
+## Min g against the control period
+
+The adversarial policy, shielded with the same defaults, on the paper scenarios and
+{period_seeds} random ones, at other control periods (the env's substeps scale with it):
+
+{chr(10).join(period_rows)}
+"""
+    (output / "README.md").write_text(text)
+    return "\n".join(rows) + "\n\n" + "\n".join(period_rows)

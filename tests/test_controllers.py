@@ -1,0 +1,57 @@
+"""Baseline policies (SPEC.md §5) and the reproduction of the paper's scenarios (SPEC.md §6)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import geocbf_gym
+from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_row
+from geocbf_gym.train.reproduce import SCENARIOS, simulate
+
+from .conftest import random_state
+
+CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES)
+def test_baselines_violate_where_the_cbf_clf_qp_stays_safe(env_id, scenario):
+    # SPEC.md §6: both baselines violate wherever the reference is unsafe; the CBF-CLF-QP never
+    # does and is never infeasible, at the envs' 20 ms zero-order hold.
+    min_norm, pd, qp = (simulate(env_id, scenario, name) for name in ("CLF min-norm", "geometric PD", "CBF-CLF-QP"))
+    assert np.any(min_norm.g_reference < 0)  # the reference is unsafe somewhere
+    assert min_norm.g_min.min() < -0.01 and pd.g_min.min() < -0.01
+    assert qp.g_min.min() > 0.0 and qp.infeasible == 0
+
+
+def test_clf_min_norm_matches_its_closed_form_when_the_bounds_are_inactive():
+    # With H = I and no CBF rows: v = −c ψ0 / (|ψ0|² + 1/λ) if c = ψ0·u_ff + ψ1 + ηV > 0, else 0.
+    env = gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving").unwrapped
+    env.reset(seed=0)
+    policy = CLFMinNorm()
+    gains = env.scenario.gains
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(50):
+        q, v = random_state(env.system, rng, speed=0.5)
+        env.reset(options={"state": (q, v)})
+        action = policy(env)
+        ref = env.scenario.reference.sample(0.0)
+        row = lyapunov_row(env.system, q, v, ref, gains.alpha, gains.epsilon)
+        u_ff = env.system.error_kinematics(q, v, ref).feedforward
+        c = row.psi0 @ u_ff + row.psi1 + gains.eta * row.V
+        u = u_ff - max(c, 0.0) * row.psi0 / (row.psi0 @ row.psi0 + 1.0 / gains.slack_weight)
+        if np.all(np.abs(u) < env.action_limit):
+            np.testing.assert_allclose(action * env.action_limit, u, atol=1e-9)
+            checked += 1
+    assert checked >= 40
+
+
+def test_geometric_pd_is_the_documented_law():
+    env = gym.make("geocbf/Pendulum3D-v0", scenario="paper-static").unwrapped
+    env.reset(seed=0)
+    env.step(np.array([0.2, -0.1, 0.3]))
+    q, v = env.state
+    kin = env.system.error_kinematics(q, v, env.scenario.reference.sample(env.time))
+    gains = env.scenario.gains
+    expected = kin.feedforward - gains.kp * kin.e_q - gains.kd * kin.e_v
+    np.testing.assert_allclose(GeometricPD()(env) * env.action_limit, np.clip(expected, -4, 4), atol=1e-12)

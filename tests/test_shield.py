@@ -1,0 +1,152 @@
+"""CBFShield: the info contract, wrappers, bad input, and zero violations against hostile policies
+where the unshielded runs of the same scenarios do violate."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import geocbf_gym
+from geocbf_gym.control import CBFCLFQP, Adversarial
+from geocbf_gym.shields import CBFShield
+from geocbf_gym.train.safety_eval import run_episode, scenario_runs
+
+SHIELD_KEYS = {"u_proposed", "u_safe", "intervened", "correction", "slack", "feasible", "active", "h"}
+
+
+RUNS = scenario_runs(random_seeds=50)
+
+
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_under_hostile_policies_where_unshielded_runs_violate(env_id, policy):
+    shielded = [run_episode(env_id, sc, seed, policy, shielded=True) for sc, seed in RUNS]
+    unshielded = [run_episode(env_id, sc, seed, policy, shielded=False) for sc, seed in RUNS]
+    assert sum(r.violations for r in shielded) == 0, [(run, r) for run, r in zip(RUNS, shielded) if r.violations]
+    assert min(r.g_min for r in shielded) >= 0.0
+    # The same policies without the shield violate in (almost) every run: the test can fail.
+    violating_runs = sum(r.violations > 0 for r in unshielded)
+    assert violating_runs >= 0.8 * len(RUNS), violating_runs
+    # Infeasible steps are reported, not hidden; they are rare (target 0).
+    assert sum(r.infeasible for r in shielded) <= 0.001 * sum(r.steps for r in shielded)
+
+
+def test_shield_info_and_intervention_semantics():
+    env = CBFShield(gym.make("geocbf/PointMass3D-v0", scenario="paper-static"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(3, dtype=np.float32))  # at rest, well inside: safe as is
+    report = info["shield"]
+    assert set(report) >= SHIELD_KEYS
+    assert not report["intervened"] and report["correction"] == 0.0 and report["feasible"]
+    np.testing.assert_array_equal(report["u_safe"], info["u"])
+    # Full force at the keep-out sphere, many times: the shield must step in.
+    toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
+    interventions = 0
+    for _ in range(100):
+        *_, info = env.step(toward)
+        interventions += info["shield"]["intervened"]
+        np.testing.assert_allclose(info["u"], info["shield"]["u_safe"], atol=1e-12)
+        if info["shield"]["intervened"]:
+            assert info["shield"]["correction"] > 0 and info["shield"]["active"]
+    assert interventions > 10 and env.total_interventions == interventions
+    assert env.total_infeasible == 0
+
+
+def test_shield_with_clf_and_proposal_uff_is_the_papers_qp():
+    # No margin, no energy cap, no linear term: the shield around u_ff equals eq. 20.
+    env = CBFShield(
+        gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving"),
+        use_clf=True,
+        margin=0.0,
+        energy_limit=math.inf,
+        linear_rate=0.0,
+    )
+    env.reset(seed=0)
+    policy = CBFCLFQP()
+    model = env.unwrapped
+    for _ in range(200):
+        action = policy(model)
+        u_ff = policy.last_result.feedforward
+        safe, _ = env.shield(u_ff / model.action_limit)
+        np.testing.assert_allclose(safe, action, atol=1e-9)
+        env.step(action)
+
+
+def test_cvxpy_backend_agrees_with_the_exact_solver():
+    envs = [
+        CBFShield(gym.make("geocbf/Pendulum3D-v0", scenario="paper-static"), backend=b) for b in ("active-set", "cvxpy")
+    ]
+    for env in envs:
+        env.reset(seed=0)
+    adversary = Adversarial(0)
+    for _ in range(40):
+        # Inside the box: a proposal exactly on a bound is a degenerate QP (the bound is active
+        # with zero multiplier), where an interior-point method only reaches about 1e-5.
+        action = 0.8 * adversary(envs[0])
+        safe = [env.shield(action)[0] for env in envs]
+        # Clarabel (tightened tolerances) reaches ~1e-6 relative on these instances, where the
+        # exact solver matches quadprog to 1e-15 (tests/test_qp.py); 1e-5 checks the plumbing.
+        np.testing.assert_allclose(safe[1], safe[0], atol=1e-5)
+        for env in envs:
+            env.step(safe[0])
+
+
+def test_shield_works_inside_gymnasium_wrappers(tmp_path):
+    env = gym.make("geocbf/PointMass3D-v0", scenario="paper-moving", render_mode="rgb_array")
+    env = gym.wrappers.RecordEpisodeStatistics(gym.wrappers.TimeLimit(env, max_episode_steps=15))
+    env = CBFShield(env)
+    env = gym.wrappers.RecordVideo(
+        env, str(tmp_path / "videos"), episode_trigger=lambda episode: episode == 0, disable_logger=True
+    )
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        done = terminated or truncated
+    assert "episode" in info and info["episode"]["l"] == 15 and "shield" in info
+    env.close()
+    assert list((tmp_path / "videos").glob("*.mp4"))
+
+
+def test_sb3_check_env_accepts_the_shielded_env():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_check_env(CBFShield(gym.make("geocbf/SphericalPendulum-v0", scenario="random")), warn=True)
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_nan_proposed_action_raises_and_changes_nothing():
+    env = CBFShield(gym.make("geocbf/Pendulum3D-v0", scenario="paper-moving"))
+    env.reset(seed=0)
+    before = env.unwrapped.state
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0.0, 0.0]))
+    for a, b in zip(before, env.unwrapped.state):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_env_without_the_model_is_rejected():
+    with pytest.raises(TypeError, match="geocbf env"):
+        CBFShield(gym.make("Pendulum-v1"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"gamma": 0.0}, "gamma"),
+        ({"mu": -1.0}, "mu"),
+        ({"slack_weight": 0.0}, "slack_weight"),
+        ({"H": np.diag([1.0, -1.0, 1.0])}, "positive definite"),
+        ({"H": np.array([[1.0, 2.0, 0], [0, 1.0, 0], [0, 0, 1.0]])}, "symmetric"),
+        ({"H": np.eye(2)}, "3x3"),
+        ({"margin": -0.1}, "margin"),
+        ({"energy_limit": -1.0}, "energy_limit"),
+        ({"backend": "osqp"}, "backend"),
+    ],
+)
+def test_invalid_gains_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CBFShield(gym.make("geocbf/PointMass3D-v0"), **kwargs)
