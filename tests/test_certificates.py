@@ -154,3 +154,33 @@ def test_margin_tightens_g_by_exactly_m(system):
     np.testing.assert_allclose(tight.g, plain.g - 0.05)
     np.testing.assert_allclose(tight.h, plain.h - GAMMA * 0.05)
     np.testing.assert_allclose(tight.phi0, plain.phi0)
+
+
+def test_scalar_fast_path_equals_the_batched_construction(system):
+    from geocbf_gym.control.certificates import barrier_rows_flat, energy_row_flat, lyapunov_row_flat
+
+    regions = [_region(system.manifold, i, ko) for i, ko in ((0, False), (1, True), (2, True))]
+    reference = moving_points(system.manifold)[1]
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        q, v = random_state(system, rng)
+        t = float(rng.uniform(0, 10))
+        x = system.flatten_state(q, v)
+        rows = barrier_rows(system, q, v, t, regions, GAMMA, margin=0.01)
+        flat = barrier_rows_flat(system, x, t, regions, GAMMA, margin=0.01)
+        for name, values in zip(("g", "g_dot", "h", "phi0", "phi1"), flat):
+            np.testing.assert_allclose(np.array(values), getattr(rows, name), rtol=1e-12, atol=1e-13)
+        row = lyapunov_row(system, q, v, reference.sample(t), ALPHA, EPSILON)
+        V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), ALPHA, EPSILON)
+        np.testing.assert_allclose([V, psi1], [row.V, row.psi1], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(psi0, row.psi0, rtol=1e-12, atol=1e-13)
+        # Energy: E = ½vᵀMv and Ė = a·u + b against finite differences along the motion.
+        E, a, b = energy_row_flat(system, x)
+        assert E == pytest.approx(system.kinetic_energy(q, v), rel=1e-12)
+        u = rng.normal(size=3)
+
+        def energy_along(dt, q=q, v=v, u=u):
+            return [system.kinetic_energy(*system.step(q, v, u, dt))]
+
+        (E_dot,) = _derivatives(energy_along)
+        assert _rel_err(E_dot, np.dot(a, u) + b) < 1e-6

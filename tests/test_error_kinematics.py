@@ -170,3 +170,25 @@ def test_rigid_body_closed_forms():
     curve = moving_points("SO3")[2]
     R_dot = (curve.sample(0.6 + H).value - curve.sample(0.6 - H).value) / (2 * H)
     assert _rel_err(so3.vee(Rd.T @ R_dot), omega_d) < 1e-6
+
+
+def test_scalar_fast_path_equals_the_batched_error_kinematics(system):
+    rng = np.random.default_rng(12)
+    for curve in moving_points(system.manifold):
+        for _ in range(5):
+            q, v = random_state(system, rng)
+            t = float(rng.uniform(0, 10))
+            x = system.flatten_state(q, v)
+            kin = system.error_kinematics(q, v, curve.sample(t))
+            psi, e_q, e_v, e_q_dot, drift, feedforward = system.error_kinematics_flat(x, curve.flat(t))
+            assert psi == pytest.approx(float(kin.psi), abs=1e-14)
+            for flat, full in (
+                (e_q, kin.e_q),
+                (e_v, kin.e_v),
+                (e_q_dot, kin.e_q_dot),
+                (drift, kin.drift),
+                (feedforward, kin.feedforward),
+            ):
+                np.testing.assert_allclose(flat, full, rtol=1e-12, atol=1e-13)
+            w = rng.normal(size=3)
+            np.testing.assert_allclose(system.input_transpose_flat(x, tuple(w)), kin.input_matrix.T @ w, atol=1e-13)

@@ -108,3 +108,53 @@ def _lyapunov_from_kinematics(system, kin, alpha, epsilon) -> LyapunovRow:
     psi0 = kin.input_matrix.T @ momentum
     psi1 = a_psi * psi_dot + momentum @ kin.drift + a_c * (kin.e_q_dot @ kin.e_v)
     return LyapunovRow(V=float(V), psi0=psi0, psi1=float(psi1))
+
+
+# ----------------------------------------------------------------------------- scalar fast path
+# The same construction on Python floats for one state, from the systems' error_kinematics_flat
+# (numpy's per-call overhead would dominate a single shield step; tests hold the two equal).
+def _dot3(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def barrier_rows_flat(system: ManifoldSystem, x, t: float, regions, gamma: float, margin: float = 0.0):
+    """``(g, g_dot, h, phi0, phi1)`` as lists over the regions (phi0: 3-tuples), as
+    :func:`barrier_rows`."""
+    g, g_dot, h, phi0, phi1 = [], [], [], [], []
+    for region in regions:
+        psi, e_q, e_v, e_q_dot, drift, _ = system.error_kinematics_flat(x, region.centre.flat(t))
+        b, b_dot, b_ddot = region.radius.flat(t)
+        s = region.sign
+        gi = s * (b - psi) - margin
+        gi_dot = s * (b_dot - _dot3(e_q, e_v))
+        a = system.input_transpose_flat(x, e_q)
+        g.append(gi)
+        g_dot.append(gi_dot)
+        h.append(gamma * gi + gi_dot)
+        phi0.append((-s * a[0], -s * a[1], -s * a[2]))
+        phi1.append(gamma * gi_dot + s * (b_ddot - _dot3(e_q_dot, e_v) - _dot3(e_q, drift)))
+    return g, g_dot, h, phi0, phi1
+
+
+def lyapunov_row_flat(system: ManifoldSystem, x, reference, alpha: float, epsilon: float):
+    """``(V, psi0, psi1, u_ff)`` for ``reference = curve.flat(t)``, as :func:`lyapunov_row`."""
+    psi, e_q, e_v, e_q_dot, drift, feedforward = system.error_kinematics_flat(x, reference)
+    a_psi, a_c = system.clf_weights(alpha, epsilon)
+    m0, m1, m2 = system.metric_diagonal
+    momentum = (m0 * e_v[0] + a_c * e_q[0], m1 * e_v[1] + a_c * e_q[1], m2 * e_v[2] + a_c * e_q[2])
+    psi_dot = _dot3(e_q, e_v)
+    V = a_psi * psi + 0.5 * (m0 * e_v[0] ** 2 + m1 * e_v[1] ** 2 + m2 * e_v[2] ** 2) + a_c * psi_dot
+    psi1 = a_psi * psi_dot + _dot3(momentum, drift) + a_c * _dot3(e_q_dot, e_v)
+    return V, system.input_transpose_flat(x, momentum), psi1, feedforward
+
+
+def energy_row_flat(system: ManifoldSystem, x):
+    """Kinetic energy E = ½vᵀMv and Ė = a·u + b, from the error kinematics at the state's own
+    configuration held still (then e_v = v and ė_v = B u + f, the free dynamics)."""
+    n = len(x) - 3
+    v = x[n:]
+    still = (0.0, 0.0, 0.0)
+    _, _, _, _, free, _ = system.error_kinematics_flat(x, (tuple(x[:n]), still, still))
+    m0, m1, m2 = system.metric_diagonal
+    momentum = (m0 * v[0], m1 * v[1], m2 * v[2])
+    return 0.5 * _dot3(momentum, v), system.input_transpose_flat(x, momentum), _dot3(momentum, free)

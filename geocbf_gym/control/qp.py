@@ -49,6 +49,7 @@ _ROW_TOL = 1e-12  # a normalised row counts as violated beyond this (absolute, i
 _ZERO_ROW = 1e-14  # rows with a smaller normal are constant
 _MAX_ITERATIONS = 60
 _DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
+_REFINE_ABOVE = 1e-13  # relative KKT residual above which the final active set is refined
 _RELAXATION_WEIGHT = 1e4  # ρ of the least-violation rule
 
 
@@ -86,6 +87,19 @@ def _dot(a, b):
     return sum(map(mul, a, b))
 
 
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _dot4(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+
+
+# Written-out products for the common sizes (u alone, or u and δ): several times faster than
+# sum(map(mul, ...)), and the solver's time is mostly inner products.
+_DOT_BY_SIZE = {3: _dot3, 4: _dot4}
+
+
 def _solve_spd(G, rhs):
     """Solve G x = rhs for a small symmetric positive definite G (Gaussian elimination)."""
     n = len(rhs)
@@ -114,6 +128,7 @@ def _min_norm_point(A, b):
     Returns ``(z, multipliers {row: y}, feasible, iterations, max_violation)``; the last is
     max_i (a_i·z − b_i) at the returned point (≤ the tolerance when feasible)."""
     n = len(A[0])
+    dot = _DOT_BY_SIZE.get(n, _dot)
     z = [0.0] * n
     y: dict[int, float] = {}
     active: list[int] = []
@@ -125,9 +140,6 @@ def _min_norm_point(A, b):
             if violation > worst and i not in y:
                 p, worst = i, violation
         if p < 0:
-            if active:
-                z = _refine(A, b, active, z, y)
-                violations = [_dot(a, z) - bi for a, bi in zip(A, b)]
             return z, y, True, iterations, max(violations, default=0.0)
         a_p, y_p = A[p], 0.0
         while True:
@@ -136,7 +148,7 @@ def _min_norm_point(A, b):
                 raise RuntimeError(f"active-set QP did not converge in {_MAX_ITERATIONS} iterations")
             if active:
                 N = [A[i] for i in active]
-                r = _solve_spd([[_dot(u, w) for w in N] for u in N], [_dot(u, a_p) for u in N])
+                r = _solve_spd([[dot(u, w) for w in N] for u in N], [dot(u, a_p) for u in N])
                 d = list(a_p)
                 for rj, row in zip(r, N):
                     d = [dk - rj * x for dk, x in zip(d, row)]
@@ -144,9 +156,9 @@ def _min_norm_point(A, b):
                 r, d = [], a_p
             # Rows are unit vectors, so dd = sin² of the angle between a_p and the span of the
             # active rows; below _DEPENDENT a_p counts as dependent (with n active rows it is).
-            dd = _dot(d, d)
+            dd = dot(d, d)
             independent = dd > _DEPENDENT and len(active) < n
-            full = (_dot(a_p, z) - b[p]) / dd if independent else math.inf
+            full = (dot(a_p, z) - b[p]) / dd if independent else math.inf
             partial, drop = math.inf, -1
             for j, rj in enumerate(r):
                 if rj > 1e-14 and y[active[j]] / rj < partial:
@@ -164,17 +176,18 @@ def _min_norm_point(A, b):
                 y[p] = y_p
                 break
             del y[active.pop(drop)]
-        violations = [_dot(a, z) - bi for a, bi in zip(A, b)]
+        violations = [dot(a, z) - bi for a, bi in zip(A, b)]
 
 
 def _refine(A, b, active, z, y, steps: int = 2):
+    dot = _DOT_BY_SIZE.get(len(z), _dot)
     """Iterative refinement on the final active set: the active rows hold with equality, z stays
     in their span (z = −Nᵀy).  The active-set steps solve normal equations, whose condition is
     cond(N)²; two refinement steps recover the accuracy that nearly parallel rows cost."""
     N = [A[i] for i in active]
-    G = [[_dot(u, w) for w in N] for u in N]
+    G = [[dot(u, w) for w in N] for u in N]
     for _ in range(steps):
-        residual = [b[i] - _dot(A[i], z) for i in active]
+        residual = [b[i] - dot(A[i], z) for i in active]
         correction = _solve_spd(G, residual)
         for c, row in zip(correction, N):
             z = [zk + c * x for zk, x in zip(z, row)]
@@ -320,9 +333,14 @@ def solve(problem: QPProblem) -> QPResult:
         z, y, feasible, its, max_violation = _min_norm_point(A, b)
         iterations += its
         if feasible and (constant_ok or relax):
+            residual = _kkt_residual(A, b, z, y, max_violation)
+            if residual > _REFINE_ABOVE and y:
+                z = _refine(A, b, list(y), z, y)
+                max_violation = max(_dot(a, z) - bi for a, bi in zip(A, b))
+                residual = _kkt_residual(A, b, z, y, max_violation)
             u, slack = _recover(problem, T, z)
             active = tuple(labels[i] for i, yi in y.items() if yi > 0.0)
-            return QPResult(u, slack, not relax, active, _kkt_residual(A, b, z, y, max_violation), iterations)
+            return QPResult(u, slack, not relax, active, residual, iterations)
     # The relaxed problem keeps only the input box hard, which is never empty.
     raise RuntimeError("the least-violation problem was infeasible; the input bound must be positive")
 

@@ -38,6 +38,9 @@ from geocbf_gym.control.certificates import (
     LyapunovRow,
     _lyapunov_from_kinematics,
     _rows_from_kinematics,
+    barrier_rows_flat,
+    energy_row_flat,
+    lyapunov_row_flat,
     stack_samples,
 )
 from geocbf_gym.systems import ErrorKinematics, ManifoldSystem, MovingPoint, SafetyRegion
@@ -126,50 +129,47 @@ class SafetyFilter:
     def certificates(
         self, q, v, t: float, regions: Sequence[SafetyRegion], reference: MovingPoint
     ) -> tuple[BarrierRows, LyapunovRow, np.ndarray]:
-        """CBF rows of every region, the CLF row of the reference and u_ff, from one batched call."""
-        barriers, lyapunov, u_ff, _ = self._certificates(q, v, t, regions, reference)
-        return barriers, lyapunov, u_ff
-
-    def _certificates(self, q, v, t, regions, reference):
-        # Points: the k region centres, the reference, and the state's own configuration held
-        # still (its error kinematics give the free dynamics v̇ = B u + f for the energy row).
+        """CBF rows of every region, the CLF row of the reference and u_ff, from one batched
+        call of the error interface (the k region centres and the reference stacked)."""
         k = len(regions)
-        still = np.zeros(3)
-        samples = [region.centre.sample(t) for region in regions] + [reference.sample(t), (q, still, still)]
-        points = stack_samples(samples)
+        points = stack_samples([region.centre.sample(t) for region in regions] + [reference.sample(t)])
         kin = self.system.error_kinematics(
-            np.broadcast_to(q, (k + 2, *np.shape(q))), np.broadcast_to(v, (k + 2, 3)), points
+            np.broadcast_to(q, (k + 1, *np.shape(q))), np.broadcast_to(v, (k + 1, 3)), points
         )
         radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)
         sign = np.array([region.sign for region in regions], dtype=float)
         barriers = _rows_from_kinematics(_take(kin, slice(0, k)), radii, sign, self.gamma, self.margin)
         ref = _take(kin, k)
-        lyapunov = _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon)
-        free = _take(kin, k + 1)
-        momentum = self.system.metric @ v
-        energy = (0.5 * float(v @ momentum), free.input_matrix.T @ momentum, float(momentum @ free.drift))
-        return barriers, lyapunov, ref.feedforward, energy
+        return barriers, _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon), ref.feedforward
 
     def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
-        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly)."""
-        barriers, lyapunov, u_ff, (E, E_dot_a, E_dot_b) = self._certificates(q, v, t, regions, reference)
-        u_p = u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float)
-        h = barriers.h
-        cbf_a, cbf_b = barriers.phi0, barriers.phi1 + self.mu * h**3 + self.linear_rate * h
+        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly).
+
+        The rows come from the scalar fast path (``certificates.*_flat``), equal to
+        :meth:`certificates` to rounding."""
+        system = self.system
+        x = system.flatten_state(q, v)
+        g, g_dot, h, phi0, phi1 = barrier_rows_flat(system, x, t, regions, self.gamma, self.margin)
+        V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), self.alpha, self.epsilon)
+        mu, kappa = self.mu, self.linear_rate
+        cbf_a = list(phi0)
+        cbf_b = [p1 + mu * hi**3 + kappa * hi for p1, hi in zip(phi1, h)]
         labels = tuple(f"cbf:{i}" for i in range(len(regions)))
         if self.energy_limit is not None:
-            # Ė ≤ κ(E_max − E)  ⇔  −(BᵀMv)·u + κ(E_max − E) − vᵀM f ≥ 0.
-            cbf_a = np.vstack([cbf_a, -E_dot_a])
-            cbf_b = np.append(cbf_b, self.energy_rate * (self.energy_limit - E) - E_dot_b)
+            # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
+            E, E_dot_a, E_dot_b = energy_row_flat(system, x)
+            cbf_a.append((-E_dot_a[0], -E_dot_a[1], -E_dot_a[2]))
+            cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
             labels += ("energy",)
+        u_ff = np.array(u_ff)
         problem = qp.QPProblem(
-            u_proposed=u_p,
-            cbf_a=cbf_a,
-            cbf_b=cbf_b,
+            u_proposed=u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float),
+            cbf_a=np.array(cbf_a, dtype=float).reshape(len(cbf_b), 3),
+            cbf_b=np.array(cbf_b, dtype=float),
             cbf_labels=labels,
             limit=float(limit),
-            clf_a=lyapunov.psi0 if self.use_clf else None,
-            clf_b=lyapunov.psi1 + self.eta * lyapunov.V,
+            clf_a=np.array(psi0) if self.use_clf else None,
+            clf_b=psi1 + self.eta * V,
             H=self.H,
             slack_weight=self.slack_weight,
         )
@@ -182,4 +182,5 @@ class SafetyFilter:
                 exact = qp.solve(problem)
                 result = qp.QPResult(exact.u, exact.slack, False, exact.active, exact.kkt_residual, exact.iterations)
         elapsed = time.perf_counter() - start
-        return FilterResult(result, barriers, lyapunov, u_ff, elapsed)
+        barriers = BarrierRows(np.array(g), np.array(g_dot), np.array(h), problem.cbf_a[: len(g)], np.array(phi1))
+        return FilterResult(result, barriers, LyapunovRow(V, np.array(psi0), psi1), u_ff, elapsed)

@@ -139,6 +139,20 @@ class ManifoldSystem(abc.ABC):
         v0, v1, v2 = x[-3:]
         return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
 
+    @abc.abstractmethod
+    def error_kinematics_flat(self, x: list[float], point) -> tuple:
+        """:meth:`error_kinematics` on floats, for one state and ``point = curve.flat(t)``:
+        ``(psi, e_q, e_v, e_q_dot, drift, feedforward)``, the vectors as 3-tuples."""
+
+    @abc.abstractmethod
+    def input_transpose_flat(self, x: list[float], w) -> tuple[float, float, float]:
+        """Bᵀw for the input matrix B of ė_v = B u + drift at the flat state x."""
+
+    @property
+    def metric_diagonal(self) -> tuple[float, float, float]:
+        """The diagonal of M (diagonal for the three systems here), as floats."""
+        return tuple(np.diag(self.metric).tolist())
+
     def step_flat(self, x: list[float], u: tuple[float, float, float], dt: float) -> list[float]:
         """:meth:`step` (RK4, then projection) on the flat state."""
         f = self.derivative_flat

@@ -175,6 +175,34 @@ class RigidBodyPendulum(ManifoldSystem):
     def psi_to_distance(self, psi):
         return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(rotation angle of R_cᵀR)
 
+    def error_kinematics_flat(self, x, point):
+        Rc, wc, wc_dot = point
+        R = x[:9]
+        W0, W1, W2 = x[9], x[10], x[11]
+        # R̃ = R_cᵀR, entries t[i][j] = Σ_k Rc[k][i] R[k][j].
+        t = [[Rc[i] * R[j] + Rc[3 + i] * R[3 + j] + Rc[6 + i] * R[6 + j] for j in range(3)] for i in range(3)]
+        trace = t[0][0] + t[1][1] + t[2][2]
+        e_q = (0.5 * (t[2][1] - t[1][2]), 0.5 * (t[0][2] - t[2][0]), 0.5 * (t[1][0] - t[0][1]))
+        # R̃ᵀΩ_c and R̃ᵀΩ̇_c: (R̃ᵀy)_i = Σ_j t[j][i] y_j.
+        p0, p1, p2 = (t[0][i] * wc[0] + t[1][i] * wc[1] + t[2][i] * wc[2] for i in range(3))
+        s0, s1, s2 = (t[0][i] * wc_dot[0] + t[1][i] * wc_dot[1] + t[2][i] * wc_dot[2] for i in range(3))
+        e0, e1, e2 = W0 - p0, W1 - p1, W2 - p2
+        # ė_R = C e_Ω with C = ½(tr(R̃) I − R̃ᵀ).
+        e_q_dot = tuple(
+            0.5 * (trace * e - (t[0][i] * e0 + t[1][i] * e1 + t[2][i] * e2)) for i, e in enumerate((e0, e1, e2))
+        )
+        J0, J1, J2 = self._inertia_flat
+        j0, j1, j2 = J0 * W0, J1 * W1, J2 * W2
+        # drift = J⁻¹(JΩ × Ω) + Ω × R̃ᵀΩ_c − R̃ᵀΩ̇_c
+        d0 = (j1 * W2 - j2 * W1) / J0 + (W1 * p2 - W2 * p1) - s0
+        d1 = (j2 * W0 - j0 * W2) / J1 + (W2 * p0 - W0 * p2) - s1
+        d2 = (j0 * W1 - j1 * W0) / J2 + (W0 * p1 - W1 * p0) - s2
+        return (0.5 * (3.0 - trace), e_q, (e0, e1, e2), e_q_dot, (d0, d1, d2), (-J0 * d0, -J1 * d1, -J2 * d2))
+
+    def input_transpose_flat(self, x, w):
+        J0, J1, J2 = self._inertia_flat
+        return (w[0] / J0, w[1] / J1, w[2] / J2)
+
     def region_measure(self, b: float) -> float:
         # Ψ = 1 − cos θ (θ the angle of R̃); the Haar measure of {angle ≤ θ} is (θ − sin θ)/π.
         theta = np.arccos(np.clip(1.0 - b, -1.0, 1.0))

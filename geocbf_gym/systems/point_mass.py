@@ -101,6 +101,24 @@ class PointMass(ManifoldSystem):
     def psi_to_distance(self, psi):
         return np.sqrt(np.maximum(psi, 0.0))  # Ψ = |q − c|²
 
+    def error_kinematics_flat(self, x, point):
+        (c0, c1, c2), (d0, d1, d2), (a0, a1, a2) = point
+        r0, r1, r2 = x[0] - c0, x[1] - c1, x[2] - c2
+        e0, e1, e2 = x[3] - d0, x[4] - d1, x[5] - d2
+        m = self.mass
+        return (
+            r0 * r0 + r1 * r1 + r2 * r2,
+            (2.0 * r0, 2.0 * r1, 2.0 * r2),
+            (e0, e1, e2),
+            (2.0 * e0, 2.0 * e1, 2.0 * e2),
+            (-a0, -a1, -a2),
+            (m * a0, m * a1, m * a2),
+        )
+
+    def input_transpose_flat(self, x, w):
+        inv_m = 1.0 / self.mass
+        return (w[0] * inv_m, w[1] * inv_m, w[2] * inv_m)
+
     def region_measure(self, b: float) -> float:
         return 4.0 / 3.0 * np.pi * b**1.5
 

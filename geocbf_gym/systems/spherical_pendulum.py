@@ -102,6 +102,35 @@ class SphericalPendulum(ManifoldSystem):
     def psi_to_distance(self, psi):
         return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(angle between q and c)
 
+    def error_kinematics_flat(self, x, point):
+        q0, q1, q2, v0, v1, v2 = x
+        (c0, c1, c2), (d0, d1, d2), (a0, a1, a2) = point
+        qc = q0 * c0 + q1 * c1 + q2 * c2
+        w0, w1, w2 = c1 * d2 - c2 * d1, c2 * d0 - c0 * d2, c0 * d1 - c1 * d0  # ω_c = c × ċ
+        k0, k1, k2 = c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0  # ω̇_c = c × c̈
+        e_v = (v0 - (w1 * q2 - w2 * q1), v1 - (w2 * q0 - w0 * q2), v2 - (w0 * q1 - w1 * q0))
+        rate = v0 * c0 + v1 * c1 + v2 * c2 + q0 * d0 + q1 * d1 + q2 * d2
+        e_q_dot = (rate * q0 + qc * v0 - d0, rate * q1 + qc * v1 - d1, rate * q2 + qc * v2 - d2)
+        # a_ref = ω̇_c × q + ω_c × q̇
+        r0 = k1 * q2 - k2 * q1 + w1 * v2 - w2 * v1
+        r1 = k2 * q0 - k0 * q2 + w2 * v0 - w0 * v2
+        r2 = k0 * q1 - k1 * q0 + w0 * v1 - w1 * v0
+        vv = v0 * v0 + v1 * v1 + v2 * v2
+        qr = q0 * r0 + q1 * r1 + q2 * r2
+        return (
+            1.0 - qc,
+            (qc * q0 - c0, qc * q1 - c1, qc * q2 - c2),
+            e_v,
+            e_q_dot,
+            (-vv * q0 - r0, -vv * q1 - r1, -vv * q2 - r2),
+            (r0 - qr * q0, r1 - qr * q1, r2 - qr * q2),
+        )
+
+    def input_transpose_flat(self, x, w):
+        q0, q1, q2 = x[0], x[1], x[2]
+        n = q0 * w[0] + q1 * w[1] + q2 * w[2]
+        return (w[0] - n * q0, w[1] - n * q1, w[2] - n * q2)  # P_q is symmetric
+
     def region_measure(self, b: float) -> float:
         # A cap {1 − q·c ≤ b} has area 2π(1 − cos θ) = 2π b (b ≤ 2).
         return 2.0 * np.pi * min(b, 2.0)
