@@ -174,6 +174,8 @@ def test_scalar_fast_path_equals_the_batched_construction(system):
         V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), ALPHA, EPSILON)
         np.testing.assert_allclose([V, psi1], [row.V, row.psi1], rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(psi0, row.psi0, rtol=1e-12, atol=1e-13)
+        kin = system.error_kinematics(q, v, reference.sample(t))
+        np.testing.assert_allclose(u_ff, kin.feedforward, rtol=1e-12, atol=1e-13)
         # Energy: E = ½vᵀMv and Ė = a·u + b against finite differences along the motion.
         E, a, b = energy_row_flat(system, x)
         assert E == pytest.approx(system.kinetic_energy(q, v), rel=1e-12)
