@@ -35,7 +35,16 @@ import numpy as np
 
 from geocbf_gym.systems import ManifoldSystem, PointSample, SafetyRegion
 
-__all__ = ["BarrierRows", "LyapunovRow", "barrier_rows", "lyapunov_row", "stack_samples"]
+__all__ = [
+    "BarrierRows",
+    "LyapunovRow",
+    "barrier_rows",
+    "barrier_rows_flat",
+    "energy_row_flat",
+    "lyapunov_row",
+    "lyapunov_row_flat",
+    "stack_samples",
+]
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from geocbf_gym.control.certificates import barrier_rows
 from geocbf_gym.control.safety_filter import SafetyFilter
 
 __all__ = ["CBFCLFQP", "Adversarial", "CLFMinNorm", "GeometricPD", "filter_for"]
@@ -97,16 +98,12 @@ class Adversarial:
 
     def __init__(self, seed: int = 0) -> None:
         self._rng = np.random.default_rng(seed)
-        self._filter: SafetyFilter | None = None
-        self._scenario = None
 
     def __call__(self, env) -> np.ndarray:
         model = _model(env)
-        if self._filter is None or self._scenario is not model.scenario:
-            self._filter = filter_for(model, use_clf=False)
-            self._scenario = model.scenario
         q, v = model.state
-        barriers, _, _ = self._filter.certificates(q, v, model.time, model.scenario.regions, model.scenario.reference)
+        scenario = model.scenario
+        barriers = barrier_rows(model.system, q, v, model.time, scenario.regions, scenario.gains.gamma)
         nearest = int(np.argmin(barriers.g))
         direction = -np.sign(barriers.phi0[nearest])
         if not np.any(direction):  # at a region's centre φ0 = 0: any direction is as bad

@@ -197,24 +197,21 @@ def _refine(A, b, active, z, y, steps: int = 2):
 
 
 def _kkt_residual(A, b, z, y, max_violation):
-    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, relative to the problem's scale
-    max(1, |z|, max|b_i|, max y_i): primal feasibility (given as ``max_violation``), dual sign,
-    complementarity (a row with a positive multiplier must hold with equality: its |slack|) and
-    stationarity z + Aᵀy = 0.  Rows outside ``y`` have multiplier 0, so only the active rows
-    enter the last three."""
-    scale = max(
-        1.0,
-        math.sqrt(_dot(z, z)),
-        max((abs(x) for x in b), default=0.0),
-        max((abs(x) for x in y.values()), default=0.0),
-    )
-    worst = max(max_violation, 0.0)
+    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, each relative to its own scale:
+    primal feasibility (given as ``max_violation``), complementarity (a row with a positive
+    multiplier must hold with equality: its |slack|) and stationarity z + Aᵀy = 0 relative to
+    max(1, |z|, max|b_i|); the dual sign (y ≥ 0) relative to max(1, max y_i).  Rows outside
+    ``y`` have multiplier 0, so only the active rows enter the last three."""
+    scale = max(1.0, math.sqrt(_dot(z, z)), max((abs(x) for x in b), default=0.0))
+    dual_scale = max(1.0, max((abs(x) for x in y.values()), default=0.0))
+    worst = max(max_violation, 0.0) / scale
     stationarity = list(z)
     for i, yi in y.items():
         a = A[i]
-        worst = max(worst, -yi, abs(_dot(a, z) - b[i]) if yi > 0.0 else 0.0)
+        worst = max(worst, -yi / dual_scale, abs(_dot(a, z) - b[i]) / scale if yi > 0.0 else 0.0)
         stationarity = [s + yi * ak for s, ak in zip(stationarity, a)]
-    return max(worst, max(abs(s) for s in stationarity)) / scale
+    terms = max(1.0, math.sqrt(_dot(z, z)), sum(abs(x) for x in y.values()))
+    return max(worst, max(abs(s) for s in stationarity) / terms)
 
 
 # ----------------------------------------------------------------------------- the QP

@@ -1,9 +1,8 @@
 """The safety filter: CBF and CLF rows for the current state, assembled into the QP and solved.
 
 :class:`SafetyFilter` is what the shield and the baseline policies share.  Given the state, the
-time, the regions and the reference it evaluates every configuration error in one batched call
-(the k region centres and the reference stacked on a leading axis), builds the rows of
-:mod:`~geocbf_gym.control.certificates` and solves the QP of :mod:`~geocbf_gym.control.qp`:
+time, the regions and the reference it builds the rows of :mod:`~geocbf_gym.control.certificates`
+(on the scalar fast path: one state at a time) and solves the QP of :mod:`~geocbf_gym.control.qp`:
 
 * CBF row i: φ0_i·u + φ1_i + μ h_i³ + κ h_i ≥ 0 (hard), with h_i from the margin-tightened
   g_i − m; the paper's condition (eq. 15) is κ = 0.  A linear term κ > 0 (the shield's
@@ -27,8 +26,7 @@ CBF-CLF-QP has none.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,14 +34,11 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import (
     BarrierRows,
     LyapunovRow,
-    _lyapunov_from_kinematics,
-    _rows_from_kinematics,
     barrier_rows_flat,
     energy_row_flat,
     lyapunov_row_flat,
-    stack_samples,
 )
-from geocbf_gym.systems import ErrorKinematics, ManifoldSystem, MovingPoint, SafetyRegion
+from geocbf_gym.systems import ManifoldSystem
 
 __all__ = ["BACKENDS", "FilterResult", "SafetyFilter"]
 
@@ -63,10 +58,6 @@ def _positive(name: str, value) -> float:
     if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
     return float(value)
-
-
-def _take(kin: ErrorKinematics, index) -> ErrorKinematics:
-    return ErrorKinematics(**{f.name: getattr(kin, f.name)[index] for f in fields(kin)})
 
 
 class SafetyFilter:
@@ -125,22 +116,6 @@ class SafetyFilter:
         if not (np.isfinite(linear_rate) and linear_rate >= 0):
             raise ValueError(f"linear_rate must be a non-negative finite number, got {linear_rate!r}")
         self.linear_rate = float(linear_rate)
-
-    def certificates(
-        self, q, v, t: float, regions: Sequence[SafetyRegion], reference: MovingPoint
-    ) -> tuple[BarrierRows, LyapunovRow, np.ndarray]:
-        """CBF rows of every region, the CLF row of the reference and u_ff, from one batched
-        call of the error interface (the k region centres and the reference stacked)."""
-        k = len(regions)
-        points = stack_samples([region.centre.sample(t) for region in regions] + [reference.sample(t)])
-        kin = self.system.error_kinematics(
-            np.broadcast_to(q, (k + 1, *np.shape(q))), np.broadcast_to(v, (k + 1, 3)), points
-        )
-        radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)
-        sign = np.array([region.sign for region in regions], dtype=float)
-        barriers = _rows_from_kinematics(_take(kin, slice(0, k)), radii, sign, self.gamma, self.margin)
-        ref = _take(kin, k)
-        return barriers, _lyapunov_from_kinematics(self.system, ref, self.alpha, self.epsilon), ref.feedforward
 
     def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
         """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly).
