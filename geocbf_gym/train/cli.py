@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 
-def _progress(items):
+def _progress(items, desc: str = "episodes"):
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm comes with the train extra; without it, no bar
         return items
-    return tqdm(items, desc="episodes", unit="ep")
+    return tqdm(items, desc=desc, unit="ep")
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -41,6 +42,40 @@ def _safety(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from geocbf_gym.train.rl import TrainConfig, train
+
+    config = TrainConfig(
+        env_id=args.env,
+        scenario=args.scenario,
+        algorithm=args.algorithm,
+        shielded=not args.no_shield,
+        total_timesteps=args.steps,
+        n_envs=args.n_envs,
+        seed=args.seed,
+        intervention_penalty=args.intervention_penalty,
+        output=args.output,
+        name=args.name,
+    )
+    summary = train(config, progress_bar=True)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from geocbf_gym.train import evaluate
+
+    evaluate.main(Path(args.agents), Path(args.output), episodes=args.episodes, progress=_progress)
+    print(f"wrote {Path(args.output) / 'README.md'}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    """The main job: the paper's scenarios, then the committed agents, into results/."""
+    _reproduce(argparse.Namespace(output="results/paper"))
+    return _evaluate(argparse.Namespace(agents="results/agents", output="results/agents", episodes=args.episodes))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports."
@@ -61,6 +96,36 @@ def build_parser() -> argparse.ArgumentParser:
     safety.add_argument("--output", default="results/shield", help="folder for README.md")
     safety.add_argument("--random-seeds", type=int, default=50, help="random scenarios per env and policy")
     safety.set_defaults(run=_safety)
+
+    train = commands.add_parser(
+        "train", help="train a PPO or SAC agent, shielded or not (TensorBoard logs, checkpoints)"
+    )
+    train.add_argument("--env", default="geocbf/SphericalPendulum-v0", help="env id (default: %(default)s)")
+    train.add_argument("--scenario", default="random", help="scenario (default: %(default)s)")
+    train.add_argument("--algorithm", choices=("ppo", "sac"), default="ppo", help="SB3 algorithm")
+    train.add_argument("--no-shield", action="store_true", help="train without the CBF shield")
+    train.add_argument("--steps", type=int, default=100_000, help="total env steps (default: %(default)s)")
+    train.add_argument("--n-envs", type=int, default=8, help="parallel envs for PPO (default: %(default)s)")
+    train.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
+    train.add_argument(
+        "--intervention-penalty",
+        type=float,
+        default=0.0,
+        help="reward penalty c |u_safe - u_proposed|^2 / u_max^2 per step (default: 0)",
+    )
+    train.add_argument("--output", default="runs", help="folder for the run folder (default: %(default)s)")
+    train.add_argument("--name", default=None, help="run folder name (default: env, algorithm, shield, seed, time)")
+    train.set_defaults(run=_train)
+
+    evaluate = commands.add_parser("evaluate", help="evaluate committed agents against the baselines; a report")
+    evaluate.add_argument("--agents", default="results/agents", help="folder with <System>-ppo-<shielded|unshielded>/")
+    evaluate.add_argument("--output", default="results/agents", help="folder for README.md and figures")
+    evaluate.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")
+    evaluate.set_defaults(run=_evaluate)
+
+    report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
+    report.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")
+    report.set_defaults(run=_report)
     return parser
 
 

@@ -1,0 +1,212 @@
+"""Evaluation of trained agents next to the model-based baselines, and the agents' report.
+
+Approaches compared on the same episodes (held-out seeds of the random scenario, and the two
+paper scenarios):
+
+* **shielded RL** — the agent trained under the shield, acting through it;
+* **unshielded RL** — the agent trained without the shield, acting without it;
+* **CLF min-norm** — the geometric CLF-tracking controller alone (SPEC.md §5);
+* **CLF min-norm + shield** — the same controller's action projected by ``CBFShield``.
+
+Per approach: violating steps (any g_i < 0 at any substep; total and per episode), episode
+return, mean tracking error Ψ(q, q_d), intervention rate and infeasible QPs, with 95%
+confidence intervals (mean ± 1.96 s/√n) over the episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import geocbf_gym
+from geocbf_gym.control import CLFMinNorm
+from geocbf_gym.shields import CBFShield
+
+APPROACHES = ("shielded RL", "unshielded RL", "CLF min-norm", "CLF min-norm + shield")
+EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    steps: int
+    episode_return: float
+    violations: int
+    g_min: float
+    tracking_error: float  # mean Ψ(q, q_d) over the episode
+    interventions: int
+    infeasible: int
+
+
+def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, render_at: float | None = None):
+    """One episode of ``act(env, obs) -> action``; returns the result (and a frame if asked)."""
+    env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if render_at is not None else None)
+    if shielded:
+        env = CBFShield(env)
+    obs, _ = env.reset(seed=seed)
+    model = env.unwrapped
+    total = 0.0
+    steps = violations = interventions = infeasible = 0
+    g_min, psi_sum, frame = np.inf, 0.0, None
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(act(env, obs))
+        done = terminated or truncated
+        steps += 1
+        total += reward
+        violations += info["violation"]
+        g_min = min(g_min, float(np.min(info["g_min"])))
+        q, _ = model.state
+        psi_sum += float(model.system.psi(q, model.scenario.reference.sample(model.time).value))
+        if shielded:
+            interventions += info["shield"]["intervened"]
+            infeasible += not info["shield"]["feasible"]
+        if render_at is not None and frame is None and model.time >= render_at:
+            frame = env.render()
+    env.close()
+    return EpisodeResult(steps, total, violations, g_min, psi_sum / steps, interventions, infeasible), frame
+
+
+def _model_actor(model):
+    return lambda env, obs: model.predict(obs, deterministic=True)[0]
+
+
+def _clf_actor():
+    policy = CLFMinNorm()
+    return lambda env, obs: policy(env)
+
+
+def load_agents(agents_dir: Path, system: str):
+    """The committed PPO agents of one system: {"shielded RL": model, "unshielded RL": model}."""
+    from stable_baselines3 import PPO
+
+    agents = {}
+    for approach, tag in (("shielded RL", "shielded"), ("unshielded RL", "unshielded")):
+        path = agents_dir / f"{system}-ppo-{tag}" / "model.zip"
+        if path.exists():
+            agents[approach] = PPO.load(path, device="cpu")
+    return agents
+
+
+def evaluate_system(env_id: str, agents: dict, episodes: int, progress=None) -> dict:
+    """Results per approach and scenario set ("random" over ``episodes`` seeds, and each paper
+    scenario)."""
+    actors = {name: (_model_actor(model), name == "shielded RL") for name, model in agents.items()}
+    actors["CLF min-norm"] = (_clf_actor(), False)
+    actors["CLF min-norm + shield"] = (_clf_actor(), True)
+    runs = [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [("paper-static", 0), ("paper-moving", 0)]
+    results: dict = {}
+    for name, (act, shielded) in actors.items():
+        items = progress(runs, desc=f"{env_id.split('/')[1]} {name}") if progress else runs
+        for scenario, seed in items:
+            key = "random" if scenario == "random" else scenario
+            result, _ = run_episode(env_id, scenario, seed, act, shielded)
+            results.setdefault(name, {}).setdefault(key, []).append(result)
+    return results
+
+
+def _interval(values) -> str:
+    values = np.asarray(values, dtype=float)
+    if len(values) == 1:
+        return f"{values[0]:.3g}"
+    half = 1.96 * values.std(ddof=1) / np.sqrt(len(values))
+    return f"{values.mean():.3g} ± {half:.2g}"
+
+
+def results_table(results: dict) -> str:
+    rows = [
+        "| approach | scenarios | episodes | violating steps (total) | violations per episode | return "
+        "| tracking error Ψ | intervention rate | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in APPROACHES:
+        for key, episodes in results.get(name, {}).items():
+            steps = sum(e.steps for e in episodes)
+            rows.append(
+                f"| {name} | {key} | {len(episodes)} | {sum(e.violations for e in episodes)} "
+                f"| {_interval([e.violations for e in episodes])} | {_interval([e.episode_return for e in episodes])} "
+                f"| {_interval([e.tracking_error for e in episodes])} "
+                f"| {sum(e.interventions for e in episodes) / steps:.2f} | {sum(e.infeasible for e in episodes)} |"
+            )
+    return "\n".join(rows)
+
+
+def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
+    """Episode return and episode cost (violating steps) against training steps, from Monitor CSVs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red")):
+        run = agents_dir / f"{system}-ppo-{tag}"
+        episodes = []
+        for path in sorted(run.glob("monitor_*.monitor.csv")):
+            with path.open() as f:
+                next(f)  # Monitor's first line is a JSON comment
+                episodes += [
+                    (float(row["t"]), float(row["l"]), float(row["r"]), float(row["episode_cost"]))
+                    for row in csv.DictReader(f)
+                ]
+        if not episodes:
+            continue
+        _, lengths, returns, costs = np.array(sorted(episodes)).T  # in wall-clock order
+        steps = np.cumsum(lengths)
+        window = max(1, len(returns) // 30)
+        smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
+        ax_r.plot(steps[window - 1 :], smooth, color=colour, label=f"PPO {tag}")
+        ax_c.plot(steps, np.cumsum(costs), color=colour, label=f"PPO {tag}")
+    ax_r.set_xlabel("training steps")
+    ax_r.set_ylabel("episode return (rolling mean)")
+    ax_c.set_xlabel("training steps")
+    ax_c.set_ylabel("violating steps, cumulative")
+    ax_r.legend()
+    ax_c.legend()
+    fig.suptitle(f"{system}: learning curves")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> str:
+    """Evaluate the committed agents of every system; write ``output/README.md`` and figures."""
+    output.mkdir(parents=True, exist_ok=True)
+    sections = []
+    for env_id in geocbf_gym.ENV_IDS:
+        system = env_id.split("/")[1].removesuffix("-v0")
+        agents = load_agents(agents_dir, system)
+        if not agents:
+            sections.append(f"## {system}\n\nNo committed agents under `{agents_dir}`.\n")
+            continue
+        results = evaluate_system(env_id, agents, episodes, progress)
+        learning_curves(agents_dir, system, output / f"{system}-learning-curves.png")
+        if "shielded RL" in agents:
+            import matplotlib.image
+
+            _, frame = run_episode(env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, render_at=10.0)
+            matplotlib.image.imsave(output / f"{system}-shielded-agent.png", frame)
+        training = []
+        for tag in ("shielded", "unshielded"):
+            summary_path = agents_dir / f"{system}-ppo-{tag}" / "summary.json"
+            if summary_path.exists():
+                s = json.loads(summary_path.read_text())
+                training.append(
+                    f"| PPO {tag} | {s['steps']:,} | {s['wall_seconds']:.0f} | {s['steps_per_second']:,.0f} "
+                    f"| {s['violations']:,} | {s['infeasible']} |"
+                )
+        sections.append(
+            f"## {system}\n\nTraining (scenario `random`, 8 envs):\n\n"
+            "| agent | steps | wall (s) | steps/s | violating steps during training | infeasible QPs |\n"
+            "|---|---|---|---|---|---|\n" + "\n".join(training) + "\n\n"
+            f"Evaluation ({episodes} held-out random scenarios, seeds {EVAL_SEED_OFFSET}–"
+            f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
+            f"![learning curves]({system}-learning-curves.png)\n\n"
+            f"![shielded agent]({system}-shielded-agent.png)\n"
+        )
+    text = "# Shielded RL agents\n\n" + __doc__.split("\n\n", 1)[1] + "\n" + "\n".join(sections)
+    (output / "README.md").write_text(text)
+    return text

@@ -1,0 +1,237 @@
+"""Shielded reinforcement learning with stable-baselines3: configuration, env factory, training.
+
+**Which action the learner learns from.**  The learner is trained on the action it *proposed*;
+the shield is part of the environment it acts in (its transition maps the proposal to the safe
+input).  This keeps on-policy PPO exact (its log-probabilities are those of the actions it
+sampled) and needs no change to SB3.  The learner does not see the correction directly, so an
+optional *intervention penalty* −c·|u_safe − u_proposed|²/ū² per step (``intervention_penalty``
+c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.
+
+Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
+in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
+count of violating steps over all training steps, ``shield/*`` the intervention statistics).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import geocbf_gym
+from geocbf_gym.shields import CBFShield
+
+ALGORITHMS = ("ppo", "sac")
+EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved as ``config.json`` beside its results."""
+
+    env_id: str = "geocbf/SphericalPendulum-v0"
+    """Gymnasium id of the env (one of ``geocbf_gym.ENV_IDS``)."""
+    scenario: str = "random"
+    """Scenario name: "random" (a new draw every episode), "paper-static" or "paper-moving"."""
+    algorithm: str = "ppo"
+    """"ppo" or "sac" (stable-baselines3)."""
+    shielded: bool = True
+    """Wrap every training env in :class:`~geocbf_gym.shields.CBFShield`."""
+    total_timesteps: int = 100_000
+    """Environment steps over all envs."""
+    n_envs: int = 8
+    """Parallel envs (DummyVecEnv); SAC uses 1."""
+    seed: int = 0
+    """Seed of the learner and of the envs (env i gets seed + i)."""
+    intervention_penalty: float = 0.0
+    """c of the reward term −c·|u_safe − u_proposed|²/ū² (module docstring)."""
+    net_arch: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of the policy (and value / Q) networks."""
+    learning_rate: float = 3e-4
+    """Adam step size."""
+    checkpoint_every: int = 50_000
+    """Save a checkpoint every this many env steps (0: none)."""
+    output: str = "runs"
+    """Folder under which the run's folder is created."""
+    name: str | None = None
+    """The run folder's name; by default built from env, scenario, algorithm, shield, seed and time."""
+
+    def validate(self) -> None:
+        if self.env_id not in geocbf_gym.ENV_IDS:
+            raise ValueError(f"env_id must be one of {geocbf_gym.ENV_IDS}, got {self.env_id!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        for name in ("total_timesteps", "n_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.intervention_penalty < 0:
+            raise ValueError(f"intervention_penalty must be >= 0, got {self.intervention_penalty}")
+
+    @property
+    def run_name(self) -> str:
+        if self.name:
+            return self.name
+        system = self.env_id.split("/")[1].removesuffix("-v0")
+        shield = "shielded" if self.shielded else "unshielded"
+        return f"{system}_{self.scenario}_{self.algorithm}_{shield}_s{self.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+class SafetyStatistics(gym.Wrapper):
+    """Adds per-episode safety columns to the final ``info`` of an episode (for ``Monitor``):
+    violating steps (``episode_cost``), interventions, infeasible QPs and min g; applies the
+    optional intervention penalty to the reward."""
+
+    def __init__(self, env: gym.Env, intervention_penalty: float = 0.0) -> None:
+        super().__init__(env)
+        self.intervention_penalty = intervention_penalty
+        self._reset_counts()
+
+    def _reset_counts(self) -> None:
+        self._cost = self._interventions = self._infeasible = 0
+        self._g_min = np.inf
+
+    def reset(self, **kwargs):
+        self._reset_counts()
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._cost += info["violation"]
+        self._g_min = min(self._g_min, float(np.min(info["g_min"])))
+        shield = info.get("shield")
+        if shield is not None:
+            self._interventions += shield["intervened"]
+            self._infeasible += not shield["feasible"]
+            if self.intervention_penalty:
+                limit = self.env.unwrapped.action_limit
+                reward -= self.intervention_penalty * (shield["correction"] / limit) ** 2
+        if terminated or truncated:
+            info.update(
+                episode_cost=self._cost,
+                episode_interventions=self._interventions,
+                episode_infeasible=self._infeasible,
+                episode_g_min=self._g_min,
+            )
+        return obs, reward, terminated, truncated, info
+
+
+def make_env(
+    env_id: str,
+    scenario: str,
+    shielded: bool,
+    intervention_penalty: float = 0.0,
+    monitor_file: str | None = None,
+    **env_kwargs,
+) -> gym.Env:
+    """The training/evaluation env: the geocbf env, the shield (optional), safety statistics and
+    SB3's ``Monitor`` with the safety columns."""
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gym.make(env_id, scenario=scenario, **env_kwargs)
+    if shielded:
+        env = CBFShield(env)
+    env = SafetyStatistics(env, intervention_penalty)
+    return Monitor(env, monitor_file, info_keywords=EPISODE_KEYS)
+
+
+def _shield_logger_class():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ShieldLogger(BaseCallback):
+        """Logs the running violation count over every training step and shield statistics."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.violations = self.steps = self.interventions = self.infeasible = 0
+            self._corrections: list[float] = []
+            self._slacks: list[float] = []
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                self.steps += 1
+                self.violations += info["violation"]
+                shield = info.get("shield")
+                if shield is not None:
+                    self.interventions += shield["intervened"]
+                    self.infeasible += not shield["feasible"]
+                    self._corrections.append(shield["correction"])
+                    self._slacks.append(shield["slack"])
+            self.logger.record("safety/violations", self.violations)
+            self.logger.record("safety/steps", self.steps)
+            if self._corrections:
+                self.logger.record("shield/intervention_rate", self.interventions / self.steps)
+                self.logger.record("shield/correction_mean", float(np.mean(self._corrections)))
+                self.logger.record("shield/slack_mean", float(np.mean(self._slacks)))
+                self.logger.record("shield/infeasible", self.infeasible)
+                self._corrections.clear()
+                self._slacks.clear()
+            return True
+
+    return ShieldLogger
+
+
+def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
+    """Train one agent; returns the summary also written to ``<run>/summary.json``."""
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    config.validate()
+    torch.set_num_threads(1)  # SB3 on CPU: one thread is fastest for these small networks
+    run_dir = Path(config.output) / config.run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    n_envs = config.n_envs if config.algorithm == "ppo" else 1
+
+    def factory(rank: int):
+        return lambda: make_env(
+            config.env_id,
+            config.scenario,
+            config.shielded,
+            config.intervention_penalty,
+            str(run_dir / f"monitor_{rank}"),
+        )
+
+    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    venv.seed(config.seed)
+    policy_kwargs = {"net_arch": list(config.net_arch)}
+    common = {
+        "seed": config.seed,
+        "verbose": 0,
+        "tensorboard_log": str(run_dir / "tensorboard"),
+        "learning_rate": config.learning_rate,
+        "policy_kwargs": policy_kwargs,
+        "device": "cpu",
+    }
+    if config.algorithm == "ppo":
+        model = PPO("MlpPolicy", venv, n_steps=max(16, 2048 // n_envs), batch_size=256, **common)
+    else:
+        model = SAC("MlpPolicy", venv, learning_starts=1000, **common)
+    logger = _shield_logger_class()()
+    callbacks = [logger]
+    if config.checkpoint_every:
+        callbacks.append(CheckpointCallback(max(1, config.checkpoint_every // n_envs), str(run_dir / "checkpoints")))
+    start = time.perf_counter()
+    model.learn(
+        config.total_timesteps, callback=CallbackList(callbacks), progress_bar=progress_bar, tb_log_name="train"
+    )
+    wall = time.perf_counter() - start
+    model.save(run_dir / "model.zip")
+    summary = {
+        "run": run_dir.name,
+        "steps": logger.steps,
+        "wall_seconds": wall,
+        "steps_per_second": logger.steps / wall,
+        "violations": logger.violations,
+        "interventions": logger.interventions,
+        "infeasible": logger.infeasible,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    venv.close()
+    return summary | {"run_dir": str(run_dir)}
