@@ -32,7 +32,7 @@ def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files
     summary = _tiny(tmp_path)
     run = tmp_path / "tiny"
     assert summary["violations"] == 0 and summary["steps"] >= 512
-    for name in ("config.json", "summary.json", "model.zip", "monitor_0.monitor.csv"):
+    for name in ("config.json", "summary.json", "model.zip", "vecnormalize.pkl", "monitor_0.monitor.csv"):
         assert (run / name).exists(), name
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
@@ -60,11 +60,10 @@ def test_intervention_penalty_lowers_the_reward_by_the_documented_term(tmp_path)
 
 
 def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):
-    from stable_baselines3 import PPO
+    from geocbf_gym.train.rl import load_agent
 
     _tiny(tmp_path)
-    model = PPO.load(tmp_path / "tiny" / "model.zip", device="cpu")
-    act = evaluate._model_actor(model)
+    act = evaluate._model_actor(load_agent(tmp_path / "tiny"))
     first, _ = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
     again, _ = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
     assert first == again and first.violations == 0

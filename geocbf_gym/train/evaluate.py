@@ -71,8 +71,9 @@ def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, rend
     return EpisodeResult(steps, total, violations, g_min, psi_sum / steps, interventions, infeasible), frame
 
 
-def _model_actor(model):
-    return lambda env, obs: model.predict(obs, deterministic=True)[0]
+def _model_actor(agent):
+    model, normalise = agent
+    return lambda env, obs: model.predict(normalise(obs), deterministic=True)[0]
 
 
 def _clf_actor():
@@ -81,14 +82,15 @@ def _clf_actor():
 
 
 def load_agents(agents_dir: Path, system: str):
-    """The committed PPO agents of one system: {"shielded RL": model, "unshielded RL": model}."""
-    from stable_baselines3 import PPO
+    """The committed PPO agents of one system: {"shielded RL": agent, "unshielded RL": agent},
+    each ``(model, observation normaliser)``."""
+    from geocbf_gym.train.rl import load_agent
 
     agents = {}
     for approach, tag in (("shielded RL", "shielded"), ("unshielded RL", "unshielded")):
-        path = agents_dir / f"{system}-ppo-{tag}" / "model.zip"
-        if path.exists():
-            agents[approach] = PPO.load(path, device="cpu")
+        run = agents_dir / f"{system}-ppo-{tag}"
+        if (run / "model.zip").exists():
+            agents[approach] = load_agent(run)
     return agents
 
 

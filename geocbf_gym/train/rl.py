@@ -7,6 +7,9 @@ sampled) and needs no change to SB3.  The learner does not see the correction di
 optional *intervention penalty* −c·|u_safe − u_proposed|²/ū² per step (``intervention_penalty``
 c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.
 
+Observations and returns are normalised by SB3's ``VecNormalize`` during training; its
+statistics are saved beside the model (``vecnormalize.pkl``) and applied at evaluation.
+
 Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
 in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
 count of violating steps over all training steps, ``shield/*`` the intervention statistics).
@@ -27,6 +30,7 @@ import geocbf_gym
 from geocbf_gym.shields import CBFShield
 
 ALGORITHMS = ("ppo", "sac")
+NORMALIZATION_FILE = "vecnormalize.pkl"  # observation statistics the policy was trained with
 EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
 
 
@@ -180,7 +184,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     config.validate()
     torch.set_num_threads(1)  # SB3 on CPU: one thread is fastest for these small networks
@@ -200,6 +204,9 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(config.seed)
+    # Running normalisation of observations and returns (standard for SB3 on continuous control;
+    # the tracking cost on R³ spans orders of magnitude).  Monitor, inside, records raw rewards.
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
     policy_kwargs = {"net_arch": list(config.net_arch)}
     common = {
         "seed": config.seed,
@@ -223,6 +230,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     )
     wall = time.perf_counter() - start
     model.save(run_dir / "model.zip")
+    venv.save(str(run_dir / NORMALIZATION_FILE))
     summary = {
         "run": run_dir.name,
         "steps": logger.steps,
@@ -235,3 +243,21 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     venv.close()
     return summary | {"run_dir": str(run_dir)}
+
+
+def load_agent(run_dir: Path):
+    """``(model, normalise)`` of a saved run: the SB3 model and the observation normaliser it was
+    trained with (identity when the run has none)."""
+    import pickle
+
+    from stable_baselines3 import PPO, SAC
+
+    config = json.loads((run_dir / "config.json").read_text())
+    model = {"ppo": PPO, "sac": SAC}[config["algorithm"]].load(run_dir / "model.zip", device="cpu")
+    path = run_dir / NORMALIZATION_FILE
+    if not path.exists():
+        return model, lambda obs: obs
+    with path.open("rb") as f:
+        statistics = pickle.load(f)  # a VecNormalize; only its obs_rms and settings are used
+    statistics.training = False
+    return model, statistics.normalize_obs
