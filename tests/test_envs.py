@@ -77,9 +77,11 @@ def test_reward_is_the_documented_tracking_cost():
     env = make("geocbf/Pendulum3D-v0", "paper-moving").unwrapped
     env.reset(seed=0)
     action = np.array([0.5, -0.2, 0.1], dtype=np.float32)
-    _, reward, *_ = env.step(action)
+    obs, reward, *_ = env.step(action)
     q, v = env.state
     kin = env.system.error_kinematics(q, v, env.scenario.reference.sample(env.time))
+    # The observation carries the same tracking errors after the state and the reference (12 + 12).
+    np.testing.assert_allclose(obs[24:31], np.r_[kin.psi, kin.e_q, kin.e_v], rtol=1e-6, atol=1e-6)
     a = action.astype(float)
     expected = -(kin.psi + 0.1 * kin.e_v @ kin.e_v + 0.01 * a @ a) * env.control_period
     assert reward == pytest.approx(expected, rel=1e-12)

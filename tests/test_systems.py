@@ -28,12 +28,9 @@ def test_flat_path_matches_numpy_path(system):
         qd, vd = system.dynamics(q, v, u)
         np.testing.assert_allclose(system.derivative_flat(x, tuple(u)), np.concatenate([np.ravel(qd), vd]), atol=1e-13)
         for curve in moving_points(system.manifold):
-            value, rate, accel = curve.flat(0.7)
+            value = curve.flat(0.7)[0]
             point = curve.sample(0.7)
             np.testing.assert_allclose(system.psi_flat(x, value), system.psi(q, point.value), atol=1e-14)
-            kin = system.error_kinematics(q, v, point)
-            psi, ev_sq = system.tracking_errors_flat(x, (value, rate, accel))
-            np.testing.assert_allclose([psi, ev_sq], [kin.psi, kin.e_v @ kin.e_v], rtol=1e-12, atol=1e-14)
 
 
 def test_batched_dynamics_match_single_states(system):

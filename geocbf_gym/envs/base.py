@@ -16,6 +16,8 @@ slice                             content
 ================================  ===============================================================
 state                             q (R³, S²: 3; SO(3): R row-major, 9) and v (q̇ or Ω, 3)
 reference                         q_d(t) and its rate (q̇_d, or Ω_d for SO(3))
+tracking errors                   Ψ(q, q_d), e_q = d₁Ψ (3), e_v (3): the geometric errors the
+                                  CLF is built from, so a learner need not derive them
 per region slot (3 slots)         centre c_i(t) and its rate, b_i, ḃ_i, s_i, active flag (1/0), g_i
 time                              t / horizon
 ================================  ===============================================================
@@ -119,8 +121,9 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         point_low, point_high = [-q_bound] * q_size + [-big] * v, [q_bound] * q_size + [big] * v
         region_low = [*point_low, -big, -big, -1.0, 0.0, -big]  # c, ċ, b, ḃ, s, active, g
         region_high = [*point_high, big, big, 1.0, 1.0, big]
-        low = point_low * 2 + region_low * self.max_regions + [0.0]
-        high = point_high * 2 + region_high * self.max_regions + [big]
+        tracking_low, tracking_high = [0.0] + [-big] * 6, [big] * 7  # Ψ ≥ 0, e_q, e_v
+        low = point_low * 2 + tracking_low + region_low * self.max_regions + [0.0]
+        high = point_high * 2 + tracking_high + region_high * self.max_regions + [big]
         return spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
 
     # ------------------------------------------------------------------ subclass hooks
@@ -181,7 +184,9 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._trace = [q] if self.render_mode is not None else []
         if self.render_mode == "human":
             self.render()
-        return self._observation(0.0, g, samples), {"g": np.array(g), "t": 0.0}
+        reference = scenario.reference.flat(0.0)
+        tracking = self.system.error_kinematics_flat(self._x, reference)
+        return self._observation(0.0, g, samples, reference, tracking), {"g": np.array(g), "t": 0.0}
 
     def step(self, action):
         self._require_reset()
@@ -204,8 +209,11 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._step_count += 1
         t = self.time
         violation = min(g_min) < 0.0
-        psi, ev_sq = self.system.tracking_errors_flat(x, self.scenario.reference.flat(t))
+        reference = self.scenario.reference.flat(t)
+        tracking = self.system.error_kinematics_flat(x, reference)
+        psi, e_v = tracking[0], tracking[2]
         w_psi, w_ev, w_a = _TRACKING_WEIGHTS
+        ev_sq = e_v[0] * e_v[0] + e_v[1] * e_v[1] + e_v[2] * e_v[2]
         reward = -(w_psi * psi + w_ev * ev_sq + w_a * float(a @ a)) * self.control_period
         terminated = self.terminate_on_violation and violation
         # The episode length depends on the scenario (10, 20 or 48 s), so the env truncates
@@ -223,7 +231,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self._trace.append(self.system.unflatten_state(x)[0])
             if self.render_mode == "human":
                 self.render()
-        return self._observation(t, g, samples), reward, terminated, truncated, info
+        return self._observation(t, g, samples, reference, tracking), reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:
@@ -263,12 +271,17 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         # Finite actions outside [-1, 1] are clipped, as Box-action envs conventionally do.
         return np.clip(a, -1.0, 1.0)
 
-    def _observation(self, t: float, g: list[float], samples: list) -> np.ndarray:
-        """The observation of the module docstring, from the flat state and this time's samples."""
-        ref_value, ref_rate, _ = self.scenario.reference.flat(t)
+    def _observation(self, t: float, g: list[float], samples: list, reference, tracking) -> np.ndarray:
+        """The observation of the module docstring, from the flat state, this time's region
+        samples, the reference sample and the tracking errors (``error_kinematics_flat``)."""
+        ref_value, ref_rate, _ = reference
+        psi, e_q, e_v = tracking[0], tracking[1], tracking[2]
         obs = list(self._x)
         obs += ref_value
         obs += ref_rate
+        obs.append(psi)
+        obs += e_q
+        obs += e_v
         for region, g_i, ((c, c_rate, _), (b, b_rate, _)) in zip(self.scenario.regions, g, samples):
             obs += c
             obs += c_rate

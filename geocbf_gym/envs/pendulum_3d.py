@@ -28,8 +28,9 @@ class Pendulum3DEnv(ManifoldSafetyEnv):
 
     ## Observation Space
 
-    `Box(-inf, inf, (76,), float32)`: R (9, row-major), Ω (3), R_d (9), Ω_d (3), then for each of
-    3 region slots R_c (9), Ω_c (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`).
+    `Box(-inf, inf, (83,), float32)`: R (9, row-major), Ω (3), R_d (9), Ω_d (3), Ψ, e_R, e_Ω (7),
+    then for each of 3 region slots R_c (9), Ω_c (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see
+    `envs/base.py`; rotation entries are bounded by ±1, "inf" is float32's largest value).
 
     ## Rewards
 

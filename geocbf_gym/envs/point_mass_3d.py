@@ -30,8 +30,9 @@ class PointMass3DEnv(ManifoldSafetyEnv):
 
     ## Observation Space
 
-    `Box(-inf, inf, (46,), float32)`: q (3), q̇ (3), q_d (3), q̇_d (3), then for each of 3
-    region slots c_i (3), ċ_i (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`).
+    `Box(-inf, inf, (53,), float32)`: q (3), q̇ (3), q_d (3), q̇_d (3), Ψ = |q − q_d|²,
+    e_q = 2(q − q_d) (3), e_v = q̇ − q̇_d (3), then for each of 3 region slots c_i (3), ċ_i (3),
+    b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`; "inf" is float32's largest value).
 
     ## Rewards
 

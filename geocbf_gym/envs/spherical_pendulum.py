@@ -30,8 +30,9 @@ class SphericalPendulumEnv(ManifoldSafetyEnv):
 
     ## Observation Space
 
-    `Box(-inf, inf, (46,), float32)`: q (3), q̇ (3), q_d (3), q̇_d (3), then for each of 3 region
-    slots c_i (3), ċ_i (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`).
+    `Box(-inf, inf, (53,), float32)`: q (3), q̇ (3), q_d (3), q̇_d (3), Ψ, e_q, e_v (7), then for
+    each of 3 region slots c_i (3), ċ_i (3), b_i, ḃ_i, s_i, active, g_i, and t/T (see
+    `envs/base.py`; points of S² are bounded by ±1, "inf" is float32's largest value).
 
     ## Rewards
 

@@ -128,10 +128,6 @@ class ManifoldSystem(abc.ABC):
     def psi_flat(self, x: list[float], c: tuple[float, ...]) -> float:
         """Ψ(q, c) with ``c`` flat (a curve's ``flat(t)[0]``)."""
 
-    @abc.abstractmethod
-    def tracking_errors_flat(self, x: list[float], point) -> tuple[float, float]:
-        """``(Ψ, |e_v|²)`` with respect to ``point = curve.flat(t)``, for the env's reward."""
-
     def rate_flat(self, x: list[float]) -> float:
         """Angular speed (rad/s) of the flat state; it sets how long an accurate RK4 step may be.
 

@@ -124,17 +124,6 @@ class RigidBodyPendulum(ManifoldSystem):
             )
         )
 
-    def tracking_errors_flat(self, x, point):
-        # e_Ω = Ω − R̃ᵀΩ_c = Ω − Rᵀ (R_c Ω_c).
-        Rc, wc, _ = point
-        y0 = Rc[0] * wc[0] + Rc[1] * wc[1] + Rc[2] * wc[2]
-        y1 = Rc[3] * wc[0] + Rc[4] * wc[1] + Rc[5] * wc[2]
-        y2 = Rc[6] * wc[0] + Rc[7] * wc[1] + Rc[8] * wc[2]
-        e0 = x[9] - (x[0] * y0 + x[3] * y1 + x[6] * y2)
-        e1 = x[10] - (x[1] * y0 + x[4] * y1 + x[7] * y2)
-        e2 = x[11] - (x[2] * y0 + x[5] * y1 + x[8] * y2)
-        return self.psi_flat(x, Rc), e0 * e0 + e1 * e1 + e2 * e2
-
     def manifold_drift(self, q, v):
         return so3.orthogonality_error(q)
 

@@ -63,11 +63,6 @@ class PointMass(ManifoldSystem):
         r0, r1, r2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
         return r0 * r0 + r1 * r1 + r2 * r2
 
-    def tracking_errors_flat(self, x, point):
-        c, c_dot, _ = point
-        e0, e1, e2 = x[3] - c_dot[0], x[4] - c_dot[1], x[5] - c_dot[2]
-        return self.psi_flat(x, c), e0 * e0 + e1 * e1 + e2 * e2
-
     def manifold_drift(self, q, v):
         return np.zeros(np.shape(q)[:-1])
 

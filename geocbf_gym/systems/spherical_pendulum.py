@@ -56,17 +56,6 @@ class SphericalPendulum(ManifoldSystem):
     def psi_flat(self, x, c):
         return 1.0 - (x[0] * c[0] + x[1] * c[1] + x[2] * c[2])
 
-    def tracking_errors_flat(self, x, point):
-        # e_v = q̇ − (c × ċ) × q = q̇ − (c·q) ċ + (ċ·q) c.
-        c, c_dot, _ = point
-        q0, q1, q2, v0, v1, v2 = x
-        cq = c[0] * q0 + c[1] * q1 + c[2] * q2
-        dq = c_dot[0] * q0 + c_dot[1] * q1 + c_dot[2] * q2
-        e0 = v0 - cq * c_dot[0] + dq * c[0]
-        e1 = v1 - cq * c_dot[1] + dq * c[1]
-        e2 = v2 - cq * c_dot[2] + dq * c[2]
-        return 1.0 - cq, e0 * e0 + e1 * e1 + e2 * e2
-
     def manifold_drift(self, q, v):
         return np.abs(np.sqrt(_dot(q, q)) - 1.0) + np.abs(_dot(q, v))
 
