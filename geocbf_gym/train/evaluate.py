@@ -4,6 +4,8 @@ Approaches compared on the same episodes (held-out seeds of the random scenario,
 paper scenarios):
 
 * **shielded RL** — the agent trained under the shield, acting through it;
+* **shielded RL, penalty** — the same, trained with the intervention penalty (where committed);
+* **shielded SAC** — a SAC agent trained under the shield (where committed);
 * **unshielded RL** — the agent trained without the shield, acting without it;
 * **CLF min-norm** — the geometric CLF-tracking controller alone (SPEC.md §5);
 * **CLF min-norm + shield** — the same controller's action projected by ``CBFShield``.
@@ -27,7 +29,21 @@ import geocbf_gym
 from geocbf_gym.control import CLFMinNorm
 from geocbf_gym.shields import CBFShield
 
-APPROACHES = ("shielded RL", "unshielded RL", "CLF min-norm", "CLF min-norm + shield")
+APPROACHES = (
+    "shielded RL",
+    "shielded RL, penalty",
+    "shielded SAC",
+    "unshielded RL",
+    "CLF min-norm",
+    "CLF min-norm + shield",
+)
+# Committed run folders <System>-<suffix> and the approach each one is.
+AGENT_RUNS = {
+    "ppo-shielded": "shielded RL",
+    "ppo-shielded-penalty": "shielded RL, penalty",
+    "sac-shielded": "shielded SAC",
+    "ppo-unshielded": "unshielded RL",
+}
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
 
 
@@ -82,13 +98,13 @@ def _clf_actor():
 
 
 def load_agents(agents_dir: Path, system: str):
-    """The committed PPO agents of one system: {"shielded RL": agent, "unshielded RL": agent},
-    each ``(model, observation normaliser)``."""
+    """The committed agents of one system by approach (``AGENT_RUNS``), each
+    ``(model, observation normaliser)``."""
     from geocbf_gym.train.rl import load_agent
 
     agents = {}
-    for approach, tag in (("shielded RL", "shielded"), ("unshielded RL", "unshielded")):
-        run = agents_dir / f"{system}-ppo-{tag}"
+    for suffix, approach in AGENT_RUNS.items():
+        run = agents_dir / f"{system}-{suffix}"
         if (run / "model.zip").exists():
             agents[approach] = load_agent(run)
     return agents
@@ -97,7 +113,7 @@ def load_agents(agents_dir: Path, system: str):
 def evaluate_system(env_id: str, agents: dict, episodes: int, progress=None) -> dict:
     """Results per approach and scenario set ("random" over ``episodes`` seeds, and each paper
     scenario)."""
-    actors = {name: (_model_actor(model), name == "shielded RL") for name, model in agents.items()}
+    actors = {name: (_model_actor(agent), name.startswith("shielded")) for name, agent in agents.items()}
     actors["CLF min-norm"] = (_clf_actor(), False)
     actors["CLF min-norm + shield"] = (_clf_actor(), True)
     runs = [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [("paper-static", 0), ("paper-moving", 0)]
@@ -201,9 +217,9 @@ def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> 
                     f"| {s['violations']:,} | {s['infeasible']} |"
                 )
         sections.append(
-            f"## {system}\n\nTraining (scenario `random`, 8 envs):\n\n"
-            "| agent | steps | wall (s) | steps/s | violating steps during training | infeasible QPs |\n"
-            "|---|---|---|---|---|---|\n" + "\n".join(training) + "\n\n"
+            f"## {system}\n\nTraining (scenario `random`; PPO with 8 envs):\n\n"
+            "| run | algorithm | shield | penalty c | steps | wall (s) | steps/s | violating steps during training "
+            "| infeasible QPs |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(training) + "\n\n"
             f"Evaluation ({episodes} held-out random scenarios, seeds {EVAL_SEED_OFFSET}–"
             f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
             f"![learning curves]({system}-learning-curves.png)\n\n"
