@@ -87,3 +87,16 @@ def test_every_subcommand_has_help(command, capsys):
 def test_module_entry_point_runs():
     result = subprocess.run([sys.executable, "-m", "geocbf_gym", "--help"], capture_output=True, text=True, check=True)
     assert "reproduce" in result.stdout
+
+
+def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
+    import matplotlib.image
+
+    config = TrainConfig(env_id="geocbf/PointMass3D-v0", total_timesteps=2048, n_envs=2, net_arch=[8],
+                         checkpoint_every=0, output=str(tmp_path), name="PointMass3D-ppo-shielded")
+    train(config, progress_bar=False)
+    figure = tmp_path / "curves.png"
+    evaluate.learning_curves(tmp_path, "PointMass3D", figure)
+    image = matplotlib.image.imread(figure)
+    assert image.shape[0] > 200 and image.shape[1] > 600
+    assert len(list(tmp_path.glob("PointMass3D-ppo-shielded/monitor_*.monitor.csv"))) == 2

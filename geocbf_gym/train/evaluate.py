@@ -164,8 +164,8 @@ def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
     for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red")):
         run = agents_dir / f"{system}-ppo-{tag}"
         episodes = []
-        for path in sorted(run.glob("monitor_*.monitor.csv")):
-            with path.open() as f:
+        for monitor in sorted(run.glob("monitor_*.monitor.csv")):
+            with monitor.open() as f:
                 next(f)  # Monitor's first line is a JSON comment
                 episodes += [
                     (float(row["t"]), float(row["l"]), float(row["r"]), float(row["episode_cost"]))
