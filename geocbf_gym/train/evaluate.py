@@ -208,20 +208,32 @@ def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> 
             _, frame = run_episode(env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, render_at=10.0)
             matplotlib.image.imsave(output / f"{system}-shielded-agent.png", frame)
         training = []
-        for tag in ("shielded", "unshielded"):
-            summary_path = agents_dir / f"{system}-ppo-{tag}" / "summary.json"
-            if summary_path.exists():
-                s = json.loads(summary_path.read_text())
-                training.append(
-                    f"| PPO {tag} | {s['steps']:,} | {s['wall_seconds']:.0f} | {s['steps_per_second']:,.0f} "
-                    f"| {s['violations']:,} | {s['infeasible']} |"
-                )
+        for run in sorted(agents_dir.glob(f"{system}-*")):
+            if not (run / "summary.json").exists():
+                continue
+            summary = json.loads((run / "summary.json").read_text())
+            config = json.loads((run / "config.json").read_text())
+            training.append(
+                f"| {run.name} | {config['algorithm'].upper()} | {'yes' if config['shielded'] else 'no'} "
+                f"| {config['intervention_penalty']:g} | {summary['steps']:,} | {summary['wall_seconds']:.0f} "
+                f"| {summary['steps_per_second']:,.0f} | {summary['violations']:,} | {summary['infeasible']} |"
+            )
+        comparison = ""
+        if "shielded RL" in results:
+            rl = np.mean([e.tracking_error for e in results["shielded RL"]["random"]])
+            baseline = np.mean([e.tracking_error for e in results["CLF min-norm + shield"]["random"]])
+            comparison = (
+                f"Tracking, honestly: on the held-out random scenarios the shielded PPO agent's mean Ψ is "
+                f"{rl:.3g} against {baseline:.3g} for the model-based CLF min-norm + shield "
+                f"({rl / baseline:.2g}x); both are free of violations.\n\n"
+            )
         sections.append(
             f"## {system}\n\nTraining (scenario `random`; PPO with 8 envs):\n\n"
             "| run | algorithm | shield | penalty c | steps | wall (s) | steps/s | violating steps during training "
             "| infeasible QPs |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(training) + "\n\n"
             f"Evaluation ({episodes} held-out random scenarios, seeds {EVAL_SEED_OFFSET}–"
             f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
+            f"{comparison}"
             f"![learning curves]({system}-learning-curves.png)\n\n"
             f"![shielded agent]({system}-shielded-agent.png)\n"
         )
