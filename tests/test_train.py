@@ -92,8 +92,15 @@ def test_module_entry_point_runs():
 def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
     import matplotlib.image
 
-    config = TrainConfig(env_id="geocbf/PointMass3D-v0", total_timesteps=2048, n_envs=2, net_arch=[8],
-                         checkpoint_every=0, output=str(tmp_path), name="PointMass3D-ppo-shielded")
+    config = TrainConfig(
+        env_id="geocbf/PointMass3D-v0",
+        total_timesteps=2048,
+        n_envs=2,
+        net_arch=[8],
+        checkpoint_every=0,
+        output=str(tmp_path),
+        name="PointMass3D-ppo-shielded",
+    )
     train(config, progress_bar=False)
     figure = tmp_path / "curves.png"
     evaluate.learning_curves(tmp_path, "PointMass3D", figure)
