@@ -120,8 +120,8 @@ class SafetyFilter:
     def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
         """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly).
 
-        The rows come from the scalar fast path (``certificates.*_flat``), equal to
-        :meth:`certificates` to rounding."""
+        The rows come from the scalar fast path (``certificates.*_flat``), equal to the batched
+        :func:`~geocbf_gym.control.certificates.barrier_rows` and ``lyapunov_row`` to rounding."""
         system = self.system
         x = system.flatten_state(q, v)
         g, g_dot, h, phi0, phi1 = barrier_rows_flat(system, x, t, regions, self.gamma, self.margin)

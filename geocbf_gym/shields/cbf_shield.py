@@ -7,13 +7,20 @@ that satisfies ḣ_i + μ h_i³ ≥ 0 for every region within the input bounds (
 ``control/qp.py``).  The env then applies it for one control period.
 
 **Sampled-data safety.**  The QP certifies the CBF condition at the sampling instant only; the
-input is then held for the control period Δ while the state and the regions move.  The shield
-absorbs what can be lost in between with a *margin* m: every region is tightened to
-g_i − m ≥ 0, so the continuous-time guarantee holds for the tightened set at the samples and
-the true set keeps m of slack for the hold.  The default margins were chosen by measurement
-(``tests/test_shield.py``, and the min-g-versus-period table of the reproduction report): at
-Δ = 20 ms they give zero violations at substep resolution under random, adversarial and
-tracking policies in every paper scenario and in random ones.
+input is then held for the control period Δ while the state and the regions move.  Three
+documented choices make that safe in practice (``control/safety_filter.py``):
+
+* a *margin* m: every region is tightened to g_i − m ≥ 0, so what the hold loses between
+  samples is taken from m, not from the true set;
+* a *linear class-K term* κh added to the paper's μh³ (``linear_rate``): h³ barely pulls back
+  small hold errors, which then accumulate; κh returns h to the safe side at a rate ∝ its deficit;
+* a *kinetic-energy cap* (``energy_limit``): without it, a policy can slide the body fast along a
+  curved boundary until the bounded input cannot hold it and the QP turns infeasible.
+
+The defaults were chosen by measurement: at Δ = 20 ms they give zero violations at substep
+resolution and zero infeasible QPs under random and adversarial policies in every paper
+scenario and 50 random ones per env, and still at 40 ms (``geocbf safety``, results/shield/;
+``tests/test_shield.py`` keeps it so).
 
 **Infeasibility.**  If the input bounds cannot satisfy every CBF row, the QP's least-violation
 rule picks the action (``control/qp.py``), ``info["shield"]["feasible"]`` is False and the
