@@ -6,6 +6,7 @@ Importing the package registers the environments::
     import geocbf_gym  # noqa: F401
 
     env = gym.make("geocbf/Pendulum3D-v0", scenario="paper-moving")
+    envs = gym.make_vec("geocbf/Pendulum3D-v0", num_envs=64, vectorization_mode="vector_entry_point")
 
 Layout (DESIGN.md): ``geometry`` ← ``systems`` ← ``control`` ← ``shields``; ``systems`` ←
 ``envs``; ``train`` on top.
@@ -19,8 +20,20 @@ ENV_IDS = ("geocbf/PointMass3D-v0", "geocbf/SphericalPendulum-v0", "geocbf/Pendu
 
 # No max_episode_steps: the horizon depends on the scenario (10, 20 or 48 s), so each env
 # truncates itself at its scenario's horizon instead of through a fixed TimeLimit.
-register(id=ENV_IDS[0], entry_point="geocbf_gym.envs.point_mass_3d:PointMass3DEnv")
-register(id=ENV_IDS[1], entry_point="geocbf_gym.envs.spherical_pendulum:SphericalPendulumEnv")
-register(id=ENV_IDS[2], entry_point="geocbf_gym.envs.pendulum_3d:Pendulum3DEnv")
+register(
+    id=ENV_IDS[0],
+    entry_point="geocbf_gym.envs.point_mass_3d:PointMass3DEnv",
+    vector_entry_point="geocbf_gym.envs.point_mass_3d:PointMass3DVectorEnv",
+)
+register(
+    id=ENV_IDS[1],
+    entry_point="geocbf_gym.envs.spherical_pendulum:SphericalPendulumEnv",
+    vector_entry_point="geocbf_gym.envs.spherical_pendulum:SphericalPendulumVectorEnv",
+)
+register(
+    id=ENV_IDS[2],
+    entry_point="geocbf_gym.envs.pendulum_3d:Pendulum3DEnv",
+    vector_entry_point="geocbf_gym.envs.pendulum_3d:Pendulum3DVectorEnv",
+)
 
 __all__ = ["ENV_IDS", "__version__"]

@@ -1,21 +1,28 @@
-"""Gymnasium environments: one env per file, scenarios in ``scenarios.py``.
+"""Gymnasium environments: one env per file (with its native vector env), scenarios in
+``scenarios.py``, the shared single-env and vector-env constructions in ``base.py`` and ``vector.py``.
 
 The envs never import ``control`` or ``shields``: the shield is optional and wraps the env.
 """
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
-from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv
-from geocbf_gym.envs.point_mass_3d import PointMass3DEnv
+from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv, Pendulum3DVectorEnv
+from geocbf_gym.envs.point_mass_3d import PointMass3DEnv, PointMass3DVectorEnv
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, make_scenario
-from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv
+from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv, SphericalPendulumVectorEnv
+from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv, RegionSamples
 
 __all__ = [
     "SCENARIO_NAMES",
     "Gains",
     "ManifoldSafetyEnv",
+    "ManifoldSafetyVectorEnv",
     "Pendulum3DEnv",
+    "Pendulum3DVectorEnv",
     "PointMass3DEnv",
+    "PointMass3DVectorEnv",
+    "RegionSamples",
     "Scenario",
     "SphericalPendulumEnv",
+    "SphericalPendulumVectorEnv",
     "make_scenario",
 ]

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import RigidBodyPendulum
 
-__all__ = ["Pendulum3DEnv"]
+__all__ = ["Pendulum3DEnv", "Pendulum3DVectorEnv"]
 
 
 class Pendulum3DEnv(ManifoldSafetyEnv):
@@ -63,3 +64,12 @@ class Pendulum3DEnv(ManifoldSafetyEnv):
 
     def _make_system(self) -> RigidBodyPendulum:
         return RigidBodyPendulum()
+
+
+class Pendulum3DVectorEnv(ManifoldSafetyVectorEnv):
+    """N sub-envs of :class:`Pendulum3DEnv` on one batch axis (``envs/vector.py``)::
+
+    envs = gym.make_vec("geocbf/Pendulum3D-v0", num_envs=1024, vectorization_mode="vector_entry_point")
+    """
+
+    single_env_class = Pendulum3DEnv

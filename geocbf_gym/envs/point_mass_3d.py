@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import PointMass
 
-__all__ = ["PointMass3DEnv"]
+__all__ = ["PointMass3DEnv", "PointMass3DVectorEnv"]
 
 
 class PointMass3DEnv(ManifoldSafetyEnv):
@@ -71,3 +72,12 @@ class PointMass3DEnv(ManifoldSafetyEnv):
 
     def _make_system(self) -> PointMass:
         return PointMass()
+
+
+class PointMass3DVectorEnv(ManifoldSafetyVectorEnv):
+    """N sub-envs of :class:`PointMass3DEnv` on one batch axis (``envs/vector.py``)::
+
+    envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=1024, vectorization_mode="vector_entry_point")
+    """
+
+    single_env_class = PointMass3DEnv

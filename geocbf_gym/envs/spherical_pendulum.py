@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import SphericalPendulum
 
-__all__ = ["SphericalPendulumEnv"]
+__all__ = ["SphericalPendulumEnv", "SphericalPendulumVectorEnv"]
 
 
 class SphericalPendulumEnv(ManifoldSafetyEnv):
@@ -65,3 +66,12 @@ class SphericalPendulumEnv(ManifoldSafetyEnv):
 
     def _make_system(self) -> SphericalPendulum:
         return SphericalPendulum()
+
+
+class SphericalPendulumVectorEnv(ManifoldSafetyVectorEnv):
+    """N sub-envs of :class:`SphericalPendulumEnv` on one batch axis (``envs/vector.py``)::
+
+    envs = gym.make_vec("geocbf/SphericalPendulum-v0", num_envs=1024, vectorization_mode="vector_entry_point")
+    """
+
+    single_env_class = SphericalPendulumEnv

@@ -7,6 +7,7 @@ configuration-error interface from which ``control/`` builds every CBF and CLF.
 
 from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
 from geocbf_gym.systems.curves import (
+    CurveStack,
     HarmonicPoint,
     MovingPoint,
     PointSample,
@@ -20,6 +21,7 @@ from geocbf_gym.systems.regions import SafetyRegion
 from geocbf_gym.systems.spherical_pendulum import SphericalPendulum
 
 __all__ = [
+    "CurveStack",
     "ErrorKinematics",
     "HarmonicPoint",
     "ManifoldSystem",

@@ -30,8 +30,16 @@ vectors ``(..., 3)``), so control code and vector envs share one implementation.
 per-call overhead (about 0.5 µs per operation on a 3-vector) makes an RK4 step cost ten times
 the same arithmetic on Python floats (``benchmarks/bench_env_step.py``).  So each system also
 implements its dynamics, projection and Ψ on a flat list of floats ``x = [q (row-major), v]``
-(the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.  The
-tests hold the two paths equal to rounding.
+(the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.
+
+**One stepping code for one state and for a batch.**  The flat methods are plain arithmetic,
+so they run unchanged on *component rows*: a list whose entry k is an array holding component k
+of every state of a batch (:meth:`~ManifoldSystem.state_rows`).  The batched
+:meth:`~ManifoldSystem.step` and :meth:`~ManifoldSystem.project` and the vector envs step that
+way, so a batch and N single envs follow bit-identical trajectories by construction (IEEE
+arithmetic is exactly rounded, and :func:`sqrt` is correctly rounded on both).  The batched
+:meth:`~ManifoldSystem.psi` sums in the flat order too (:func:`dot3`); the other batched
+quantities (error kinematics) agree with their flat versions to rounding.
 """
 
 from __future__ import annotations
@@ -45,7 +53,19 @@ import numpy as np
 
 from geocbf_gym.systems.curves import PointSample
 
-__all__ = ["ErrorKinematics", "ManifoldSystem"]
+__all__ = ["ErrorKinematics", "ManifoldSystem", "dot3", "sqrt"]
+
+
+def sqrt(x):
+    """√x of a float (math.sqrt, fast) or of an array (np.sqrt); both are correctly rounded, so
+    the flat path gives the same bits on floats and on component arrays."""
+    return math.sqrt(x) if isinstance(x, float) else np.sqrt(x)
+
+
+def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a·b over the last axis (length 3), summed left to right as the float path sums
+    (``np.vecdot`` may pair or fuse the terms differently, which changes the last bit)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 @dataclass(frozen=True)
@@ -91,17 +111,27 @@ class ManifoldSystem(abc.ABC):
         The input is held constant over the step (zero-order hold).  RK4 alone leaves the
         manifold by O(dt⁵) per step; the projection removes that, so the drift stays at
         rounding level however many steps are taken, and the local error stays O(dt⁵)
-        (the projection moves the state by no more than the RK4 error).
+        (the projection moves the state by no more than the RK4 error).  ``dt`` is a float or,
+        for a batch of states, an array of one step length per state (the vector envs).
         """
-        half = 0.5 * dt
-        k1q, k1v = self.dynamics(q, v, u)
-        k2q, k2v = self.dynamics(q + half * k1q, v + half * k1v, u)
-        k3q, k3v = self.dynamics(q + half * k2q, v + half * k2v, u)
-        k4q, k4v = self.dynamics(q + dt * k3q, v + dt * k3v, u)
-        sixth = dt / 6.0
-        q_next = q + sixth * (k1q + 2.0 * (k2q + k3q) + k4q)
-        v_next = v + sixth * (k1v + 2.0 * (k2v + k3v) + k4v)
-        return self.project(q_next, v_next)
+        x = self.step_flat(self.state_rows(q, v), self.input_rows(u), np.asarray(dt, dtype=float))
+        return self.rows_to_state(x)
+
+    # ------------------------------------------------------------------ component rows
+    def state_rows(self, q: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
+        """A batch of states as the flat path's rows: row k holds component k of every state."""
+        rows = [q[(..., *index)] for index in np.ndindex(*self.configuration_shape)]
+        return rows + [v[..., k] for k in range(self.velocity_dim)]
+
+    def input_rows(self, u: np.ndarray) -> tuple[np.ndarray, ...]:
+        """A batch of inputs as rows (component k of every input)."""
+        return tuple(u[..., k] for k in range(self.input_dim))
+
+    def rows_to_state(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse of :meth:`state_rows`: ``(q, v)`` with the batch axes first."""
+        n = self.state_size - self.velocity_dim
+        q = np.stack(x[:n], axis=-1)
+        return q.reshape(q.shape[:-1] + self.configuration_shape), np.stack(x[n:], axis=-1)
 
     # ------------------------------------------------------------------ scalar fast path
     @property
@@ -133,7 +163,7 @@ class ManifoldSystem(abc.ABC):
 
         Zero for systems whose step is exact (the point mass)."""
         v0, v1, v2 = x[-3:]
-        return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        return sqrt(v0 * v0 + v1 * v1 + v2 * v2)
 
     @abc.abstractmethod
     def error_kinematics_flat(self, x: list[float], point) -> tuple:

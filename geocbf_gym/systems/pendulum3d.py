@@ -46,20 +46,12 @@ class RigidBodyPendulum(ManifoldSystem):
         w0, w1, w2 = omega[..., 0, None], omega[..., 1, None], omega[..., 2, None]
         r0, r1, r2 = q[..., :, 0], q[..., :, 1], q[..., :, 2]
         q_dot = np.stack((w2 * r1 - w1 * r2, w0 * r2 - w2 * r0, w1 * r0 - w0 * r1), axis=-1)
-        omega_dot = self._inverse_inertia * (cross(self.inertia * omega, omega) + u)
+        # derivative_flat's order: (JΩ × Ω + τ) / J, a division, not a product with J⁻¹.
+        omega_dot = (cross(self.inertia * omega, omega) + u) / self.inertia
         return q_dot, omega_dot
 
     def project(self, q, v):
-        # Newton–Schulz steps R ← R(3I − RᵀR)/2 toward the polar factor.  Convergence is
-        # quadratic (error ε → about ¾ε²), so one step takes an RK4 drift of ε ≤ 1e-8 to rounding;
-        # a second is taken only after a fast, coarse step left a larger drift.
-        eye = np.eye(3)
-        for _ in range(_MAX_PROJECTION_STEPS):
-            M = np.swapaxes(q, -1, -2) @ q
-            q = 0.5 * q @ (3.0 * eye - M)
-            if np.max(np.abs(M - eye)) < _ONE_STEP_DRIFT:
-                break
-        return q, v
+        return self.rows_to_state(self.project_flat(self.state_rows(q, v)))
 
     def derivative_flat(self, x, u):
         r00, r01, r02, r10, r11, r12, r20, r21, r22, w0, w1, w2 = x
@@ -81,8 +73,13 @@ class RigidBodyPendulum(ManifoldSystem):
         )
 
     def project_flat(self, x):
-        # The Newton–Schulz steps of project(), on floats; M = RᵀR is symmetric.
+        # Newton–Schulz steps R ← R(3I − RᵀR)/2 toward the polar factor.  Convergence is
+        # quadratic (error ε → about ¾ε²), so one step takes an RK4 drift of ε ≤ 1e-8 to rounding;
+        # a second is taken only after a fast, coarse step left a larger drift.  M = RᵀR is
+        # symmetric.  On component rows (a batch) each rotation stops after its own last step.
         a, b, c, d, e, f, g, h, i = x[:9]
+        batched = isinstance(a, np.ndarray)
+        done = np.zeros(np.shape(a), dtype=bool) if batched else False
         for _ in range(_MAX_PROJECTION_STEPS):
             m00 = a * a + d * d + g * g
             m11 = b * b + e * e + h * h
@@ -92,7 +89,7 @@ class RigidBodyPendulum(ManifoldSystem):
             m12 = b * c + e * f + h * i
             n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
             n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
-            a, b, c, d, e, f, g, h, i = (
+            new = (
                 a * n00 + b * n01 + c * n02,
                 a * n01 + b * n11 + c * n12,
                 a * n02 + b * n12 + c * n22,
@@ -103,9 +100,19 @@ class RigidBodyPendulum(ManifoldSystem):
                 g * n01 + h * n11 + i * n12,
                 g * n02 + h * n12 + i * n22,
             )
-            if max(abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)) < _ONE_STEP_DRIFT:
+            if not batched:
+                a, b, c, d, e, f, g, h, i = new
+                if max(abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)) < _ONE_STEP_DRIFT:
+                    break
+                continue
+            a, b, c, d, e, f, g, h, i = (
+                np.where(done, old, updated) for old, updated in zip((a, b, c, d, e, f, g, h, i), new)
+            )
+            drift = np.maximum.reduce([abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)])
+            done = done | (drift < _ONE_STEP_DRIFT)
+            if done.all():
                 break
-        return [a, b, c, d, e, f, g, h, i, x[9], x[10], x[11]]
+        return [a, b, c, d, e, f, g, h, i, *x[9:]]
 
     def psi_flat(self, x, c):
         # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2, written out (hot path).
@@ -136,8 +143,12 @@ class RigidBodyPendulum(ManifoldSystem):
         return self._metric
 
     def psi(self, q, c):
-        # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2.
-        return 0.5 * (3.0 - np.einsum("...ij,...ij->...", c, q))
+        # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2, summed in psi_flat's order.
+        q, c = np.broadcast_arrays(q, c)
+        total = q[..., 0, 0] * c[..., 0, 0]
+        for i, j in ((0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)):
+            total = total + q[..., i, j] * c[..., i, j]
+        return 0.5 * (3.0 - total)
 
     def error_kinematics(self, q, v, point: PointSample) -> ErrorKinematics:
         Rc, omega_c, omega_c_dot = point

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem, dot3
 from geocbf_gym.systems.curves import PointSample
 
 __all__ = ["PointMass"]
@@ -27,11 +27,6 @@ class PointMass(ManifoldSystem):
 
     def dynamics(self, q, v, u):
         return v, u / self.mass
-
-    def step(self, q, v, u, dt):
-        # RK4 is exact for q̈ = const; the closed form is the same result with less work.
-        a = u / self.mass
-        return q + dt * v + (0.5 * dt * dt) * a, v + dt * a
 
     def project(self, q, v):
         return q, v
@@ -76,7 +71,7 @@ class PointMass(ManifoldSystem):
 
     def psi(self, q, c):
         r = q - c
-        return np.vecdot(r, r)
+        return dot3(r, r)
 
     def error_kinematics(self, q, v, point: PointSample) -> ErrorKinematics:
         c, c_dot, c_ddot = point

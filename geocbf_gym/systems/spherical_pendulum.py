@@ -12,13 +12,11 @@ acts: q̈ = −|q̇|² q + P_q u (unit mass and length).  For a moving point c(t
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from geocbf_gym.geometry import s2
 from geocbf_gym.geometry.so3 import cross
-from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem, dot3, sqrt
 from geocbf_gym.systems.curves import PointSample
 
 __all__ = ["SphericalPendulum"]
@@ -34,12 +32,12 @@ class SphericalPendulum(ManifoldSystem):
     def dynamics(self, q, v, u):
         # −|q̇|² q is the centripetal term; using the instantaneous |q|² keeps the embedded ODE
         # consistent with the constraint |q| = 1 even at the off-manifold RK4 stages.
-        v_dot = u - (_dot(q, u) / _dot(q, q))[..., None] * q - _dot(v, v)[..., None] * q
-        return v, v_dot
+        # derivative_flat's arithmetic in its order (module docstring of systems/base.py).
+        k = dot3(q, u) / dot3(q, q) + dot3(v, v)
+        return v, u - k[..., None] * q
 
     def project(self, q, v):
-        q = q / np.sqrt(_dot(q, q))[..., None]
-        return q, v - _dot(q, v)[..., None] * q
+        return self.rows_to_state(self.project_flat(self.state_rows(q, v)))
 
     def derivative_flat(self, x, u):
         q0, q1, q2, v0, v1, v2 = x
@@ -48,7 +46,7 @@ class SphericalPendulum(ManifoldSystem):
 
     def project_flat(self, x):
         q0, q1, q2, v0, v1, v2 = x
-        inv = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        inv = 1.0 / sqrt(q0 * q0 + q1 * q1 + q2 * q2)
         q0, q1, q2 = q0 * inv, q1 * inv, q2 * inv
         n = q0 * v0 + q1 * v1 + q2 * v2
         return [q0, q1, q2, v0 - n * q0, v1 - n * q1, v2 - n * q2]
@@ -68,7 +66,7 @@ class SphericalPendulum(ManifoldSystem):
         return np.eye(3)
 
     def psi(self, q, c):
-        return 1.0 - _dot(q, c)
+        return 1.0 - dot3(q, c)
 
     def error_kinematics(self, q, v, point: PointSample) -> ErrorKinematics:
         c, c_dot, c_ddot = point

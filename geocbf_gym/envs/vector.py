@@ -1,0 +1,430 @@
+"""Native vector envs: N sub-envs of one system stepped together on a batch axis.
+
+``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` builds a
+:class:`ManifoldSafetyVectorEnv`.  Sub-env i is the single env of ``envs/base.py`` in every
+respect (spaces, scenario draws, substeps, observation, reward, ``info`` keys); the difference is
+that its state lives in row i of batched arrays and one numpy call advances all N:
+
+* the state is held as *component rows* (row k: component k of every sub-env's flat state,
+  ``systems/base.py``) and stepped, checked and observed by the single env's own float code
+  (``step_flat``, ``psi_flat``, ``error_kinematics_flat``), which is plain arithmetic and so runs
+  unchanged on rows of N numbers: the sub-envs follow the single env's trajectories bit for bit;
+* the region centres, radii and the references of all sub-envs are held in
+  :class:`~geocbf_gym.systems.curves.CurveStack` objects (one slot per sub-env and region
+  slot) and evaluated together;
+* the adaptive substeps are per sub-env, as in the single env: sub-env i takes
+  ``n_i = max(substeps, ⌈|v_i| Δ / 0.1⌉)`` RK4 steps of Δ/n_i; the batch runs max n_i
+  substeps and holds the rows that are done.
+
+**Seeds.**  ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed each), like
+:class:`gymnasium.vector.SyncVectorEnv`; each sub-env draws its random scenarios from its own
+generator, so the vector env reproduces N single envs with those seeds: the states exactly,
+the observations and infos to rounding (numpy's and Python's sine may differ in the last bit;
+``tests/test_vector_env.py`` holds them within 1e-12 relative).
+
+**Autoreset** follows Gymnasium 1.x (``autoreset_mode``, default ``AutoresetMode.NEXT_STEP``):
+with NEXT_STEP, the step after a sub-env's episode ended resets it (its action is ignored, its
+reward is 0); with SAME_STEP the ended sub-env is reset in the same step and its last
+observation and info are in ``info["final_obs"]`` and ``info["final_info"]``; with DISABLED the
+caller resets ended sub-envs with ``reset(options={"reset_mask": mask})``.
+
+**info** has the single env's keys, batched, each with Gymnasium's ``_key`` mask of the sub-envs
+that report it (a sub-env that was reset in this step reports only ``g`` and ``t``):
+``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, 3), ``t`` (N,).
+K is the scenario's number of regions; for ``scenario="random"``, whose draws have 1–3
+regions, K = 3 and the slots a sub-env does not use hold NaN.
+
+The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
+(N,), :attr:`state`, :attr:`action_limit` (N,), :meth:`regions_at` and :meth:`reference_at`.
+Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium.error import ResetNeeded
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from geocbf_gym.envs.base import _MAX_TURN_PER_SUBSTEP, _TRACKING_WEIGHTS, ManifoldSafetyEnv
+from geocbf_gym.envs.scenarios import Scenario, make_scenario
+from geocbf_gym.systems import PointSample, ScalarCurve
+
+__all__ = ["ManifoldSafetyVectorEnv", "RegionSamples"]
+
+
+@dataclass(frozen=True)
+class RegionSamples:
+    """The region slots of every sub-env at one time each: arrays with leading axes (N, K).
+
+    ``radius`` is ``(b, ḃ, b̈)``; ``active[i, k]`` is False for a slot sub-env i does not use
+    (its entries repeat the sub-env's first region, frozen at t = 0, so that every number stays
+    finite)."""
+
+    centre: PointSample
+    radius: tuple[np.ndarray, np.ndarray, np.ndarray]
+    sign: np.ndarray
+    active: np.ndarray
+
+
+class ManifoldSafetyVectorEnv(VectorEnv):
+    """N sub-envs of one geocbf env, stepped together (see the module docstring).
+
+    Args:
+        num_envs: N ≥ 1.
+        scenario, control_period, substeps, terminate_on_violation: as for the single env
+            (one value for all sub-envs).
+        autoreset_mode: a :class:`gymnasium.vector.AutoresetMode` or its value.
+        render_mode: must be None (vector envs do not render).
+    """
+
+    #: The single env this vector env batches (set by each env file).
+    single_env_class: ClassVar[type[ManifoldSafetyEnv]]
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        num_envs: int,
+        scenario: str | Scenario = "paper-static",
+        *,
+        control_period: float = 0.02,
+        substeps: int | None = None,
+        terminate_on_violation: bool = False,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+    ) -> None:
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if render_mode is not None:
+            raise ValueError(
+                f"vector envs do not render (got render_mode={render_mode!r}); render a single env made with gym.make"
+            )
+        try:
+            autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            modes = [mode.value for mode in AutoresetMode]
+            raise ValueError(f"autoreset_mode must be one of {modes}, got {autoreset_mode!r}") from None
+        # One single env validates the arguments and defines the spaces, the system and the
+        # fixed scenario: the sub-envs are that env, so the contract cannot drift apart.
+        self._template = template = self.single_env_class(
+            scenario, control_period=control_period, substeps=substeps, terminate_on_violation=terminate_on_violation
+        )
+        self.num_envs = n = int(num_envs)
+        self.system = template.system
+        self.control_period = template.control_period
+        self.substeps = template.substeps
+        self.terminate_on_violation = template.terminate_on_violation
+        self.render_mode = None
+        self.autoreset_mode = autoreset_mode
+        self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
+        self.single_observation_space = template.observation_space
+        self.single_action_space = template.action_space
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
+
+        self._fixed_scenario = template._fixed_scenario
+        self.max_regions = template.max_regions
+        self._slots = self.max_regions if self._fixed_scenario is None else len(self._fixed_scenario.regions)
+        k = self._slots
+        self._x = np.zeros((self.system.state_size, n))  # component rows (module docstring)
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._episode_steps = np.ones(n, dtype=np.int64)
+        self._horizon = np.ones(n)
+        self._limit = np.ones(n)
+        self._sign = np.ones((n, k))
+        self._active = np.zeros((n, k), dtype=bool)
+        self._scenarios: list[Scenario | None] = [None] * n
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._centres = self._radii = self._reference = None  # curve stacks, made at the first reset
+        self._observations = np.zeros((n, *self.single_observation_space.shape), np.float32)
+        self._ended = np.zeros(n, dtype=bool)  # episode ended at the last step (autoreset pending)
+        self._was_reset = False
+
+    # ------------------------------------------------------------------ public model
+    @property
+    def scenarios(self) -> tuple[Scenario, ...]:
+        """The current scenario of every sub-env."""
+        self._require_reset()
+        return tuple(self._scenarios)
+
+    @property
+    def time(self) -> np.ndarray:
+        """Current time of every sub-env (N,), in seconds."""
+        return self._steps * self.control_period
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The configurations (N, ...) and velocities (N, 3), as new arrays."""
+        self._require_reset()
+        return self.system.rows_to_state(self._x)
+
+    @property
+    def action_limit(self) -> np.ndarray:
+        """Physical input per unit action of every sub-env (N,)."""
+        return self._limit.copy()
+
+    def regions_at(self, t: np.ndarray | None = None) -> RegionSamples:
+        """The region slots of every sub-env at times ``t`` (N,) (default: now)."""
+        self._require_reset()
+        t = self.time if t is None else np.asarray(t, dtype=float)
+        times = np.repeat(t, self._slots)
+        shape = (self.num_envs, self._slots)
+        value, rate, accel = self._centres.sample(times)
+        centre = PointSample(*(part.reshape(shape + part.shape[1:]) for part in (value, rate, accel)))
+        radius = tuple(part.reshape(shape) for part in self._radii.sample(times))
+        return RegionSamples(centre, radius, self._sign, self._active)
+
+    def reference_at(self, t: np.ndarray | None = None) -> PointSample:
+        """The reference of every sub-env at times ``t`` (N,) (default: now)."""
+        self._require_reset()
+        return self._reference.sample(self.time if t is None else np.asarray(t, dtype=float))
+
+    # ------------------------------------------------------------------ Gymnasium API
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        """Reset every sub-env, or those in ``options["reset_mask"]`` (a bool array (N,)).
+
+        ``seed``: None, an int s (sub-env i gets s + i) or a list of N seeds.
+        ``options["state"] = (q, v)`` with leading axis N starts the reset sub-envs there.
+        """
+        options = dict(options or {})
+        unknown = set(options) - {"reset_mask", "state"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}, expected 'reset_mask' and/or 'state'")
+        n = self.num_envs
+        if seed is None:
+            seeds = [None] * n
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed must be None, an int or a list of num_envs={n} seeds, got {len(seeds)}")
+        mask = options.get("reset_mask")
+        if mask is None:
+            mask = np.ones(n, dtype=bool)
+        elif not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (n,) and mask.any()):
+            raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with a True entry")
+        elif not self._was_reset and not mask.all():
+            raise ResetNeeded("the first reset() must reset every sub-env (no reset_mask)")
+        states = self._validated_states(options.get("state"), mask)
+        indices = np.flatnonzero(mask)
+        for i in indices:
+            self._reset_one(int(i), seeds[i], None if states is None else states[i])
+        self._was_reset = True
+        self._ended[mask] = False
+        obs, g = self._observe()
+        self._observations = obs
+        return obs.copy(), self._reset_info(g, mask)
+
+    def step(self, actions):
+        self._require_reset()
+        a = self._validated_actions(actions)
+        resetting = self._ended.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros_like(self._ended)
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+            ended = np.flatnonzero(self._ended).tolist()
+            raise ResetNeeded(
+                f"sub-envs {ended} ended; with autoreset_mode=DISABLED reset them with options={{'reset_mask': mask}}"
+            )
+        stepping = ~resetting
+        u = self._limit[:, None] * a
+        x, g_min = self._integrate(u)
+        # Commit only after the whole step succeeded (a failure above leaves the state as it was).
+        self._x[:, stepping] = x[:, stepping]
+        self._steps[stepping] += 1
+        violation = np.min(g_min, axis=1) < 0.0
+        for i in np.flatnonzero(resetting):
+            self._reset_one(int(i), None, None)
+        obs, g = self._observe()
+        psi, e_v = self._tracking
+        w_psi, w_ev, w_a = _TRACKING_WEIGHTS
+        e0, e1, e2 = e_v
+        a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+        reward = -(w_psi * psi + w_ev * (e0 * e0 + e1 * e1 + e2 * e2) + w_a * (a0 * a0 + a1 * a1 + a2 * a2))
+        reward = np.where(stepping, reward * self.control_period, 0.0)
+        terminated = stepping & violation & self.terminate_on_violation
+        truncated = stepping & (self._steps >= self._episode_steps)
+        ended = terminated | truncated
+
+        info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
+        if stepping.any():
+            step_info = {
+                "g_min": self._public_g(g_min),
+                "violation": violation,
+                "cost": violation.astype(float),
+                "u": u,
+            }
+            for key, value in step_info.items():
+                info[key] = np.where(_column(stepping, value), value, np.zeros_like(value))
+                info[f"_{key}"] = stepping.copy()
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
+            info["final_obs"] = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(ended):
+                info["final_obs"][i] = obs[i].copy()
+            info["_final_obs"] = ended.copy()
+            info["final_info"] = {}
+            for key in ("g", "g_min", "violation", "cost", "u", "t"):
+                value = info[key]
+                info["final_info"][key] = np.where(_column(ended, value), value, np.zeros_like(value))
+                info["final_info"][f"_{key}"] = ended.copy()
+            info["_final_info"] = ended.copy()
+            for i in np.flatnonzero(ended):
+                self._reset_one(int(i), None, None)
+            obs, g = self._observe()
+            reset_info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
+            info["g"], info["t"] = reset_info["g"], reset_info["t"]
+            for key in ("g_min", "violation", "cost", "u"):
+                info[key] = np.where(_column(ended, info[key]), np.zeros_like(info[key]), info[key])
+                info[f"_{key}"] = info[f"_{key}"] & ~ended
+            ended = np.zeros_like(ended)
+        self._ended = ended
+        self._observations = obs
+        return obs.copy(), reward, terminated, truncated, info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._template.close()
+
+    # ------------------------------------------------------------------ internals
+    def _require_reset(self) -> None:
+        if not self._was_reset:
+            raise ResetNeeded("call reset() before step() or reading the model")
+
+    def _validated_actions(self, actions) -> np.ndarray:
+        shape = self.action_space.shape
+        try:
+            if actions is None:  # np.asarray would turn it into NaN
+                raise TypeError
+            a = np.asarray(actions, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"actions must be a numeric array of shape {shape}, got {actions!r}") from exc
+        if a.shape != shape:
+            raise ValueError(f"actions must have shape {shape} (num_envs, 3), got {a.shape}")
+        bad = ~np.all(np.isfinite(a), axis=1)
+        if bad.any():
+            raise ValueError(f"actions must be finite; sub-envs {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}")
+        return np.clip(a, -1.0, 1.0)  # as the single env: finite actions outside [-1, 1] are clipped
+
+    def _validated_states(self, state, mask):
+        if state is None:
+            return None
+        try:
+            q, v = state
+        except (TypeError, ValueError):
+            raise ValueError("options['state'] must be a pair (q, v) of arrays with leading axis num_envs") from None
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        if len(q) != self.num_envs or len(v) != self.num_envs:
+            raise ValueError(f"options['state'] arrays need a leading axis of num_envs={self.num_envs}")
+        return {int(i): self.system.validate_state(q[i], v[i]) for i in np.flatnonzero(mask)}
+
+    def _reset_one(self, i: int, seed: int | None, state) -> None:
+        """Sub-env i starts an episode: the single env's reset, on row i of the batch."""
+        if seed is not None or self._rngs[i] is None:
+            self._rngs[i], _ = seeding.np_random(seed)
+        scenario = self._fixed_scenario or make_scenario(self.system, "random", self._rngs[i])
+        q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
+        self._x[:, i] = self.system.flatten_state(q, v)
+        self._steps[i] = 0
+        self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
+        self._horizon[i] = scenario.horizon
+        self._limit[i] = scenario.action_limit
+        if self._scenarios[i] is not scenario:
+            self._load_scenario(i, scenario)
+        self._scenarios[i] = scenario
+
+    def _load_scenario(self, i: int, scenario: Scenario) -> None:
+        """Write sub-env i's regions and reference into the curve stacks."""
+        k = self._slots
+        regions = scenario.regions
+        if self._centres is None:
+            n = self.num_envs
+            self._centres = type(regions[0].centre).stack(n * k)
+            self._radii = type(regions[0].radius).stack(n * k)
+            self._reference = type(scenario.reference).stack(n)
+        # Unused slots hold the first region frozen at t = 0 (constant curves cost nothing to sample).
+        first = regions[0]
+        padding_centre = type(first.centre).constant(first.centre.sample(0.0).value)
+        padding_radius = ScalarCurve.constant(first.radius.sample(0.0).value)
+        for slot in range(k):
+            used = slot < len(regions)
+            self._centres[i * k + slot] = regions[slot].centre if used else padding_centre
+            self._radii[i * k + slot] = regions[slot].radius if used else padding_radius
+            self._sign[i, slot] = (regions[slot] if used else first).sign
+            self._active[i, slot] = used
+        self._reference[i] = scenario.reference
+
+    def _constraints(self, x, t: np.ndarray) -> np.ndarray:
+        """g (N, K) of the rows x at times t (N,), unused slots +inf (never the min):
+        ``psi_flat`` on the rows broadcast against the (N, K) rows of the centres."""
+        times = np.repeat(t, self._slots)
+        shape = (self.num_envs, self._slots)
+        centre = self._centres.values(times).reshape((*shape, -1))
+        radius = self._radii.values(times).reshape(shape)
+        psi = self.system.psi_flat([row[:, None] for row in x], np.moveaxis(centre, -1, 0))
+        return np.where(self._active, self._sign * (radius - psi), np.inf)
+
+    def _integrate(self, u: np.ndarray):
+        """One control period for every sub-env: the rows after it and g_min over its substeps."""
+        system, period = self.system, self.control_period
+        x = self._x
+        rate = system.rate_flat(x)
+        substeps = np.maximum(self.substeps, np.ceil(rate * period / _MAX_TURN_PER_SUBSTEP)).astype(np.int64)
+        substeps = np.broadcast_to(substeps, (self.num_envs,))
+        dt = period / substeps
+        t0 = self.time
+        u_rows = np.ascontiguousarray(u.T)
+        uniform = bool(np.all(substeps == substeps[0]))
+        g_min = None
+        for i in range(1, int(substeps.max()) + 1):
+            x_next = system.step_flat(x, u_rows, dt)
+            g = self._constraints(x_next, t0 + i * dt)
+            if uniform:
+                x = x_next
+                g_min = g if g_min is None else np.minimum(g_min, g)
+            else:  # sub-envs that took all their substeps hold their state and g_min
+                moving = i <= substeps
+                x = [np.where(moving, new, old) for new, old in zip(x_next, x)]
+                g_min = g if g_min is None else np.where(moving[:, None], np.minimum(g_min, g), g_min)
+        return np.array(x), g_min
+
+    def _observe(self):
+        """The observation of every sub-env and g (N, K): the single env's ``_observation``
+        (envs/base.py) column by column, from the same float code run on rows."""
+        n, k = self.num_envs, self._slots
+        t = self.time
+        x = self._x
+        g = self._constraints(x, t)
+        regions = self.regions_at(t)
+        reference = self.reference_at(t)
+        ref_value = reference.value.reshape(n, -1).T
+        tracking = self.system.error_kinematics_flat(x, (ref_value, reference.rate.T, reference.accel.T))
+        psi, e_q, e_v = tracking[0], tracking[1], tracking[2]
+        self._tracking = (psi, e_v)
+        columns = [*x, *ref_value, *reference.rate.T, psi, *e_q, *e_v]
+        active = regions.active.astype(float)
+        centre = regions.centre.value.reshape(n, k, -1)
+        g_shown = np.where(regions.active, g, 0.0)
+        for slot in range(k):
+            on = active[:, slot]
+            slot_columns = [*centre[:, slot].T, *regions.centre.rate[:, slot].T]
+            slot_columns += [regions.radius[0][:, slot], regions.radius[1][:, slot], regions.sign[:, slot], on]
+            columns += [column * on for column in slot_columns]  # unused slots are zero
+            columns.append(g_shown[:, slot])
+        obs = np.stack(columns, axis=1)
+        padding = np.zeros((n, self.single_observation_space.shape[0] - obs.shape[1] - 1))
+        return np.concatenate((obs, padding, (t / self._horizon)[:, None]), axis=1).astype(np.float32), g
+
+    def _public_g(self, g: np.ndarray) -> np.ndarray:
+        return np.where(self._active, g, np.nan)
+
+    def _reset_info(self, g: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+        """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""
+        info = {"g": np.where(mask[:, None], self._public_g(g), 0.0), "t": np.where(mask, self.time, 0.0)}
+        return {**info, "_g": mask.copy(), "_t": mask.copy()}
+
+
+def _column(mask: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """``mask`` (N,) shaped to broadcast against ``value`` (N, ...)."""
+    return mask.reshape(mask.shape + (1,) * (np.ndim(value) - 1))
