@@ -155,3 +155,27 @@ def test_invalid_parameters_and_states_are_rejected():
         SYSTEMS["SO3"].validate_state(np.eye(3), np.zeros(4))
     with pytest.raises(ValueError, match="finite"):
         SYSTEMS["R3"].validate_state(np.array([np.nan, 0, 0]), np.zeros(3))
+
+
+def test_batched_step_is_the_flat_step_bit_for_bit(system):
+    """The batched step runs the flat code on component rows (systems/base.py), so each state of
+    a batch, with its own step length, comes out with exactly the bits of the float path; the
+    fast spins make the SO(3) projection take different numbers of Newton–Schulz steps per state."""
+    rng = np.random.default_rng(7)
+    states = [random_state(system, rng, speed=speed) for speed in (0.0, 0.5, 3.0, 20.0, 60.0)]
+    q = np.stack([s[0] for s in states])
+    v = np.stack([s[1] for s in states])
+    u = rng.normal(size=(5, 3)) * 5
+    dt = np.array([0.001, 0.005, 0.01, 0.02, 0.04])
+    qb, vb = system.step(q, v, u, dt)
+    for i in range(5):
+        x = system.step_flat(system.flatten_state(q[i], v[i]), tuple(u[i].tolist()), float(dt[i]))
+        qi, vi = system.unflatten_state(x)
+        np.testing.assert_array_equal(qb[i], qi)
+        np.testing.assert_array_equal(vb[i], vi)
+    # Ψ of every pair, broadcast over two batch axes, is psi_flat's sum to the bit.
+    psi = system.psi(q[:, None], q[None])
+    n = system.state_size - 3
+    for i in range(5):
+        for j in range(5):
+            assert psi[i, j] == system.psi_flat(system.flatten_state(q[i], v[i]), np.ravel(q[j]).tolist()[:n])
