@@ -38,6 +38,7 @@ from geocbf_gym.systems import ManifoldSystem, PointSample, SafetyRegion
 __all__ = [
     "BarrierRows",
     "LyapunovRow",
+    "barrier_row_flat",
     "barrier_rows",
     "barrier_rows_flat",
     "energy_row_flat",
@@ -129,24 +130,32 @@ def _dot3(a, b) -> float:
 def barrier_rows_flat(system: ManifoldSystem, x, t: float, regions, gamma: float, margin: float = 0.0):
     """``(g, g_dot, h, phi0, phi1)`` as lists over the regions (phi0: 3-tuples), as
     :func:`barrier_rows`."""
-    g, g_dot, h, phi0, phi1 = [], [], [], [], []
-    for region in regions:
-        psi, e_q, e_v, e_q_dot, drift, _ = system.error_kinematics_flat(x, region.centre.flat(t))
-        b, b_dot, b_ddot = region.radius.flat(t)
-        s = region.sign
-        gi = s * (b - psi) - margin
-        gi_dot = s * (b_dot - _dot3(e_q, e_v))
-        a = system.input_transpose_flat(x, e_q)
-        g.append(gi)
-        g_dot.append(gi_dot)
-        h.append(gamma * gi + gi_dot)
-        phi0.append((-s * a[0], -s * a[1], -s * a[2]))
-        phi1.append(gamma * gi_dot + s * (b_ddot - _dot3(e_q_dot, e_v) - _dot3(e_q, drift)))
-    return g, g_dot, h, phi0, phi1
+    rows = [
+        barrier_row_flat(system, x, region.centre.flat(t), region.radius.flat(t), region.sign, gamma, margin)
+        for region in regions
+    ]
+    return tuple(list(column) for column in zip(*rows)) if rows else ([], [], [], [], [])
+
+
+def barrier_row_flat(system: ManifoldSystem, x, centre, radius, sign, gamma: float, margin: float = 0.0):
+    """``(g, g_dot, h, phi0, phi1)`` of one region with centre sample ``centre = (c, ċ, c̈)``
+    (a curve's ``flat(t)``), radius sample ``(b, ḃ, b̈)`` and sign s.
+
+    Plain arithmetic, so it also runs on component rows (``systems/base.py``): the batched
+    shield calls it with x as rows of N states and the samples as rows of N regions."""
+    psi, e_q, e_v, e_q_dot, drift, _ = system.error_kinematics_flat(x, centre)
+    b, b_dot, b_ddot = radius
+    s = sign
+    g = s * (b - psi) - margin
+    g_dot = s * (b_dot - _dot3(e_q, e_v))
+    a = system.input_transpose_flat(x, e_q)
+    phi1 = gamma * g_dot + s * (b_ddot - _dot3(e_q_dot, e_v) - _dot3(e_q, drift))
+    return g, g_dot, gamma * g + g_dot, (-s * a[0], -s * a[1], -s * a[2]), phi1
 
 
 def lyapunov_row_flat(system: ManifoldSystem, x, reference, alpha: float, epsilon: float):
-    """``(V, psi0, psi1, u_ff)`` for ``reference = curve.flat(t)``, as :func:`lyapunov_row`."""
+    """``(V, psi0, psi1, u_ff)`` for ``reference = curve.flat(t)``, as :func:`lyapunov_row`
+    (on floats, or on component rows like :func:`barrier_row_flat`)."""
     psi, e_q, e_v, e_q_dot, drift, feedforward = system.error_kinematics_flat(x, reference)
     a_psi, a_c = system.clf_weights(alpha, epsilon)
     m0, m1, m2 = system.metric_diagonal
@@ -159,7 +168,8 @@ def lyapunov_row_flat(system: ManifoldSystem, x, reference, alpha: float, epsilo
 
 def energy_row_flat(system: ManifoldSystem, x):
     """Kinetic energy E = ½vᵀMv and Ė = a·u + b, from the error kinematics at the state's own
-    configuration held still (then e_v = v and ė_v = B u + f, the free dynamics)."""
+    configuration held still (then e_v = v and ė_v = B u + f, the free dynamics); on floats or
+    on component rows."""
     n = len(x) - 3
     v = x[n:]
     still = (0.0, 0.0, 0.0)

@@ -30,17 +30,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geocbf_gym.control import qp
+from geocbf_gym.control import batch_qp, qp
 from geocbf_gym.control.certificates import (
     BarrierRows,
     LyapunovRow,
+    barrier_row_flat,
     barrier_rows_flat,
     energy_row_flat,
     lyapunov_row_flat,
 )
 from geocbf_gym.systems import ManifoldSystem
 
-__all__ = ["BACKENDS", "FilterResult", "SafetyFilter"]
+__all__ = ["BACKENDS", "BatchFilterResult", "FilterResult", "SafetyFilter"]
 
 BACKENDS = ("active-set", "cvxpy")
 
@@ -51,6 +52,16 @@ class FilterResult:
     barriers: BarrierRows
     lyapunov: LyapunovRow
     feedforward: np.ndarray  # u_ff of the reference at this state
+    solve_seconds: float
+
+
+@dataclass(frozen=True)
+class BatchFilterResult:
+    """:class:`FilterResult` for N states: the batched QP result and the CBF values h (N, K)
+    (NaN in unused region slots)."""
+
+    qp: batch_qp.BatchQPResult
+    h: np.ndarray
     solve_seconds: float
 
 
@@ -159,3 +170,56 @@ class SafetyFilter:
         elapsed = time.perf_counter() - start
         barriers = BarrierRows(np.array(g), np.array(g_dot), np.array(h), problem.cbf_a[: len(g)], np.array(phi1))
         return FilterResult(result, barriers, LyapunovRow(V, np.array(psi0), psi1), u_ff, elapsed)
+
+    def solve_batch(self, x, centres, radii, sign, active, reference, u_proposed, limit) -> BatchFilterResult:
+        """:meth:`solve` for N states at once (the vector shield), active-set backend only.
+
+        ``x``: the states as component rows (``systems/base.py``); ``centres``: a PointSample of
+        the region centres with leading axes (N, K); ``radii``: (b, ḃ, b̈), each (N, K); ``sign``
+        and ``active`` (N, K) (False: the slot is unused, its row is dropped); ``reference``: a
+        PointSample with leading axis N; ``u_proposed`` (N, 3) or None for u_ff; ``limit`` (N,).
+        The rows come from the same float code as :meth:`solve`, run on rows of N numbers, and
+        :func:`~geocbf_gym.control.batch_qp.solve_batch` gives the single solver's answers."""
+        system = self.system
+        n, k = np.shape(active)
+        mu, kappa = self.mu, self.linear_rate
+
+        def rows_of(part, slot=None):  # a PointSample part (N, [K,] ...) as component rows
+            part = part if slot is None else part[:, slot]
+            return part.reshape(n, -1).T
+
+        cbf_a, cbf_b, h = [], [], []
+        for slot in range(k):
+            centre = tuple(rows_of(part, slot) for part in centres)
+            radius = tuple(r[:, slot] for r in radii)
+            _, _, h_i, phi0, phi1 = barrier_row_flat(system, x, centre, radius, sign[:, slot], self.gamma, self.margin)
+            cbf_a.append(np.stack(phi0, axis=-1))
+            cbf_b.append(phi1 + mu * h_i**3 + kappa * h_i)
+            h.append(h_i)
+        mask = np.array(active, dtype=bool)
+        labels = tuple(f"cbf:{i}" for i in range(k))
+        if self.energy_limit is not None:
+            E, E_dot_a, E_dot_b = energy_row_flat(system, x)
+            cbf_a.append(-np.stack(E_dot_a, axis=-1))
+            cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
+            mask = np.concatenate((mask, np.ones((n, 1), dtype=bool)), axis=1)
+            labels += ("energy",)
+        V, psi0, psi1, u_ff = lyapunov_row_flat(
+            system, x, tuple(rows_of(part) for part in reference), self.alpha, self.epsilon
+        )
+        batch = batch_qp.QPBatch(
+            u_proposed=np.stack(u_ff, axis=-1) if u_proposed is None else np.asarray(u_proposed, dtype=float),
+            cbf_a=np.stack(cbf_a, axis=1),
+            cbf_b=np.stack(cbf_b, axis=1),
+            limit=np.broadcast_to(np.asarray(limit, dtype=float), (n,)),
+            cbf_mask=mask,
+            clf_a=np.stack(psi0, axis=-1) if self.use_clf else None,
+            clf_b=psi1 + self.eta * V if self.use_clf else None,
+            H=self.H,
+            slack_weight=self.slack_weight,
+            cbf_labels=labels,
+        )
+        start = time.perf_counter()
+        result = batch_qp.solve_batch(batch)
+        elapsed = time.perf_counter() - start
+        return BatchFilterResult(result, np.where(active, np.stack(h, axis=1), np.nan), elapsed)

@@ -35,7 +35,8 @@ K is the scenario's number of regions; for ``scenario="random"``, whose draws ha
 regions, K = 3 and the slots a sub-env does not use hold NaN.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
-(N,), :attr:`state`, :attr:`action_limit` (N,), :meth:`regions_at` and :meth:`reference_at`.
+(N,), :attr:`state` (and :attr:`state_rows`), :attr:`action_limit` (N,),
+:attr:`autoreset_pending`, :meth:`regions_at` and :meth:`reference_at`.
 Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
 """
 
@@ -161,6 +162,18 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """The configurations (N, ...) and velocities (N, 3), as new arrays."""
         self._require_reset()
         return self.system.rows_to_state(self._x)
+
+    @property
+    def state_rows(self) -> np.ndarray:
+        """The flat states as component rows (state_size, N) (``systems/base.py``), a copy."""
+        self._require_reset()
+        return self._x.copy()
+
+    @property
+    def autoreset_pending(self) -> np.ndarray:
+        """Sub-envs (N,) whose episode ended at the last step; with NEXT_STEP the next step()
+        resets them and ignores their actions."""
+        return self._ended.copy()
 
     @property
     def action_limit(self) -> np.ndarray:

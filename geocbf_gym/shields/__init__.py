@@ -1,6 +1,8 @@
 """Safety shields: :class:`CBFShield` wraps a geocbf env and projects every action through the
-geometric CBF(-CLF)-QP (``geocbf_gym.control``)."""
+geometric CBF(-CLF)-QP (``geocbf_gym.control``); :class:`VectorCBFShield` does the same for a
+native vector env, all N QPs at once."""
 
 from geocbf_gym.shields.cbf_shield import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN, CBFShield
+from geocbf_gym.shields.vector_shield import VectorCBFShield
 
-__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield"]
+__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield", "VectorCBFShield"]

@@ -1,0 +1,179 @@
+"""``VectorCBFShield``: the CBF shield for the native vector envs, all N QPs solved at once.
+
+It is :class:`~geocbf_gym.shields.CBFShield` applied to every sub-env of a
+:class:`~geocbf_gym.envs.ManifoldSafetyVectorEnv`: the same rows (margin, linear class-K term,
+kinetic-energy cap, optional CLF row; see ``shields/cbf_shield.py`` for why they make the
+sampled-data hold safe), built by the same float code run on rows of N states, and the same QP
+answers (``control/batch_qp.py``; ``tests/test_vector_shield.py`` holds every sub-env's safe
+action within 1e-9 of the single shield's).
+
+``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
+the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
+ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, 3), ``intervened``,
+``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; NaN in unused
+region slots), ``active`` (N, rows) bool over the row names in ``info["shield"]["labels"]``, and
+``solve_time``: the batch's solve time divided by N (seconds per QP).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.error import ResetNeeded
+
+from geocbf_gym.control import SafetyFilter
+from geocbf_gym.shields.cbf_shield import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN
+
+__all__ = ["VectorCBFShield"]
+
+_MODEL_ATTRIBUTES = ("system", "scenarios", "state_rows", "time", "action_limit", "regions_at", "reference_at")
+
+
+class VectorCBFShield(gym.vector.VectorWrapper):
+    """Safety shield for the geocbf vector envs (module docstring); the arguments are those of
+    :class:`~geocbf_gym.shields.CBFShield` (one value for all sub-envs), without ``backend``:
+    the batched solver is the exact active-set one."""
+
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        *,
+        use_clf: bool = False,
+        gamma: float | None = None,
+        mu: float | None = None,
+        alpha: float | None = None,
+        epsilon: float | None = None,
+        eta: float | None = None,
+        slack_weight: float | None = None,
+        H=None,
+        margin: float | None = None,
+        energy_limit: float | None = None,
+        linear_rate: float | None = None,
+    ) -> None:
+        super().__init__(env)
+        model = env.unwrapped
+        missing = [name for name in _MODEL_ATTRIBUTES if not hasattr(type(model), name) and not hasattr(model, name)]
+        if missing:
+            raise TypeError(
+                f"VectorCBFShield needs a geocbf vector env (gym.make_vec(..., vectorization_mode="
+                f"'vector_entry_point')) exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
+            )
+        space = env.single_action_space
+        if not (
+            isinstance(space, gym.spaces.Box)
+            and space.shape == (3,)
+            and np.all(space.low == -1)
+            and np.all(space.high == 1)
+        ):
+            raise TypeError(
+                f"VectorCBFShield expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}"
+            )
+        manifold = model.system.manifold
+        self.use_clf = bool(use_clf)
+        self.margin = DEFAULT_MARGIN[manifold] if margin is None else margin
+        self.energy_limit = DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit
+        gains = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
+        self._overrides = {name: value for name, value in gains.items() if value is not None} | {
+            "H": H,
+            "margin": self.margin,
+            "energy_limit": self.energy_limit,
+            "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
+        }
+        self._filter: SafetyFilter | None = None
+        fixed = getattr(model, "_fixed_scenario", None)
+        if fixed is not None:
+            self._filter = self._make_filter(fixed.gains)  # validates the overrides now
+        self._gains = None if fixed is None else fixed.gains
+        n = self.num_envs
+        self.total_steps = self.total_interventions = self.total_infeasible = 0
+        self.episode_interventions = np.zeros(n, dtype=np.int64)
+        self.episode_infeasible = np.zeros(n, dtype=np.int64)
+
+    def _make_filter(self, gains) -> SafetyFilter:
+        options = {
+            "gamma": gains.gamma,
+            "mu": gains.mu,
+            "alpha": gains.alpha,
+            "epsilon": gains.epsilon,
+            "eta": gains.eta,
+            "slack_weight": gains.slack_weight,
+        } | self._overrides
+        return SafetyFilter(self.env.unwrapped.system, use_clf=self.use_clf, **options)
+
+    def reset(self, *, seed=None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        scenarios = self.env.unwrapped.scenarios
+        gains = scenarios[0].gains
+        if any(scenario.gains != gains for scenario in scenarios):
+            raise ValueError("VectorCBFShield needs the same controller gains in every sub-env's scenario")
+        if self._filter is None or gains != self._gains:
+            self._filter, self._gains = self._make_filter(gains), gains
+        mask = (
+            np.ones(self.num_envs, dtype=bool) if not options or "reset_mask" not in options else options["reset_mask"]
+        )
+        self.episode_interventions[mask] = 0
+        self.episode_infeasible[mask] = 0
+        return obs, info
+
+    def shield(self, actions) -> tuple[np.ndarray, dict[str, Any]]:
+        """The safe actions (N, 3) for the proposed ``actions`` at the current states, and the report."""
+        if self._filter is None:
+            raise ResetNeeded("call reset() before step()")
+        a = np.asarray(actions, dtype=float)
+        if a.shape != (self.num_envs, 3) or not np.all(np.isfinite(a)):
+            raise ValueError(f"proposed actions must be a finite array of shape ({self.num_envs}, 3), got {actions!r}")
+        model = self.env.unwrapped
+        limit = model.action_limit
+        u_proposed = limit[:, None] * np.clip(a, -1.0, 1.0)
+        regions = model.regions_at()
+        result = self._filter.solve_batch(
+            model.state_rows,
+            regions.centre,
+            regions.radius,
+            regions.sign,
+            regions.active,
+            model.reference_at(),
+            u_proposed,
+            limit,
+        )
+        u_safe = result.qp.u
+        correction = np.sqrt(np.sum((u_safe - u_proposed) ** 2, axis=1))
+        report = {
+            "u_proposed": u_proposed,
+            "u_safe": u_safe,
+            "intervened": correction > 1e-12 * limit,
+            "correction": correction,
+            "slack": result.qp.slack,
+            "feasible": result.qp.feasible,
+            "active": result.qp.active,
+            "labels": result.qp.labels,
+            "h": result.h,
+            "kkt_residual": result.qp.kkt_residual,
+            "solve_time": np.full(self.num_envs, result.solve_seconds / self.num_envs),
+        }
+        return np.clip(u_safe / limit[:, None], -1.0, 1.0), report
+
+    def step(self, actions):
+        safe_actions, report = self.shield(actions)
+        shielded = ~self.env.unwrapped.autoreset_pending if _next_step(self.env) else np.ones(self.num_envs, dtype=bool)
+        obs, reward, terminated, truncated, info = self.env.step(safe_actions)
+        info["shield"], info["_shield"] = report, shielded
+        intervened = report["intervened"] & shielded
+        infeasible = ~report["feasible"] & shielded
+        self.total_steps += int(np.sum(shielded))
+        self.total_interventions += int(np.sum(intervened))
+        self.total_infeasible += int(np.sum(infeasible))
+        # A sub-env that is reset in this step (NEXT_STEP) starts its episode counts at zero.
+        self.episode_interventions = np.where(shielded, self.episode_interventions + intervened, 0)
+        self.episode_infeasible = np.where(shielded, self.episode_infeasible + infeasible, 0)
+        if not _next_step(self.env):  # SAME_STEP: the counts of an ended episode are in this step's report only
+            ended = terminated | truncated
+            self.episode_interventions[ended] = 0
+            self.episode_infeasible[ended] = 0
+        return obs, reward, terminated, truncated, info
+
+
+def _next_step(env) -> bool:
+    return env.metadata.get("autoreset_mode") == gym.vector.AutoresetMode.NEXT_STEP

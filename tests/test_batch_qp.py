@@ -1,0 +1,118 @@
+"""The batched QP solver (control/batch_qp.py) gives the single exact solver's answers."""
+
+import collections
+import dataclasses
+
+import numpy as np
+import pytest
+
+from geocbf_gym.control.batch_qp import QPBatch, solve_batch
+from geocbf_gym.control.qp import _proposal_is_optimal, solve
+
+from .test_qp import FAMILIES, make_instance
+
+
+def batch_of(problems, H=None, slack_weight=100.0):
+    """Instances of one row layout (same k, with or without a CLF row) as a QPBatch sharing H, λ."""
+    use_clf = problems[0].clf_a is not None
+    return QPBatch(
+        u_proposed=np.array([p.u_proposed for p in problems]),
+        cbf_a=np.array([p.cbf_a for p in problems]),
+        cbf_b=np.array([p.cbf_b for p in problems]),
+        limit=np.array([p.limit for p in problems]),
+        clf_a=np.array([p.clf_a for p in problems]) if use_clf else None,
+        clf_b=np.array([p.clf_b for p in problems]) if use_clf else None,
+        H=H,
+        slack_weight=slack_weight,
+    )
+
+
+def grouped_instances(count):
+    """``count`` instances of every family, grouped by row layout."""
+    groups = collections.defaultdict(list)
+    for family in FAMILIES:
+        for seed in range(count):
+            p = make_instance(seed, family)
+            groups[(family, len(p.cbf_b), p.clf_a is not None)].append(p)
+    return groups
+
+
+@pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
+def test_agrees_with_the_single_solver_on_random_and_degenerate_families(metric):
+    """Six families (random, several active rows, zero rows, duplicate rows, infeasible, far
+    outside the bounds), 1–3 CBF rows, with and without the CLF row: u and δ within 1e-9 of
+    qp.solve (relative to the bound), the same feasibility verdict."""
+    H, slack_weight = None, 100.0
+    if metric != "identity":
+        M = np.random.default_rng(1).normal(size=(3, 3))
+        H, slack_weight = M @ M.T + 0.1 * np.eye(3), 1e4
+    fallbacks, counts = collections.Counter(), collections.Counter()
+    for key, problems in grouped_instances(400).items():
+        problems = [dataclasses.replace(p, H=H, slack_weight=slack_weight) for p in problems]
+        result = solve_batch(batch_of(problems, H, slack_weight))
+        for i, p in enumerate(problems):
+            single = solve(p)
+            scale = max(1.0, p.limit)
+            assert np.max(np.abs(result.u[i] - single.u)) <= 1e-9 * scale, (key, i)
+            assert abs(result.slack[i] - single.slack) <= 1e-9 * scale, (key, i)
+            assert result.feasible[i] == single.feasible, (key, i)
+            if not result.fallback[i] and single.active:
+                assert result.kkt_residual[i] <= 1e-13
+            if not single.feasible:
+                assert result.fallback[i]  # the least-violation rule is the single solver's
+        fallbacks[key[0]] += int(np.sum(result.fallback))
+        counts[key[0]] += len(problems)
+    # Where the hard rows are feasible and independent, the batch solves nearly everything itself.
+    for family in ("several-active", "at-bounds"):
+        assert fallbacks[family] <= 0.15 * counts[family], (family, fallbacks[family], counts[family])
+
+
+def test_several_active_rows_are_solved_in_the_batch_with_their_labels():
+    """Instances with 1, 2 and 3 rows active at the optimum (all rows through one point, the
+    proposal beyond all of them): solved in the batch, with the single solver's active rows."""
+    sizes = collections.Counter()
+    for k in (1, 2, 3):
+        problems = [
+            dataclasses.replace(make_instance(seed, "several-active"), H=None, clf_a=None) for seed in range(300)
+        ]
+        problems = [p for p in problems if len(p.cbf_b) == k]
+        result = solve_batch(batch_of(problems))
+        # Nearly dependent active rows go to the single solver (its refinement): rarely.
+        assert np.sum(result.fallback) <= 0.02 * len(problems)
+        for i, p in enumerate(problems):
+            single = solve(p)
+            np.testing.assert_allclose(result.u[i], single.u, atol=1e-9 * max(1.0, p.limit))
+            assert set(result.active_labels(i)) == set(single.active)
+            sizes[len(single.active)] += not result.fallback[i]
+    assert min(sizes[1], sizes[2], sizes[3]) > 50
+
+
+def test_masked_rows_are_absent_rows():
+    """A row an instance does not have (cbf_mask False) changes nothing, whatever its numbers."""
+    rng = np.random.default_rng(4)
+    problems = [make_instance(seed, "random") for seed in range(200)]
+    problems = [dataclasses.replace(p, H=None, clf_a=None) for p in problems if len(p.cbf_b) == 2]
+    batch = batch_of(problems)
+    junk_a = rng.normal(size=(len(problems), 1, 3)) * 50
+    junk_b = -np.abs(rng.normal(size=(len(problems), 1))) * 50  # would bind hard if present
+    masked = dataclasses.replace(
+        batch,
+        cbf_a=np.concatenate((batch.cbf_a, junk_a), axis=1),
+        cbf_b=np.concatenate((batch.cbf_b, junk_b), axis=1),
+        cbf_mask=np.array([[True, True, False]] * len(problems)),
+    )
+    plain, with_mask = solve_batch(batch), solve_batch(masked)
+    np.testing.assert_allclose(with_mask.u, plain.u, atol=1e-12)
+    np.testing.assert_array_equal(with_mask.feasible, plain.feasible)
+    assert not with_mask.active[:, 2].any()
+
+
+def test_proposals_that_satisfy_every_row_come_back_unchanged():
+    problems = [make_instance(seed, "random") for seed in range(1000)]
+    problems = [dataclasses.replace(p, H=None, clf_a=None) for p in problems if len(p.cbf_b) == 1]
+    result = solve_batch(batch_of(problems))
+    unchanged = [i for i, p in enumerate(problems) if _proposal_is_optimal(p)]
+    assert len(unchanged) > 20
+    for i in unchanged:
+        np.testing.assert_array_equal(result.u[i], problems[i].u_proposed)
+        assert not result.active[i].any() and result.kkt_residual[i] == 0.0

@@ -1,0 +1,149 @@
+"""VectorCBFShield: the single shield's safe actions for every sub-env (to 1e-9), zero violations
+under random and adversarial policies where the unshielded vector env does violate, the batched
+info contract, and bad input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.vector import AutoresetMode
+
+import geocbf_gym
+from geocbf_gym.control.certificates import barrier_row_flat
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES
+from geocbf_gym.shields import CBFShield, VectorCBFShield
+
+from .test_shield import SHIELD_KEYS
+
+CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIO_NAMES]
+
+
+def make_vec(env_id, num_envs, shielded=True, **kwargs):
+    envs = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
+    return VectorCBFShield(envs) if shielded else envs
+
+
+def adversarial_actions(envs, rng):
+    """Full force toward the nearest unsafe region of every sub-env (control.Adversarial, batched)."""
+    model = envs.unwrapped
+    regions = model.regions_at()
+    x = model.state_rows
+    n, k = regions.active.shape
+    g, directions = [], []
+    for slot in range(k):
+        centre = tuple(part[:, slot].reshape(n, -1).T for part in regions.centre)
+        radius = tuple(r[:, slot] for r in regions.radius)
+        g_k, _, _, phi0, _ = barrier_row_flat(model.system, x, centre, radius, regions.sign[:, slot], 1.0)
+        g.append(np.where(regions.active[:, slot], g_k, np.inf))
+        directions.append(-np.sign(np.stack(phi0, axis=-1)))
+    nearest = np.argmin(np.stack(g, axis=1), axis=1)
+    action = np.stack(directions, axis=1)[np.arange(n), nearest]
+    at_centre = ~np.any(action, axis=1)  # φ0 = 0: any direction is as bad
+    action[at_centre] = rng.choice([-1.0, 1.0], size=(int(at_centre.sum()), 3))
+    return action
+
+
+@pytest.mark.parametrize(("env_id", "scenario"), CASES)
+def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
+    """Closed loop, 150 steps of random proposals: each sub-env of the shielded vector env and a
+    shielded single env with the same seed apply the same safe inputs (1e-9 relative to the
+    bound), intervene at the same steps, and stay in lockstep."""
+    n = 4
+    vector = make_vec(env_id, n, scenario=scenario)
+    singles = [CBFShield(gym.make(env_id, scenario=scenario)) for _ in range(n)]
+    vector.reset(seed=2)
+    for i, env in enumerate(singles):
+        env.reset(seed=2 + i)
+    rng = np.random.default_rng(0)
+    interventions = 0
+    for _ in range(150):
+        actions = rng.uniform(-1, 1, size=(n, 3))
+        _, _, _, _, info = vector.step(actions)
+        report = info["shield"]
+        for i, env in enumerate(singles):
+            _, _, _, _, info_i = env.step(actions[i])
+            single = info_i["shield"]
+            limit = env.unwrapped.action_limit
+            np.testing.assert_allclose(report["u_safe"][i], single["u_safe"], rtol=0, atol=1e-9 * limit)
+            assert report["intervened"][i] == single["intervened"] and report["feasible"][i] == single["feasible"]
+            assert set(label for label, on in zip(report["labels"], report["active"][i]) if on) == set(single["active"])
+            k = len(single["h"])
+            np.testing.assert_allclose(report["h"][i, :k], single["h"], rtol=1e-9, atol=1e-9)
+        interventions += int(report["intervened"].sum())
+    assert interventions > 50  # the comparison covered corrected actions, not only pass-throughs
+
+
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_violates(env_id, policy):
+    """32 random scenarios run to their horizon (1000 steps each) under random or adversarial
+    proposals: shielded, no violating substep and no infeasible QP; unshielded, the same
+    policies violate in most sub-envs."""
+    n = 32
+    results = {}
+    for shielded in (True, False):
+        envs = make_vec(env_id, n, shielded=shielded, scenario="random")
+        envs.reset(seed=100)
+        rng = np.random.default_rng(1)
+        violating = np.zeros(n, dtype=bool)
+        steps = infeasible = 0
+        g_min = np.inf
+        for _ in range(1000):
+            actions = rng.uniform(-1, 1, size=(n, 3)) if policy == "random" else adversarial_actions(envs, rng)
+            _, _, _, _, info = envs.step(actions)
+            violating |= info["violation"]
+            g_min = min(g_min, float(np.nanmin(info["g_min"])))
+            steps += n
+            if shielded:
+                infeasible += int(np.sum(~info["shield"]["feasible"]))
+        results[shielded] = violating, infeasible, g_min
+    violating, infeasible, g_min = results[True]
+    assert not violating.any() and g_min >= 0.0 and infeasible == 0
+    assert results[False][0].sum() >= 0.8 * n, results[False][0].sum()
+
+
+def test_shield_info_is_batched_and_masks_the_sub_envs_being_reset():
+    env_id = "geocbf/SphericalPendulum-v0"
+    envs = make_vec(env_id, 3, scenario="paper-static", control_period=0.5)  # 40 steps to the horizon
+    envs.reset(seed=0)
+    for step in range(41):
+        *_, info = envs.step(np.zeros((3, 3)))
+        report = info["shield"]
+        assert set(report) >= SHIELD_KEYS | {"labels", "kkt_residual", "solve_time"}
+        assert report["u_safe"].shape == (3, 3) and report["h"].shape == (3, 2)
+        assert report["active"].shape == (3, len(report["labels"]))
+        expected = np.zeros(3, dtype=bool) if step == 40 else np.ones(3, dtype=bool)
+        np.testing.assert_array_equal(info["_shield"], expected)  # step 40 resets every sub-env
+    assert envs.total_steps == 3 * 40
+
+
+def test_same_step_autoreset_and_counters():
+    env_id = "geocbf/PointMass3D-v0"
+    envs = make_vec(env_id, 2, scenario="paper-static", control_period=0.5, autoreset_mode=AutoresetMode.SAME_STEP)
+    envs.reset(seed=0)
+    toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
+    for _ in range(40):
+        _, _, _, truncated, info = envs.step(np.stack([toward, toward]))
+        assert info["_shield"].all()
+    assert truncated.all() and "final_obs" in info
+    assert envs.total_interventions > 0 and envs.total_steps == 80
+    np.testing.assert_array_equal(envs.episode_interventions, [0, 0])  # the ended episode's counts are done
+
+
+def test_bad_input_is_rejected_and_changes_nothing():
+    env_id = "geocbf/Pendulum3D-v0"
+    envs = make_vec(env_id, 3)
+    with pytest.raises(ResetNeeded):
+        envs.step(np.zeros((3, 3)))
+    envs.reset(seed=0)
+    envs.step(np.full((3, 3), 0.3))
+    before = envs.unwrapped.state_rows, envs.unwrapped.time
+    for actions in (np.zeros((2, 3)), np.full((3, 3), np.nan), np.full((3, 3), np.inf)):
+        with pytest.raises(ValueError, match="proposed actions"):
+            envs.step(actions)
+    np.testing.assert_array_equal(envs.unwrapped.state_rows, before[0])
+    np.testing.assert_array_equal(envs.unwrapped.time, before[1])
+    with pytest.raises(TypeError, match="geocbf vector env"):
+        VectorCBFShield(gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync"))
+    with pytest.raises(ValueError, match="mu"):
+        VectorCBFShield(gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point"), mu=-1.0)
