@@ -28,11 +28,12 @@ def _tiny(tmp_path, **overrides):
     return train(config, progress_bar=False)
 
 
-def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files(tmp_path):
-    summary = _tiny(tmp_path)
+@pytest.mark.parametrize(("vectorization", "monitor"), [("native", "monitor_vector"), ("dummy", "monitor_0")])
+def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files(tmp_path, vectorization, monitor):
+    summary = _tiny(tmp_path, vectorization=vectorization)
     run = tmp_path / "tiny"
     assert summary["violations"] == 0 and summary["steps"] >= 512
-    for name in ("config.json", "summary.json", "model.zip", "vecnormalize.pkl", "monitor_0.monitor.csv"):
+    for name in ("config.json", "summary.json", "model.zip", "vecnormalize.pkl", f"{monitor}.monitor.csv"):
         assert (run / name).exists(), name
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
@@ -44,6 +45,60 @@ def test_the_same_policy_unshielded_does_violate(tmp_path):
     # the shield leaves the keep-in ball within a few hundred steps.
     summary = _tiny(tmp_path, shielded=False)
     assert summary["violations"] > 0
+
+
+def test_native_vector_env_through_the_sb3_adapter_equals_dummy_vec_env_of_single_envs():
+    """The SB3 view of the shielded native vector env (GymnasiumVecEnv + VecSafetyStatistics +
+    VecMonitor) and SB3's DummyVecEnv of shielded single envs, same seeds and actions: the same
+    observations, rewards, dones and per-env infos, across episode ends (1 s episodes)."""
+    import dataclasses
+
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from geocbf_gym.envs import make_scenario
+    from geocbf_gym.train.rl import make_env, make_vector_env
+
+    env_id = "geocbf/SphericalPendulum-v0"
+    system = gym.make(env_id).unwrapped.system
+    scenario = dataclasses.replace(make_scenario(system, "paper-moving", None), horizon=1.0)
+    n = 3
+    native = make_vector_env(env_id, scenario, True, n, intervention_penalty=0.5)
+    dummy = DummyVecEnv([lambda: make_env(env_id, scenario, True, 0.5) for _ in range(n)])
+    for venv in (native, dummy):
+        venv.seed(7)
+    np.testing.assert_allclose(native.reset(), dummy.reset(), rtol=0, atol=1e-6)
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(120):
+        actions = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
+        (obs_n, rew_n, done_n, infos_n), (obs_d, rew_d, done_d, infos_d) = native.step(actions), dummy.step(actions)
+        np.testing.assert_allclose(obs_n, obs_d, rtol=0, atol=1e-6)  # float32 observations
+        np.testing.assert_allclose(rew_n, rew_d, rtol=1e-6)
+        np.testing.assert_array_equal(done_n, done_d)
+        for info_n, info_d in zip(infos_n, infos_d):
+            assert info_n["violation"] == info_d["violation"]
+            np.testing.assert_allclose(info_n["g_min"], info_d["g_min"], atol=1e-12)
+            np.testing.assert_allclose(info_n["shield"]["u_safe"], info_d["shield"]["u_safe"], atol=1e-9)
+            assert set(info_n["shield"]["active"]) == set(info_d["shield"]["active"])
+            if "terminal_observation" in info_d:
+                np.testing.assert_allclose(info_n["terminal_observation"], info_d["terminal_observation"], atol=1e-6)
+                assert info_n["TimeLimit.truncated"] == info_d["TimeLimit.truncated"]
+                for key in ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min"):
+                    assert info_n[key] == pytest.approx(info_d[key], abs=1e-12), key
+                assert info_n["episode"]["l"] == info_d["episode"]["l"]
+                assert info_n["episode"]["r"] == pytest.approx(info_d["episode"]["r"], rel=1e-5)
+                ends += 1
+    assert ends == 2 * n
+
+
+def test_the_adapter_needs_same_step_autoreset():
+    import gymnasium as gym
+
+    from geocbf_gym.train.sb3_vector import GymnasiumVecEnv
+
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        GymnasiumVecEnv(gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
 
 
 def test_intervention_penalty_lowers_the_reward_by_the_documented_term(tmp_path):
@@ -106,4 +161,6 @@ def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
     evaluate.learning_curves(tmp_path, "PointMass3D", figure)
     image = matplotlib.image.imread(figure)
     assert image.shape[0] > 200 and image.shape[1] > 600
-    assert len(list(tmp_path.glob("PointMass3D-ppo-shielded/monitor_*.monitor.csv"))) == 2
+    # The native vector env writes one monitor file for both sub-envs: an episode of each.
+    (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor_*.monitor.csv")
+    assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes

@@ -52,6 +52,7 @@ def _train(args: argparse.Namespace) -> int:
         shielded=not args.no_shield,
         total_timesteps=args.steps,
         n_envs=args.n_envs,
+        vectorization=args.vectorization,
         seed=args.seed,
         intervention_penalty=args.intervention_penalty,
         output=args.output,
@@ -106,6 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-shield", action="store_true", help="train without the CBF shield")
     train.add_argument("--steps", type=int, default=100_000, help="total env steps (default: %(default)s)")
     train.add_argument("--n-envs", type=int, default=8, help="parallel envs for PPO (default: %(default)s)")
+    train.add_argument(
+        "--vectorization",
+        choices=("native", "dummy"),
+        default="native",
+        help="native: one vector env with the batched shield; dummy: SB3 DummyVecEnv of single envs "
+        "(default: %(default)s)",
+    )
     train.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
     train.add_argument(
         "--intervention-penalty",

@@ -10,6 +10,13 @@ c ≥ 0, default 0) can be added to the reward to teach it to propose safe actio
 Observations and returns are normalised by SB3's ``VecNormalize`` during training; its
 statistics are saved beside the model (``vecnormalize.pkl``) and applied at evaluation.
 
+**Vectorisation.**  By default (``vectorization="native"``) the ``n_envs`` training envs are one
+native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shielded by
+:class:`~geocbf_gym.shields.VectorCBFShield` (all QPs at once) and handed to SB3 through
+:class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv`; ``vectorization="dummy"`` builds SB3's
+``DummyVecEnv`` of single shielded envs instead (one ``monitor_<i>`` file per env).  Both give
+the learner the same observations, rewards and infos.
+
 Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
 in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
 count of violating steps over all training steps, ``shield/*`` the intervention statistics).
@@ -30,6 +37,7 @@ import geocbf_gym
 from geocbf_gym.shields import CBFShield
 
 ALGORITHMS = ("ppo", "sac")
+VECTORIZATIONS = ("native", "dummy")
 NORMALIZATION_FILE = "vecnormalize.pkl"  # observation statistics the policy was trained with
 EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
 
@@ -49,7 +57,10 @@ class TrainConfig:
     total_timesteps: int = 100_000
     """Environment steps over all envs."""
     n_envs: int = 8
-    """Parallel envs (DummyVecEnv); SAC uses 1."""
+    """Parallel envs; SAC uses 1."""
+    vectorization: str = "native"
+    """"native": one native vector env with the batched shield; "dummy": SB3's DummyVecEnv of
+    single envs (module docstring)."""
     seed: int = 0
     """Seed of the learner and of the envs (env i gets seed + i)."""
     intervention_penalty: float = 0.0
@@ -70,6 +81,8 @@ class TrainConfig:
             raise ValueError(f"env_id must be one of {geocbf_gym.ENV_IDS}, got {self.env_id!r}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        if self.vectorization not in VECTORIZATIONS:
+            raise ValueError(f"vectorization must be one of {VECTORIZATIONS}, got {self.vectorization!r}")
         for name in ("total_timesteps", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -143,6 +156,38 @@ def make_env(
     return Monitor(env, monitor_file, info_keywords=EPISODE_KEYS)
 
 
+def make_vector_env(
+    env_id: str,
+    scenario: str,
+    shielded: bool,
+    n_envs: int,
+    intervention_penalty: float = 0.0,
+    monitor_file: str | None = None,
+    **env_kwargs,
+):
+    """The native counterpart of :func:`make_env` for training: ``n_envs`` sub-envs of one
+    native vector env (SAME_STEP autoreset), the batched shield (optional), as an SB3 VecEnv
+    with the safety statistics and ``VecMonitor`` (one monitor file for all sub-envs)."""
+    from gymnasium.vector import AutoresetMode
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from geocbf_gym.shields import VectorCBFShield
+    from geocbf_gym.train.sb3_vector import GymnasiumVecEnv, VecSafetyStatistics
+
+    envs = gym.make_vec(
+        env_id,
+        num_envs=n_envs,
+        vectorization_mode="vector_entry_point",
+        scenario=scenario,
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        **env_kwargs,
+    )
+    if shielded:
+        envs = VectorCBFShield(envs)
+    venv = VecSafetyStatistics(GymnasiumVecEnv(envs), intervention_penalty)
+    return VecMonitor(venv, monitor_file, info_keywords=EPISODE_KEYS)
+
+
 def _shield_logger_class():
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -193,16 +238,27 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
     n_envs = config.n_envs if config.algorithm == "ppo" else 1
 
-    def factory(rank: int):
-        return lambda: make_env(
+    if config.vectorization == "native":
+        venv = make_vector_env(
             config.env_id,
             config.scenario,
             config.shielded,
+            n_envs,
             config.intervention_penalty,
-            str(run_dir / f"monitor_{rank}"),
+            str(run_dir / "monitor_vector"),
         )
+    else:
 
-    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+        def factory(rank: int):
+            return lambda: make_env(
+                config.env_id,
+                config.scenario,
+                config.shielded,
+                config.intervention_penalty,
+                str(run_dir / f"monitor_{rank}"),
+            )
+
+        venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(config.seed)
     # Running normalisation of observations and returns (standard for SB3 on continuous control;
     # the tracking cost on R³ spans orders of magnitude).  Monitor, inside, records raw rewards.
