@@ -18,6 +18,9 @@ at most a few iterations at the exact optimum, or proves the hard rows infeasibl
 row whose normal lies in the span of the active ones with no multiplier to give way).  Rows are
 normalised first; a zero row (φ0 = 0 at a region's centre) is satisfied or infeasible outright.
 The arithmetic is on Python floats: for these sizes numpy's per-call overhead would dominate.
+The shield's most common correction (H = I, no CLF row, one row active) is the method's first
+iteration; it is written out on floats (``_single_row``), which halves the median solve time
+(``geocbf benchmark``).
 Every answer carries its KKT residual (stationarity, primal and dual feasibility,
 complementarity), so it can be certified.
 
@@ -318,11 +321,64 @@ def _proposal_is_optimal(problem: QPProblem) -> bool:
     return all(_dot(a, up) + bi >= 0.0 for a, bi in zip(problem.cbf_a.tolist(), problem.cbf_b.tolist()))
 
 
+def _single_row(problem: QPProblem) -> QPResult | None:
+    """The shield's common correction (H = I, no CLF row, one row active), written out on floats.
+
+    It is the dual active-set method's first iteration: in z = u − u_p the rows are the CBF rows
+    −â_i·z ≤ (b_i + a_i·u_p)/|a_i| and the bounds ±z_j ≤ ū ∓ u_p,j (normalised as ``_rows``
+    does); project onto the most violated row alone, z = r_p n_p, and return that point if every
+    row holds there.  Then it is the optimum (its one multiplier −r_p is positive), and the KKT
+    residual is the primal violation alone.  None when the general method is needed (z = 0
+    feasible within the tolerance, a second row violated, or a zero row)."""
+    up0, up1, up2 = problem.u_proposed.tolist()
+    limit = problem.limit
+    rows = []
+    for (a0, a1, a2), bi in zip(problem.cbf_a.tolist(), problem.cbf_b.tolist()):
+        norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if norm < _ZERO_ROW:
+            return None
+        inv = 1.0 / norm
+        rows.append((-a0 * inv, -a1 * inv, -a2 * inv, (bi + (a0 * up0 + a1 * up1 + a2 * up2)) * inv))
+    box = (limit - up0, limit + up0, limit - up1, limit + up1, limit - up2, limit + up2)
+    p, worst = -1, -_ROW_TOL
+    for i, row in enumerate(rows):
+        if row[3] < worst:
+            p, worst = i, row[3]
+    for j, r in enumerate(box):
+        if r < worst:
+            p, worst = len(rows) + j, r
+    if p < 0:
+        return None
+    if p < len(rows):
+        n0, n1, n2, r = rows[p]
+        z0, z1, z2 = r * n0, r * n1, r * n2
+        label = problem.cbf_labels[p] if problem.cbf_labels else f"cbf:{p}"
+    else:
+        j = p - len(rows)
+        z = [0.0, 0.0, 0.0]
+        z[j // 2] = worst if j % 2 == 0 else -worst  # u_max: z_j ≤ r; u_min: −z_j ≤ r
+        z0, z1, z2 = z
+        label = _BOX_LABELS[j]
+    gap = max(z0 - box[0], -z0 - box[1], z1 - box[2], -z1 - box[3], z2 - box[4], -z2 - box[5])
+    for n0, n1, n2, r in rows:
+        gap = max(gap, n0 * z0 + n1 * z1 + n2 * z2 - r)
+    if gap > _ROW_TOL:
+        return None
+    # Rows hold to _ROW_TOL; clipping makes the physical bounds exact (as _recover does).
+    u = [min(max(x, -limit), limit) for x in (up0 + z0, up1 + z1, up2 + z2)]
+    scale = max(1.0, -worst, max(abs(row[3]) for row in rows), max(abs(r) for r in box))
+    return QPResult(np.array(u), 0.0, True, (label,), max(gap, 0.0) / scale, 1)
+
+
 def solve(problem: QPProblem) -> QPResult:
     """Exact solution of ``problem`` by the dual active-set method (module docstring)."""
     if _proposal_is_optimal(problem):
         # The common case of a shield: nothing to correct (z = 0 satisfies the KKT conditions exactly).
         return QPResult(problem.u_proposed.copy(), 0.0, True, (), 0.0, 0)
+    if problem.H is None and problem.clf_a is None:
+        single = _single_row(problem)
+        if single is not None:
+            return single
     T = None if problem.H is None else _transform(problem.H)
     iterations = 0
     for relax in (False, True):
