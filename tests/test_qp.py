@@ -4,11 +4,10 @@ import dataclasses
 
 import numpy as np
 import pytest
-import quadprog
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy
+from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy, solve_quadprog
 
 FAMILIES = ("random", "several-active", "zero-row", "duplicate-rows", "infeasible", "at-bounds")
 
@@ -50,69 +49,6 @@ def make_instance(seed: int, family: str) -> QPProblem:
 RHO = 1e4  # the least-violation rule's weight (control/qp.py)
 
 
-def _without_parallel_duplicates(columns, rhs, meq):
-    """quadprog can cycle on positively parallel rows: keep the tightest of each such group."""
-    kept_c, kept_r = list(columns[:meq]), list(rhs[:meq])
-    for c, r in zip(columns[meq:], rhs[meq:]):
-        c = np.asarray(c, dtype=float)
-        n = np.linalg.norm(c)
-        for i in range(meq, len(kept_c)):
-            m = np.linalg.norm(kept_c[i])
-            if abs(c @ kept_c[i] - n * m) < 1e-12 * n * m:
-                kept_r[i] = max(kept_r[i], r * m / n)  # c·x ≥ r ⇔ ĉ·x ≥ r/|c|: keep the tighter
-                break
-        else:
-            kept_c.append(c)
-            kept_r.append(r)
-    return kept_c, kept_r
-
-
-def quadprog_solution(problem: QPProblem, relaxed: bool = False):
-    """The same QP through quadprog (variables u, δ and, relaxed, σ_i); None when quadprog finds
-    the constraints inconsistent."""
-    H = np.eye(3) if problem.H is None else problem.H
-    k = len(problem.cbf_b)
-    n = 4 + (k if relaxed else 0)
-    # Relaxed rows are measured in the H-metric: |Tᵀa| with T = L⁻ᵀ, H = L Lᵀ.
-    T = np.linalg.inv(np.linalg.cholesky(H)).T
-    G = np.eye(n)
-    G[:3, :3] = H
-    G[3, 3] = problem.slack_weight
-    G[4:, 4:] *= RHO
-    linear = np.zeros(n)
-    linear[:3] = H @ problem.u_proposed
-    columns, rhs, meq = [], [], 0
-    if problem.clf_a is None:
-        columns.append(np.eye(n)[3])
-        rhs.append(0.0)
-        meq = 1
-    else:
-        columns.append(np.r_[-problem.clf_a, 1.0, np.zeros(n - 4)])  # δ − ψ0·u ≥ c
-        rhs.append(problem.clf_b)
-    for i, (a, b) in enumerate(zip(problem.cbf_a, problem.cbf_b)):
-        norm = np.linalg.norm(T.T @ a)
-        if relaxed:
-            sigma = np.eye(n)[4 + i]
-            a_n, b_n = (a / norm, b / norm) if norm > 1e-14 else (a, b)
-            columns.append(np.r_[a_n, 0.0, np.zeros(n - 4)] + sigma)  # â·u + b̂ + σ ≥ 0
-            rhs.append(-b_n)
-        elif norm > 1e-14:
-            columns.append(np.r_[a, 0.0, np.zeros(n - 4)])
-            rhs.append(-b)
-        elif b < 0:
-            return None  # 0 ≥ −b with b < 0: inconsistent
-    for j in range(3):
-        e = np.eye(n)[j]
-        columns += [-e, e]
-        rhs += [-problem.limit, -problem.limit]
-    columns, rhs = _without_parallel_duplicates(columns, rhs, meq)
-    try:
-        x = quadprog.solve_qp(G, linear, np.array(columns).T, np.array(rhs), meq)[0]
-    except ValueError:
-        return None
-    return x[:3], x[3]
-
-
 @settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
 def test_agrees_with_quadprog_on_10000_instances(seed, family):
@@ -120,13 +56,13 @@ def test_agrees_with_quadprog_on_10000_instances(seed, family):
     result = solve(problem)
     assert result.kkt_residual < 1e-9  # relative to the problem's scale
     assert np.all(np.abs(result.u) <= problem.limit * (1 + 1e-12))  # bounds always hold
-    reference = quadprog_solution(problem)
+    reference = solve_quadprog(problem)
     if family == "infeasible":
         assert reference is None and not result.feasible
     assert result.feasible == (reference is not None)
     tolerance = 1e-9
     if reference is None:  # the least-violation rule, against quadprog on the relaxed problem
-        reference = quadprog_solution(problem, relaxed=True)
+        reference = solve_quadprog(problem, relaxed=True)
         # Its weight ρ = 1e4 multiplies the condition number, and so both solvers' rounding.
         tolerance = 1e-7
     u_ref, slack_ref = reference

@@ -49,7 +49,7 @@ def test_batched_dynamics_match_single_states(system):
 @pytest.mark.parametrize("manifold", ["S2", "SO3"])
 def test_manifold_drift_stays_at_rounding_level(manifold):
     # 10⁴ steps of fast motion under a strong input that flips sign every second (so the speed
-    # stays bounded); benchmarks/bench_drift.py runs 10⁶.
+    # stays bounded); ``geocbf benchmark`` runs 10⁶.
     system = SYSTEMS[manifold]
     rng = np.random.default_rng(2)
     q, v = random_state(system, rng, speed=3.0)

@@ -46,7 +46,7 @@ from operator import mul
 
 import numpy as np
 
-__all__ = ["QPProblem", "QPResult", "solve", "solve_cvxpy"]
+__all__ = ["QPProblem", "QPResult", "quadprog_arrays", "solve", "solve_cvxpy", "solve_quadprog"]
 
 _ROW_TOL = 1e-12  # a normalised row counts as violated beyond this (absolute, in units of z)
 _ZERO_ROW = 1e-14  # rows with a smaller normal are constant
@@ -456,3 +456,81 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
     if status not in ("optimal",):
         return None, status
     return QPResult(np.array(u.value), float(delta.value), True, (), float("nan"), 0), status
+
+
+# ----------------------------------------------------------------------------- quadprog reference
+def _without_parallel_duplicates(columns, rhs, meq):
+    """quadprog can cycle on positively parallel rows: keep the tightest of each such group."""
+    kept_c, kept_r = list(columns[:meq]), list(rhs[:meq])
+    for c, r in zip(columns[meq:], rhs[meq:]):
+        c = np.asarray(c, dtype=float)
+        n = np.linalg.norm(c)
+        for i in range(meq, len(kept_c)):
+            m = np.linalg.norm(kept_c[i])
+            if abs(c @ kept_c[i] - n * m) < 1e-12 * n * m:
+                kept_r[i] = max(kept_r[i], r * m / n)  # c·x ≥ r ⇔ ĉ·x ≥ r/|c|: keep the tighter
+                break
+        else:
+            kept_c.append(c)
+            kept_r.append(r)
+    return kept_c, kept_r
+
+
+def quadprog_arrays(problem: QPProblem, relaxed: bool = False):
+    """``(G, a, C, b, meq)`` of the problem in quadprog's form (min ½xᵀGx − aᵀx, Cᵀx ≥ b, the
+    first meq rows equalities; x = (u, δ[, σ])), or None when a zero row is inconsistent."""
+
+    H = np.eye(3) if problem.H is None else problem.H
+    k = len(problem.cbf_b)
+    n = 4 + (k if relaxed else 0)
+    # Relaxed rows are measured in the H-metric: |Tᵀa| with T = L⁻ᵀ, H = L Lᵀ.
+    T = np.linalg.inv(np.linalg.cholesky(H)).T
+    G = np.eye(n)
+    G[:3, :3] = H
+    G[3, 3] = problem.slack_weight
+    G[4:, 4:] *= _RELAXATION_WEIGHT
+    linear = np.zeros(n)
+    linear[:3] = H @ problem.u_proposed
+    columns, rhs, meq = [], [], 0
+    if problem.clf_a is None:
+        columns.append(np.eye(n)[3])
+        rhs.append(0.0)
+        meq = 1
+    else:
+        columns.append(np.r_[-problem.clf_a, 1.0, np.zeros(n - 4)])  # δ − ψ0·u ≥ c
+        rhs.append(problem.clf_b)
+    for i, (a, b) in enumerate(zip(problem.cbf_a, problem.cbf_b)):
+        norm = np.linalg.norm(T.T @ a)
+        if relaxed:
+            sigma = np.eye(n)[4 + i]
+            a_n, b_n = (a / norm, b / norm) if norm > 1e-14 else (a, b)
+            columns.append(np.r_[a_n, 0.0, np.zeros(n - 4)] + sigma)  # â·u + b̂ + σ ≥ 0
+            rhs.append(-b_n)
+        elif norm > 1e-14:
+            columns.append(np.r_[a, 0.0, np.zeros(n - 4)])
+            rhs.append(-b)
+        elif b < 0:
+            return None  # 0 ≥ −b with b < 0: inconsistent
+    for j in range(3):
+        e = np.eye(n)[j]
+        columns += [-e, e]
+        rhs += [-problem.limit, -problem.limit]
+    columns, rhs = _without_parallel_duplicates(columns, rhs, meq)
+    return G, linear, np.array(columns).T, np.array(rhs), meq
+
+
+def solve_quadprog(problem: QPProblem, relaxed: bool = False):
+    """The same QP through quadprog (Goldfarb–Idnani in Fortran; variables u, δ and, relaxed,
+    the least-violation rule's σ_i): ``(u, δ)``, or None when quadprog finds the constraints
+    inconsistent.  An independent reference for the tests and ``geocbf benchmark``; quadprog is
+    an optional dependency (the ``dev`` extra)."""
+    import quadprog
+
+    arrays = quadprog_arrays(problem, relaxed)
+    if arrays is None:
+        return None
+    try:
+        x = quadprog.solve_qp(*arrays)[0]
+    except ValueError:
+        return None
+    return x[:3], x[3]

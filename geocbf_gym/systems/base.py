@@ -28,7 +28,7 @@ vectors ``(..., 3)``), so control code and vector envs share one implementation.
 
 **Scalar fast path.**  A single env steps one 6- or 12-dimensional state; there numpy's
 per-call overhead (about 0.5 µs per operation on a 3-vector) makes an RK4 step cost ten times
-the same arithmetic on Python floats (``benchmarks/bench_env_step.py``).  So each system also
+the same arithmetic on Python floats (``geocbf benchmark``, section 3).  So each system also
 implements its dynamics, projection and Ψ on a flat list of floats ``x = [q (row-major), v]``
 (the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.
 

@@ -77,6 +77,19 @@ def _report(args: argparse.Namespace) -> int:
     return _evaluate(argparse.Namespace(agents="results/agents", output="results/agents", episodes=args.episodes))
 
 
+def _benchmark(args: argparse.Namespace) -> int:
+    from geocbf_gym.train import benchmark
+
+    sizes = benchmark.Sizes.quick() if args.quick else benchmark.Sizes()
+    report = benchmark.run(sizes, progress=lambda message: print(message, file=sys.stderr, flush=True))
+    print(report)
+    output = Path(args.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(report)
+    print(f"wrote {output}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports."
@@ -130,6 +143,15 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--output", default="results/agents", help="folder for README.md and figures")
     evaluate.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")
     evaluate.set_defaults(run=_evaluate)
+
+    bench = commands.add_parser(
+        "benchmark",
+        help="the performance budget measured in one run: QP vs cvxpy and quadprog, batched QPs, env, "
+        "shield and vector-env steps vs Pendulum-v1, PPO throughput, drift (a few minutes)",
+    )
+    bench.add_argument("--output", default="results/benchmarks.md", help="Markdown report (default: %(default)s)")
+    bench.add_argument("--quick", action="store_true", help="small sizes: a smoke run, not the budget's numbers")
+    bench.set_defaults(run=_benchmark)
 
     report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
     report.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")

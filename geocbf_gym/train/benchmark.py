@@ -1,0 +1,486 @@
+"""``geocbf benchmark``: the performance budget of DESIGN.md, measured side by side in one run.
+
+Every number that is compared is measured in the same run, and the report gives ratios (these
+machines are noisy; absolute times move with the load).  Sections:
+
+1. **One QP**: instances recorded from shielded episodes (random and adversarial proposals,
+   paper and random scenarios of every env) solved by our exact solver, by cvxpy + Clarabel
+   (parametrised, reused) and by quadprog (an established active-set library, when installed);
+   medians, ratios and agreement.
+2. **Batched QP**: the same instances drawn N at a time (N = 1, 64, 1024, 8192) and solved by
+   ``control/batch_qp.py``; time per QP and agreement with the single solver.
+3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
+   both, seeded random actions).
+4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024).
+5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
+6. **PPO throughput**: env steps per second of shielded against unshielded PPO training through
+   the native vector env (8 sub-envs, the training defaults).
+7. **Manifold drift** after 10⁶ integrator steps (the float path the envs step).
+
+``--quick`` shrinks every size (a smoke run; its numbers are not the budget's).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import geocbf_gym
+from geocbf_gym.control import Adversarial, qp
+from geocbf_gym.control.batch_qp import QPBatch, solve_batch
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES
+from geocbf_gym.shields import CBFShield, VectorCBFShield
+from geocbf_gym.systems import RigidBodyPendulum, SphericalPendulum
+
+__all__ = ["Sizes", "run"]
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """How much each section measures (the defaults are the budget's; ``quick`` for smoke runs)."""
+
+    record_steps: int = 300  # shielded steps per env × scenario × policy when recording QPs
+    env_steps: int = 20_000  # steps per single-env timing
+    vector_envs: int = 1024
+    vector_steps: int = 60
+    batch_sizes: tuple[int, ...] = (1, 64, 1024, 8192)
+    ppo_steps: int = 32_768
+    drift_steps: int = 1_000_000
+
+    @classmethod
+    def quick(cls) -> Sizes:
+        return cls(20, 300, 64, 5, (1, 64), 1024, 2_000)
+
+
+def machine() -> str:
+    """CPU model, cores and the versions the numbers depend on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import gymnasium
+
+    versions = f"Python {platform.python_version()}, numpy {np.__version__}, gymnasium {gymnasium.__version__}"
+    return f"{cpu}; {os.cpu_count()} cores; {platform.system()} {platform.release()}; {versions}"
+
+
+# ----------------------------------------------------------------------------- 1, 2: the QP
+def record_instances(steps: int) -> list[qp.QPProblem]:
+    """QP problems the shield actually solves, captured by wrapping the solver."""
+    captured: list[qp.QPProblem] = []
+    original = qp.solve
+
+    def recording(problem):
+        captured.append(problem)
+        return original(problem)
+
+    qp.solve = recording
+    try:
+        for env_id in geocbf_gym.ENV_IDS:
+            for scenario in SCENARIO_NAMES:
+                for policy in ("random", "adversarial"):
+                    env = CBFShield(gym.make(env_id, scenario=scenario))
+                    env.reset(seed=1)
+                    env.action_space.seed(1)
+                    adversary = Adversarial(1)
+                    for _ in range(steps):
+                        env.step(env.action_space.sample() if policy == "random" else adversary(env))
+    finally:
+        qp.solve = original
+    return captured
+
+
+def _each(f, items) -> np.ndarray:
+    times = np.empty(len(items))
+    for i, item in enumerate(items):
+        start = time.perf_counter()
+        f(item)
+        times[i] = time.perf_counter() - start
+    return times
+
+
+def _relative(u, reference) -> float:
+    return float(np.linalg.norm(u - reference) / max(1.0, np.linalg.norm(reference)))
+
+
+def qp_section(problems: list[qp.QPProblem]) -> tuple[list[str], dict[str, float]]:
+    exact = [qp.solve(p) for p in problems]
+    active = np.array([len(r.active) > 0 for r in exact])
+    for p in problems[:50]:  # build and warm every cached cvxpy problem shape
+        qp.solve_cvxpy(p)
+    t_ours = _each(qp.solve, problems)
+    t_cvxpy = _each(qp.solve_cvxpy, problems)
+    rows = [("ours (exact active-set, Python floats)", t_ours), ("cvxpy + Clarabel", t_cvxpy)]
+    worst_cvxpy, unsolved = 0.0, 0
+    for problem, mine in zip(problems, exact):
+        reference, _ = qp.solve_cvxpy(problem)
+        if reference is None:
+            unsolved += 1
+        else:
+            worst_cvxpy = max(worst_cvxpy, _relative(mine.u, reference.u))
+    try:
+        import quadprog
+    except ImportError:
+        t_quadprog = None
+    else:
+        # quadprog's own solve on prebuilt arrays (building them in numpy costs more than the solve).
+        arrays = [qp.quadprog_arrays(p) for p in problems]
+        usable = [a for a in arrays if a is not None]
+        t_quadprog = _each(lambda a: quadprog.solve_qp(*a), usable)
+        rows.append(("quadprog (Goldfarb–Idnani in Fortran; its solve only)", t_quadprog))
+        references = [qp.solve_quadprog(p) for p in problems]
+        worst_quadprog = max(
+            (_relative(mine.u, ref[0]) for mine, ref in zip(exact, references) if ref is not None), default=0.0
+        )
+        active_quadprog = np.array([act for act, a in zip(active, arrays) if a is not None])
+    lines = [
+        f"{len(problems)} instances recorded from shielded episodes ({active.mean():.0%} need a correction).",
+        "",
+        "| solver | median µs | 90th percentile µs | median µs, corrected instances | ours is faster by |",
+        "|---|---|---|---|---|",
+    ]
+    for name, t in rows:
+        corrected = t[active_quadprog] if t is t_quadprog else t[active]
+        lines.append(
+            f"| {name} | {np.median(t) * 1e6:.1f} | {np.percentile(t, 90) * 1e6:.1f} "
+            f"| {np.median(corrected) * 1e6:.1f} | {np.median(t) / np.median(t_ours):.1f}x |"
+        )
+    lines += [
+        "",
+        f"Agreement: max |u − u_cvxpy| / max(1, |u|) = {worst_cvxpy:.1e} where Clarabel reports solved "
+        f"(it did not on {unsolved} of {len(problems)})"
+        + (f"; against quadprog {worst_quadprog:.1e}." if t_quadprog is not None else "; quadprog not installed."),
+    ]
+    return lines, {"qp_median_us": np.median(t_ours) * 1e6, "qp_speedup": np.median(t_cvxpy) / np.median(t_ours)}
+
+
+def _stacked(problems: list[qp.QPProblem]) -> QPBatch:
+    """Shield instances of 1–4 hard rows as one batch: rows padded to the widest, masked off."""
+    k = max(len(p.cbf_b) for p in problems)
+    n = len(problems)
+    cbf_a, cbf_b, mask = np.zeros((n, k, 3)), np.zeros((n, k)), np.zeros((n, k), dtype=bool)
+    for i, p in enumerate(problems):
+        cbf_a[i, : len(p.cbf_b)], cbf_b[i, : len(p.cbf_b)], mask[i, : len(p.cbf_b)] = p.cbf_a, p.cbf_b, True
+    return QPBatch(
+        u_proposed=np.array([p.u_proposed for p in problems]),
+        cbf_a=cbf_a,
+        cbf_b=cbf_b,
+        limit=np.array([p.limit for p in problems]),
+        cbf_mask=mask,
+    )
+
+
+def batch_section(problems: list[qp.QPProblem], sizes: tuple[int, ...]) -> tuple[list[str], dict[str, float]]:
+    rng = np.random.default_rng(0)
+    lines = [
+        "| N | µs per batch (median of 5) | µs per QP | fallbacks to the single solver "
+        "| max |u − u_single| / max(1, |u|) |",
+        "|---|---|---|---|---|",
+    ]
+    per_qp = {}
+    for n in sizes:
+        chosen = [problems[i] for i in rng.integers(0, len(problems), n)]
+        batch = _stacked(chosen)
+        result = solve_batch(batch)
+        times = []
+        for _ in range(5):
+            start = time.perf_counter()
+            solve_batch(batch)
+            times.append(time.perf_counter() - start)
+        t = float(np.median(times))
+        worst = max(_relative(result.u[i], qp.solve(p).u) for i, p in enumerate(chosen))
+        per_qp[n] = t / n * 1e6
+        lines.append(f"| {n} | {t * 1e6:,.0f} | {t / n * 1e6:.2f} | {int(result.fallback.sum())} | {worst:.1e} |")
+    return lines, {"batch_us_per_qp": per_qp.get(1024, per_qp[max(per_qp)])}
+
+
+# ----------------------------------------------------------------------------- 3–5: env steps
+def time_env(env_id: str, steps: int, shielded: bool = False, **kwargs) -> float:
+    """Median over 3 repeats of the mean seconds per step (seeded random actions; resets at
+    episode ends are included)."""
+    env = gym.make(env_id, **kwargs)
+    if shielded:
+        env = CBFShield(env)
+    env.action_space.seed(0)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    results = []
+    for _ in range(3):
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+        results.append((time.perf_counter() - start) / steps)
+    return float(np.median(results))
+
+
+def time_vector_env(env_id: str, n: int, steps: int, shielded: bool = False, **kwargs) -> float:
+    """Seconds per sub-env step of the native vector env (seeded random actions)."""
+    envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+    if shielded:
+        envs = VectorCBFShield(envs)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = [rng.uniform(-1, 1, size=(n, 3)).astype(np.float32) for _ in range(min(steps, 10))]
+    for a in actions[:2]:
+        envs.step(a)
+    results = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for i in range(steps):
+            envs.step(actions[i % len(actions)])
+        results.append((time.perf_counter() - start) / (steps * n))
+    return float(np.median(results))
+
+
+def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[str, float]]:
+    pendulum = time_env("Pendulum-v1", sizes.env_steps)
+    env_lines = [
+        f"Pendulum-v1 (gym.make, same run): {pendulum * 1e6:.1f} µs/step.",
+        "",
+        "| env | scenario | µs/step | ratio to Pendulum-v1 |",
+        "|---|---|---|---|",
+    ]
+    vector_lines = [
+        f"N = {sizes.vector_envs} sub-envs, seeded random actions; Pendulum-v1: {pendulum * 1e6:.1f} µs/step.",
+        "",
+        "| env | scenario | µs per sub-env step | ratio to a Pendulum-v1 step |",
+        "|---|---|---|---|",
+    ]
+    worst_env, worst_vector = 0.0, 0.0
+    for env_id in geocbf_gym.ENV_IDS:
+        for scenario in SCENARIO_NAMES:
+            t = time_env(env_id, sizes.env_steps, scenario=scenario)
+            worst_env = max(worst_env, t / pendulum)
+            env_lines.append(f"| {env_id} | {scenario} | {t * 1e6:.1f} | {t / pendulum:.2f} |")
+            tv = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)
+            worst_vector = max(worst_vector, tv / pendulum)
+            vector_lines.append(f"| {env_id} | {scenario} | {tv * 1e6:.2f} | {tv / pendulum:.3f} |")
+    shield_lines = [
+        "Seeded random proposals, paper-moving and random scenarios.",
+        "",
+        "| env | scenario | single env: unshielded µs | shielded µs | ratio "
+        f"| vector env (N = {sizes.vector_envs}): unshielded µs/sub-env | shielded | ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    worst_shield = worst_vector_shield = 0.0
+    for env_id in geocbf_gym.ENV_IDS:
+        for scenario in ("paper-moving", "random"):
+            plain = time_env(env_id, sizes.env_steps // 4, scenario=scenario)
+            shielded = time_env(env_id, sizes.env_steps // 4, shielded=True, scenario=scenario)
+            vplain = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)
+            vshielded = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, shielded=True, scenario=scenario)
+            worst_shield = max(worst_shield, shielded / plain)
+            worst_vector_shield = max(worst_vector_shield, vshielded / vplain)
+            shield_lines.append(
+                f"| {env_id} | {scenario} | {plain * 1e6:.1f} | {shielded * 1e6:.1f} | {shielded / plain:.2f} "
+                f"| {vplain * 1e6:.2f} | {vshielded * 1e6:.2f} | {vshielded / vplain:.2f} |"
+            )
+    env_lines += [
+        "",
+        "Why the single env steps the float path: one RK4 substep of one state through numpy arrays "
+        "(the batched path with a batch of one) against the same code on Python floats.",
+        "",
+        "| system | numpy arrays µs | Python floats µs | floats faster by |",
+        "|---|---|---|---|",
+    ]
+    rng = np.random.default_rng(0)
+    for env_id in geocbf_gym.ENV_IDS:
+        system = gym.make(env_id).unwrapped.system
+        q, v, u = system.random_configuration(rng), np.zeros(3), rng.normal(size=3)
+        x, u_flat = system.flatten_state(q, v), tuple(u.tolist())
+        t_numpy = float(np.median(_each(lambda _, s=system, q=q, v=v, u=u: s.step(q, v, u, 0.01), range(2000))))
+        t_flat = float(np.median(_each(lambda _, s=system, x=x, u=u_flat: s.step_flat(x, u, 0.01), range(2000))))
+        env_lines.append(f"| {system.manifold} | {t_numpy * 1e6:.1f} | {t_flat * 1e6:.1f} | {t_numpy / t_flat:.1f}x |")
+    again = time_env("Pendulum-v1", sizes.env_steps)
+    env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
+    numbers = {
+        "env_ratio": worst_env,
+        "vector_ratio": worst_vector,
+        "shield_ratio": worst_shield,
+        "vector_shield_ratio": worst_vector_shield,
+    }
+    return env_lines, shield_lines, vector_lines, numbers
+
+
+# ----------------------------------------------------------------------------- 6: PPO
+def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
+    from geocbf_gym.train.rl import TrainConfig, train
+
+    lines = [
+        f"PPO, {steps:,} env steps on geocbf/SphericalPendulum-v0 random scenarios, 8 sub-envs, "
+        "the training defaults (env steps and gradient updates both counted).",
+        "",
+        "| vectorization | unshielded steps/s | shielded steps/s | shielded / unshielded "
+        "| violations (shielded, unshielded) |",
+        "|---|---|---|---|---|",
+    ]
+    ratio = None
+    with tempfile.TemporaryDirectory() as folder:
+        for vectorization in ("native", "dummy"):
+            rates, violations = {}, {}
+            for shielded in (False, True):
+                config = TrainConfig(
+                    total_timesteps=steps,
+                    shielded=shielded,
+                    vectorization=vectorization,
+                    checkpoint_every=0,
+                    output=folder,
+                    name=f"{vectorization}-{shielded}",
+                )
+                summary = train(config, progress_bar=False)
+                rates[shielded], violations[shielded] = summary["steps_per_second"], summary["violations"]
+            lines.append(
+                f"| {vectorization} | {rates[False]:,.0f} | {rates[True]:,.0f} | {rates[True] / rates[False]:.2f} "
+                f"| {violations[True]}, {violations[False]} |"
+            )
+            if vectorization == "native":
+                ratio = rates[True] / rates[False]
+    return lines, {"ppo_ratio": ratio}
+
+
+# ----------------------------------------------------------------------------- 7: drift
+def drift(system, steps: int, dt: float = 0.01) -> tuple[float, float, float]:
+    """(final drift, worst sampled drift, seconds) of a fast motion (|v| ≈ 3 rad/s) under an input
+    that flips sign every second, stepped by the float path."""
+    rng = np.random.default_rng(0)
+    q = system.random_configuration(rng)
+    v = 3.0 * rng.normal(size=3) / np.sqrt(3)
+    if system.manifold == "S2":
+        v -= (v @ q) * q
+    x = system.flatten_state(q, v)
+    worst = 0.0
+    start = time.perf_counter()
+    for i in range(steps):
+        sign = 1.0 if (i // 100) % 2 == 0 else -1.0
+        x = system.step_flat(x, (0.5 * sign, -0.3 * sign, 0.2 * sign), dt)
+        if i % 1000 == 0:
+            worst = max(worst, float(system.manifold_drift(*system.unflatten_state(x))))
+    final = float(system.manifold_drift(*system.unflatten_state(x)))
+    return final, max(worst, final), time.perf_counter() - start
+
+
+def drift_section(steps: int) -> tuple[list[str], dict[str, float]]:
+    lines = ["| system | steps | final drift | worst drift (every 1000 steps) | seconds |", "|---|---|---|---|---|"]
+    worst = 0.0
+    for system in (SphericalPendulum(), RigidBodyPendulum()):
+        final, worst_i, elapsed = drift(system, steps)
+        worst = max(worst, worst_i)
+        lines.append(f"| {system.manifold} | {steps:,} | {final:.1e} | {worst_i:.1e} | {elapsed:.0f} |")
+    lines.append("| R3 | — | no manifold constraint (the point mass integrates exactly) | | |")
+    return lines, {"drift": worst}
+
+
+# ----------------------------------------------------------------------------- the report
+def _targets(numbers: dict[str, float]) -> list[str]:
+    rows = [
+        ("one QP, median", "≤ 10 µs", f"{numbers['qp_median_us']:.1f} µs", numbers["qp_median_us"] <= 10),
+        ("one QP vs cvxpy + Clarabel", "≥ 100x", f"{numbers['qp_speedup']:.0f}x", numbers["qp_speedup"] >= 100),
+        (
+            "batched QP at N = 1024, per QP",
+            "≤ 0.5 µs",
+            f"{numbers['batch_us_per_qp']:.2f} µs",
+            numbers["batch_us_per_qp"] <= 0.5,
+        ),
+        ("env step / Pendulum-v1 (worst env)", "≤ 5", f"{numbers['env_ratio']:.2f}", numbers["env_ratio"] <= 5),
+        (
+            "shielded / unshielded step, single env (worst)",
+            "≤ 1.5",
+            f"{numbers['shield_ratio']:.2f}",
+            numbers["shield_ratio"] <= 1.5,
+        ),
+        (
+            "shielded / unshielded step, vector env N = 1024 (worst)",
+            "≤ 1.5",
+            f"{numbers['vector_shield_ratio']:.2f}",
+            numbers["vector_shield_ratio"] <= 1.5,
+        ),
+        (
+            "vector env sub-env step / Pendulum-v1 (worst)",
+            "≤ 0.2",
+            f"{numbers['vector_ratio']:.3f}",
+            numbers["vector_ratio"] <= 0.2,
+        ),
+        ("shielded / unshielded PPO throughput", "≥ 0.8", f"{numbers['ppo_ratio']:.2f}", numbers["ppo_ratio"] >= 0.8),
+        ("manifold drift after the steps above", "≤ 1e-12", f"{numbers['drift']:.1e}", numbers["drift"] <= 1e-12),
+    ]
+    lines = ["| target (DESIGN.md) | budget | measured | met |", "|---|---|---|---|"]
+    lines += [
+        f"| {name} | {budget} | {measured} | {'yes' if met else '**no**'} |" for name, budget, measured, met in rows
+    ]
+    return lines
+
+
+def run(sizes: Sizes, progress=print) -> str:
+    """Run every section and return the Markdown report."""
+    started = time.perf_counter()
+    numbers: dict[str, float] = {}
+    progress("recording QP instances from shielded episodes ...")
+    problems = record_instances(sizes.record_steps)
+    progress("timing one QP: ours, cvxpy + Clarabel, quadprog ...")
+    qp_lines, n = qp_section(problems)
+    numbers |= n
+    progress("timing batched QPs ...")
+    batch_lines, n = batch_section(problems, sizes.batch_sizes)
+    numbers |= n
+    progress("timing env steps, the shield and the vector envs ...")
+    env_lines, shield_lines, vector_lines, n = env_sections(sizes)
+    numbers |= n
+    progress("timing PPO training, shielded and unshielded ...")
+    ppo_lines, n = ppo_section(sizes.ppo_steps)
+    numbers |= n
+    progress("integrating 10^6 steps for the drift ...")
+    drift_lines, n = drift_section(sizes.drift_steps)
+    numbers |= n
+    sections = [
+        "# Benchmarks",
+        "",
+        f"`geocbf benchmark`, {time.strftime('%Y-%m-%d')}, {time.perf_counter() - started:.0f} s.",
+        f"Machine: {machine()}.",
+        "Every ratio compares numbers measured in this one run.",
+        "",
+        "## Targets",
+        "",
+        *_targets(numbers),
+        "",
+        "## 1. One QP",
+        "",
+        *qp_lines,
+        "",
+        "## 2. Batched QP (control/batch_qp.py)",
+        "",
+        *batch_lines,
+        "",
+        "## 3. Env step against Pendulum-v1",
+        "",
+        *env_lines,
+        "",
+        "## 4. Shield cost",
+        "",
+        *shield_lines,
+        "",
+        "## 5. Native vector env",
+        "",
+        *vector_lines,
+        "",
+        "## 6. PPO training throughput",
+        "",
+        *ppo_lines,
+        "",
+        "## 7. Manifold drift",
+        "",
+        *drift_lines,
+    ]
+    return "\n".join(sections) + "\n"
