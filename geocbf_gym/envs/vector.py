@@ -243,11 +243,15 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 f"sub-envs {ended} ended; with autoreset_mode=DISABLED reset them with options={{'reset_mask': mask}}"
             )
         stepping = ~resetting
+        all_stepping = not resetting.any()
         u = self._limit[:, None] * a
         x, g_min = self._integrate(u)
         # Commit only after the whole step succeeded (a failure above leaves the state as it was).
-        self._x[:, stepping] = x[:, stepping]
-        self._steps[stepping] += 1
+        if all_stepping:
+            self._x, self._steps = x, self._steps + 1
+        else:
+            self._x[:, stepping] = x[:, stepping]
+            self._steps[stepping] += 1
         violation = np.min(g_min, axis=1) < 0.0
         for i in np.flatnonzero(resetting):
             self._reset_one(int(i), None, None)
@@ -271,7 +275,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 "u": u,
             }
             for key, value in step_info.items():
-                info[key] = np.where(_column(stepping, value), value, np.zeros_like(value))
+                info[key] = value if all_stepping else np.where(_column(stepping, value), value, np.zeros_like(value))
                 info[f"_{key}"] = stepping.copy()
         if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
             info["final_obs"] = np.full(self.num_envs, None, dtype=object)
@@ -368,14 +372,18 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             self._active[i, slot] = used
         self._reference[i] = scenario.reference
 
-    def _constraints(self, x, t: np.ndarray) -> np.ndarray:
+    def _constraints(self, x, t: np.ndarray, regions: RegionSamples | None = None) -> np.ndarray:
         """g (N, K) of the rows x at times t (N,), unused slots +inf (never the min):
-        ``psi_flat`` on the rows broadcast against the (N, K) rows of the centres."""
-        times = np.repeat(t, self._slots)
+        ``psi_flat`` on the rows broadcast against the (N, K) rows of the centres.  Without
+        ``regions`` (samples at t), only the centres' and radii's values are computed."""
         shape = (self.num_envs, self._slots)
-        centre = self._centres.values(times).reshape((*shape, -1))
-        radius = self._radii.values(times).reshape(shape)
-        psi = self.system.psi_flat([row[:, None] for row in x], np.moveaxis(centre, -1, 0))
+        if regions is None:
+            times = np.repeat(t, self._slots)
+            centre = self._centres.values(times).reshape((*shape, -1))
+            radius = self._radii.values(times).reshape(shape)
+        else:
+            centre, radius = regions.centre.value.reshape((*shape, -1)), regions.radius[0]
+        psi = self.system.psi_flat(x[:, :, None], np.moveaxis(centre, -1, 0))
         return np.where(self._active, self._sign * (radius - psi), np.inf)
 
     def _integrate(self, u: np.ndarray):
@@ -391,16 +399,16 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         uniform = bool(np.all(substeps == substeps[0]))
         g_min = None
         for i in range(1, int(substeps.max()) + 1):
-            x_next = system.step_flat(x, u_rows, dt)
+            x_next = system.step_rows(x, u_rows, dt)
             g = self._constraints(x_next, t0 + i * dt)
             if uniform:
                 x = x_next
                 g_min = g if g_min is None else np.minimum(g_min, g)
             else:  # sub-envs that took all their substeps hold their state and g_min
                 moving = i <= substeps
-                x = [np.where(moving, new, old) for new, old in zip(x_next, x)]
+                x = np.where(moving, x_next, x)
                 g_min = g if g_min is None else np.where(moving[:, None], np.minimum(g_min, g), g_min)
-        return np.array(x), g_min
+        return x, g_min
 
     def _observe(self):
         """The observation of every sub-env and g (N, K): the single env's ``_observation``
@@ -408,8 +416,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         n, k = self.num_envs, self._slots
         t = self.time
         x = self._x
-        g = self._constraints(x, t)
         regions = self.regions_at(t)
+        g = self._constraints(x, t, regions)
         reference = self.reference_at(t)
         ref_value = reference.value.reshape(n, -1).T
         tracking = self.system.error_kinematics_flat(x, (ref_value, reference.rate.T, reference.accel.T))

@@ -190,6 +190,19 @@ class ManifoldSystem(abc.ABC):
         sixth = dt / 6.0
         return self.project_flat([a + sixth * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)])
 
+    def step_rows(self, x: np.ndarray, u, dt) -> np.ndarray:
+        """:meth:`step_flat` on a 2-D array of component rows (state_size, N), with one step
+        length per column: the same operations in the same order, each on a whole array, so every
+        column gets the float path's bits (what the vector envs step)."""
+        f = self.derivative_flat
+        half = 0.5 * dt
+        k1 = np.array(f(x, u))
+        k2 = np.array(f(x + half * k1, u))
+        k3 = np.array(f(x + half * k2, u))
+        k4 = np.array(f(x + dt * k3, u))
+        sixth = dt / 6.0
+        return np.array(self.project_flat(x + sixth * (k1 + 2.0 * (k2 + k3) + k4)))
+
     @abc.abstractmethod
     def manifold_drift(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Distance of the state from the manifold (|‖q‖ − 1| on S², ‖RᵀR − I‖ on SO(3))."""

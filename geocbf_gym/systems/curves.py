@@ -361,13 +361,14 @@ class CurveStack:
         if self._fixed is None:
             self._fixed = self._evaluate(self._params, np.zeros(self.size), True)
             self._moving = np.flatnonzero(~self._constant)
+            self._moving_params = {name: p[self._moving] for name, p in self._params.items()}
         moving = self._moving
         if len(moving) == 0:
             return self._fixed
         t = np.broadcast_to(t, (self.size,))
         if len(moving) == self.size:
             return self._evaluate(self._params, t, derivatives)
-        part = self._evaluate({name: p[moving] for name, p in self._params.items()}, t[moving], derivatives)
+        part = self._evaluate(self._moving_params, t[moving], derivatives)
         parts = []
         for whole, values in zip(self._fixed, part if derivatives else part[:1]):
             whole = whole.copy()

@@ -76,10 +76,10 @@ class RigidBodyPendulum(ManifoldSystem):
         # Newton–Schulz steps R ← R(3I − RᵀR)/2 toward the polar factor.  Convergence is
         # quadratic (error ε → about ¾ε²), so one step takes an RK4 drift of ε ≤ 1e-8 to rounding;
         # a second is taken only after a fast, coarse step left a larger drift.  M = RᵀR is
-        # symmetric.  On component rows (a batch) each rotation stops after its own last step.
+        # symmetric.
+        if isinstance(x[0], np.ndarray):
+            return self._project_rows(x)
         a, b, c, d, e, f, g, h, i = x[:9]
-        batched = isinstance(a, np.ndarray)
-        done = np.zeros(np.shape(a), dtype=bool) if batched else False
         for _ in range(_MAX_PROJECTION_STEPS):
             m00 = a * a + d * d + g * g
             m11 = b * b + e * e + h * h
@@ -89,7 +89,7 @@ class RigidBodyPendulum(ManifoldSystem):
             m12 = b * c + e * f + h * i
             n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
             n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
-            new = (
+            a, b, c, d, e, f, g, h, i = (
                 a * n00 + b * n01 + c * n02,
                 a * n01 + b * n11 + c * n12,
                 a * n02 + b * n12 + c * n22,
@@ -100,19 +100,27 @@ class RigidBodyPendulum(ManifoldSystem):
                 g * n01 + h * n11 + i * n12,
                 g * n02 + h * n12 + i * n22,
             )
-            if not batched:
-                a, b, c, d, e, f, g, h, i = new
-                if max(abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)) < _ONE_STEP_DRIFT:
-                    break
-                continue
-            a, b, c, d, e, f, g, h, i = (
-                np.where(done, old, updated) for old, updated in zip((a, b, c, d, e, f, g, h, i), new)
-            )
-            drift = np.maximum.reduce([abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)])
-            done = done | (drift < _ONE_STEP_DRIFT)
-            if done.all():
+            if max(abs(m00 - 1.0), abs(m11 - 1.0), abs(m22 - 1.0), abs(m01), abs(m02), abs(m12)) < _ONE_STEP_DRIFT:
                 break
         return [a, b, c, d, e, f, g, h, i, *x[9:]]
+
+    def _project_rows(self, x):
+        """project_flat on component rows: the same sums in the same order, written on (3, 3, N)
+        arrays (R[i, j] is row 3i + j), and each rotation stops after its own last step."""
+        R = np.array(x[:9]).reshape((3, 3, *np.shape(x[0])))
+        eye = np.eye(3).reshape((3, 3) + (1,) * (R.ndim - 2))
+        done = np.zeros(R.shape[2:], dtype=bool)
+        for _ in range(_MAX_PROJECTION_STEPS):
+            # M[j, k] = Σ_i R[i, j] R[i, k], i in order (project_flat's m_jk).
+            M = R[0][:, None] * R[0][None, :] + R[1][:, None] * R[1][None, :] + R[2][:, None] * R[2][None, :]
+            N = 1.5 * eye - 0.5 * M  # 1.5 − 0.5 m on the diagonal, −0.5 m off it
+            # (R N)[i, j] = Σ_k R[i, k] N[k, j], k in order.
+            new = R[:, 0, None] * N[0] + R[:, 1, None] * N[1] + R[:, 2, None] * N[2]
+            R = np.where(done, R, new)
+            done = done | (np.max(np.abs(M - eye), axis=(0, 1)) < _ONE_STEP_DRIFT)
+            if done.all():
+                break
+        return [*R.reshape((9, *R.shape[2:])), *x[9:]]
 
     def psi_flat(self, x, c):
         # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2, written out (hot path).

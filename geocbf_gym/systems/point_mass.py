@@ -48,6 +48,9 @@ class PointMass(ManifoldSystem):
             x[5] + s * u[2],
         ]
 
+    def step_rows(self, x, u, dt):
+        return np.array(self.step_flat(x, u, dt))  # the closed form is already one operation per row
+
     def project_flat(self, x):
         return x
 
