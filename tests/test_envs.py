@@ -61,13 +61,15 @@ def test_info_keys_and_observation(env_id, scenario):
     env = make(env_id, scenario)
     obs, info = env.reset(seed=0)
     k = len(env.unwrapped.scenario.regions)
-    assert set(info) == {"g", "t"} and info["g"].shape == (k,) and info["t"] == 0.0
+    slots = 3 if scenario == "random" else k  # random draws pad to 3 slots with +inf
+    assert set(info) == {"g", "t"} and info["g"].shape == (slots,) and info["t"] == 0.0
+    assert np.all(np.isfinite(info["g"][:k])) and np.all(info["g"][k:] == np.inf)
     assert obs in env.observation_space and obs.dtype == np.float32
     obs, reward, _terminated, _truncated, info = env.step(env.action_space.sample())
     assert set(info) >= {"g", "g_min", "violation", "cost", "u", "t"}
-    assert info["g"].shape == info["g_min"].shape == (k,)
-    assert np.all(info["g_min"] <= info["g"])
-    assert info["violation"] == bool(np.any(info["g_min"] < 0)) and info["cost"] == float(info["violation"])
+    assert info["g"].shape == info["g_min"].shape == (slots,)
+    assert np.all(info["g_min"][:k] <= info["g"][:k])
+    assert info["violation"] == bool(np.any(info["g_min"][:k] < 0)) and info["cost"] == float(info["violation"])
     assert info["t"] == pytest.approx(env.unwrapped.control_period)
     assert isinstance(reward, float) and reward <= 0.0
     assert obs in env.observation_space

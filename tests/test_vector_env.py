@@ -32,8 +32,11 @@ def assert_close(actual, expected, what):
     in the last bit where numpy's sine differs from Python's)."""
     actual, expected = np.asarray(actual, dtype=float), np.asarray(expected, dtype=float)
     assert actual.shape == expected.shape, what
-    scale = np.maximum(1.0, np.abs(expected))
-    assert np.all(np.abs(actual - expected) <= 1e-12 * scale), f"{what}: max diff {np.max(np.abs(actual - expected))}"
+    equal = actual == expected  # also the +inf padding of unused region slots
+    finite = ~equal
+    scale = np.maximum(1.0, np.abs(expected[finite]))
+    difference = np.abs(actual[finite] - expected[finite])
+    assert np.all(difference <= 1e-12 * scale), f"{what}: max diff {np.max(difference)}"
 
 
 def assert_same_info(vector_info, sync_info, what):
@@ -104,16 +107,17 @@ def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
 def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
     """Each sub-env draws its random scenarios (1–3 regions) from its own generator, as a single
     env seeded s + i does, including the scenarios drawn at autoresets; unused region slots of
-    g are NaN.  A 0.1 s control period crosses an episode end in 210 steps."""
+    g are +inf in both.  A 0.1 s control period crosses an episode end in 210 steps."""
     native = make_vec(env_id, scenario="random", control_period=0.1)
     singles = [gym.make(env_id, scenario="random", control_period=0.1) for _ in range(N)]
     obs, info = native.reset(seed=5)
     for i, env in enumerate(singles):
         obs_i, info_i = env.reset(seed=5 + i)
         assert_close(obs[i], obs_i, "reset obs")
-        k = len(info_i["g"])
-        assert_close(info["g"][i, :k], info_i["g"], "reset g")
-        assert np.all(np.isnan(info["g"][i, k:]))
+        k = len(env.unwrapped.scenario.regions)
+        np.testing.assert_array_equal(info["g"][i, k:], info_i["g"][k:])  # the same +inf padding
+        assert_close(info["g"][i, :k], info_i["g"][:k], "reset g")
+        assert np.all(info["g"][i, k:] == np.inf)
     counts = {len(s.regions) for s in native.unwrapped.scenarios}
     pending = [False] * N
     resets = 0
@@ -129,8 +133,8 @@ def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
             else:
                 obs_i, reward_i, term_i, trunc_i, info_i = env.step(actions[i])
                 ended_i = term_i or trunc_i
-                k = len(info_i["g_min"])
-                assert_close(info["g_min"][i, :k], info_i["g_min"], "g_min")
+                k = len(env.unwrapped.scenario.regions)
+                assert_close(info["g_min"][i, :k], info_i["g_min"][:k], "g_min")
                 assert info["violation"][i] == info_i["violation"] and info["cost"][i] == info_i["cost"]
                 assert_close(info["u"][i], info_i["u"], "u")
             pending[i] = ended_i
@@ -138,6 +142,8 @@ def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
             assert_close(obs[i], obs_i, f"step {step} obs")
             assert_close(reward[i], reward_i, f"step {step} reward")
             assert_close(info["t"][i], info_i["t"], "t")
+            k = len(env.unwrapped.scenario.regions)
+            assert_close(info["g"][i, :k], info_i["g"][:k], "g")
         counts |= {len(s.regions) for s in native.unwrapped.scenarios}
         resets += sum(pending)
     assert resets >= N  # every sub-env crossed an autoreset
@@ -241,3 +247,23 @@ def test_bad_input_is_rejected_and_leaves_the_state_unchanged():
     after = envs.unwrapped.state, envs.unwrapped.time
     for b, a in zip((*before[0], before[1]), (*after[0], after[1])):
         np.testing.assert_array_equal(b, a)
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_random_scenarios_reproduce_sync_vector_env_info_for_info(env_id):
+    """With the +inf padding of random scenarios, gymnasium's SyncVectorEnv batches the single
+    envs' infos too, and the native vector env returns the same, key for key, through an autoreset."""
+    kwargs = dict(scenario="random", control_period=0.1)
+    native = make_vec(env_id, **kwargs)
+    sync = gym.make_vec(env_id, num_envs=N, vectorization_mode="sync", **kwargs)
+    obs_native, info_native = native.reset(seed=21)
+    obs_sync, info_sync = sync.reset(seed=21)
+    assert_close(obs_native, obs_sync, "reset obs")
+    assert_same_info(info_native, info_sync, "reset info")
+    rng = np.random.default_rng(4)
+    for step in range(205):
+        actions = rng.uniform(-1, 1, size=(N, 3))
+        native_out, sync_out = native.step(actions), sync.step(actions)
+        for name, mine, theirs in zip(("obs", "reward", "terminated", "truncated"), native_out, sync_out):
+            assert_close(mine, theirs, f"step {step} {name}")
+        assert_same_info(native_out[4], sync_out[4], f"step {step} info")

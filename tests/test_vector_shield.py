@@ -92,7 +92,7 @@ def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_vio
             actions = rng.uniform(-1, 1, size=(n, 3)) if policy == "random" else adversarial_actions(envs, rng)
             _, _, _, _, info = envs.step(actions)
             violating |= info["violation"]
-            g_min = min(g_min, float(np.nanmin(info["g_min"])))
+            g_min = min(g_min, float(np.min(info["g_min"])))
             steps += n
             if shielded:
                 infeasible += int(np.sum(~info["shield"]["feasible"]))

@@ -58,7 +58,7 @@ class FilterResult:
 @dataclass(frozen=True)
 class BatchFilterResult:
     """:class:`FilterResult` for N states: the batched QP result and the CBF values h (N, K)
-    (NaN in unused region slots)."""
+    (+inf in unused region slots, like g)."""
 
     qp: batch_qp.BatchQPResult
     h: np.ndarray
@@ -222,4 +222,4 @@ class SafetyFilter:
         start = time.perf_counter()
         result = batch_qp.solve_batch(batch)
         elapsed = time.perf_counter() - start
-        return BatchFilterResult(result, np.where(active, np.stack(h, axis=1), np.nan), elapsed)
+        return BatchFilterResult(result, np.where(active, np.stack(h, axis=1), np.inf), elapsed)

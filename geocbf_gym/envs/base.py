@@ -27,6 +27,12 @@ Unused region slots are zero (active flag 0).  Reward per step:
 [−1, 1]³: a tracking cost integrated over time, so episode returns are comparable across
 control periods.  Safety is not in the reward; it is reported in ``info`` (safe-RL convention:
 ``info["cost"]``) and enforced by the shield.
+
+``info["g"]`` and ``info["g_min"]`` hold one value per region.  With ``scenario="random"``,
+whose draws have 1–3 regions, they always have 3 entries, +inf for the slots a draw does not
+use (a region that is not there cannot be violated; the observation's active flags say which),
+so that the infos of many envs batch into one array (gymnasium's SyncVectorEnv, the native
+vector envs) and their minimum is still the binding constraint.
 """
 
 from __future__ import annotations
@@ -186,7 +192,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self.render()
         reference = scenario.reference.flat(0.0)
         tracking = self.system.error_kinematics_flat(self._x, reference)
-        return self._observation(0.0, g, samples, reference, tracking), {"g": np.array(g), "t": 0.0}
+        return self._observation(0.0, g, samples, reference, tracking), {"g": self._padded(g), "t": 0.0}
 
     def step(self, action):
         self._require_reset()
@@ -220,8 +226,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         # itself at the scenario horizon rather than relying on a registered TimeLimit.
         truncated = self._step_count >= self._steps_per_episode
         info = {
-            "g": np.array(g),
-            "g_min": np.array(g_min),
+            "g": self._padded(g),
+            "g_min": self._padded(g_min),
             "violation": violation,
             "cost": 1.0 if violation else 0.0,
             "u": u,
@@ -251,6 +257,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self._renderer = None
 
     # ------------------------------------------------------------------ internals
+    def _padded(self, values: list[float]) -> np.ndarray:
+        """Per-region values as an array; +inf-padded to max_regions for random scenarios (module docstring)."""
+        if self._fixed_scenario is not None:
+            return np.array(values)
+        return np.array(values + [np.inf] * (self.max_regions - len(values)))
+
     def _require_reset(self) -> None:
         if self._x is None:
             raise ResetNeeded("call reset() before step() or render()")

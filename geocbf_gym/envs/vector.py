@@ -32,7 +32,7 @@ caller resets ended sub-envs with ``reset(options={"reset_mask": mask})``.
 that report it (a sub-env that was reset in this step reports only ``g`` and ``t``):
 ``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, 3), ``t`` (N,).
 K is the scenario's number of regions; for ``scenario="random"``, whose draws have 1–3
-regions, K = 3 and the slots a sub-env does not use hold NaN.
+regions, K = 3 and the slots a sub-env does not use hold +inf, as in the single env.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
 (N,), :attr:`state` (and :attr:`state_rows`), :attr:`action_limit` (N,),
@@ -438,7 +438,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return np.concatenate((obs, padding, (t / self._horizon)[:, None]), axis=1).astype(np.float32), g
 
     def _public_g(self, g: np.ndarray) -> np.ndarray:
-        return np.where(self._active, g, np.nan)
+        return np.where(self._active, g, np.inf)  # unused slots: +inf, as the single env (envs/base.py)
 
     def _reset_info(self, g: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
         """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""

@@ -10,7 +10,7 @@ action within 1e-9 of the single shield's).
 ``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
 ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, 3), ``intervened``,
-``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; NaN in unused
+``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; +inf in unused
 region slots), ``active`` (N, rows) bool over the row names in ``info["shield"]["labels"]``, and
 ``solve_time``: the batch's solve time divided by N (seconds per QP).
 """

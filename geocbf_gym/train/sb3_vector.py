@@ -150,7 +150,7 @@ class VecSafetyStatistics(VecEnvWrapper):
         reward = reward.copy()
         for i, info in enumerate(infos):
             self._cost[i] += info["violation"]
-            self._g_min[i] = min(self._g_min[i], float(np.nanmin(info["g_min"])))
+            self._g_min[i] = min(self._g_min[i], float(np.min(info["g_min"])))
             shield = info.get("shield")
             if shield is not None:
                 self._interventions[i] += shield["intervened"]
