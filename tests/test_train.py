@@ -151,6 +151,7 @@ def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
         env_id="geocbf/PointMass3D-v0",
         total_timesteps=2048,
         n_envs=2,
+        vectorization="native",
         net_arch=[8],
         checkpoint_every=0,
         output=str(tmp_path),

@@ -13,8 +13,8 @@ machines are noisy; absolute times move with the load).  Sections:
    both, seeded random actions).
 4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024).
 5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
-6. **PPO throughput**: env steps per second of shielded against unshielded PPO training through
-   the native vector env (8 sub-envs, the training defaults).
+6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
+   the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
 7. **Manifold drift** after 10⁶ integrator steps (the float path the envs step).
 
 ``--quick`` shrinks every size (a smoke run; its numbers are not the budget's).
@@ -320,20 +320,20 @@ def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
     from geocbf_gym.train.rl import TrainConfig, train
 
     lines = [
-        f"PPO, {steps:,} env steps on geocbf/SphericalPendulum-v0 random scenarios, 8 sub-envs, "
-        "the training defaults (env steps and gradient updates both counted).",
+        f"PPO, {steps:,} env steps on geocbf/SphericalPendulum-v0 random scenarios, the training defaults "
+        "otherwise (env steps and gradient updates both counted).",
         "",
-        "| vectorization | unshielded steps/s | shielded steps/s | shielded / unshielded "
-        "| violations (shielded, unshielded) |",
+        "| envs | unshielded steps/s | shielded steps/s | shielded / unshielded | violations (shielded, unshielded) |",
         "|---|---|---|---|---|",
     ]
     ratio = None
     with tempfile.TemporaryDirectory() as folder:
-        for vectorization in ("native", "dummy"):
+        for vectorization, n_envs in (("native", 64), ("dummy", 8)):
             rates, violations = {}, {}
             for shielded in (False, True):
                 config = TrainConfig(
                     total_timesteps=steps,
+                    n_envs=n_envs,
                     shielded=shielded,
                     vectorization=vectorization,
                     checkpoint_every=0,
@@ -343,8 +343,8 @@ def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
                 summary = train(config, progress_bar=False)
                 rates[shielded], violations[shielded] = summary["steps_per_second"], summary["violations"]
             lines.append(
-                f"| {vectorization} | {rates[False]:,.0f} | {rates[True]:,.0f} | {rates[True] / rates[False]:.2f} "
-                f"| {violations[True]}, {violations[False]} |"
+                f"| {vectorization}, {n_envs} envs | {rates[False]:,.0f} | {rates[True]:,.0f} "
+                f"| {rates[True] / rates[False]:.2f} | {violations[True]}, {violations[False]} |"
             )
             if vectorization == "native":
                 ratio = rates[True] / rates[False]

@@ -122,10 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--n-envs", type=int, default=8, help="parallel envs for PPO (default: %(default)s)")
     train.add_argument(
         "--vectorization",
-        choices=("native", "dummy"),
-        default="native",
-        help="native: one vector env with the batched shield; dummy: SB3 DummyVecEnv of single envs "
-        "(default: %(default)s)",
+        choices=("auto", "native", "dummy"),
+        default="auto",
+        help="native: one vector env with the batched shield; dummy: SB3 DummyVecEnv of single envs; "
+        "auto: native from 16 envs on (default: %(default)s)",
     )
     train.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
     train.add_argument(

@@ -10,12 +10,15 @@ c ≥ 0, default 0) can be added to the reward to teach it to propose safe actio
 Observations and returns are normalised by SB3's ``VecNormalize`` during training; its
 statistics are saved beside the model (``vecnormalize.pkl``) and applied at evaluation.
 
-**Vectorisation.**  By default (``vectorization="native"``) the ``n_envs`` training envs are one
-native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shielded by
+**Vectorisation.**  ``vectorization="native"`` makes the ``n_envs`` training envs one native
+vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shielded by
 :class:`~geocbf_gym.shields.VectorCBFShield` (all QPs at once) and handed to SB3 through
-:class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv`; ``vectorization="dummy"`` builds SB3's
-``DummyVecEnv`` of single shielded envs instead (one ``monitor_<i>`` file per env).  Both give
-the learner the same observations, rewards and infos.
+:class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv` (one ``monitor_vector`` file);
+``"dummy"`` builds SB3's ``DummyVecEnv`` of single shielded envs (one ``monitor_<i>`` file per
+env).  Both give the learner the same observations, rewards and infos (tests/test_train.py).
+A native step costs about 1 ms of numpy overhead whatever N, so it pays from about 16 envs on
+(measured, shielded S²: 258 µs per sub-env at N = 8 against 145 µs for single envs; 79 against
+254 at N = 32); the default ``"auto"`` picks native from ``NATIVE_FROM_ENVS`` envs on.
 
 Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
 in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
@@ -37,7 +40,8 @@ import geocbf_gym
 from geocbf_gym.shields import CBFShield
 
 ALGORITHMS = ("ppo", "sac")
-VECTORIZATIONS = ("native", "dummy")
+VECTORIZATIONS = ("auto", "native", "dummy")
+NATIVE_FROM_ENVS = 16  # "auto": the native vector env from this many envs on (module docstring)
 NORMALIZATION_FILE = "vecnormalize.pkl"  # observation statistics the policy was trained with
 EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
 
@@ -58,9 +62,9 @@ class TrainConfig:
     """Environment steps over all envs."""
     n_envs: int = 8
     """Parallel envs; SAC uses 1."""
-    vectorization: str = "native"
+    vectorization: str = "auto"
     """"native": one native vector env with the batched shield; "dummy": SB3's DummyVecEnv of
-    single envs (module docstring)."""
+    single envs; "auto": native from ``NATIVE_FROM_ENVS`` envs on (module docstring)."""
     seed: int = 0
     """Seed of the learner and of the envs (env i gets seed + i)."""
     intervention_penalty: float = 0.0
@@ -88,6 +92,11 @@ class TrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.intervention_penalty < 0:
             raise ValueError(f"intervention_penalty must be >= 0, got {self.intervention_penalty}")
+
+    @property
+    def uses_native_vector_env(self) -> bool:
+        n_envs = self.n_envs if self.algorithm == "ppo" else 1
+        return self.vectorization == "native" or (self.vectorization == "auto" and n_envs >= NATIVE_FROM_ENVS)
 
     @property
     def run_name(self) -> str:
@@ -238,7 +247,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
     n_envs = config.n_envs if config.algorithm == "ppo" else 1
 
-    if config.vectorization == "native":
+    if config.uses_native_vector_env:
         venv = make_vector_env(
             config.env_id,
             config.scenario,

@@ -1,0 +1,45 @@
+"""``geocbf benchmark``: a quick run measures every section and writes the Markdown report.
+
+The numbers of a quick run are not the budget's (its sizes are tiny); the budget is read from a
+full run (results/benchmarks.md).  Speed is never asserted here."""
+
+import re
+
+from geocbf_gym.train import benchmark
+from geocbf_gym.train.cli import main
+
+
+def test_quick_benchmark_writes_every_section_with_the_targets(tmp_path, capsys):
+    output = tmp_path / "benchmarks.md"
+    assert main(["benchmark", "--quick", "--output", str(output)]) == 0
+    report = output.read_text()
+    for heading in (
+        "## Targets",
+        "## 1. One QP",
+        "## 2. Batched QP",
+        "## 3. Env step against Pendulum-v1",
+        "## 4. Shield cost",
+        "## 5. Native vector env",
+        "## 6. PPO training throughput",
+        "## 7. Manifold drift",
+    ):
+        assert heading in report, heading
+    assert "cores" in report and "Machine:" in report
+    # Every target row carries a measured number and a verdict.
+    targets = report.split("## Targets")[1].split("## 1.")[0]
+    rows = [line for line in targets.splitlines() if line.startswith("| ") and "budget" not in line]
+    assert len(rows) == 9 and all(re.search(r"\| (yes|\*\*no\*\*) \|$", row) for row in rows)
+    # The shielded training runs had no violation; the unshielded ones did.
+    for line in report.split("## 6.")[1].split("## 7.")[0].splitlines():
+        if line.startswith("| native") or line.startswith("| dummy"):
+            shielded, unshielded = (int(x) for x in line.rsplit("|", 2)[1].split(","))
+            assert shielded == 0 and unshielded > 0
+    # The QP answers agree with the references to the documented tolerances.
+    assert re.search(r"Clarabel reports solved .*; against quadprog \d\.\de-1[0-9]", report)
+
+
+def test_sizes_quick_is_smaller_everywhere():
+    full, quick = benchmark.Sizes(), benchmark.Sizes.quick()
+    for field in ("record_steps", "env_steps", "vector_envs", "vector_steps", "ppo_steps", "drift_steps"):
+        assert getattr(quick, field) < getattr(full, field)
+    assert full.batch_sizes == (1, 64, 1024, 8192)
