@@ -150,3 +150,19 @@ def test_env_without_the_model_is_rejected():
 def test_invalid_gains_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
         CBFShield(gym.make("geocbf/PointMass3D-v0"), **kwargs)
+
+
+def test_sync_vector_env_of_shielded_random_envs_batches_the_reports():
+    """Random draws have 1–3 regions; the per-region entries (g, g_min, h) are padded to 3 slots
+    with +inf, so gymnasium's SyncVectorEnv of shielded single envs batches their infos."""
+    envs = gym.make_vec(
+        "geocbf/SphericalPendulum-v0", num_envs=4, vectorization_mode="sync", wrappers=[CBFShield], scenario="random"
+    )
+    envs.reset(seed=3)
+    for _ in range(20):
+        *_, info = envs.step(envs.action_space.sample())
+    assert info["g"].shape == info["g_min"].shape == info["shield"]["h"].shape == (4, 3)
+    counts = [len(env.unwrapped.scenario.regions) for env in envs.envs]
+    assert min(counts) < 3  # the batch mixes draws with different numbers of regions
+    for i, k in enumerate(counts):
+        assert np.all(np.isfinite(info["shield"]["h"][i, :k])) and np.all(info["shield"]["h"][i, k:] == np.inf)

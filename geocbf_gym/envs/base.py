@@ -153,6 +153,14 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         """Physical input per unit action (N, normalised input or N·m)."""
         return self.scenario.action_limit
 
+    def per_region(self, values) -> np.ndarray:
+        """Per-region values (g, g_min, a shield's h) as ``info`` reports them: an array, +inf-padded
+        to ``max_regions`` slots for random scenarios (module docstring)."""
+        values = list(values)
+        if self._fixed_scenario is not None:
+            return np.array(values, dtype=float)
+        return np.array(values + [np.inf] * (self.max_regions - len(values)), dtype=float)
+
     def constraint_values(self, q: np.ndarray, t: float) -> np.ndarray:
         """g_i(t, q) for every region of the current scenario, shape (k,)."""
         return np.array([region.g(self.system, q, t) for region in self.scenario.regions])
@@ -192,7 +200,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self.render()
         reference = scenario.reference.flat(0.0)
         tracking = self.system.error_kinematics_flat(self._x, reference)
-        return self._observation(0.0, g, samples, reference, tracking), {"g": self._padded(g), "t": 0.0}
+        return self._observation(0.0, g, samples, reference, tracking), {"g": self.per_region(g), "t": 0.0}
 
     def step(self, action):
         self._require_reset()
@@ -226,8 +234,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         # itself at the scenario horizon rather than relying on a registered TimeLimit.
         truncated = self._step_count >= self._steps_per_episode
         info = {
-            "g": self._padded(g),
-            "g_min": self._padded(g_min),
+            "g": self.per_region(g),
+            "g_min": self.per_region(g_min),
             "violation": violation,
             "cost": 1.0 if violation else 0.0,
             "u": u,
@@ -257,11 +265,6 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self._renderer = None
 
     # ------------------------------------------------------------------ internals
-    def _padded(self, values: list[float]) -> np.ndarray:
-        """Per-region values as an array; +inf-padded to max_regions for random scenarios (module docstring)."""
-        if self._fixed_scenario is not None:
-            return np.array(values)
-        return np.array(values + [np.inf] * (self.max_regions - len(values)))
 
     def _require_reset(self) -> None:
         if self._x is None:

@@ -29,7 +29,8 @@ counter ``infeasible`` grows; the proposed action is never passed through silent
 ``info["shield"]`` holds ``u_proposed`` and ``u_safe`` (physical inputs), ``intervened``,
 ``correction`` (|u_safe − u_proposed|), ``slack`` (the CLF slack δ), ``feasible``, ``active``
 (labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
-sample), ``kkt_residual`` and ``solve_time`` (seconds).
+sample, one per region slot as ``info["g"]``), ``kkt_residual`` and ``solve_time`` (seconds).
+Gymnasium's SyncVectorEnv batches these reports too (``wrappers=[CBFShield]``).
 """
 
 from __future__ import annotations
@@ -181,7 +182,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "slack": result.qp.slack,
             "feasible": result.qp.feasible,
             "active": result.qp.active,
-            "h": result.barriers.h,
+            "h": model.per_region(result.barriers.h) if hasattr(model, "per_region") else result.barriers.h,
             "kkt_residual": result.qp.kkt_residual,
             "solve_time": result.solve_seconds,
         }
