@@ -50,8 +50,8 @@ BACKENDS = ("active-set", "cvxpy")
 class FilterResult:
     qp: qp.QPResult
     barriers: BarrierRows
-    lyapunov: LyapunovRow
-    feedforward: np.ndarray  # u_ff of the reference at this state
+    lyapunov: LyapunovRow | None  # None when neither the CLF row nor u_ff was needed
+    feedforward: np.ndarray | None  # u_ff of the reference at this state (None as lyapunov)
     solve_seconds: float
 
 
@@ -133,10 +133,17 @@ class SafetyFilter:
 
         The rows come from the scalar fast path (``certificates.*_flat``), equal to the batched
         :func:`~geocbf_gym.control.certificates.barrier_rows` and ``lyapunov_row`` to rounding."""
+        return self.solve_flat(self.system.flatten_state(q, v), t, regions, reference, u_proposed, limit)
+
+    def solve_flat(self, x, t: float, regions, reference, u_proposed, limit: float) -> FilterResult:
+        """:meth:`solve` for the flat state ``x = [q (row-major), v]`` (an env's ``state_flat``)."""
         system = self.system
-        x = system.flatten_state(q, v)
         g, g_dot, h, phi0, phi1 = barrier_rows_flat(system, x, t, regions, self.gamma, self.margin)
-        V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), self.alpha, self.epsilon)
+        # The reference's row is needed for the CLF row and for u_ff (no proposal); a plain
+        # shield needs neither, and skipping it saves a quarter of its cost.
+        needs_reference = self.use_clf or u_proposed is None
+        if needs_reference:
+            V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), self.alpha, self.epsilon)
         mu, kappa = self.mu, self.linear_rate
         cbf_a = list(phi0)
         cbf_b = [p1 + mu * hi**3 + kappa * hi for p1, hi in zip(phi1, h)]
@@ -147,7 +154,7 @@ class SafetyFilter:
             cbf_a.append((-E_dot_a[0], -E_dot_a[1], -E_dot_a[2]))
             cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
             labels += ("energy",)
-        u_ff = np.array(u_ff)
+        u_ff = np.array(u_ff) if needs_reference else None
         problem = qp.QPProblem(
             u_proposed=u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float),
             cbf_a=np.array(cbf_a, dtype=float).reshape(len(cbf_b), 3),
@@ -155,7 +162,7 @@ class SafetyFilter:
             cbf_labels=labels,
             limit=float(limit),
             clf_a=np.array(psi0) if self.use_clf else None,
-            clf_b=psi1 + self.eta * V,
+            clf_b=psi1 + self.eta * V if self.use_clf else 0.0,
             H=self.H,
             slack_weight=self.slack_weight,
         )
@@ -169,7 +176,8 @@ class SafetyFilter:
                 result = qp.QPResult(exact.u, exact.slack, False, exact.active, exact.kkt_residual, exact.iterations)
         elapsed = time.perf_counter() - start
         barriers = BarrierRows(np.array(g), np.array(g_dot), np.array(h), problem.cbf_a[: len(g)], np.array(phi1))
-        return FilterResult(result, barriers, LyapunovRow(V, np.array(psi0), psi1), u_ff, elapsed)
+        lyapunov = LyapunovRow(V, np.array(psi0), psi1) if needs_reference else None
+        return FilterResult(result, barriers, lyapunov, u_ff, elapsed)
 
     def solve_batch(self, x, centres, radii, sign, active, reference, u_proposed, limit) -> BatchFilterResult:
         """:meth:`solve` for N states at once (the vector shield), active-set backend only.
@@ -204,9 +212,10 @@ class SafetyFilter:
             cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
             mask = np.concatenate((mask, np.ones((n, 1), dtype=bool)), axis=1)
             labels += ("energy",)
-        V, psi0, psi1, u_ff = lyapunov_row_flat(
-            system, x, tuple(rows_of(part) for part in reference), self.alpha, self.epsilon
-        )
+        if self.use_clf or u_proposed is None:  # as in solve(): only then is the reference's row needed
+            V, psi0, psi1, u_ff = lyapunov_row_flat(
+                system, x, tuple(rows_of(part) for part in reference), self.alpha, self.epsilon
+            )
         batch = batch_qp.QPBatch(
             u_proposed=np.stack(u_ff, axis=-1) if u_proposed is None else np.asarray(u_proposed, dtype=float),
             cbf_a=np.stack(cbf_a, axis=1),

@@ -62,7 +62,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     Subclasses set ``system`` construction (:meth:`_make_system`) and ``default_substeps``.
     ``env.unwrapped`` exposes the model that a shield needs: :attr:`system`, :attr:`scenario`
     (regions with exact time derivatives, reference, gains, action limit), :attr:`time`,
-    :attr:`state`, :attr:`control_period`, :attr:`substeps`.
+    :attr:`state` (and :attr:`state_flat`), :attr:`control_period`, :attr:`substeps`.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -149,6 +149,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return self.system.unflatten_state(self._x)
 
     @property
+    def state_flat(self) -> list[float]:
+        """The state as the flat list ``[q (row-major), v]`` (``systems/base.py``), a copy."""
+        self._require_reset()
+        return list(self._x)
+
+    @property
     def action_limit(self) -> float:
         """Physical input per unit action (N, normalised input or N·m)."""
         return self.scenario.action_limit
@@ -213,10 +219,13 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         substeps = max(self.substeps, math.ceil(self.system.rate_flat(x) * self.control_period / _MAX_TURN_PER_SUBSTEP))
         dt = self.control_period / substeps
         t0, step = self.time, self.system.step_flat
+        t_next = (self._step_count + 1) * self.control_period
         g_min = None
         for i in range(1, substeps + 1):
             x = step(x, u_flat, dt)
-            g, samples = self._constraints_flat(x, t0 + i * dt)
+            # The last substep ends at the env's next time exactly (not t0 + n·dt, which can differ
+            # in the last bit), so the shield's samples at env.time hit the curves' memo.
+            g, samples = self._constraints_flat(x, t0 + i * dt if i < substeps else t_next)
             g_min = g if g_min is None else [min(a_, b_) for a_, b_ in zip(g_min, g)]
         # Commit only after the whole step succeeded: a failure above leaves the state as it was.
         self._x = x

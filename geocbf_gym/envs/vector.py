@@ -395,12 +395,14 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         substeps = np.broadcast_to(substeps, (self.num_envs,))
         dt = period / substeps
         t0 = self.time
+        t_next = (self._steps + 1) * self.control_period
         u_rows = np.ascontiguousarray(u.T)
         uniform = bool(np.all(substeps == substeps[0]))
         g_min = None
         for i in range(1, int(substeps.max()) + 1):
             x_next = system.step_rows(x, u_rows, dt)
-            g = self._constraints(x_next, t0 + i * dt)
+            # The last substep ends at the next time exactly, as in the single env (envs/base.py).
+            g = self._constraints(x_next, np.where(i == substeps, t_next, t0 + i * dt))
             if uniform:
                 x = x_next
                 g_min = g if g_min is None else np.minimum(g_min, g)

@@ -169,9 +169,9 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         model = self.env.unwrapped
         limit = model.action_limit
         u_proposed = limit * np.clip(a, -1.0, 1.0)
-        q, v = model.state
         scenario = model.scenario
-        result = self._filter.solve(q, v, model.time, scenario.regions, scenario.reference, u_proposed, limit)
+        x = model.state_flat if hasattr(model, "state_flat") else model.system.flatten_state(*model.state)
+        result = self._filter.solve_flat(x, model.time, scenario.regions, scenario.reference, u_proposed, limit)
         u_safe = result.qp.u
         correction = float(np.linalg.norm(u_safe - u_proposed))
         report = {

@@ -176,8 +176,11 @@ class ManifoldSystem(abc.ABC):
 
     @property
     def metric_diagonal(self) -> tuple[float, float, float]:
-        """The diagonal of M (diagonal for the three systems here), as floats."""
-        return tuple(np.diag(self.metric).tolist())
+        """The diagonal of M (diagonal for the three systems here), as floats (computed once)."""
+        diagonal = self.__dict__.get("_metric_diagonal")
+        if diagonal is None:
+            diagonal = self.__dict__["_metric_diagonal"] = tuple(np.diag(self.metric).tolist())
+        return diagonal
 
     def step_flat(self, x: list[float], u: tuple[float, float, float], dt: float) -> list[float]:
         """:meth:`step` (RK4, then projection) on the flat state."""

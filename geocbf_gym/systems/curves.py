@@ -66,11 +66,22 @@ class _Curve:
         fixed = self._flat(0.0) if self._is_constant() else None
         object.__setattr__(self, "_fixed_flat", fixed)
         object.__setattr__(self, "_fixed_sample", None if fixed is None else self._to_sample(fixed))
+        object.__setattr__(self, "_memo", (None, None))
 
     def flat(self, t: float):
-        """``(value, rate, accel)`` at time ``t`` as Python floats (tuples for vectors)."""
+        """``(value, rate, accel)`` at time ``t`` as Python floats (tuples for vectors).
+
+        The last sample is kept: an env step and the shield after it sample the same curves at
+        the same time (a pure function of t, so sharing the curve between envs is still safe)."""
         fixed = self._fixed_flat
-        return fixed if fixed is not None else self._flat(t)
+        if fixed is not None:
+            return fixed
+        memo_t, memo = self._memo
+        if t == memo_t:
+            return memo
+        value = self._flat(t)
+        object.__setattr__(self, "_memo", (t, value))
+        return value
 
     def sample(self, t: float) -> PointSample:
         """``(value, rate, accel)`` at time ``t`` as numpy arrays."""

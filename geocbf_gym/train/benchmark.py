@@ -226,14 +226,17 @@ def time_env(env_id: str, steps: int, shielded: bool = False, **kwargs) -> float
     return float(np.median(results))
 
 
-def time_vector_env(env_id: str, n: int, steps: int, shielded: bool = False, **kwargs) -> float:
-    """Seconds per sub-env step of the native vector env (seeded random actions)."""
+def time_vector_env(
+    env_id: str, n: int, steps: int, shielded: bool = False, zero_actions: bool = False, **kwargs
+) -> float:
+    """Seconds per sub-env step of the native vector env (seeded random actions, or zeros)."""
     envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
     if shielded:
         envs = VectorCBFShield(envs)
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
-    actions = [rng.uniform(-1, 1, size=(n, 3)).astype(np.float32) for _ in range(min(steps, 10))]
+    scale = 0.0 if zero_actions else 1.0
+    actions = [scale * rng.uniform(-1, 1, size=(n, 3)).astype(np.float32) for _ in range(min(steps, 10))]
     for a in actions[:2]:
         envs.step(a)
     results = []
@@ -254,10 +257,13 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
         "|---|---|---|---|",
     ]
     vector_lines = [
-        f"N = {sizes.vector_envs} sub-envs, seeded random actions; Pendulum-v1: {pendulum * 1e6:.1f} µs/step.",
+        f"N = {sizes.vector_envs} sub-envs; Pendulum-v1: {pendulum * 1e6:.1f} µs/step.  Random torques spin "
+        "the S² and SO(3) bodies up without bound (no friction), and above 5 rad/s every sub-env takes extra "
+        "RK4 substeps (none turns more than 0.1 rad); the zero-action columns show the cost at the base "
+        "substep count.",
         "",
-        "| env | scenario | µs per sub-env step | ratio to a Pendulum-v1 step |",
-        "|---|---|---|---|",
+        "| env | scenario | random actions: µs per sub-env step | ratio to Pendulum-v1 | zero actions: µs | ratio |",
+        "|---|---|---|---|---|---|",
     ]
     worst_env, worst_vector = 0.0, 0.0
     for env_id in geocbf_gym.ENV_IDS:
@@ -266,8 +272,12 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
             worst_env = max(worst_env, t / pendulum)
             env_lines.append(f"| {env_id} | {scenario} | {t * 1e6:.1f} | {t / pendulum:.2f} |")
             tv = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)
+            t0 = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, zero_actions=True, scenario=scenario)
             worst_vector = max(worst_vector, tv / pendulum)
-            vector_lines.append(f"| {env_id} | {scenario} | {tv * 1e6:.2f} | {tv / pendulum:.3f} |")
+            vector_lines.append(
+                f"| {env_id} | {scenario} | {tv * 1e6:.2f} | {tv / pendulum:.3f} "
+                f"| {t0 * 1e6:.2f} | {t0 / pendulum:.3f} |"
+            )
     shield_lines = [
         "Seeded random proposals, paper-moving and random scenarios.",
         "",
