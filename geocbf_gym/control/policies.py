@@ -30,19 +30,22 @@ def _to_action(u: np.ndarray, limit: float) -> np.ndarray:
     return np.clip(u / limit, -1.0, 1.0)
 
 
-def filter_for(env, *, use_clf: bool, **overrides) -> SafetyFilter:
-    """A :class:`SafetyFilter` with the gains of ``env``'s scenario, overridden by keyword."""
-    model = _model(env)
-    gains = model.scenario.gains
-    options = {
+def gain_options(gains) -> dict:
+    """The :class:`SafetyFilter` keywords of a scenario's :class:`~geocbf_gym.envs.Gains`."""
+    return {
         "gamma": gains.gamma,
         "mu": gains.mu,
         "alpha": gains.alpha,
         "epsilon": gains.epsilon,
         "eta": gains.eta,
         "slack_weight": gains.slack_weight,
-    } | overrides
-    return SafetyFilter(model.system, use_clf=use_clf, **options)
+    }
+
+
+def filter_for(env, *, use_clf: bool, **overrides) -> SafetyFilter:
+    """A :class:`SafetyFilter` with the gains of ``env``'s scenario, overridden by keyword."""
+    model = _model(env)
+    return SafetyFilter(model.system, use_clf=use_clf, **(gain_options(model.scenario.gains) | overrides))
 
 
 class GeometricPD:

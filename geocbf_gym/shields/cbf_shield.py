@@ -43,7 +43,7 @@ from gymnasium import spaces
 
 from geocbf_gym.control import BACKENDS, filter_for
 
-__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield"]
+__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield", "filter_overrides"]
 
 # Tightening of every region, in units of g (SPEC's Ψ units), per manifold (module docstring).
 DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
@@ -54,6 +54,25 @@ DEFAULT_ENERGY_LIMIT = {"R3": 12.0, "S2": 2.0, "SO3": 0.5}
 DEFAULT_LINEAR_RATE = 20.0
 
 _MODEL_ATTRIBUTES = ("system", "scenario", "state", "time", "action_limit")
+
+
+def filter_overrides(manifold: str, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
+    """The :class:`~geocbf_gym.control.SafetyFilter` keywords a shield sets over the scenario's
+    gains: the gains given (not None), H, and the sampled-data choices with their per-manifold
+    defaults (module docstring)."""
+    return {name: value for name, value in gains.items() if value is not None} | {
+        "H": H,
+        "margin": DEFAULT_MARGIN[manifold] if margin is None else margin,
+        "energy_limit": DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit,
+        "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
+    }
+
+
+def require_unit_box(space, shield: str) -> None:
+    """The geocbf envs' action space Box(-1, 1, (3,)), or a TypeError naming the shield."""
+    unit_box = isinstance(space, spaces.Box) and space.shape == (3,)
+    if not (unit_box and np.all(space.low == -1) and np.all(space.high == 1)):
+        raise TypeError(f"{shield} expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}")
 
 
 class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -113,33 +132,25 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(
                 f"CBFShield needs a geocbf env exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
-        space = env.action_space
-        if not (
-            isinstance(space, spaces.Box)
-            and space.shape == (3,)
-            and np.all(space.low == -1)
-            and np.all(space.high == 1)
-        ):
-            raise TypeError(f"CBFShield expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}")
+        require_unit_box(env.action_space, "CBFShield")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        manifold = model.system.manifold
-        self.margin = DEFAULT_MARGIN[manifold] if margin is None else margin
-        self.energy_limit = DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit
         self.use_clf = bool(use_clf)
-        self._overrides = {
-            name: value
-            for name, value in dict(
-                gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight
-            ).items()
-            if value is not None
-        } | {
-            "H": H,
-            "margin": self.margin,
-            "backend": backend,
-            "energy_limit": self.energy_limit,
-            "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
-        }
+        overrides = filter_overrides(
+            model.system.manifold,
+            gamma=gamma,
+            mu=mu,
+            alpha=alpha,
+            epsilon=epsilon,
+            eta=eta,
+            slack_weight=slack_weight,
+            H=H,
+            margin=margin,
+            energy_limit=energy_limit,
+            linear_rate=linear_rate,
+        )
+        self.margin, self.energy_limit = overrides["margin"], overrides["energy_limit"]
+        self._overrides = overrides | {"backend": backend}
         # Validate the gains now (a scenario is available for the defaults even before reset
         # for the paper scenarios; random ones share their gains per manifold).
         self._filter = None

@@ -24,7 +24,8 @@ import numpy as np
 from gymnasium.error import ResetNeeded
 
 from geocbf_gym.control import SafetyFilter
-from geocbf_gym.shields.cbf_shield import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN
+from geocbf_gym.control.policies import gain_options
+from geocbf_gym.shields.cbf_shield import filter_overrides, require_unit_box
 
 __all__ = ["VectorCBFShield"]
 
@@ -60,27 +61,22 @@ class VectorCBFShield(gym.vector.VectorWrapper):
                 f"VectorCBFShield needs a geocbf vector env (gym.make_vec(..., vectorization_mode="
                 f"'vector_entry_point')) exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
-        space = env.single_action_space
-        if not (
-            isinstance(space, gym.spaces.Box)
-            and space.shape == (3,)
-            and np.all(space.low == -1)
-            and np.all(space.high == 1)
-        ):
-            raise TypeError(
-                f"VectorCBFShield expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}"
-            )
-        manifold = model.system.manifold
+        require_unit_box(env.single_action_space, "VectorCBFShield")
         self.use_clf = bool(use_clf)
-        self.margin = DEFAULT_MARGIN[manifold] if margin is None else margin
-        self.energy_limit = DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit
-        gains = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
-        self._overrides = {name: value for name, value in gains.items() if value is not None} | {
-            "H": H,
-            "margin": self.margin,
-            "energy_limit": self.energy_limit,
-            "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
-        }
+        self._overrides = filter_overrides(
+            model.system.manifold,
+            gamma=gamma,
+            mu=mu,
+            alpha=alpha,
+            epsilon=epsilon,
+            eta=eta,
+            slack_weight=slack_weight,
+            H=H,
+            margin=margin,
+            energy_limit=energy_limit,
+            linear_rate=linear_rate,
+        )
+        self.margin, self.energy_limit = self._overrides["margin"], self._overrides["energy_limit"]
         self._filter: SafetyFilter | None = None
         fixed = getattr(model, "_fixed_scenario", None)
         if fixed is not None:
@@ -92,14 +88,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self.episode_infeasible = np.zeros(n, dtype=np.int64)
 
     def _make_filter(self, gains) -> SafetyFilter:
-        options = {
-            "gamma": gains.gamma,
-            "mu": gains.mu,
-            "alpha": gains.alpha,
-            "epsilon": gains.epsilon,
-            "eta": gains.eta,
-            "slack_weight": gains.slack_weight,
-        } | self._overrides
+        options = gain_options(gains) | self._overrides
         return SafetyFilter(self.env.unwrapped.system, use_clf=self.use_clf, **options)
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
