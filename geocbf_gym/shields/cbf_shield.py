@@ -110,9 +110,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         linear_rate: float | None = None,
         backend: str = "active-set",
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(
-            self,
-            use_clf=use_clf,
+        options = dict(
             gamma=gamma,
             mu=mu,
             alpha=alpha,
@@ -123,8 +121,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             margin=margin,
             energy_limit=energy_limit,
             linear_rate=linear_rate,
-            backend=backend,
         )
+        gym.utils.RecordConstructorArgs.__init__(self, use_clf=use_clf, backend=backend, **options)
         gym.Wrapper.__init__(self, env)
         model = env.unwrapped
         missing = [name for name in _MODEL_ATTRIBUTES if not hasattr(type(model), name) and not hasattr(model, name)]
@@ -136,19 +134,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.use_clf = bool(use_clf)
-        overrides = filter_overrides(
-            model.system.manifold,
-            gamma=gamma,
-            mu=mu,
-            alpha=alpha,
-            epsilon=epsilon,
-            eta=eta,
-            slack_weight=slack_weight,
-            H=H,
-            margin=margin,
-            energy_limit=energy_limit,
-            linear_rate=linear_rate,
-        )
+        overrides = filter_overrides(model.system.manifold, **options)
         self.margin, self.energy_limit = overrides["margin"], overrides["energy_limit"]
         self._overrides = overrides | {"backend": backend}
         # Validate the gains now (a scenario is available for the defaults even before reset

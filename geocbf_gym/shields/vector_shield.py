@@ -65,16 +65,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self.use_clf = bool(use_clf)
         self._overrides = filter_overrides(
             model.system.manifold,
-            gamma=gamma,
-            mu=mu,
-            alpha=alpha,
-            epsilon=epsilon,
-            eta=eta,
-            slack_weight=slack_weight,
-            H=H,
-            margin=margin,
-            energy_limit=energy_limit,
-            linear_rate=linear_rate,
+            **dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight),
+            **dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate),
         )
         self.margin, self.energy_limit = self._overrides["margin"], self._overrides["energy_limit"]
         self._filter: SafetyFilter | None = None
