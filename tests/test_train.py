@@ -162,6 +162,7 @@ def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
     evaluate.learning_curves(tmp_path, "PointMass3D", figure)
     image = matplotlib.image.imread(figure)
     assert image.shape[0] > 200 and image.shape[1] > 600
+    assert "| 2 (native vector env) | 2,048 |" in evaluate.training_table(tmp_path, "PointMass3D")
     # The native vector env writes one monitor file for both sub-envs: an episode of each.
     (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor_*.monitor.csv")
     assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes

@@ -28,6 +28,7 @@ import numpy as np
 import geocbf_gym
 from geocbf_gym.control import CLFMinNorm
 from geocbf_gym.shields import CBFShield
+from geocbf_gym.train.rl import TrainConfig
 
 APPROACHES = (
     "shielded RL",
@@ -153,6 +154,29 @@ def results_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def training_table(agents_dir: Path, system: str) -> str:
+    """One row per run folder of ``system``: algorithm, shield, envs, steps, speed, training violations."""
+    rows = [
+        "| run | algorithm | shield | penalty c | envs | steps | wall (s) | steps/s "
+        "| violating steps during training | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in sorted(agents_dir.glob(f"{system}-*")):
+        if not (run / "summary.json").exists():
+            continue
+        summary = json.loads((run / "summary.json").read_text())
+        config = TrainConfig(**json.loads((run / "config.json").read_text()))
+        n_envs = config.n_envs if config.algorithm == "ppo" else 1
+        vector = "native vector env" if config.uses_native_vector_env else "DummyVecEnv"
+        rows.append(
+            f"| {run.name} | {config.algorithm.upper()} | {'yes' if config.shielded else 'no'} "
+            f"| {config.intervention_penalty:g} | {n_envs} ({vector}) | {summary['steps']:,} "
+            f"| {summary['wall_seconds']:.0f} | {summary['steps_per_second']:,.0f} | {summary['violations']:,} "
+            f"| {summary['infeasible']} |"
+        )
+    return "\n".join(rows)
+
+
 def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
     """Episode return and episode cost (violating steps) against training steps, from Monitor CSVs."""
     import matplotlib
@@ -207,17 +231,7 @@ def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> 
 
             _, frame = run_episode(env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, render_at=10.0)
             matplotlib.image.imsave(output / f"{system}-shielded-agent.png", frame)
-        training = []
-        for run in sorted(agents_dir.glob(f"{system}-*")):
-            if not (run / "summary.json").exists():
-                continue
-            summary = json.loads((run / "summary.json").read_text())
-            config = json.loads((run / "config.json").read_text())
-            training.append(
-                f"| {run.name} | {config['algorithm'].upper()} | {'yes' if config['shielded'] else 'no'} "
-                f"| {config['intervention_penalty']:g} | {summary['steps']:,} | {summary['wall_seconds']:.0f} "
-                f"| {summary['steps_per_second']:,.0f} | {summary['violations']:,} | {summary['infeasible']} |"
-            )
+        training = training_table(agents_dir, system)
         comparison = ""
         if "shielded RL" in results:
             rl = np.mean([e.tracking_error for e in results["shielded RL"]["random"]])
@@ -228,9 +242,7 @@ def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> 
                 f"({rl / baseline:.2g}x); both are free of violations.\n\n"
             )
         sections.append(
-            f"## {system}\n\nTraining (scenario `random`; PPO with 8 envs):\n\n"
-            "| run | algorithm | shield | penalty c | steps | wall (s) | steps/s | violating steps during training "
-            "| infeasible QPs |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(training) + "\n\n"
+            f"## {system}\n\nTraining (scenario `random`):\n\n{training}\n\n"
             f"Evaluation ({episodes} held-out random scenarios, seeds {EVAL_SEED_OFFSET}–"
             f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
             f"{comparison}"
