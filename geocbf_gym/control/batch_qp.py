@@ -114,41 +114,40 @@ class BatchQPResult:
 
 def _unit_rows(batch: QPBatch, T):
     """A (N, m, n), b (N, m) with unit rows in z, whether each row is present, and which
-    instances have a constant row that fails (those go to the single solver)."""
+    instances have a constant row that fails (those go to the single solver).  Absent rows (masked
+    off, or constant) are A = 0, b = +inf: never violated, never chosen."""
     up = batch.u_proposed
     n_inst, k = batch.cbf_b.shape
     use_clf = batch.clf_a is not None
-    nz = 3 + use_clf
-    in_w = (lambda a: a) if T is None else (lambda a: a @ T)  # (Tᵀa) for rows a: a @ T
-    rows, rhs = [], []
+    nz, first = 3 + use_clf, int(use_clf)
+    m = first + k + 6
+    A = np.zeros((n_inst, m, nz))
+    b = np.empty((n_inst, m))
+    cbf_a = batch.cbf_a
     if use_clf:
-        tail = np.full((n_inst, 1), -1.0 / math.sqrt(batch.slack_weight))
-        rows.append(np.concatenate((in_w(batch.clf_a), tail), axis=1)[:, None])
-        rhs.append((-batch.clf_b - np.vecdot(batch.clf_a, up))[:, None])
-    cbf = -in_w(batch.cbf_a)
-    if use_clf:
-        cbf = np.concatenate((cbf, np.zeros((n_inst, k, 1))), axis=2)
-    rows.append(cbf)
-    rhs.append(batch.cbf_b + np.vecdot(batch.cbf_a, up[:, None]))
-    A = np.concatenate(rows, axis=1)
-    b = np.concatenate(rhs, axis=1)
-    norm = np.sqrt(np.vecdot(A, A))
-    present = np.ones(b.shape, dtype=bool)
+        # ψ0·u − δ ≤ −c  →  (Tᵀψ0)·w − δ'/√λ ≤ −c − ψ0·u_p (as qp._rows)
+        A[:, 0, :3] = batch.clf_a if T is None else batch.clf_a @ T
+        A[:, 0, 3] = -1.0 / math.sqrt(batch.slack_weight)
+        b[:, 0] = -batch.clf_b - np.vecdot(batch.clf_a, up)
+    # a·u + b_i ≥ 0  →  −(Tᵀa)·w ≤ b_i + a·u_p
+    A[:, first : first + k, :3] = -cbf_a if T is None else -(cbf_a @ T)
+    b[:, first : first + k] = batch.cbf_b + np.vecdot(cbf_a, up[:, None])
+    rows = A[:, : first + k]
+    norm = np.sqrt(np.vecdot(rows, rows))
+    present = np.ones((n_inst, m), dtype=bool)
     if batch.cbf_mask is not None:
-        present[:, int(use_clf) :] = batch.cbf_mask
-    constant = present & (norm < _ZERO_ROW)
-    failed = np.any(constant & (b < -_ROW_TOL), axis=1)
-    present &= ~constant
-    safe_norm = np.where(present, norm, 1.0)
-    A = np.where(present[..., None], A / safe_norm[..., None], 0.0)
-    b = np.where(present, b / safe_norm, np.inf)
+        present[:, first : first + k] = batch.cbf_mask
+    head = present[:, : first + k]
+    constant = head & (norm < _ZERO_ROW)
+    failed = np.any(constant & (b[:, : first + k] < -_ROW_TOL), axis=1)
+    head &= ~constant
+    rows *= np.where(head, 1.0 / np.where(head, norm, 1.0), 0.0)[..., None]
+    b[:, : first + k] = np.where(head, b[:, : first + k] / np.where(head, norm, 1.0), np.inf)
     box, norms = qp._box_rows(T, nz - 3)
     norms = np.array(norms)
+    A[:, first + k :] = np.array(box)
     limit = batch.limit[:, None]
-    box_b = np.stack(((limit - up) / norms, (limit + up) / norms), axis=2).reshape(n_inst, 6)
-    A = np.concatenate((A, np.broadcast_to(np.array(box), (n_inst, 6, nz))), axis=1)
-    b = np.concatenate((b, box_b), axis=1)
-    present = np.concatenate((present, np.ones((n_inst, 6), dtype=bool)), axis=1)
+    b[:, first + k :] = np.stack(((limit - up) / norms, (limit + up) / norms), axis=2).reshape(n_inst, 6)
     return A, b, present, failed
 
 
@@ -266,28 +265,36 @@ def _greedy(A, b, present, open_, y_full, residual):
     once: add the row most violated at the current point, project onto the rows taken so far,
     and stop where that point is certified (y ≥ 0 and A z ≤ b).  Instances whose set would need
     a row dropped (some y < 0) or turns dependent are returned for the full enumeration.
-    Typical shield instances end after one or two rows, with O(m) work each."""
+    Typical shield instances end after one or two rows, with O(m) work each.
+
+    Absent rows have A = 0 and b = +inf (``_unit_rows``), so A z − b is −inf there and no mask
+    is needed; the gaps at the end of a round are the next round's starting gaps."""
     nz = A.shape[2]
-    b_known = np.where(present, b, 0.0)
+    A, b = A[open_], b[open_]
+    scale_b = np.max(np.abs(np.where(present[open_], b, 0.0)), axis=1)  # qp._kkt_residual's max |b_i|
+    gap = -b  # A z − b at z = 0
     z = np.zeros((len(open_), nz))
     chosen = np.zeros((len(open_), 0), dtype=np.intp)
     leftover = []
-    for _ in range(nz):  # at most dim z rows can be active
+    for size in range(1, nz + 1):  # at most dim z rows can be active
         if len(open_) == 0:
             break
-        gap = np.where(present[open_], np.einsum("pmn,pn->pm", A[open_], z) - b_known[open_], -np.inf)
         chosen = np.concatenate((chosen, np.argmax(gap, axis=1)[:, None]), axis=1)
-        A_S = np.take_along_axis(A[open_], chosen[..., None], axis=1)  # (P, s, nz)
-        b_S = np.take_along_axis(b[open_], chosen, axis=1)
-        G_S = np.einsum("psn,ptn->pst", A_S, A_S)
-        y, independent = _solve_small(G_S, -b_S)
-        z = -np.einsum("ps,psn->pn", y, A_S)
-        # One step of iterative refinement (as qp._refine): the normal equations square the
-        # condition of nearly parallel rows, and one step recovers the lost digits.
-        correction, _ = _solve_small(G_S, b_S - np.einsum("psn,pn->ps", A_S, z))
-        z = z + np.einsum("ps,psn->pn", correction, A_S)
-        y = y - correction
-        gap = np.where(present[open_], np.einsum("pmn,pn->pm", A[open_], z) - b_known[open_], -np.inf)
+        A_S = np.take_along_axis(A, chosen[..., None], axis=1)  # (P, s, nz)
+        b_S = np.take_along_axis(b, chosen, axis=1)
+        if size == 1:  # one unit row: z = b_i a_i exactly, y_i = −b_i
+            y, independent = -b_S, np.ones(len(open_), dtype=bool)
+            z = b_S * A_S[:, 0]
+        else:
+            G_S = np.einsum("psn,ptn->pst", A_S, A_S)
+            y, independent = _solve_small(G_S, -b_S)
+            z = -np.einsum("ps,psn->pn", y, A_S)
+            # One step of iterative refinement (as qp._refine): the normal equations square the
+            # condition of nearly parallel rows, and one step recovers the lost digits.
+            correction, _ = _solve_small(G_S, b_S - np.einsum("psn,pn->ps", A_S, z))
+            z = z + np.einsum("ps,psn->pn", correction, A_S)
+            y = y - correction
+        gap = np.einsum("pmn,pn->pm", A, z) - b
         max_gap = np.max(gap, axis=1)
         dual_ok = np.all(y > -_DUAL_TOL, axis=1) & independent
         done = dual_ok & (max_gap <= _ROW_TOL)
@@ -297,14 +304,14 @@ def _greedy(A, b, present, open_, y_full, residual):
         y_full[solved] = rows
         # qp._kkt_residual: the chosen rows hold with equality by construction, so primal
         # feasibility and the dual sign remain.
-        scale = np.maximum(
-            np.maximum(1.0, np.sqrt(np.vecdot(z[done], z[done]))), np.max(np.abs(b_known[solved]), axis=1)
-        )
-        dual = np.maximum(0.0, -np.min(y[done], axis=1)) / np.maximum(1.0, np.max(np.abs(y[done]), axis=1))
+        y_done = y[done]
+        scale = np.maximum(np.maximum(1.0, np.sqrt(np.vecdot(z[done], z[done]))), scale_b[done])
+        dual = np.maximum(0.0, -np.min(y_done, axis=1)) / np.maximum(1.0, np.max(np.abs(y_done), axis=1))
         residual[solved] = np.maximum(np.maximum(max_gap[done], 0.0) / scale, dual)
         leftover.append(open_[~dual_ok])
         keep = dual_ok & ~done
-        open_, z, chosen = open_[keep], z[keep], chosen[keep]
+        open_, z, chosen, gap = open_[keep], z[keep], chosen[keep], gap[keep]
+        A, b, scale_b = A[keep], b[keep], scale_b[keep]
     leftover.append(open_)
     return np.concatenate(leftover)
 
