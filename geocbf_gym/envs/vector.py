@@ -181,10 +181,12 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return self._limit.copy()
 
     def regions_at(self, t: np.ndarray | None = None) -> RegionSamples:
-        """The region slots of every sub-env at times ``t`` (N,) (default: now)."""
+        """The region slots of every sub-env at times ``t`` (N,) (default: now, the samples the
+        last observation was built from; treat the arrays as read-only)."""
         self._require_reset()
-        t = self.time if t is None else np.asarray(t, dtype=float)
-        times = np.repeat(t, self._slots)
+        if t is None:
+            return self._now[0]
+        times = np.repeat(np.asarray(t, dtype=float), self._slots)
         shape = (self.num_envs, self._slots)
         value, rate, accel = self._centres.sample(times)
         centre = PointSample(*(part.reshape(shape + part.shape[1:]) for part in (value, rate, accel)))
@@ -192,9 +194,9 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return RegionSamples(centre, radius, self._sign, self._active)
 
     def reference_at(self, t: np.ndarray | None = None) -> PointSample:
-        """The reference of every sub-env at times ``t`` (N,) (default: now)."""
+        """The reference of every sub-env at times ``t`` (N,) (default: now, as :meth:`regions_at`)."""
         self._require_reset()
-        return self._reference.sample(self.time if t is None else np.asarray(t, dtype=float))
+        return self._now[1] if t is None else self._reference.sample(np.asarray(t, dtype=float))
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -421,6 +423,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         regions = self.regions_at(t)
         g = self._constraints(x, t, regions)
         reference = self.reference_at(t)
+        self._now = (regions, reference)  # what regions_at() and reference_at() return until the next step
         ref_value = reference.value.reshape(n, -1).T
         tracking = self.system.error_kinematics_flat(x, (ref_value, reference.rate.T, reference.accel.T))
         psi, e_q, e_v = tracking[0], tracking[1], tracking[2]
