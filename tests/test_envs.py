@@ -61,7 +61,7 @@ def test_info_keys_and_observation(env_id, scenario):
     env = make(env_id, scenario)
     obs, info = env.reset(seed=0)
     k = len(env.unwrapped.scenario.regions)
-    slots = 3 if scenario == "random" else k  # random draws pad to 3 slots with +inf
+    slots = 3  # one rule for every scenario: 3 slots, unused ones +inf (envs/base.py)
     assert set(info) == {"g", "t"} and info["g"].shape == (slots,) and info["t"] == 0.0
     assert np.all(np.isfinite(info["g"][:k])) and np.all(info["g"][k:] == np.inf)
     assert obs in env.observation_space and obs.dtype == np.float32

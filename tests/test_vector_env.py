@@ -68,7 +68,9 @@ def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
     assert envs.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
     obs, info = envs.reset(seed=0)
     assert obs.dtype == np.float32 and envs.observation_space.contains(obs)
-    assert info["g"].shape == (7, len(envs.unwrapped.scenarios[0].regions)) and info["t"].shape == (7,)
+    k = len(envs.unwrapped.scenarios[0].regions)
+    assert info["g"].shape == (7, 3) and info["t"].shape == (7,)  # 3 slots in every scenario
+    assert np.all(np.isfinite(info["g"][:, :k])) and np.all(info["g"][:, k:] == np.inf)
 
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])

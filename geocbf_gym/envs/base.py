@@ -4,9 +4,20 @@
 :class:`~geocbf_gym.systems.ManifoldSystem` and a
 :class:`~geocbf_gym.envs.scenarios.Scenario`; the env files only choose the system and
 document it.  One control period Δ (``control_period``, default 0.02 s) holds the action fixed
-(zero-order hold) and integrates ``substeps`` RK4 steps of Δ/substeps (more when the body turns
-fast: no substep turns it by more than 0.1 rad); the constraints are checked after every
-substep, which is the resolution at which violations are counted.
+(zero-order hold) and integrates ``substeps`` RK4 steps of Δ/substeps, more when the body turns
+fast: the count comes from a bound on the angular speed the held input can reach *within* the
+period (``ManifoldSystem.substeps_for``), so no substep turns the body by more than
+``MAX_TURN_PER_SUBSTEP`` = 0.1 rad.  The constraints are checked after every substep, which is
+the resolution at which violations are counted.
+
+**Never wrong silently.**  A period that would need more than ``MAX_SUBSTEPS`` = 1000 substeps
+raises :class:`~geocbf_gym.systems.IntegrationError` before integrating (within microseconds),
+and so does a step whose state or constraint values come out non-finite; the state, time and
+RNG are then those before the call.  ``reset(options={"state": ...})`` rejects a state that one
+period under the largest input could not integrate (on SO(3) |Ω| must stay below about
+5000 rad/s at Δ = 20 ms; R³ steps exactly at any speed).  Every rejected call (bad action,
+seed, option or state) leaves the env exactly as it was.  Stepping after the episode ended
+(``terminated`` or ``truncated``) raises :class:`gymnasium.error.ResetNeeded`.
 
 Observation (float32, the same layout for every scenario of an env, so an agent trained on
 random scenarios can be evaluated on the paper's):
@@ -22,16 +33,17 @@ per region slot (3 slots)         centre c_i(t) and its rate, b_i, ḃ_i, s_i, a
 time                              t / horizon
 ================================  ===============================================================
 
-Unused region slots are zero (active flag 0).  Reward per step:
+Unused region slots are zero in the observation (active flag 0, g shown as 0 so that every entry
+is finite for a learner).  Reward per step:
 ``−(Ψ(q, q_d) + 0.1 |e_v|² + 0.01 |a|²) · Δ`` at the end of the step, with a the action in
 [−1, 1]³: a tracking cost integrated over time, so episode returns are comparable across
 control periods.  Safety is not in the reward; it is reported in ``info`` (safe-RL convention:
 ``info["cost"]``) and enforced by the shield.
 
-``info["g"]`` and ``info["g_min"]`` hold one value per region.  With ``scenario="random"``,
-whose draws have 1–3 regions, they always have 3 entries, +inf for the slots a draw does not
-use (a region that is not there cannot be violated; the observation's active flags say which),
-so that the infos of many envs batch into one array (gymnasium's SyncVectorEnv, the native
+``info["g"]`` and ``info["g_min"]`` hold one value per region slot: always ``max_regions`` = 3
+entries in every scenario, region i in slot i and +inf in the slots the scenario does not use
+(a region that is not there cannot be violated; the observation's active flags say which), so
+that the infos of any scenarios batch into one array (gymnasium's SyncVectorEnv, the native
 vector envs) and their minimum is still the binding constraint.
 """
 
@@ -45,15 +57,51 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Scenario, make_scenario
-from geocbf_gym.systems import ManifoldSystem
+from geocbf_gym.envs.scenarios import ACTION_LIMITS, SCENARIO_NAMES, Scenario, make_scenario
+from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem
 
-__all__ = ["ManifoldSafetyEnv"]
+__all__ = ["ManifoldSafetyEnv", "validated_action_array", "validated_flag", "validated_period"]
 
 _TRACKING_WEIGHTS = (1.0, 0.1, 0.01)  # Ψ, |e_v|², |a|² (module docstring)
-# Largest rotation (rad) one RK4 substep may make; RK4's local error is then ~(0.1)⁵/120 ≈ 1e-7
-# relative, and the Newton–Schulz projection converges in one step.
-_MAX_TURN_PER_SUBSTEP = 0.1
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def validated_period(name: str, value) -> float:
+    """A positive finite number of seconds as a float; numpy scalars are numbers, bools are not."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if not (number and np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number of seconds, got {value!r}")
+    return float(value)
+
+
+def validated_flag(name: str, value) -> bool:
+    """A bool (Python or numpy); anything else (a string such as "no", a number) is a mistake."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {value!r} of type {type(value).__name__}")
+    return bool(value)
+
+
+def validated_action_array(action, shape: tuple[int, ...], what: str = "action") -> np.ndarray:
+    """``action`` as a float array of ``shape``, finite, from a real numeric (integer or float) input.
+
+    Complex (the imaginary part would be dropped), boolean, string and object inputs are rejected."""
+    try:
+        if action is None:  # np.asarray would make an object array
+            raise TypeError
+        raw = np.asarray(action)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be a real numeric array of shape {shape}, got {action!r}") from exc
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{what} must be a real numeric array of shape {shape}, got dtype {raw.dtype} ({action!r})")
+    if raw.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {raw.shape}")
+    a = raw.astype(float)
+    if not np.all(np.isfinite(a)):
+        if a.ndim == 2:  # a batch (vector env): name the sub-envs
+            bad = ~np.all(np.isfinite(a), axis=1)
+            raise ValueError(f"{what} must be finite; sub-envs {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}")
+        raise ValueError(f"{what} must be finite, got {a}")
+    return a
 
 
 class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -91,17 +139,22 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self._fixed_scenario = None if scenario == "random" else make_scenario(self.system, scenario, None)
         else:
             raise ValueError(f"unknown scenario {scenario!r}, expected one of {SCENARIO_NAMES} or a Scenario")
-        if not (isinstance(control_period, (int, float)) and np.isfinite(control_period) and control_period > 0):
-            raise ValueError(f"control_period must be a positive number of seconds, got {control_period!r}")
+        control_period = validated_period("control_period", control_period)
         substeps = self.default_substeps if substeps is None else substeps
-        if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
-            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        integer = isinstance(substeps, (int, np.integer)) and not isinstance(substeps, (bool, np.bool_))
+        if not (integer and 1 <= substeps <= MAX_SUBSTEPS):
+            raise ValueError(f"substeps must be an integer in [1, MAX_SUBSTEPS={MAX_SUBSTEPS}], got {substeps!r}")
+        terminate_on_violation = validated_flag("terminate_on_violation", terminate_on_violation)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        self.control_period = float(control_period)
+        if render_mode == "human":
+            from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
+
+            rendering.require_interactive_backend()
+        self.control_period = control_period
         self.substeps = int(substeps)
         self.dt = self.control_period / self.substeps
-        self.terminate_on_violation = bool(terminate_on_violation)
+        self.terminate_on_violation = terminate_on_violation
         self.render_mode = render_mode
 
         self.action_space = spaces.Box(-1.0, 1.0, (self.system.input_dim,), np.float32)
@@ -114,6 +167,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._x: list[float] | None = None  # flat state [q, v] (systems/base.py, scalar fast path)
         self._padding = [[0.0] * (self._region_size * (self.max_regions - k)) for k in range(self.max_regions + 1)]
         self._step_count = 0
+        self._episode_over = False  # terminated or truncated at the last step: only reset() may follow
         self._renderer = None
         self._trace: list[np.ndarray] = []
 
@@ -160,11 +214,9 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return self.scenario.action_limit
 
     def per_region(self, values) -> np.ndarray:
-        """Per-region values (g, g_min, a shield's h) as ``info`` reports them: an array, +inf-padded
-        to ``max_regions`` slots for random scenarios (module docstring)."""
+        """Per-region values (g, g_min, a shield's h) as ``info`` reports them: an array of
+        ``max_regions`` slots, +inf in the slots the scenario does not use (module docstring)."""
         values = list(values)
-        if self._fixed_scenario is not None:
-            return np.array(values, dtype=float)
         return np.array(values + [np.inf] * (self.max_regions - len(values)), dtype=float)
 
     def constraint_values(self, q: np.ndarray, t: float) -> np.ndarray:
@@ -185,20 +237,19 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode.
 
-        ``options={"state": (q, v)}`` starts from a given state (validated; it need not be safe).
+        ``options={"state": (q, v)}`` starts from a given state (validated; it need not be safe,
+        but it must lie on the manifold and be slow enough to integrate, module docstring).
+        Everything is validated before anything changes: a rejected call leaves the state, the
+        scenario and the RNG as they were.
         """
-        super().reset(seed=seed)
-        unknown = set(options or {}) - {"state"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}, expected only 'state'")
+        state = self._validated_reset_options(options)
+        super().reset(seed=seed)  # gymnasium validates the seed before replacing the generator
         scenario = self._fixed_scenario or make_scenario(self.system, "random", self.np_random)
-        if options and "state" in options:
-            q, v = self.system.validate_state(*options["state"])
-        else:
-            q, v = scenario.initial_configuration.copy(), scenario.initial_velocity.copy()
+        q, v = state if state is not None else (scenario.initial_configuration.copy(), scenario.initial_velocity.copy())
         self.scenario = scenario
         self._x = self.system.flatten_state(q, v)
         self._step_count = 0
+        self._episode_over = False
         self._steps_per_episode = max(1, round(scenario.horizon / self.control_period))
         g, samples = self._constraints_flat(self._x, 0.0)
         self._trace = [q] if self.render_mode is not None else []
@@ -208,15 +259,55 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         tracking = self.system.error_kinematics_flat(self._x, reference)
         return self._observation(0.0, g, samples, reference, tracking), {"g": self.per_region(g), "t": 0.0}
 
+    def _validated_reset_options(self, options) -> tuple[np.ndarray, np.ndarray] | None:
+        """The start state of ``options`` (None without one), or a ValueError naming the problem."""
+        if options is None:
+            return None
+        if not isinstance(options, dict):
+            raise TypeError(f"reset options must be a dict or None, got {type(options).__name__}")
+        unknown = set(options) - {"state"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}, expected only 'state'")
+        if "state" not in options:
+            return None
+        try:
+            q, v = options["state"]
+        except (TypeError, ValueError):
+            raise ValueError("options['state'] must be a pair (q, v) of arrays") from None
+        q, v = self.system.validate_state(q, v)
+        largest = float(max(np.max(np.abs(q)), np.max(np.abs(v))))
+        if largest > _FLOAT32_MAX:
+            raise ValueError(
+                f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
+            )
+        self.require_integrable(self.system.flatten_state(q, v))
+        return q, v
+
+    def require_integrable(self, x) -> None:
+        """Raise ValueError if one control period from the flat state ``x`` under the largest
+        input of the box could need more than ``MAX_SUBSTEPS`` substeps (module docstring)."""
+        limit = (
+            self._fixed_scenario.action_limit
+            if self._fixed_scenario is not None
+            else ACTION_LIMITS[self.system.manifold]
+        )
+        try:
+            self.system.substeps_for(x, (limit, limit, limit), self.control_period, self.substeps)
+        except IntegrationError as exc:
+            raise ValueError(f"options['state'] moves too fast to integrate: {exc}") from None
+
     def step(self, action):
         self._require_reset()
+        if self._episode_over:
+            raise ResetNeeded(f"the episode ended (terminated or truncated) at t = {self.time:g} s; call reset()")
         a = self._validated_action(action)
         u = self.scenario.action_limit * a
         u_flat = tuple(u.tolist())
         x = self._x
-        # At high angular speed take more, shorter RK4 steps, so every step turns by at most
-        # _MAX_TURN_PER_SUBSTEP (accuracy and the projection's convergence both need it).
-        substeps = max(self.substeps, math.ceil(self.system.rate_flat(x) * self.control_period / _MAX_TURN_PER_SUBSTEP))
+        # Enough substeps that none turns the body by more than MAX_TURN_PER_SUBSTEP anywhere in
+        # the period (accuracy and the projection's convergence both need it); raises at once
+        # (IntegrationError) when that would take more than MAX_SUBSTEPS.
+        substeps = self.system.substeps_for(x, u_flat, self.control_period, self.substeps)
         dt = self.control_period / substeps
         t0, step = self.time, self.system.step_flat
         t_next = (self._step_count + 1) * self.control_period
@@ -227,6 +318,13 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             # in the last bit), so the shield's samples at env.time hit the curves' memo.
             g, samples = self._constraints_flat(x, t0 + i * dt if i < substeps else t_next)
             g_min = g if g_min is None else [min(a_, b_) for a_, b_ in zip(g_min, g)]
+        # A NaN compares False with everything, so a lost state would read as "no violation":
+        # a non-finite state or g is an error (one sum propagates any NaN or inf).
+        if not math.isfinite(sum(x) + sum(g_min)):
+            raise IntegrationError(
+                f"the state became non-finite in one control period from {self.system.unflatten_state(self._x)} under "
+                f"u = {u}; the state is left unchanged"
+            )
         # Commit only after the whole step succeeded: a failure above leaves the state as it was.
         self._x = x
         self._step_count += 1
@@ -242,6 +340,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         # The episode length depends on the scenario (10, 20 or 48 s), so the env truncates
         # itself at the scenario horizon rather than relying on a registered TimeLimit.
         truncated = self._step_count >= self._steps_per_episode
+        self._episode_over = terminated or truncated
         info = {
             "g": self.per_region(g),
             "g_min": self.per_region(g_min),
@@ -280,18 +379,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ResetNeeded("call reset() before step() or render()")
 
     def _validated_action(self, action) -> np.ndarray:
-        try:
-            if action is None:  # np.asarray would turn it into NaN
-                raise TypeError
-            a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(
-                f"action must be a numeric array of shape {self.action_space.shape}, got {action!r}"
-            ) from exc
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a}")
+        a = validated_action_array(action, self.action_space.shape)
         # Finite actions outside [-1, 1] are clipped, as Box-action envs conventionally do.
         return np.clip(a, -1.0, 1.0)
 

@@ -39,6 +39,28 @@ def sphere_mesh(n: int = 24):
     return np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
 
 
+def require_interactive_backend() -> None:
+    """Raise RuntimeError if ``render_mode="human"`` would silently show nothing.
+
+    Left to choose its backend, matplotlib falls back to a non-interactive one where there is no
+    display, and a human-mode env would draw nothing and say nothing; the env refuses at
+    construction instead.  A backend chosen explicitly (``MPLBACKEND=Agg``, ``matplotlib.use``)
+    is the user's decision and is kept (the tests draw human-mode frames off-screen that way)."""
+    import matplotlib
+
+    if matplotlib.rcParams._get_backend_or_none() is not None:
+        return  # chosen explicitly
+    import matplotlib.pyplot as plt
+    from matplotlib.backends import BackendFilter, backend_registry
+
+    backend = plt.get_backend().lower()
+    if backend in backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE):
+        raise RuntimeError(
+            f"render_mode='human' needs a display, but matplotlib found none and fell back to {backend!r}; "
+            "use render_mode='rgb_array' (and show or save the frames), or choose a backend explicitly"
+        )
+
+
 class Renderer:
     """Draws an env's current picture; one figure reused across frames."""
 

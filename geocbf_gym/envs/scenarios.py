@@ -44,7 +44,7 @@ from geocbf_gym.systems import (
     SphericalCurve,
 )
 
-__all__ = ["SCENARIO_NAMES", "Gains", "Scenario", "make_scenario"]
+__all__ = ["ACTION_LIMITS", "SCENARIO_NAMES", "Gains", "Scenario", "make_scenario"]
 
 SCENARIO_NAMES = ("paper-static", "paper-moving", "random")
 
@@ -97,7 +97,8 @@ _SO3_GAINS = Gains(alpha=2.0, epsilon=0.2, gamma=2.0, mu=10.0, kp=2.0, kd=1.0)
 
 # Input limits: about twice the largest input the paper's CBF-CLF-QP and PD baselines ask for
 # in the paper scenarios, so the limits shape rather than dominate the behaviour.
-_ACTION_LIMIT = {"R3": 30.0, "S2": 20.0, "SO3": 4.0}
+#: Physical input per unit action of the paper and random scenarios, per manifold.
+ACTION_LIMITS = {"R3": 30.0, "S2": 20.0, "SO3": 4.0}
 
 _HALF_PI = 0.5 * np.pi
 
@@ -128,7 +129,7 @@ def _r3_static(rng) -> Scenario:
         np.array([1.5, 0.0, 1.6]),
         np.zeros(3),
         20.0,
-        _ACTION_LIMIT["R3"],
+        ACTION_LIMITS["R3"],
         _R3_GAINS,
     )
 
@@ -158,7 +159,7 @@ def _r3_moving(rng) -> Scenario:
         np.array([0.0, 0.5, 0.3]),
         np.zeros(3),
         20.0,
-        _ACTION_LIMIT["R3"],
+        ACTION_LIMITS["R3"],
         _R3_GAINS,
     )
 
@@ -186,7 +187,7 @@ def _s2_static(rng) -> Scenario:
         q0,
         np.zeros(3),
         20.0,
-        _ACTION_LIMIT["S2"],
+        ACTION_LIMITS["S2"],
         _S2_GAINS,
     )
 
@@ -197,7 +198,7 @@ def _s2_moving(rng) -> Scenario:
     angle = np.pi / 5 - np.pi / 6
     q0 = np.array([-np.sin(angle), 0.0, np.cos(angle)])
     return Scenario(
-        "paper-moving", "S2", _s2_cones(centre), _s2_reference(), q0, np.zeros(3), 48.0, _ACTION_LIMIT["S2"], _S2_GAINS
+        "paper-moving", "S2", _s2_cones(centre), _s2_reference(), q0, np.zeros(3), 48.0, ACTION_LIMITS["S2"], _S2_GAINS
     )
 
 
@@ -205,7 +206,7 @@ def _so3_static(rng) -> Scenario:
     regions = (SafetyRegion(RotationCurve.constant(np.eye(3)), ScalarCurve.constant(0.75)),)
     reference = RotationCurve.constant(so3.exp(np.array([0.5, 1.5, 0.0])))
     return Scenario(
-        "paper-static", "SO3", regions, reference, np.eye(3), np.zeros(3), 10.0, _ACTION_LIMIT["SO3"], _SO3_GAINS
+        "paper-static", "SO3", regions, reference, np.eye(3), np.zeros(3), 10.0, ACTION_LIMITS["SO3"], _SO3_GAINS
     )
 
 
@@ -224,7 +225,7 @@ def _so3_moving(rng) -> Scenario:
         so3.exp(np.array([0.0, 2.2, 0.0])),
         np.zeros(3),
         20.0,
-        _ACTION_LIMIT["SO3"],
+        ACTION_LIMITS["SO3"],
         _SO3_GAINS,
     )
 
@@ -414,7 +415,7 @@ def _random(system: ManifoldSystem, rng: np.random.Generator) -> Scenario:
                 q0,
                 v0,
                 _RANDOM_HORIZON,
-                _ACTION_LIMIT[system.manifold],
+                ACTION_LIMITS[system.manifold],
                 gains,
             )
     # The keep-in region holds over half of the initial-state box and obstacles are small, so

@@ -12,9 +12,11 @@ that its state lives in row i of batched arrays and one numpy call advances all 
 * the region centres, radii and the references of all sub-envs are held in
   :class:`~geocbf_gym.systems.curves.CurveStack` objects (one slot per sub-env and region
   slot) and evaluated together;
-* the adaptive substeps are per sub-env, as in the single env: sub-env i takes
-  ``n_i = max(substeps, ⌈|v_i| Δ / 0.1⌉)`` RK4 steps of Δ/n_i; the batch runs max n_i
-  substeps and holds the rows that are done.
+* the adaptive substeps are per sub-env, as in the single env: sub-env i takes the n_i RK4
+  steps of Δ/n_i that ``ManifoldSystem.substeps_for`` gives its state and input; the batch runs
+  max n_i substeps and holds the rows that are done.  A sub-env that cannot be integrated (too
+  fast, or non-finite) raises :class:`~geocbf_gym.systems.IntegrationError` naming it, and no
+  sub-env changes.
 
 **Seeds.**  ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed each), like
 :class:`gymnasium.vector.SyncVectorEnv`; each sub-env draws its random scenarios from its own
@@ -31,8 +33,9 @@ caller resets ended sub-envs with ``reset(options={"reset_mask": mask})``.
 **info** has the single env's keys, batched, each with Gymnasium's ``_key`` mask of the sub-envs
 that report it (a sub-env that was reset in this step reports only ``g`` and ``t``):
 ``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, 3), ``t`` (N,).
-K is the scenario's number of regions; for ``scenario="random"``, whose draws have 1–3
-regions, K = 3 and the slots a sub-env does not use hold +inf, as in the single env.
+K = ``max_regions`` = 3 in every scenario; the slots a sub-env does not use hold +inf, as in the
+single env.  Every rejected call (bad actions, seeds, reset options) leaves every sub-env, its
+time and its RNG as they were.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
 (N,), :attr:`state` (and :attr:`state_rows`), :attr:`action_limit` (N,),
@@ -51,9 +54,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from geocbf_gym.envs.base import _MAX_TURN_PER_SUBSTEP, _TRACKING_WEIGHTS, ManifoldSafetyEnv
+from geocbf_gym.envs.base import _TRACKING_WEIGHTS, ManifoldSafetyEnv, validated_action_array
 from geocbf_gym.envs.scenarios import Scenario, make_scenario
-from geocbf_gym.systems import PointSample, ScalarCurve
+from geocbf_gym.systems import IntegrationError, PointSample, ScalarCurve
 
 __all__ = ["ManifoldSafetyVectorEnv", "RegionSamples"]
 
@@ -98,7 +101,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
     ) -> None:
-        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if render_mode is not None:
             raise ValueError(
@@ -129,7 +132,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
         self._fixed_scenario = template._fixed_scenario
         self.max_regions = template.max_regions
-        self._slots = self.max_regions if self._fixed_scenario is None else len(self._fixed_scenario.regions)
+        self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
         k = self._slots
         self._x = np.zeros((self.system.state_size, n))  # component rows (module docstring)
         self._steps = np.zeros(n, dtype=np.int64)
@@ -205,6 +208,9 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         ``seed``: None, an int s (sub-env i gets s + i) or a list of N seeds.
         ``options["state"] = (q, v)`` with leading axis N starts the reset sub-envs there.
         """
+        # Everything is validated before any sub-env changes (a rejected call changes nothing).
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"reset options must be a dict or None, got {type(options).__name__}")
         options = dict(options or {})
         unknown = set(options) - {"reset_mask", "state"}
         if unknown:
@@ -212,12 +218,19 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         n = self.num_envs
         if seed is None:
             seeds = [None] * n
-        elif isinstance(seed, (int, np.integer)):
+        elif _is_seed(seed):
             seeds = [int(seed) + i for i in range(n)]
         else:
-            seeds = list(seed)
+            try:
+                seeds = list(seed)
+            except TypeError:
+                msg = f"seed must be None, a non-negative int or a list of num_envs={n} seeds, got {seed!r}"
+                raise ValueError(msg) from None
             if len(seeds) != n:
                 raise ValueError(f"seed must be None, an int or a list of num_envs={n} seeds, got {len(seeds)}")
+        bad = [i for i, s in enumerate(seeds) if not (s is None or _is_seed(s))]
+        if bad:
+            raise ValueError(f"seeds must be None or non-negative ints; sub-envs {bad} got {[seeds[i] for i in bad]}")
         mask = options.get("reset_mask")
         if mask is None:
             mask = np.ones(n, dtype=bool)
@@ -247,7 +260,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         stepping = ~resetting
         all_stepping = not resetting.any()
         u = self._limit[:, None] * a
-        x, g_min = self._integrate(u)
+        x, g_min = self._integrate(u, stepping)
         # Commit only after the whole step succeeded (a failure above leaves the state as it was).
         if all_stepping:
             self._x, self._steps = x, self._steps + 1
@@ -312,18 +325,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             raise ResetNeeded("call reset() before step() or reading the model")
 
     def _validated_actions(self, actions) -> np.ndarray:
-        shape = self.action_space.shape
-        try:
-            if actions is None:  # np.asarray would turn it into NaN
-                raise TypeError
-            a = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"actions must be a numeric array of shape {shape}, got {actions!r}") from exc
-        if a.shape != shape:
-            raise ValueError(f"actions must have shape {shape} (num_envs, 3), got {a.shape}")
-        bad = ~np.all(np.isfinite(a), axis=1)
-        if bad.any():
-            raise ValueError(f"actions must be finite; sub-envs {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}")
+        a = validated_action_array(actions, self.action_space.shape, "actions")
         return np.clip(a, -1.0, 1.0)  # as the single env: finite actions outside [-1, 1] are clipped
 
     def _validated_states(self, state, mask):
@@ -336,7 +338,13 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
         if len(q) != self.num_envs or len(v) != self.num_envs:
             raise ValueError(f"options['state'] arrays need a leading axis of num_envs={self.num_envs}")
-        return {int(i): self.system.validate_state(q[i], v[i]) for i in np.flatnonzero(mask)}
+        states = {}
+        for i in np.flatnonzero(mask):
+            try:
+                states[int(i)] = self._template._validated_reset_options({"state": (q[i], v[i])})
+            except ValueError as exc:
+                raise ValueError(f"sub-env {int(i)}: {exc}") from None
+        return states
 
     def _reset_one(self, i: int, seed: int | None, state) -> None:
         """Sub-env i starts an episode: the single env's reset, on row i of the batch."""
@@ -388,17 +396,25 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         psi = self.system.psi_flat(x[:, :, None], np.moveaxis(centre, -1, 0))
         return np.where(self._active, self._sign * (radius - psi), np.inf)
 
-    def _integrate(self, u: np.ndarray):
-        """One control period for every sub-env: the rows after it and g_min over its substeps."""
+    def _integrate(self, u: np.ndarray, stepping: np.ndarray):
+        """One control period for every sub-env: the rows after it and g_min over its substeps.
+
+        Raises :class:`IntegrationError` naming the stepping sub-envs that cannot be integrated
+        (the rows of sub-envs about to be reset are not checked: their result is discarded)."""
         system, period = self.system, self.control_period
         x = self._x
-        rate = system.rate_flat(x)
-        substeps = np.maximum(self.substeps, np.ceil(rate * period / _MAX_TURN_PER_SUBSTEP)).astype(np.int64)
-        substeps = np.broadcast_to(substeps, (self.num_envs,))
+        u_rows = np.ascontiguousarray(u.T)
+        steps = np.flatnonzero(stepping)
+        substeps = np.full(self.num_envs, self.substeps, dtype=np.int64)
+        try:
+            substeps[steps] = system.substeps_for(x[:, steps], u_rows[:, steps], period, self.substeps)
+        except IntegrationError as exc:
+            raise IntegrationError(
+                f"sub-envs {steps[exc.columns].tolist()}: {exc}", steps[exc.columns].tolist()
+            ) from None
         dt = period / substeps
         t0 = self.time
         t_next = (self._steps + 1) * self.control_period
-        u_rows = np.ascontiguousarray(u.T)
         uniform = bool(np.all(substeps == substeps[0]))
         g_min = None
         for i in range(1, int(substeps.max()) + 1):
@@ -412,6 +428,13 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 moving = i <= substeps
                 x = np.where(moving, x_next, x)
                 g_min = g if g_min is None else np.where(moving[:, None], np.minimum(g_min, g), g_min)
+        # A NaN g would read as "no violation": a non-finite state or g is an error (envs/base.py).
+        lost = stepping & ~np.isfinite(x.sum(axis=0) + np.where(self._active, g_min, 0.0).sum(axis=1))
+        if lost.any():
+            bad = np.flatnonzero(lost).tolist()
+            raise IntegrationError(
+                f"sub-envs {bad}: the state became non-finite in one control period; no sub-env changed", bad
+            )
         return x, g_min
 
     def _observe(self):
@@ -449,6 +472,11 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""
         info = {"g": np.where(mask[:, None], self._public_g(g), 0.0), "t": np.where(mask, self.time, 0.0)}
         return {**info, "_g": mask.copy(), "_t": mask.copy()}
+
+
+def _is_seed(seed) -> bool:
+    """A seed gymnasium accepts: a non-negative int (numpy ints too, not bools)."""
+    return isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
 
 
 def _column(mask: np.ndarray, value: np.ndarray) -> np.ndarray:

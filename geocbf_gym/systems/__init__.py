@@ -5,7 +5,13 @@ interface of :class:`ManifoldSystem`: dynamics, a manifold-preserving RK4 step a
 configuration-error interface from which ``control/`` builds every CBF and CLF.
 """
 
-from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.base import (
+    MAX_SUBSTEPS,
+    MAX_TURN_PER_SUBSTEP,
+    ErrorKinematics,
+    IntegrationError,
+    ManifoldSystem,
+)
 from geocbf_gym.systems.curves import (
     CurveStack,
     HarmonicPoint,
@@ -21,9 +27,12 @@ from geocbf_gym.systems.regions import SafetyRegion
 from geocbf_gym.systems.spherical_pendulum import SphericalPendulum
 
 __all__ = [
+    "MAX_SUBSTEPS",
+    "MAX_TURN_PER_SUBSTEP",
     "CurveStack",
     "ErrorKinematics",
     "HarmonicPoint",
+    "IntegrationError",
     "ManifoldSystem",
     "MovingPoint",
     "PointMass",

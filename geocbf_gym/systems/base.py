@@ -53,7 +53,42 @@ import numpy as np
 
 from geocbf_gym.systems.curves import PointSample
 
-__all__ = ["ErrorKinematics", "ManifoldSystem", "dot3", "sqrt"]
+__all__ = [
+    "MAX_SUBSTEPS",
+    "MAX_TURN_PER_SUBSTEP",
+    "ErrorKinematics",
+    "IntegrationError",
+    "ManifoldSystem",
+    "dot3",
+    "sqrt",
+]
+
+#: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
+#: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
+MAX_TURN_PER_SUBSTEP = 0.1
+#: Most RK4 substeps one control period may take.  A period that would need more (a body
+#: spinning faster than ``MAX_SUBSTEPS · MAX_TURN_PER_SUBSTEP / Δ`` rad/s, 5000 rad/s at
+#: Δ = 20 ms) raises :class:`IntegrationError` at once instead of hanging or losing the state.
+MAX_SUBSTEPS = 1000
+
+
+class IntegrationError(RuntimeError):
+    """The integrator cannot advance the state faithfully: the motion is too fast for
+    ``MAX_SUBSTEPS`` substeps, or the state became non-finite.  Raised before the state changes.
+
+    ``columns``: for component rows, the columns (sub-envs) concerned; None for one state."""
+
+    def __init__(self, message: str, columns: list[int] | None = None) -> None:
+        super().__init__(message)
+        self.columns = columns
+
+
+def _too_fast_message(turn: float, period: float) -> str:
+    return (
+        f"one control period of {period:g} s would need {turn:.3g} RK4 substeps of at most {MAX_TURN_PER_SUBSTEP} rad "
+        f"each, more than MAX_SUBSTEPS={MAX_SUBSTEPS} (the body turns faster than "
+        f"{MAX_SUBSTEPS * MAX_TURN_PER_SUBSTEP / period:.4g} rad/s within the period); the state is left unchanged"
+    )
 
 
 def sqrt(x):
@@ -158,12 +193,31 @@ class ManifoldSystem(abc.ABC):
     def psi_flat(self, x: list[float], c: tuple[float, ...]) -> float:
         """Ψ(q, c) with ``c`` flat (a curve's ``flat(t)[0]``)."""
 
-    def rate_flat(self, x: list[float]) -> float:
-        """Angular speed (rad/s) of the flat state; it sets how long an accurate RK4 step may be.
+    @abc.abstractmethod
+    def rate_bound_flat(self, x, u, duration):
+        """An upper bound on the angular speed (rad/s) that the exact motion from the flat state
+        ``x`` under the input ``u`` held for ``duration`` seconds can reach: it sets how many RK4
+        substeps one control period needs (:meth:`substeps_for`).  Zero for systems whose step is
+        exact at any speed (the point mass).  Plain arithmetic, so it runs on component rows."""
 
-        Zero for systems whose step is exact (the point mass)."""
-        v0, v1, v2 = x[-3:]
-        return sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    def substeps_for(self, x, u, period: float, minimum: int):
+        """The substep count of one control period from ``x`` under the held input ``u``:
+        ``n = max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ = :meth:`rate_bound_flat`, so that
+        no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP`` at any time of the period.
+
+        On component rows it returns one count per column.  Raises :class:`IntegrationError` where
+        more than ``MAX_SUBSTEPS`` would be needed (or the bound is not finite), before any work."""
+        turn = self.rate_bound_flat(x, u, period) * (period / MAX_TURN_PER_SUBSTEP)
+        if isinstance(turn, float):
+            if not turn <= MAX_SUBSTEPS:  # also catches NaN
+                raise IntegrationError(_too_fast_message(turn, period))
+            return max(minimum, math.ceil(turn))
+        turn = np.asarray(turn, dtype=float)
+        bad = ~(turn <= MAX_SUBSTEPS)
+        if bad.any():
+            columns = np.flatnonzero(bad)
+            raise IntegrationError(_too_fast_message(float(turn[columns[0]]), period), columns.tolist())
+        return np.maximum(minimum, np.ceil(turn)).astype(np.int64)
 
     @abc.abstractmethod
     def error_kinematics_flat(self, x: list[float], point) -> tuple:

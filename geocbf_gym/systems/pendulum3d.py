@@ -17,7 +17,7 @@ import numpy as np
 
 from geocbf_gym.geometry import so3
 from geocbf_gym.geometry.so3 import cross
-from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem
+from geocbf_gym.systems.base import ErrorKinematics, ManifoldSystem, sqrt
 from geocbf_gym.systems.curves import PointSample
 
 __all__ = ["RigidBodyPendulum"]
@@ -206,6 +206,15 @@ class RigidBodyPendulum(ManifoldSystem):
         d1 = (j2 * W0 - j0 * W2) / J1 + (W2 * p0 - W0 * p2) - s1
         d2 = (j0 * W1 - j1 * W0) / J2 + (W0 * p1 - W1 * p0) - s2
         return (0.5 * (3.0 - trace), e_q, (e0, e1, e2), e_q_dot, (d0, d1, d2), (-J0 * d0, -J1 * d1, -J2 * d2))
+
+    def rate_bound_flat(self, x, u, duration):
+        # With E = ½ΩᵀJΩ: Ė = Ω·τ (the gyroscopic term does no work) and |Ω|² ≤ 2E/J_min, so
+        # d√E/dt ≤ |τ|/√(2 J_min) and |Ω(t)| ≤ √(2E₀/J_min) + |τ| t / J_min.
+        J0, J1, J2 = self._inertia_flat
+        w0, w1, w2 = x[9], x[10], x[11]
+        j_min = min(self._inertia_flat)
+        energy_term = sqrt((J0 * w0 * w0 + J1 * w1 * w1 + J2 * w2 * w2) / j_min)
+        return energy_term + sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) * (duration / j_min)
 
     def input_transpose_flat(self, x, w):
         J0, J1, J2 = self._inertia_flat

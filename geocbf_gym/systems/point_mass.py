@@ -54,7 +54,7 @@ class PointMass(ManifoldSystem):
     def project_flat(self, x):
         return x
 
-    def rate_flat(self, x):
+    def rate_bound_flat(self, x, u, duration):
         return 0.0  # step_flat is exact at any speed
 
     def psi_flat(self, x, c):

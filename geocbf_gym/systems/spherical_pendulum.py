@@ -113,6 +113,11 @@ class SphericalPendulum(ManifoldSystem):
             (r0 - qr * q0, r1 - qr * q1, r2 - qr * q2),
         )
 
+    def rate_bound_flat(self, x, u, duration):
+        # d|q̇|²/dt = 2 q̇·q̈ = 2 q̇·P_q u ≤ 2|q̇||u| (q̇ ⊥ q), so |q̇| grows by at most |u| per second.
+        v0, v1, v2 = x[3], x[4], x[5]
+        return sqrt(v0 * v0 + v1 * v1 + v2 * v2) + sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) * duration
+
     def input_transpose_flat(self, x, w):
         q0, q1, q2 = x[0], x[1], x[2]
         n = q0 * w[0] + q1 * w[1] + q2 * w[2]

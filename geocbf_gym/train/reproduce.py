@@ -82,8 +82,9 @@ def simulate(env_id: str, scenario: str, controller: str) -> Trace:
         done = terminated or truncated
         q, V, psi, g_ref = sample_state()
         ts.append(info["t"])
-        gs.append(info["g"])
-        g_mins.append(info["g_min"])
+        k = len(sc.regions)  # info reports max_regions slots; the unused ones are +inf
+        gs.append(info["g"][:k])
+        g_mins.append(info["g_min"][:k])
         g_refs.append(g_ref)
         Vs.append(V)
         psis.append(psi)
