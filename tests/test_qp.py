@@ -1,6 +1,7 @@
 """The exact QP solver against quadprog (an exact active-set library) and cvxpy + Clarabel."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -46,9 +47,6 @@ def make_instance(seed: int, family: str) -> QPProblem:
     return QPProblem(u_p, a, b, limit, clf_a, clf_b, H, slack_weight=float(rng.choice([1.0, 100.0, 1e4])))
 
 
-RHO = 1e4  # the least-violation rule's weight (control/qp.py)
-
-
 @settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
 def test_agrees_with_quadprog_on_10000_instances(seed, family):
@@ -60,18 +58,90 @@ def test_agrees_with_quadprog_on_10000_instances(seed, family):
     if family == "infeasible":
         assert reference is None and not result.feasible
     assert result.feasible == (reference is not None)
-    tolerance = 1e-9
-    if reference is None:  # the least-violation rule, against quadprog on the relaxed problem
-        reference = solve_quadprog(problem, relaxed=True)
-        # Its weight ρ = 1e4 multiplies the condition number, and so both solvers' rounding.
-        tolerance = 1e-7
+    if reference is None:  # the least-violation rule: test_least_violation_* below
+        return
     u_ref, slack_ref = reference
-    assert np.linalg.norm(result.u - u_ref) <= tolerance * max(1.0, np.linalg.norm(u_ref))
-    assert abs(result.slack - slack_ref) <= tolerance * max(1.0, abs(slack_ref))
+    assert np.linalg.norm(result.u - u_ref) <= 1e-9 * max(1.0, np.linalg.norm(u_ref))
+    assert abs(result.slack - slack_ref) <= 1e-9 * max(1.0, abs(slack_ref))
+
+
+def _row_norms(problem):
+    """|Tᵀa_i| with H = L Lᵀ, T = L⁻ᵀ: the rows' norms in the H-metric."""
+    H = np.eye(3) if problem.H is None else problem.H
+    T = np.linalg.inv(np.linalg.cholesky(H)).T
+    return np.linalg.norm(problem.cbf_a @ T, axis=1)
 
 
 def _violations(problem, u):
-    return np.maximum(-(problem.cbf_a @ u + problem.cbf_b), 0.0)
+    """σ_i(u) of the least-violation rule: violations in the H-metric (control/qp.py); zero rows,
+    whose violation does not depend on u, count as 0."""
+    norms = _row_norms(problem)
+    live = norms > 1e-14
+    return np.maximum(-(problem.cbf_a[live] @ u + problem.cbf_b[live]), 0.0) / norms[live]
+
+
+def two_stage_reference(problem):
+    """The least-violation rule by independent solvers: stage 1 (least Σσ²) by cvxpy + Clarabel,
+    stage 2 (closest input with σ ≤ σ*) by quadprog.  Returns (u, δ) or None if either fails."""
+    import cvxpy as cp
+
+    # A zero row's violation does not depend on u: it takes no part in either stage.
+    live = _row_norms(problem) > 1e-14
+    problem = dataclasses.replace(problem, cbf_a=problem.cbf_a[live], cbf_b=problem.cbf_b[live])
+    norms = _row_norms(problem)
+    N, c = problem.cbf_a / norms[:, None], problem.cbf_b / norms
+    u = cp.Variable(3)
+    stage1 = cp.Problem(cp.Minimize(cp.sum_squares(cp.pos(-(N @ u + c)))), [cp.abs(u) <= problem.limit])
+    stage1.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=200)
+    if stage1.status != "optimal":
+        return None
+    sigma = np.maximum(0.0, -(N @ u.value + c))
+    # σ* from Clarabel is accurate to ~1e-9; the relaxed rows get that much room.
+    relaxed = dataclasses.replace(problem, cbf_b=problem.cbf_b + (sigma + 1e-9) * norms)
+    return solve_quadprog(relaxed)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-6, 1e6, 1e12])
+@pytest.mark.parametrize("seed", range(60))
+def test_least_violation_agrees_with_an_independent_two_stage_solver(seed, scale):
+    # Infeasible instances of every family (random ones made infeasible by a far-off row); the
+    # answer must not depend on how the rows are scaled (a row times s > 0 is the same condition).
+    rng = np.random.default_rng(seed)
+    base = make_instance(seed, FAMILIES[seed % len(FAMILIES)])
+    a = np.vstack([base.cbf_a, rng.normal(size=3)])
+    b = np.append(base.cbf_b, -base.limit * 10 * np.linalg.norm(a[-1]))  # a·u ≥ 10 ū|a|: out of reach
+    problem = dataclasses.replace(base, cbf_a=a, cbf_b=b, clf_a=None)
+    scaled = dataclasses.replace(problem, cbf_a=a * scale, cbf_b=b * scale)
+    result, reference_result = solve(scaled), solve(problem)
+    assert not result.feasible
+    assert np.all(np.abs(result.u) <= problem.limit)
+    np.testing.assert_allclose(result.u, reference_result.u, rtol=0, atol=1e-9 * problem.limit)
+    reference = two_stage_reference(problem)
+    assert reference is not None
+    u_ref, _ = reference
+    # Stage 1: no input violates less (Clarabel's answer included); stage 2: the same input.
+    best = np.sum(_violations(problem, result.u) ** 2)
+    assert best <= np.sum(_violations(problem, u_ref) ** 2) * (1 + 1e-9) + 1e-12
+    assert np.linalg.norm(result.u - u_ref) <= 1e-5 * max(1.0, problem.limit)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_least_violation_with_offsets_near_1e12_is_the_minimiser(seed):
+    # Offsets of 1e12 make Σσ² ~ 1e24 while u moves it by ~1e13: a weighted objective loses the
+    # closeness term to rounding; the lexicographic rule must still find the true minimiser.
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(2, 5))
+    a = rng.normal(size=(k, 3))
+    b = -rng.uniform(0.5, 2.0, size=k) * 1e12
+    limit = float(rng.uniform(1, 30))
+    problem = QPProblem(rng.normal(size=3) * limit, a, b, limit)
+    result = solve(problem)
+    assert not result.feasible and np.all(np.abs(result.u) <= limit)
+    best = np.sum(_violations(problem, result.u) ** 2)
+    corners = np.array(list(itertools.product((-limit, limit), repeat=3)))
+    candidates = np.vstack([corners, rng.uniform(-limit, limit, size=(2000, 3))])
+    for u in candidates:
+        assert np.sum(_violations(problem, u) ** 2) >= best * (1 - 1e-15)
 
 
 @pytest.mark.parametrize("seed", range(200))
@@ -81,15 +151,20 @@ def test_least_violation_rule_on_infeasible_instances(seed):
     result = solve(problem)
     assert not result.feasible
     assert np.all(np.abs(result.u) <= problem.limit * (1 + 1e-12))
-    # â·u ≥ 1 and −â·u ≥ 1 cannot both hold: the violations split almost evenly (the pull of
-    # u_p moves the split by at most |u − u_p|/ρ), and no input in the box violates less.
-    if problem.H is None:
-        a = problem.cbf_a[0] / np.linalg.norm(problem.cbf_a[0])
-        assert abs(a @ result.u) < 2 * np.linalg.norm(result.u - problem.u_proposed) / RHO + 1e-9
+    # a·u ≥ |a| and −a·u ≥ |a| cannot both hold: the least total violation splits it evenly
+    # (a·u = 0, σ = (1, 1) in the H-metric up to the row norm), and among those inputs the rule
+    # takes the one closest to the proposal.
+    a = problem.cbf_a[0]
+    assert abs(a @ result.u) <= 1e-9 * np.linalg.norm(a) * problem.limit
     rng = np.random.default_rng(seed)
     best = np.sum(_violations(problem, result.u) ** 2)
     for u in rng.uniform(-problem.limit, problem.limit, size=(200, 3)):
-        assert np.sum(_violations(problem, u) ** 2) >= best * (1 - 1e-2) - 1e-9
+        assert np.sum(_violations(problem, u) ** 2) >= best * (1 - 1e-12)
+    if problem.H is None:
+        n = a / np.linalg.norm(a)
+        projection = problem.u_proposed - (n @ problem.u_proposed) * n
+        if np.all(np.abs(projection) <= problem.limit):
+            np.testing.assert_allclose(result.u, projection, atol=1e-9 * problem.limit)
 
 
 def test_proposal_that_satisfies_every_row_is_returned_unchanged():

@@ -42,7 +42,8 @@ from geocbf_gym.control import qp
 
 __all__ = ["BatchQPResult", "QPBatch", "solve_batch"]
 
-_ROW_TOL = qp._ROW_TOL
+_ROW_TOL = 1e-12  # absolute, in units of z: a row beyond it is violated (the single solver is relative; where
+# the two disagree on a borderline row the instance is left uncertified and goes to the single solver)
 _ZERO_ROW = qp._ZERO_ROW
 _REFINE_ABOVE = qp._REFINE_ABOVE
 _SINGULAR = 1e-12  # |det G_S| (rows of unit norm) below which a candidate set counts as dependent
@@ -366,6 +367,13 @@ def solve_batch(batch: QPBatch) -> BatchQPResult:
     """Solve every instance of ``batch`` (module docstring); answers equal ``qp.solve``'s."""
     up = np.asarray(batch.u_proposed, dtype=float)
     n_inst = up.shape[0]
+    # Non-finite data have no safe input (as qp.solve): an error naming the instances.
+    total = up.sum(axis=1) + batch.cbf_a.sum(axis=(1, 2)) + batch.cbf_b.sum(axis=1) + batch.limit
+    if batch.clf_a is not None:
+        total = total + batch.clf_a.sum(axis=1) + batch.clf_b
+    if not np.all(np.isfinite(total)):
+        bad = np.flatnonzero(~np.isfinite(total)).tolist()
+        raise ValueError(f"QP data must be finite; non-finite entries in instances {bad}")
     labels = batch.labels
     # The common case of a shield first: the proposal is returned unchanged (as qp.solve does).
     u, slack = up.copy(), np.zeros(n_inst)

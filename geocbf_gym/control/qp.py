@@ -24,13 +24,30 @@ iteration; it is written out on floats (``_single_row``), which halves the media
 Every answer carries its KKT residual (stationarity, primal and dual feasibility,
 complementarity), so it can be certified.
 
+**Tolerances are relative.**  A unit row a·z ≤ b counts as violated beyond
+``_ROW_TOL · max(1, max_i |b_i|)``: rounding in a·z − b grows with the right-hand sides, so an
+absolute tolerance would call large but solvable instances infeasible.
+
 **Infeasible hard rows** (the bounds cannot achieve every CBF condition): the documented
-*least-violation rule* keeps the input bounds hard and relaxes every CBF row by σ_i ≥ 0, its
-violation measured as a distance in the H-metric (the row normalised in w), at a cost ½ρσ_i²
-with ρ = 1e4: it returns the input in the box that minimises ½|u − u_p|²_H + ½ρ Σσ_i², i.e.
-violations weigh 100 times more than distance from the proposal.  (A larger ρ approaches the
-strictly least violating input but makes the problem ill-conditioned.)  The result is flagged
-``feasible=False``; the proposed action is never passed through silently.
+*least-violation rule* keeps the input bounds hard and measures the violation of CBF row i as
+σ_i(u) = max(0, −(a_i·u + b_i)) / |Tᵀa_i|, its distance in the H-metric.  It is applied
+*lexicographically*, which keeps it well conditioned at any scale:
+
+1. the least total violation: σ* = σ(u*) for a u* in the box that minimises Σ σ_i(u)² (σ* is
+   unique; the minimisers may not be).  This convex piecewise-quadratic problem in three
+   variables is solved exactly by enumeration: its minimum lies at a point where some rows are
+   violated and fitted in the least-squares sense and some inputs sit at their bounds, so the
+   best of all (row set × bound pattern) candidates, each a small least-squares solve, is the
+   minimum (``_least_violation_input``);
+2. the closest input among those: as σ* is unique, the minimisers are the inputs of the box
+   with a_i·u = a_i·u* for the rows violated at u* and the other rows satisfied; the closest
+   (with the CLF slack's cost, if any) is found by the same kind of exact enumeration over
+   active sets (``_closest_minimiser``).  Only the bounded numbers a_i·u* enter, never b_i.
+
+The result is flagged ``feasible=False`` (``True`` only if step 1 finds σ* = 0 within the
+tolerance); the proposed action is never passed through silently, and :func:`solve` never
+raises on finite data.  Non-finite data (a NaN or inf in any row, the proposal or the bound)
+raise ValueError: they come from a lost state and have no meaningful answer.
 
 The cvxpy/Clarabel backend (``backend="cvxpy"``) solves the same problem as a parametrised,
 reused cvxpy problem; it is the reference the exact solver is tested against.
@@ -39,6 +56,7 @@ reused cvxpy problem; it is the reference the exact solver is tested against.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import warnings
 from dataclasses import dataclass
@@ -48,12 +66,11 @@ import numpy as np
 
 __all__ = ["QPProblem", "QPResult", "quadprog_arrays", "solve", "solve_cvxpy", "solve_quadprog"]
 
-_ROW_TOL = 1e-12  # a normalised row counts as violated beyond this (absolute, in units of z)
+_ROW_TOL = 1e-13  # a unit row counts as violated beyond this times max(1, max|b|) (module docstring)
 _ZERO_ROW = 1e-14  # rows with a smaller normal are constant
 _MAX_ITERATIONS = 60
 _DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
 _REFINE_ABOVE = 1e-13  # relative KKT residual above which the final active set is refined
-_RELAXATION_WEIGHT = 1e4  # ρ of the least-violation rule
 
 
 @dataclass(frozen=True)
@@ -129,16 +146,19 @@ def _min_norm_point(A, b):
     """Goldfarb–Idnani for min ½|z|² s.t. A z ≤ b with unit-norm rows.
 
     Returns ``(z, multipliers {row: y}, feasible, iterations, max_violation)``; the last is
-    max_i (a_i·z − b_i) at the returned point (≤ the tolerance when feasible)."""
+    max_i (a_i·z − b_i) at the returned point (≤ the tolerance when feasible).  ``feasible`` is
+    False when a row provably cannot hold, and also when the method fails to converge in
+    ``_MAX_ITERATIONS`` (then the caller's least-violation rule decides)."""
     n = len(A[0])
     dot = _DOT_BY_SIZE.get(n, _dot)
+    tolerance = _ROW_TOL * max(1.0, max(abs(x) for x in b))
     z = [0.0] * n
     y: dict[int, float] = {}
     active: list[int] = []
     iterations = 0
     violations = [-bi for bi in b]  # at z = 0 no products are needed
     while True:
-        p, worst = -1, _ROW_TOL
+        p, worst = -1, tolerance
         for i, violation in enumerate(violations):
             if violation > worst and i not in y:
                 p, worst = i, violation
@@ -147,8 +167,8 @@ def _min_norm_point(A, b):
         a_p, y_p = A[p], 0.0
         while True:
             iterations += 1
-            if iterations > _MAX_ITERATIONS:
-                raise RuntimeError(f"active-set QP did not converge in {_MAX_ITERATIONS} iterations")
+            if iterations > _MAX_ITERATIONS:  # cycling on a degenerate instance: not certified
+                return z, y, False, iterations, worst
             if active:
                 N = [A[i] for i in active]
                 r = _solve_spd([[dot(u, w) for w in N] for u in N], [dot(u, a_p) for u in N])
@@ -228,7 +248,7 @@ def _unit(row, rhs, label, A, b, labels) -> bool:
     """Append the row normalised; a constant row is only checked.  Returns False if it fails."""
     norm = math.sqrt(_dot(row, row))
     if norm < _ZERO_ROW:
-        return rhs >= -_ROW_TOL
+        return rhs >= -_ROW_TOL * max(1.0, abs(rhs))
     inv = 1.0 / norm
     A.append([x * inv for x in row])
     b.append(rhs * inv)
@@ -257,14 +277,14 @@ def _box_rows(T, extra: int):
     return rows, norms
 
 
-def _rows(problem: QPProblem, T, relax: bool):
-    """Unit rows (A, b) with labels in the scaled variables z = (w, δ', σ'...), and whether the
+def _rows(problem: QPProblem, T):
+    """Unit rows (A, b) with labels in the scaled variables z = (w, δ'), and whether the
     constant rows hold."""
     up = problem.u_proposed.tolist()
     cbf_a, cbf_b = problem.cbf_a.tolist(), problem.cbf_b.tolist()
     k = len(cbf_b)
     use_clf = problem.clf_a is not None
-    extra = (1 if use_clf else 0) + (k if relax else 0)
+    extra = 1 if use_clf else 0
     Tt = None if T is None else T.T
 
     def in_w(a):  # a·u = a·u_p + (Tᵀa)·w
@@ -275,24 +295,13 @@ def _rows(problem: QPProblem, T, relax: bool):
     if use_clf:
         # ψ0·u − δ ≤ −c  →  (Tᵀψ0)·w − δ'/√λ ≤ −c − ψ0·u_p
         a = problem.clf_a.tolist()
-        tail = [-1.0 / math.sqrt(problem.slack_weight)] + [0.0] * (extra - 1)
+        tail = [-1.0 / math.sqrt(problem.slack_weight)]
         constant_ok &= _unit(in_w(a) + tail, -float(problem.clf_b) - _dot(a, up), "clf", A, b, labels)
-    offset = 1 if use_clf else 0
     names = problem.cbf_labels or tuple(f"cbf:{i}" for i in range(k))
     for i, (a, bi) in enumerate(zip(cbf_a, cbf_b)):
-        # a·u + b_i ≥ 0  →  −(Tᵀa)·w ≤ b_i + a·u_p.  Relaxed, the row is first normalised in w
-        # and then given −σ'_i/√ρ, so σ_i is the violation in units of w (see the rule above).
+        # a·u + b_i ≥ 0  →  −(Tᵀa)·w ≤ b_i + a·u_p
         row, rhs = [-x for x in in_w(a)], bi + _dot(a, up)
-        if relax:
-            norm = math.sqrt(_dot(row, row))
-            if norm >= _ZERO_ROW:
-                row, rhs = [x / norm for x in row], rhs / norm
-            tail = [0.0] * extra
-            tail[offset + i] = -1.0 / math.sqrt(_RELAXATION_WEIGHT)
-            row = row + tail
-        else:
-            row = row + [0.0] * extra
-        constant_ok &= _unit(row, rhs, names[i], A, b, labels)
+        constant_ok &= _unit(row + [0.0] * extra, rhs, names[i], A, b, labels)
     box, norms = _identity_box_rows(extra) if T is None else _box_rows(T, extra)
     limit = problem.limit
     A += box
@@ -340,7 +349,9 @@ def _single_row(problem: QPProblem) -> QPResult | None:
         inv = 1.0 / norm
         rows.append((-a0 * inv, -a1 * inv, -a2 * inv, (bi + (a0 * up0 + a1 * up1 + a2 * up2)) * inv))
     box = (limit - up0, limit + up0, limit - up1, limit + up1, limit - up2, limit + up2)
-    p, worst = -1, -_ROW_TOL
+    scale = max(1.0, max(abs(row[3]) for row in rows), max(abs(r) for r in box))
+    tolerance = _ROW_TOL * scale
+    p, worst = -1, -tolerance
     for i, row in enumerate(rows):
         if row[3] < worst:
             p, worst = i, row[3]
@@ -362,16 +373,33 @@ def _single_row(problem: QPProblem) -> QPResult | None:
     gap = max(z0 - box[0], -z0 - box[1], z1 - box[2], -z1 - box[3], z2 - box[4], -z2 - box[5])
     for n0, n1, n2, r in rows:
         gap = max(gap, n0 * z0 + n1 * z1 + n2 * z2 - r)
-    if gap > _ROW_TOL:
+    if gap > tolerance:
         return None
-    # Rows hold to _ROW_TOL; clipping makes the physical bounds exact (as _recover does).
+    # Rows hold to the tolerance; clipping makes the physical bounds exact (as _recover does).
     u = [min(max(x, -limit), limit) for x in (up0 + z0, up1 + z1, up2 + z2)]
-    scale = max(1.0, -worst, max(abs(row[3]) for row in rows), max(abs(r) for r in box))
     return QPResult(np.array(u), 0.0, True, (label,), max(gap, 0.0) / scale, 1)
 
 
+def _require_finite(problem: QPProblem) -> None:
+    """ValueError naming the non-finite data of ``problem`` (one sum finds any NaN or inf)."""
+    total = problem.u_proposed.sum() + problem.cbf_a.sum() + problem.cbf_b.sum() + problem.limit
+    if problem.clf_a is not None:
+        total += problem.clf_a.sum() + problem.clf_b
+    if math.isfinite(total) and problem.limit > 0:
+        return
+    parts = {"u_proposed": problem.u_proposed, "cbf_a": problem.cbf_a, "cbf_b": problem.cbf_b, "limit": problem.limit}
+    if problem.clf_a is not None:
+        parts |= {"clf_a": problem.clf_a, "clf_b": problem.clf_b}
+    bad = [name for name, value in parts.items() if not np.all(np.isfinite(value))]
+    if bad:
+        raise ValueError(f"QP data must be finite; non-finite entries in {bad} (a lost state has no safe input)")
+    raise ValueError(f"the input bound must be positive, got limit={problem.limit!r}")
+
+
 def solve(problem: QPProblem) -> QPResult:
-    """Exact solution of ``problem`` by the dual active-set method (module docstring)."""
+    """Exact solution of ``problem`` by the dual active-set method, or the least-violation rule
+    where the hard rows cannot all hold (module docstring).  Never raises on finite data."""
+    _require_finite(problem)
     if _proposal_is_optimal(problem):
         # The common case of a shield: nothing to correct (z = 0 satisfies the KKT conditions exactly).
         return QPResult(problem.u_proposed.copy(), 0.0, True, (), 0.0, 0)
@@ -380,22 +408,145 @@ def solve(problem: QPProblem) -> QPResult:
         if single is not None:
             return single
     T = None if problem.H is None else _transform(problem.H)
-    iterations = 0
-    for relax in (False, True):
-        A, b, labels, constant_ok = _rows(problem, T, relax)
-        z, y, feasible, its, max_violation = _min_norm_point(A, b)
-        iterations += its
-        if feasible and (constant_ok or relax):
-            residual = _kkt_residual(A, b, z, y, max_violation)
-            if residual > _REFINE_ABOVE and y:
-                z = _refine(A, b, list(y), z, y)
-                max_violation = max(_dot(a, z) - bi for a, bi in zip(A, b))
-                residual = _kkt_residual(A, b, z, y, max_violation)
-            u, slack = _recover(problem, T, z)
-            active = tuple(labels[i] for i, yi in y.items() if yi > 0.0)
-            return QPResult(u, slack, not relax, active, residual, iterations)
-    # The relaxed problem keeps only the input box hard, which is never empty.
-    raise RuntimeError("the least-violation problem was infeasible; the input bound must be positive")
+    result = _solve_hard(problem, T)
+    return result if result is not None else _least_violation(problem, T)
+
+
+def _solve_hard(problem: QPProblem, T) -> QPResult | None:
+    """The QP with hard CBF rows by the dual active-set method; None if they cannot all hold."""
+    A, b, labels, constant_ok = _rows(problem, T)
+    z, y, feasible, iterations, max_violation = _min_norm_point(A, b)
+    if not (feasible and constant_ok):
+        return None
+    residual = _kkt_residual(A, b, z, y, max_violation)
+    if residual > _REFINE_ABOVE and y:
+        z = _refine(A, b, list(y), z, y)
+        max_violation = max(_dot(a, z) - bi for a, bi in zip(A, b))
+        residual = _kkt_residual(A, b, z, y, max_violation)
+    u, slack = _recover(problem, T, z)
+    active = tuple(labels[i] for i, yi in y.items() if yi > 0.0)
+    return QPResult(u, slack, True, active, residual, iterations)
+
+
+@functools.lru_cache(maxsize=8)
+def _pieces(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every candidate piece of the least-violation problem with k rows: a row subset (fitted in
+    the least-squares sense) and a bound pattern (−1, +1: input j at its bound; 0: free), as
+    arrays (P, k) bool and (P, 3)."""
+    subsets = list(itertools.product((False, True), repeat=k))
+    patterns = list(itertools.product((-1.0, 0.0, 1.0), repeat=3))
+    rows = np.zeros((len(subsets) * len(patterns), k), dtype=bool)
+    for index, subset in enumerate(subsets):
+        rows[index * len(patterns) : (index + 1) * len(patterns)] = subset
+    bounds = np.array([pattern for _ in subsets for pattern in patterns])
+    return rows, bounds
+
+
+def _least_violation_input(N: np.ndarray, c: np.ndarray, limit: float) -> np.ndarray:
+    """A minimiser u* over the box |u_j| ≤ limit of Σ_i max(0, −(N_i·u + c_i))² (step 1 of the
+    least-violation rule).  The minimum is attained at a vertex of the set of minimisers, where
+    the rows violated or tight there (set P) and the inputs at their bounds determine u
+    uniquely as the least-squares fit of N_P u = −c_P in the free inputs; so the best of all
+    candidates (clipped into the box, so each is a feasible point) is a minimiser."""
+    rows, bounds = _pieces(len(c))
+    free = bounds == 0.0
+    fixed = bounds * limit
+    matrices = N[None, :, :] * rows[:, :, None] * free[:, None, :]
+    targets = (-c[None, :] - fixed @ N.T) * rows
+    u = fixed + (np.linalg.pinv(matrices) @ targets[:, :, None])[:, :, 0] * free
+    u = np.clip(u, -limit, limit)
+    violation = np.maximum(0.0, -(u @ N.T + c[None, :]))
+    return u[np.argmin(np.sum(violation * violation, axis=1))]
+
+
+def _least_violation(problem: QPProblem, T) -> QPResult:
+    """The least-violation rule of the module docstring (hard rows infeasible)."""
+    a, b, limit = problem.cbf_a, problem.cbf_b, problem.limit
+    labels = problem.cbf_labels or tuple(f"cbf:{i}" for i in range(len(b)))
+    norms = np.linalg.norm(a if T is None else a @ T, axis=1)  # |Tᵀa_i|: the rows in the H-metric
+    live = norms >= _ZERO_ROW  # a zero row's violation max(0, −b_i) does not depend on u
+    N, c = a[live] / norms[live, None], b[live] / norms[live]
+    u_star = _least_violation_input(N, c, limit) if live.any() else np.clip(problem.u_proposed, -limit, limit)
+    sigma = np.maximum(0.0, -(N @ u_star + c))
+    scale = max(1.0, float(np.max(np.abs(c), initial=0.0)), limit)
+    constant_ok = bool(np.all(b[~live] >= -_ROW_TOL * np.maximum(1.0, np.abs(b[~live]))))
+    feasible = constant_ok and float(np.max(sigma, initial=0.0)) <= _ROW_TOL * scale
+    u, slack, tight, residual = _closest_minimiser(problem, N, c, sigma > 0.0, u_star)
+    active = tuple(label for label, on in zip((label for label, x in zip(labels, live) if x), tight) if on)
+    active += tuple(label for label, on in zip(_BOX_LABELS, tight[len(c) :]) if on)
+    return QPResult(u, slack, feasible, active, residual, 0)
+
+
+def _closest_minimiser(problem: QPProblem, N, c, violated, u_star):
+    """Step 2 of the least-violation rule: the minimiser of ½(u − u_p)ᵀH(u − u_p) + ½λ δ² (δ the
+    CLF slack, if any) over the minimisers of step 1, which are the inputs of the box with
+    N_i·u = N_i·u* for the rows violated at u* (σ* is unique, so these hold with equality) and
+    N_j·u + c_j ≥ 0 for the others.
+
+    Solved exactly by enumeration, as step 1: the optimum solves the equality-constrained
+    problem of its active set (the violated rows, some other rows, some bounds, the CLF row on or
+    off), so the best feasible candidate of all such sets is the optimum; each candidate is one
+    small KKT solve (pseudo-inverse, so dependent active rows cost nothing).  This stays exact
+    where the set is a single point or a sliver, where an active-set method's rows are
+    dependent.  Returns ``(u, δ, tight rows (CBF rows, then the six bounds), residual)``."""
+    k = len(c)
+    H = np.eye(3) if problem.H is None else problem.H
+    use_clf = problem.clf_a is not None
+    others = np.flatnonzero(~violated)
+    rows, bounds = _pieces(len(others))
+    clf_states = (False, True) if use_clf else (False,)
+    count = len(rows) * len(clf_states)
+    size = 3 + k + 3  # u, a multiplier per CBF row, one per input bound
+    kkt = np.zeros((count, size, size))
+    rhs = np.zeros((count, size))
+    for index, clf_on in enumerate(clf_states):
+        block = slice(index * len(rows), (index + 1) * len(rows))
+        Q = H + (problem.slack_weight * np.outer(problem.clf_a, problem.clf_a) if clf_on else 0.0)
+        g = H @ problem.u_proposed - (problem.slack_weight * problem.clf_b * problem.clf_a if clf_on else 0.0)
+        kkt[block, :3, :3] = Q
+        rhs[block, :3] = g
+    rows, bounds = np.tile(rows, (len(clf_states), 1)), np.tile(bounds, (len(clf_states), 1))
+    # CBF rows: the violated ones always, the others where the candidate makes them tight.
+    on = np.zeros((count, k), dtype=bool)
+    on[:, violated] = True
+    on[:, others] = rows
+    targets = np.where(violated, N @ u_star, -c)
+    E = N[None] * on[:, :, None]
+    kkt[:, 3 : 3 + k, :3], kkt[:, :3, 3 : 3 + k] = E, np.swapaxes(E, 1, 2)
+    rhs[:, 3 : 3 + k] = targets * on
+    fixed = bounds != 0.0
+    unit = np.eye(3)[None] * fixed[:, :, None]
+    kkt[:, 3 + k :, :3], kkt[:, :3, 3 + k :] = unit, np.swapaxes(unit, 1, 2)
+    rhs[:, 3 + k :] = bounds * problem.limit
+    # Multipliers of rows a candidate leaves out: an identity block, so they come out 0.
+    unused = np.concatenate((~on, ~fixed), axis=1)
+    diagonal = np.arange(3, size)
+    kkt[:, diagonal, diagonal] = unused
+    u = (np.linalg.pinv(kkt) @ rhs[:, :, None])[:, :3, 0]
+    # Feasibility of each candidate in the set of step 1, relative to the row and bound scales.
+    tolerance = 1e-9 * max(1.0, problem.limit)
+    values = u @ N.T + c
+    gap = np.where(violated, np.abs(u @ N[violated].T - N[violated] @ u_star).max(axis=1, initial=0.0)[:, None], 0.0)
+    worst = np.maximum(
+        np.max(np.where(violated, gap, -values), axis=1, initial=0.0), np.max(np.abs(u), axis=1) - problem.limit
+    )
+    d = u - problem.u_proposed
+    objective = 0.5 * np.einsum("pi,ij,pj->p", d, H, d)
+    slack = np.maximum(0.0, u @ problem.clf_a + problem.clf_b) if use_clf else np.zeros(count)
+    objective += 0.5 * problem.slack_weight * slack**2
+    objective[worst > tolerance] = np.inf
+    best = int(np.argmin(objective))
+    if not np.isfinite(objective[best]):  # no candidate certified (not seen in tests): u* is a minimiser of step 1
+        best_u = np.clip(u_star, -problem.limit, problem.limit)
+        best_slack = max(0.0, float(best_u @ problem.clf_a + problem.clf_b)) if use_clf else 0.0
+        tight = np.concatenate((violated, np.zeros(6, dtype=bool)))
+        return best_u, best_slack, tight, math.nan
+    best_u = np.clip(u[best], -problem.limit, problem.limit)
+    box_tight = np.abs(np.abs(best_u) - problem.limit) <= tolerance
+    signs = np.sign(best_u)
+    bound_flags = np.ravel([[box_tight[j] and signs[j] > 0, box_tight[j] and signs[j] < 0] for j in range(3)])
+    tight = np.concatenate((on[best] & (np.abs(values[best]) <= tolerance) | violated, bound_flags))
+    return best_u, float(slack[best]), tight, float(max(worst[best], 0.0)) / max(1.0, problem.limit)
 
 
 # ----------------------------------------------------------------------------- cvxpy reference
@@ -476,19 +627,15 @@ def _without_parallel_duplicates(columns, rhs, meq):
     return kept_c, kept_r
 
 
-def quadprog_arrays(problem: QPProblem, relaxed: bool = False):
+def quadprog_arrays(problem: QPProblem):
     """``(G, a, C, b, meq)`` of the problem in quadprog's form (min ½xᵀGx − aᵀx, Cᵀx ≥ b, the
-    first meq rows equalities; x = (u, δ[, σ])), or None when a zero row is inconsistent."""
+    first meq rows equalities; x = (u, δ)), or None when a zero row is inconsistent."""
 
     H = np.eye(3) if problem.H is None else problem.H
-    k = len(problem.cbf_b)
-    n = 4 + (k if relaxed else 0)
-    # Relaxed rows are measured in the H-metric: |Tᵀa| with T = L⁻ᵀ, H = L Lᵀ.
-    T = np.linalg.inv(np.linalg.cholesky(H)).T
+    n = 4
     G = np.eye(n)
     G[:3, :3] = H
     G[3, 3] = problem.slack_weight
-    G[4:, 4:] *= _RELAXATION_WEIGHT
     linear = np.zeros(n)
     linear[:3] = H @ problem.u_proposed
     columns, rhs, meq = [], [], 0
@@ -497,17 +644,11 @@ def quadprog_arrays(problem: QPProblem, relaxed: bool = False):
         rhs.append(0.0)
         meq = 1
     else:
-        columns.append(np.r_[-problem.clf_a, 1.0, np.zeros(n - 4)])  # δ − ψ0·u ≥ c
+        columns.append(np.r_[-problem.clf_a, 1.0])  # δ − ψ0·u ≥ c
         rhs.append(problem.clf_b)
-    for i, (a, b) in enumerate(zip(problem.cbf_a, problem.cbf_b)):
-        norm = np.linalg.norm(T.T @ a)
-        if relaxed:
-            sigma = np.eye(n)[4 + i]
-            a_n, b_n = (a / norm, b / norm) if norm > 1e-14 else (a, b)
-            columns.append(np.r_[a_n, 0.0, np.zeros(n - 4)] + sigma)  # â·u + b̂ + σ ≥ 0
-            rhs.append(-b_n)
-        elif norm > 1e-14:
-            columns.append(np.r_[a, 0.0, np.zeros(n - 4)])
+    for a, b in zip(problem.cbf_a, problem.cbf_b):
+        if np.linalg.norm(a) > 1e-14:
+            columns.append(np.r_[a, 0.0])
             rhs.append(-b)
         elif b < 0:
             return None  # 0 ≥ −b with b < 0: inconsistent
@@ -519,14 +660,13 @@ def quadprog_arrays(problem: QPProblem, relaxed: bool = False):
     return G, linear, np.array(columns).T, np.array(rhs), meq
 
 
-def solve_quadprog(problem: QPProblem, relaxed: bool = False):
-    """The same QP through quadprog (Goldfarb–Idnani in Fortran; variables u, δ and, relaxed,
-    the least-violation rule's σ_i): ``(u, δ)``, or None when quadprog finds the constraints
-    inconsistent.  An independent reference for the tests and ``geocbf benchmark``; quadprog is
-    an optional dependency (the ``dev`` extra)."""
+def solve_quadprog(problem: QPProblem):
+    """The same QP through quadprog (Goldfarb–Idnani in Fortran; variables u and δ): ``(u, δ)``,
+    or None when quadprog finds the constraints inconsistent.  An independent reference for the
+    tests and ``geocbf benchmark``; quadprog is an optional dependency (the ``dev`` extra)."""
     import quadprog
 
-    arrays = quadprog_arrays(problem, relaxed)
+    arrays = quadprog_arrays(problem)
     if arrays is None:
         return None
     try:

@@ -111,8 +111,14 @@ class SafetyFilter:
             H = np.array(H, dtype=float)
             if H.shape != (3, 3) or not np.all(np.isfinite(H)):
                 raise ValueError(f"H must be a finite 3x3 matrix, got shape {H.shape}")
-            if not np.allclose(H, H.T, atol=1e-12) or np.min(np.linalg.eigvalsh(H)) <= 0:
-                raise ValueError(f"H must be symmetric positive definite, got eigenvalues {np.linalg.eigvalsh(H)}")
+            asymmetry = float(np.max(np.abs(H - H.T)))
+            if asymmetry > 1e-12 * float(np.max(np.abs(H))):  # relative, rounding only: H = M @ M.T passes
+                raise ValueError(
+                    f"H must be symmetric, got max |H - H^T| = {asymmetry:.3g}, expected 0 (to 1e-12 relative)"
+                )
+            H = 0.5 * (H + H.T)
+            if np.min(np.linalg.eigvalsh(H)) <= 0:
+                raise ValueError(f"H must be positive definite, got eigenvalues {np.linalg.eigvalsh(H)}")
             if np.array_equal(H, np.eye(3)):
                 H = None  # the identity has the fastest path
         self.H = H
