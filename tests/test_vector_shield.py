@@ -103,30 +103,30 @@ def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_vio
 
 
 def test_shield_info_is_batched_and_masks_the_sub_envs_being_reset():
-    env_id = "geocbf/SphericalPendulum-v0"
-    envs = make_vec(env_id, 3, scenario="paper-static", control_period=0.5)  # 40 steps to the horizon
+    env_id = "geocbf/Pendulum3D-v0"
+    envs = make_vec(env_id, 3, scenario="paper-static", control_period=0.02)  # 500 steps to the 10 s horizon
     envs.reset(seed=0)
-    for step in range(41):
+    for step in range(501):
         *_, info = envs.step(np.zeros((3, 3)))
         report = info["shield"]
-        assert set(report) >= SHIELD_KEYS | {"labels", "kkt_residual", "solve_time"}
-        assert report["u_safe"].shape == (3, 3) and report["h"].shape == (3, 2)
+        assert set(report) >= SHIELD_KEYS | {"labels", "kkt_residual"} and "solve_time" not in report
+        assert report["u_safe"].shape == (3, 3) and report["h"].shape == (3, 3)  # 3 region slots
         assert report["active"].shape == (3, len(report["labels"]))
-        expected = np.zeros(3, dtype=bool) if step == 40 else np.ones(3, dtype=bool)
-        np.testing.assert_array_equal(info["_shield"], expected)  # step 40 resets every sub-env
-    assert envs.total_steps == 3 * 40
+        expected = np.zeros(3, dtype=bool) if step == 500 else np.ones(3, dtype=bool)
+        np.testing.assert_array_equal(info["_shield"], expected)  # step 500 resets every sub-env
+    assert envs.total_steps == 3 * 500 and envs.total_solve_seconds > 0
 
 
 def test_same_step_autoreset_and_counters():
     env_id = "geocbf/PointMass3D-v0"
-    envs = make_vec(env_id, 2, scenario="paper-static", control_period=0.5, autoreset_mode=AutoresetMode.SAME_STEP)
+    envs = make_vec(env_id, 2, scenario="paper-static", control_period=0.02, autoreset_mode=AutoresetMode.SAME_STEP)
     envs.reset(seed=0)
     toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
-    for _ in range(40):
+    for _ in range(1000):  # the 20 s horizon
         _, _, _, truncated, info = envs.step(np.stack([toward, toward]))
         assert info["_shield"].all()
     assert truncated.all() and "final_obs" in info
-    assert envs.total_interventions > 0 and envs.total_steps == 80
+    assert envs.total_interventions > 0 and envs.total_steps == 2000
     np.testing.assert_array_equal(envs.episode_interventions, [0, 0])  # the ended episode's counts are done
 
 

@@ -2,7 +2,22 @@
 geometric CBF(-CLF)-QP (``geocbf_gym.control``); :class:`VectorCBFShield` does the same for a
 native vector env, all N QPs at once."""
 
-from geocbf_gym.shields.cbf_shield import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN, CBFShield
+from geocbf_gym.shields.cbf_shield import (
+    DEFAULT_ENERGY_LIMIT,
+    DEFAULT_LINEAR_RATE,
+    DEFAULT_MARGIN,
+    MAX_CONTROL_PERIOD,
+    CBFShield,
+    ShieldBypassError,
+)
 from geocbf_gym.shields.vector_shield import VectorCBFShield
 
-__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield", "VectorCBFShield"]
+__all__ = [
+    "DEFAULT_ENERGY_LIMIT",
+    "DEFAULT_LINEAR_RATE",
+    "DEFAULT_MARGIN",
+    "MAX_CONTROL_PERIOD",
+    "CBFShield",
+    "ShieldBypassError",
+    "VectorCBFShield",
+]

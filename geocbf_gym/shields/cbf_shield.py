@@ -19,8 +19,22 @@ documented choices make that safe in practice (``control/safety_filter.py``):
 
 The defaults were chosen by measurement: at Δ = 20 ms they give zero violations at substep
 resolution and zero infeasible QPs under random and adversarial policies in every paper
-scenario and 50 random ones per env, and still at 40 ms (``geocbf safety``, results/shield/;
-``tests/test_shield.py`` keeps it so).
+scenario and 50 random ones per env (``geocbf safety``, results/shield/; ``tests/test_shield.py``
+keeps it so), and so do the shorter periods measured (5 and 10 ms).  Longer periods lose it: at
+40 ms the adversarial policy drives some random R³ scenarios into violations and infeasible QPs,
+at 100 ms all three envs violate — the hold error grows like Δ² and the fixed margin no longer
+covers it.  So the shield **refuses control periods above** ``MAX_CONTROL_PERIOD`` = 20 ms at
+construction, naming the limit, rather than accept a period at which its guarantee is not
+measured to hold (results/shield/ has the table for 5–100 ms).
+
+**It checks that the env applied its input.**  A wrapper between the shield and the env that
+changes actions (``TransformAction``, ``RescaleAction``, ``ClipAction``: any
+``gymnasium.ActionWrapper``) would silently defeat it, so such wrappers are refused at
+construction, and after every step the shield compares ``info["u"]`` (the input the env
+applied) with its ``u_safe`` and raises :class:`ShieldBypassError` if they differ.  Wrappers that
+leave actions alone may sit under it: gymnasium's ``TimeLimit``, ``OrderEnforcing``,
+``PassiveEnvChecker``, ``RecordEpisodeStatistics``, observation and reward wrappers, SB3's
+``Monitor``.
 
 **Infeasibility.**  If the input bounds cannot satisfy every CBF row, the QP's least-violation
 rule picks the action (``control/qp.py``), ``info["shield"]["feasible"]`` is False and the
@@ -29,7 +43,9 @@ counter ``infeasible`` grows; the proposed action is never passed through silent
 ``info["shield"]`` holds ``u_proposed`` and ``u_safe`` (physical inputs), ``intervened``,
 ``correction`` (|u_safe − u_proposed|), ``slack`` (the CLF slack δ), ``feasible``, ``active``
 (labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
-sample, one per region slot as ``info["g"]``), ``kkt_residual`` and ``solve_time`` (seconds).
+sample, one per region slot as ``info["g"]``) and ``kkt_residual``.  The report is a function of
+the state and the action alone (gymnasium's and SB3's ``check_env`` compare infos of identical
+steps): wall-clock time is kept on the wrapper instead, in ``total_solve_seconds``.
 Gymnasium's SyncVectorEnv batches these reports too (``wrappers=[CBFShield]``).
 """
 
@@ -41,9 +57,20 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from geocbf_gym.control import BACKENDS, filter_for
+from geocbf_gym.control import BACKENDS, SafetyFilter
+from geocbf_gym.control.policies import gain_options
+from geocbf_gym.envs.base import validated_action_array, validated_flag
+from geocbf_gym.envs.scenarios import make_scenario
 
-__all__ = ["DEFAULT_ENERGY_LIMIT", "DEFAULT_LINEAR_RATE", "DEFAULT_MARGIN", "CBFShield", "filter_overrides"]
+__all__ = [
+    "DEFAULT_ENERGY_LIMIT",
+    "DEFAULT_LINEAR_RATE",
+    "DEFAULT_MARGIN",
+    "MAX_CONTROL_PERIOD",
+    "CBFShield",
+    "ShieldBypassError",
+    "filter_overrides",
+]
 
 # Tightening of every region, in units of g (SPEC's Ψ units), per manifold (module docstring).
 DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
@@ -52,6 +79,18 @@ DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
 DEFAULT_ENERGY_LIMIT = {"R3": 12.0, "S2": 2.0, "SO3": 0.5}
 # κ of the linear class-K term added to μh³ (control/safety_filter.py), in 1/s.
 DEFAULT_LINEAR_RATE = 20.0
+# Longest control period (s) at which the defaults are measured to keep every episode safe
+# (module docstring); the shields refuse longer ones.
+MAX_CONTROL_PERIOD = 0.02
+# Relative agreement of the applied input info["u"] with u_safe: the env rescales the action
+# (u_safe / ū) · ū, which costs a few ulps.
+_APPLIED_INPUT_RTOL = 1e-9
+
+
+class ShieldBypassError(RuntimeError):
+    """The env applied an input other than the shield's safe one (a wrapper under the shield
+    changed the action); the shield cannot vouch for the state any more."""
+
 
 _MODEL_ATTRIBUTES = ("system", "scenario", "state", "time", "action_limit")
 
@@ -66,6 +105,45 @@ def filter_overrides(manifold: str, *, H, margin, energy_limit, linear_rate, **g
         "energy_limit": DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit,
         "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
     }
+
+
+def require_supported_period(control_period: float, shield: str, limit: float = MAX_CONTROL_PERIOD) -> None:
+    """ValueError for a control period longer than the shield supports (module docstring)."""
+    if control_period > limit:
+        raise ValueError(
+            f"{shield} supports control periods up to {limit * 1e3:g} ms (MAX_CONTROL_PERIOD), got "
+            f"{control_period * 1e3:g} ms: beyond it the sampled-data margin is not measured to keep the env safe"
+        )
+
+
+def require_no_action_wrappers(env, shield: str) -> None:
+    """TypeError if a wrapper that changes actions sits between the shield and the env."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.ActionWrapper):
+            raise TypeError(
+                f"{shield} must sit directly over the env's actions, but {type(env).__name__} (an ActionWrapper) is "
+                "between them and would change the safe action; put action wrappers outside the shield"
+            )
+        env = env.env
+
+
+def check_applied_input(u_applied, u_safe, limit, shield: str, rows=None) -> None:
+    """ShieldBypassError unless the env applied ``u_safe`` (to rounding).  For a batch, ``limit``
+    is (N,) and ``rows`` (N,) bool selects the sub-envs that applied an input this step."""
+    if rows is not None and not np.any(rows):
+        return  # no sub-env applied an input in this step (all were being reset)
+    if u_applied is None:
+        raise ShieldBypassError(f"{shield} cannot check the applied input: the step's info has no 'u'")
+    u_applied, u_safe, limit = np.asarray(u_applied, dtype=float), np.asarray(u_safe), np.asarray(limit, dtype=float)
+    tolerance = _APPLIED_INPUT_RTOL * (limit[:, None] if limit.ndim else limit)
+    differs = np.abs(u_applied - u_safe) > tolerance if u_applied.shape == u_safe.shape else np.True_
+    if rows is not None and u_applied.shape == u_safe.shape:
+        differs = differs & np.asarray(rows)[:, None]
+    if np.any(differs):
+        raise ShieldBypassError(
+            f"{shield}: the env applied u = {u_applied.tolist()} but the shield chose u_safe = {u_safe.tolist()}; a "
+            "wrapper between the shield and the env changes actions (only action-preserving wrappers may sit under it)"
+        )
 
 
 def require_unit_box(space, shield: str) -> None:
@@ -131,38 +209,45 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"CBFShield needs a geocbf env exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
         require_unit_box(env.action_space, "CBFShield")
+        require_no_action_wrappers(env, "CBFShield")
+        require_supported_period(model.control_period, "CBFShield", self.max_control_period)
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        self.use_clf = bool(use_clf)
+        self.use_clf = validated_flag("use_clf", use_clf)
         overrides = filter_overrides(model.system.manifold, **options)
         self.margin, self.energy_limit = overrides["margin"], overrides["energy_limit"]
         self._overrides = overrides | {"backend": backend}
-        # Validate the gains now (a scenario is available for the defaults even before reset
-        # for the paper scenarios; random ones share their gains per manifold).
-        self._filter = None
-        self._scenario = None
-        if model.scenario is not None:
-            self._rebuild_filter(model)
+        # Validate the gains now, before any reset: random scenarios draw their gains per
+        # manifold, so a throwaway draw gives the ones every random scenario will have.
+        gains = (model.scenario or make_scenario(model.system, "random", np.random.default_rng(0))).gains
+        self._filter = self._make_filter(gains)
+        self._scenario = model.scenario
+        self._ready = False  # a reset of this wrapper must come first
         self.total_steps = self.total_interventions = self.total_infeasible = 0
+        self.total_solve_seconds = 0.0
         self.episode_interventions = self.episode_infeasible = 0
 
-    def _rebuild_filter(self, model) -> None:
-        self._filter = filter_for(model, use_clf=self.use_clf, **self._overrides)
-        self._scenario = model.scenario
+    #: Longest control period the shield accepts (``MAX_CONTROL_PERIOD``); a subclass may raise
+    #: it only to *measure* what happens beyond (results/shield/), never to claim safety there.
+    max_control_period: float = MAX_CONTROL_PERIOD
+
+    def _make_filter(self, gains) -> SafetyFilter:
+        model = self.env.unwrapped
+        return SafetyFilter(model.system, use_clf=self.use_clf, **(gain_options(gains) | self._overrides))
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         model = self.env.unwrapped
         if model.scenario is not self._scenario:
-            self._rebuild_filter(model)
+            self._filter = self._make_filter(model.scenario.gains)
+            self._scenario = model.scenario
+        self._ready = True
         self.episode_interventions = self.episode_infeasible = 0
         return obs, info
 
     def shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
         """The safe action for ``action`` at the env's current state, and the shield's report."""
-        a = np.asarray(action, dtype=float)
-        if a.shape != (3,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"proposed action must be a finite array of shape (3,), got {action!r}")
+        a = validated_action_array(action, (3,), "proposed action")
         model = self.env.unwrapped
         limit = model.action_limit
         u_proposed = limit * np.clip(a, -1.0, 1.0)
@@ -181,15 +266,16 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "active": result.qp.active,
             "h": model.per_region(result.barriers.h) if hasattr(model, "per_region") else result.barriers.h,
             "kkt_residual": result.qp.kkt_residual,
-            "solve_time": result.solve_seconds,
         }
+        self.total_solve_seconds += result.solve_seconds
         return np.clip(u_safe / limit, -1.0, 1.0), report
 
     def step(self, action):
-        if self._filter is None:
+        if not self._ready:
             raise gym.error.ResetNeeded("call reset() before step()")
         safe_action, report = self.shield(action)
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
+        check_applied_input(info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "CBFShield")
         info["shield"] = report
         self.total_steps += 1
         self.total_interventions += report["intervened"]

@@ -11,8 +11,10 @@ action within 1e-9 of the single shield's).
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
 ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, 3), ``intervened``,
 ``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; +inf in unused
-region slots), ``active`` (N, rows) bool over the row names in ``info["shield"]["labels"]``, and
-``solve_time``: the batch's solve time divided by N (seconds per QP).
+region slots) and ``active`` (N, rows) bool over the row names in ``info["shield"]["labels"]``.
+Wall-clock time is kept on the wrapper (``total_solve_seconds``), not in the report.  Like the
+single shield, it refuses control periods above ``MAX_CONTROL_PERIOD`` and checks after every
+step that each sub-env applied its ``u_safe`` (``ShieldBypassError`` otherwise).
 """
 
 from __future__ import annotations
@@ -25,7 +27,15 @@ from gymnasium.error import ResetNeeded
 
 from geocbf_gym.control import SafetyFilter
 from geocbf_gym.control.policies import gain_options
-from geocbf_gym.shields.cbf_shield import filter_overrides, require_unit_box
+from geocbf_gym.envs.base import validated_action_array, validated_flag
+from geocbf_gym.envs.scenarios import make_scenario
+from geocbf_gym.shields.cbf_shield import (
+    MAX_CONTROL_PERIOD,
+    check_applied_input,
+    filter_overrides,
+    require_supported_period,
+    require_unit_box,
+)
 
 __all__ = ["VectorCBFShield"]
 
@@ -62,22 +72,27 @@ class VectorCBFShield(gym.vector.VectorWrapper):
                 f"'vector_entry_point')) exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
         require_unit_box(env.single_action_space, "VectorCBFShield")
-        self.use_clf = bool(use_clf)
+        require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
+        self.use_clf = validated_flag("use_clf", use_clf)
         self._overrides = filter_overrides(
             model.system.manifold,
             **dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight),
             **dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate),
         )
         self.margin, self.energy_limit = self._overrides["margin"], self._overrides["energy_limit"]
-        self._filter: SafetyFilter | None = None
+        # Validate the gains now (random scenarios share theirs per manifold: a throwaway draw).
         fixed = getattr(model, "_fixed_scenario", None)
-        if fixed is not None:
-            self._filter = self._make_filter(fixed.gains)  # validates the overrides now
-        self._gains = None if fixed is None else fixed.gains
+        self._gains = (fixed or make_scenario(model.system, "random", np.random.default_rng(0))).gains
+        self._filter: SafetyFilter = self._make_filter(self._gains)
+        self._ready = False  # a reset of this wrapper must come first
         n = self.num_envs
         self.total_steps = self.total_interventions = self.total_infeasible = 0
+        self.total_solve_seconds = 0.0
         self.episode_interventions = np.zeros(n, dtype=np.int64)
         self.episode_infeasible = np.zeros(n, dtype=np.int64)
+
+    #: Longest control period accepted (as ``CBFShield.max_control_period``).
+    max_control_period: float = MAX_CONTROL_PERIOD
 
     def _make_filter(self, gains) -> SafetyFilter:
         options = gain_options(gains) | self._overrides
@@ -89,8 +104,9 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         gains = scenarios[0].gains
         if any(scenario.gains != gains for scenario in scenarios):
             raise ValueError("VectorCBFShield needs the same controller gains in every sub-env's scenario")
-        if self._filter is None or gains != self._gains:
+        if gains != self._gains:
             self._filter, self._gains = self._make_filter(gains), gains
+        self._ready = True
         mask = (
             np.ones(self.num_envs, dtype=bool) if not options or "reset_mask" not in options else options["reset_mask"]
         )
@@ -100,11 +116,9 @@ class VectorCBFShield(gym.vector.VectorWrapper):
 
     def shield(self, actions) -> tuple[np.ndarray, dict[str, Any]]:
         """The safe actions (N, 3) for the proposed ``actions`` at the current states, and the report."""
-        if self._filter is None:
+        if not self._ready:
             raise ResetNeeded("call reset() before step()")
-        a = np.asarray(actions, dtype=float)
-        if a.shape != (self.num_envs, 3) or not np.all(np.isfinite(a)):
-            raise ValueError(f"proposed actions must be a finite array of shape ({self.num_envs}, 3), got {actions!r}")
+        a = validated_action_array(actions, (self.num_envs, 3), "proposed actions")
         model = self.env.unwrapped
         limit = model.action_limit
         u_proposed = limit[:, None] * np.clip(a, -1.0, 1.0)
@@ -132,14 +146,18 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             "labels": result.qp.labels,
             "h": result.h,
             "kkt_residual": result.qp.kkt_residual,
-            "solve_time": np.full(self.num_envs, result.solve_seconds / self.num_envs),
         }
+        self.total_solve_seconds += result.solve_seconds
         return np.clip(u_safe / limit[:, None], -1.0, 1.0), report
 
     def step(self, actions):
         safe_actions, report = self.shield(actions)
         shielded = ~self.env.unwrapped.autoreset_pending if _next_step(self.env) else np.ones(self.num_envs, dtype=bool)
         obs, reward, terminated, truncated, info = self.env.step(safe_actions)
+        applied = info.get("_u", shielded) & shielded
+        check_applied_input(
+            info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "VectorCBFShield", applied
+        )
         info["shield"], info["_shield"] = report, shielded
         intervened = report["intervened"] & shielded
         infeasible = ~report["feasible"] & shielded

@@ -95,7 +95,11 @@ def record_instances(steps: int) -> list[qp.QPProblem]:
                     env.action_space.seed(1)
                     adversary = Adversarial(1)
                     for _ in range(steps):
-                        env.step(env.action_space.sample() if policy == "random" else adversary(env))
+                        *_, terminated, truncated, _ = env.step(
+                            env.action_space.sample() if policy == "random" else adversary(env)
+                        )
+                        if terminated or truncated:  # an ended episode is reset before the next step
+                            env.reset()
     finally:
         qp.solve = original
     return captured

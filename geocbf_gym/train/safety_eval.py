@@ -17,10 +17,17 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import Adversarial
-from geocbf_gym.shields import CBFShield
+from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield
 
 POLICIES = ("random", "adversarial")
-PERIODS = (0.005, 0.01, 0.02, 0.04)  # control periods of the min-g table (s)
+PERIODS = (0.005, 0.01, 0.02, 0.04, 0.05, 0.1)  # control periods of the period table (s)
+
+
+class _UnverifiedPeriodShield(CBFShield):
+    """The shield with its period limit lifted, only to *measure* what happens past
+    ``MAX_CONTROL_PERIOD`` (the period table); it makes no safety claim there."""
+
+    max_control_period = math.inf
 
 
 @dataclass(frozen=True)
@@ -32,12 +39,15 @@ class EpisodeSafety:
     infeasible: int
 
 
-def run_episode(env_id: str, scenario: str, seed: int, policy: str, shielded: bool, **env_kwargs) -> EpisodeSafety:
+def run_episode(
+    env_id: str, scenario: str, seed: int, policy: str, shielded: bool, beyond_limit: bool = False, **env_kwargs
+) -> EpisodeSafety:
+    """One episode; ``beyond_limit=True`` shields past ``MAX_CONTROL_PERIOD`` (measurement only)."""
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     env = gym.make(env_id, scenario=scenario, **env_kwargs)
     if shielded:
-        env = CBFShield(env)
+        env = (_UnverifiedPeriodShield if beyond_limit else CBFShield)(env)
     env.reset(seed=seed)
     env.action_space.seed(seed)
     adversary = Adversarial(seed)
@@ -77,7 +87,7 @@ def _aggregate(results: list[EpisodeSafety]) -> dict:
     }
 
 
-def main(output: Path, random_seeds: int = 50, period_seeds: int = 5, progress=None) -> str:
+def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=None) -> str:
     """Write ``output/README.md``: hostile policies with and without the shield, and min g
     against the control period."""
     output.mkdir(parents=True, exist_ok=True)
@@ -97,18 +107,22 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 5, progress=N
             f"| {unshielded['violating_episodes']} / {unshielded['episodes']} | {unshielded['g_min']:+.3g} |"
         )
     period_rows = [
-        "| env | control period (ms) | episodes | violating steps | min g | infeasible QPs |",
-        "|---|---|---|---|---|---|",
+        "| env | control period (ms) | accepted | policy | episodes | violating steps | min g | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     period_runs = scenario_runs(period_seeds)
-    cases = [(env_id, period) for env_id in geocbf_gym.ENV_IDS for period in PERIODS]
-    for env_id, period in progress(cases) if progress else cases:
+    cases = [(env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES]
+    for env_id, period, policy in progress(cases) if progress else cases:
+        accepted = period <= MAX_CONTROL_PERIOD
         agg = _aggregate(
-            [run_episode(env_id, sc, seed, "adversarial", True, control_period=period) for sc, seed in period_runs]
+            [
+                run_episode(env_id, sc, seed, policy, True, beyond_limit=not accepted, control_period=period)
+                for sc, seed in period_runs
+            ]
         )
         period_rows.append(
-            f"| {env_id} | {period * 1e3:g} | {agg['episodes']} | {agg['violating_steps']} | {agg['g_min']:+.4f} "
-            f"| {agg['infeasible']} |"
+            f"| {env_id} | {period * 1e3:g} | {'yes' if accepted else 'refused'} | {policy} | {agg['episodes']} "
+            f"| {agg['violating_steps']} | {agg['g_min']:+.4f} | {agg['infeasible']} |"
         )
     from geocbf_gym.shields import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN
 
@@ -123,10 +137,12 @@ kinetic-energy cap {DEFAULT_ENERGY_LIMIT}, linear class-K rate κ = {DEFAULT_LIN
 
 {chr(10).join(rows)}
 
-## Min g against the control period
+## Violations and min g against the control period
 
-The adversarial policy, shielded with the same defaults, on the paper scenarios and
-{period_seeds} random ones, at other control periods (the env's substeps scale with it):
+The shield accepts control periods up to `MAX_CONTROL_PERIOD` = {MAX_CONTROL_PERIOD * 1e3:g} ms and
+refuses longer ones at construction.  Both policies, shielded with the same defaults, on the paper
+scenarios and {period_seeds} random ones (seeds 0–{period_seeds - 1}); the rows marked *refused*
+were measured with the limit lifted, to show why it is there:
 
 {chr(10).join(period_rows)}
 """
