@@ -33,7 +33,7 @@ def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files
     summary = _tiny(tmp_path, vectorization=vectorization)
     run = tmp_path / "tiny"
     assert summary["violations"] == 0 and summary["steps"] >= 512
-    for name in ("config.json", "summary.json", "model.zip", "vecnormalize.pkl", f"{monitor}.monitor.csv"):
+    for name in ("config.json", "summary.json", "model.zip", "normalization.json", f"{monitor}.monitor.csv"):
         assert (run / name).exists(), name
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))

@@ -63,6 +63,14 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from geocbf_gym.train import evaluate
 
@@ -108,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
         "safety", help="the shield against random and adversarial policies; min g against the control period"
     )
     safety.add_argument("--output", default="results/shield", help="folder for README.md")
-    safety.add_argument("--random-seeds", type=int, default=50, help="random scenarios per env and policy")
+    safety.add_argument("--random-seeds", type=_positive_int, default=50, help="random scenarios per env and policy")
     safety.set_defaults(run=_safety)
 
     train = commands.add_parser(
@@ -141,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("evaluate", help="evaluate committed agents against the baselines; a report")
     evaluate.add_argument("--agents", default="results/agents", help="folder with <System>-ppo-<shielded|unshielded>/")
     evaluate.add_argument("--output", default="results/agents", help="folder for README.md and figures")
-    evaluate.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")
+    evaluate.add_argument("--episodes", type=_positive_int, default=100, help="held-out random scenarios per approach")
     evaluate.set_defaults(run=_evaluate)
 
     bench = commands.add_parser(
@@ -154,14 +162,21 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(run=_benchmark)
 
     report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
-    report.add_argument("--episodes", type=int, default=100, help="held-out random scenarios per approach")
+    report.add_argument("--episodes", type=_positive_int, default=100, help="held-out random scenarios per approach")
     report.set_defaults(run=_report)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.run(args)
+    """Run one command.  A bad argument or input file ends it with a one-line message on stderr
+    and exit status 2; every command validates its arguments before it writes anything."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
+        print(f"geocbf {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -215,12 +215,24 @@ def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
 
 
 def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> str:
-    """Evaluate the committed agents of every system; write ``output/README.md`` and figures."""
+    """Evaluate the committed agents of every system; write ``output/README.md`` and figures.
+
+    Raises (before writing anything) if ``agents_dir`` is not a folder, holds no agent run, or a
+    run cannot be loaded, or if ``episodes`` < 1."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if not agents_dir.is_dir():
+        raise FileNotFoundError(f"agents folder {agents_dir} does not exist")
+    systems = [env_id.split("/")[1].removesuffix("-v0") for env_id in geocbf_gym.ENV_IDS]
+    loaded = {system: load_agents(agents_dir, system) for system in systems}
+    if not any(loaded.values()):
+        runs = ", ".join(f"<System>-{suffix}" for suffix in AGENT_RUNS)
+        raise ValueError(f"no agent runs under {agents_dir} (expected folders {runs} with model.zip)")
     output.mkdir(parents=True, exist_ok=True)
     sections = []
     for env_id in geocbf_gym.ENV_IDS:
         system = env_id.split("/")[1].removesuffix("-v0")
-        agents = load_agents(agents_dir, system)
+        agents = loaded[system]
         if not agents:
             sections.append(f"## {system}\n\nNo committed agents under `{agents_dir}`.\n")
             continue

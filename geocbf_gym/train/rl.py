@@ -8,7 +8,13 @@ optional *intervention penalty* −c·|u_safe − u_proposed|²/ū² per step (`
 c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.
 
 Observations and returns are normalised by SB3's ``VecNormalize`` during training; its
-statistics are saved beside the model (``vecnormalize.pkl``) and applied at evaluation.
+observation statistics are saved beside the model as plain data (``normalization.json``: a
+format version, the running mean and variance, ε and the clip range; never a pickle, which runs
+code when loaded) and applied at evaluation (:func:`load_agent`).
+
+**Trust.**  ``model.zip`` is SB3's format, and loading it deserialises Python objects: load
+only models from a source you trust (the committed agents were trained by this project's
+``geocbf train``).  The normalisation file is plain JSON and is validated on load.
 
 **Vectorisation.**  ``vectorization="native"`` makes the ``n_envs`` training envs one native
 vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shielded by
@@ -28,6 +34,7 @@ count of violating steps over all training steps, ``shield/*`` the intervention 
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,7 +49,8 @@ from geocbf_gym.shields import CBFShield
 ALGORITHMS = ("ppo", "sac")
 VECTORIZATIONS = ("auto", "native", "dummy")
 NATIVE_FROM_ENVS = 16  # "auto": the native vector env from this many envs on (module docstring)
-NORMALIZATION_FILE = "vecnormalize.pkl"  # observation statistics the policy was trained with
+NORMALIZATION_FILE = "normalization.json"  # observation statistics the policy was trained with (plain data)
+NORMALIZATION_FORMAT = 1  # the version of that file's layout
 EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
 
 
@@ -81,8 +89,13 @@ class TrainConfig:
     """The run folder's name; by default built from env, scenario, algorithm, shield, seed and time."""
 
     def validate(self) -> None:
+        """ValueError naming the first bad field; called before anything is written."""
+        from geocbf_gym.envs.scenarios import SCENARIO_NAMES
+
         if self.env_id not in geocbf_gym.ENV_IDS:
             raise ValueError(f"env_id must be one of {geocbf_gym.ENV_IDS}, got {self.env_id!r}")
+        if self.scenario not in SCENARIO_NAMES:
+            raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {self.scenario!r}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
         if self.vectorization not in VECTORIZATIONS:
@@ -90,8 +103,12 @@ class TrainConfig:
         for name in ("total_timesteps", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.intervention_penalty < 0:
-            raise ValueError(f"intervention_penalty must be >= 0, got {self.intervention_penalty}")
+        if not (math.isfinite(self.intervention_penalty) and self.intervention_penalty >= 0):
+            raise ValueError(f"intervention_penalty must be a finite number >= 0, got {self.intervention_penalty}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate}")
 
     @property
     def uses_native_vector_env(self) -> bool:
@@ -295,7 +312,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     )
     wall = time.perf_counter() - start
     model.save(run_dir / "model.zip")
-    venv.save(str(run_dir / NORMALIZATION_FILE))
+    save_normalization(venv, run_dir / NORMALIZATION_FILE)
     summary = {
         "run": run_dir.name,
         "steps": logger.steps,
@@ -310,19 +327,63 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     return summary | {"run_dir": str(run_dir)}
 
 
+def save_normalization(venv, path: Path) -> None:
+    """Write the observation statistics of SB3's ``VecNormalize`` ``venv`` to ``path`` as JSON."""
+    rms = venv.obs_rms
+    data = {
+        "format_version": NORMALIZATION_FORMAT,
+        "mean": np.asarray(rms.mean, dtype=float).tolist(),
+        "var": np.asarray(rms.var, dtype=float).tolist(),
+        "count": float(rms.count),
+        "epsilon": float(venv.epsilon),
+        "clip_obs": float(venv.clip_obs),
+    }
+    Path(path).write_text(json.dumps(data))
+
+
+def load_normalization(path: Path, size: int):
+    """The observation normaliser saved by :func:`save_normalization`:
+    ``obs ↦ clip((obs − mean)/√(var + ε), ±clip_obs)``, as SB3's ``VecNormalize.normalize_obs``.
+    A missing, corrupt or mismatched file (``size`` observation entries) is a ValueError or
+    FileNotFoundError naming the problem: evaluating without the training statistics would
+    silently give another policy."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: the run's observation normalisation statistics are needed")
+    try:
+        data = json.loads(path.read_text())
+        version = data["format_version"]
+        mean, var = np.array(data["mean"], dtype=float), np.array(data["var"], dtype=float)
+        epsilon, clip = float(data["epsilon"]), float(data["clip_obs"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path} is not a valid normalisation file ({type(exc).__name__}: {exc})") from None
+    if version != NORMALIZATION_FORMAT:
+        raise ValueError(f"{path} has format_version {version!r}, this version reads {NORMALIZATION_FORMAT}")
+    if mean.shape != (size,) or var.shape != (size,):
+        raise ValueError(f"{path} has statistics of shape {mean.shape}/{var.shape}, the env observes {size} entries")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(var)) and np.all(var >= 0) and epsilon > 0 and clip > 0):
+        raise ValueError(f"{path} has non-finite or negative statistics")
+    scale = np.sqrt(var + epsilon)
+    return lambda obs: np.clip((obs - mean) / scale, -clip, clip)
+
+
 def load_agent(run_dir: Path):
     """``(model, normalise)`` of a saved run: the SB3 model and the observation normaliser it was
-    trained with (identity when the run has none)."""
-    import pickle
+    trained with.
 
+    ``model.zip`` is loaded with SB3, which deserialises Python objects: load runs from trusted
+    sources only (module docstring).  Missing files are a FileNotFoundError naming them."""
     from stable_baselines3 import PPO, SAC
 
+    run_dir = Path(run_dir)
+    for name in ("config.json", "model.zip"):
+        if not (run_dir / name).exists():
+            raise FileNotFoundError(f"{run_dir / name} is missing: not a run folder written by geocbf train")
     config = json.loads((run_dir / "config.json").read_text())
-    model = {"ppo": PPO, "sac": SAC}[config["algorithm"]].load(run_dir / "model.zip", device="cpu")
-    path = run_dir / NORMALIZATION_FILE
-    if not path.exists():
-        return model, lambda obs: obs
-    with path.open("rb") as f:
-        statistics = pickle.load(f)  # a VecNormalize; only its obs_rms and settings are used
-    statistics.training = False
-    return model, statistics.normalize_obs
+    algorithm = config.get("algorithm")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"{run_dir / 'config.json'} names algorithm {algorithm!r}, expected one of {ALGORITHMS}")
+    # SB3 appends ".zip" to a path it cannot find; the path is checked above, so pass it as is.
+    model = {"ppo": PPO, "sac": SAC}[algorithm].load(run_dir / "model.zip", device="cpu")
+    normalise = load_normalization(run_dir / NORMALIZATION_FILE, model.observation_space.shape[0])
+    return model, normalise
