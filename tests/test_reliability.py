@@ -156,6 +156,20 @@ def test_shield_from_a_fast_initial_state_flags_instead_of_crashing():
     assert infeasible > 0 and env.total_infeasible == infeasible  # flagged and counted
 
 
+def test_one_fast_sub_env_does_not_abort_the_vector_shield_step():
+    envs = VectorCBFShield(gym.make_vec("geocbf/PointMass3D-v0", num_envs=3, vectorization_mode="vector_entry_point"))
+    envs.reset(seed=0)
+    q, v = envs.unwrapped.state
+    v[1] = [1000.0, 0.0, 0.0]
+    envs.reset(options={"state": (q, v), "reset_mask": np.array([False, True, False])})
+    infeasible = np.zeros(3, dtype=int)
+    for _ in range(10):
+        *_, info = envs.step(np.zeros((3, 3)))
+        assert np.all(np.isfinite(info["shield"]["u_safe"]))
+        infeasible += ~info["shield"]["feasible"]
+    assert infeasible[1] > 0 and infeasible[0] == infeasible[2] == 0  # flagged where it happened only
+
+
 def test_qp_with_large_right_hand_sides_is_solved_not_raised():
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -168,14 +182,22 @@ def test_qp_with_large_right_hand_sides_is_solved_not_raised():
 def test_one_hostile_instance_does_not_abort_a_batch():
     rng = np.random.default_rng(1)
     n = 8
-    a = rng.normal(size=(n, 2, 3))
-    b = rng.normal(size=(n, 2))
-    b[3] = [-1e15, -1e15]  # far out of reach: infeasible, with right-hand sides of 1e15
-    batch = QPBatch(rng.normal(size=(n, 3)), a, b, np.full(n, 10.0))
+    a = rng.normal(size=(n, 3, 3))
+    b = rng.normal(size=(n, 3))
+    u_p = rng.normal(size=(n, 3))
+    # Instance 3: right-hand sides of 1e14, where the old absolute tolerance raised.
+    a[3] = [
+        [0.1257302210933933, -0.1321048632913019, 0.6404226504432821],
+        [0.10490011715303971, -0.535669373161111, 0.36159505490948474],
+        [1.3040000451301372, 0.9470809631292422, -0.7037352358069926],
+    ]
+    b[3] = [-474545615291367.8, -233734111588675.84, 15497652557329.152]
+    u_p[3] = [-6.563749917976372, -37.377328417591954, -21.96802064110355]
+    batch = QPBatch(u_p, a, b, np.full(n, 30.0))
     result = solve_batch(batch)
-    assert not result.feasible[3] and np.all(np.isfinite(result.u))
+    assert not result.feasible[3] and np.all(np.isfinite(result.u)) and np.all(np.abs(result.u) <= 30.0)
     for i in range(n):
-        np.testing.assert_allclose(result.u[i], solve(batch.problem(i)).u, atol=1e-9 * 10)
+        np.testing.assert_allclose(result.u[i], solve(batch.problem(i)).u, atol=1e-9 * 30)
 
 
 # ----------------------------------------------------------------------------- 4. least violation
@@ -432,8 +454,8 @@ def test_bad_shield_gains_with_random_scenarios_fail_at_construction():
 
 
 def test_nearly_symmetric_H_is_rejected_beyond_rounding():
-    H = np.eye(3)
-    H[0, 1] = 1e-6  # accepted by np.allclose's default rtol = 1e-5, but not symmetric
+    H = 100.0 * np.eye(3)
+    H[0, 1], H[1, 0] = 10.0, 10.00005  # within np.allclose's default rtol = 1e-5, but not symmetric
     with pytest.raises(ValueError, match="symmetric"):
         CBFShield(gym.make("geocbf/PointMass3D-v0"), H=H)
     M = np.random.default_rng(0).normal(size=(3, 3))

@@ -98,7 +98,10 @@ class QPResult:
     slack: float  # δ (0 without a CLF row)
     feasible: bool  # False: the hard rows could not all hold; u follows the least-violation rule
     active: tuple[str, ...]  # labels of the rows active at the solution: "clf", "cbf:i", "u_max:j", "u_min:j"
-    kkt_residual: float  # max of the KKT violations of the problem solved, relative to its scale
+    # Max of the KKT violations of the problem solved, relative to its scale; for the
+    # least-violation rule, the largest violation of step 2's constraints (relative to ū), NaN
+    # if no candidate could be certified.
+    kkt_residual: float
     iterations: int
 
 

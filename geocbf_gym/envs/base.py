@@ -85,6 +85,10 @@ def validated_action_array(action, shape: tuple[int, ...], what: str = "action")
     """``action`` as a float array of ``shape``, finite, from a real numeric (integer or float) input.
 
     Complex (the imaginary part would be dropped), boolean, string and object inputs are rejected."""
+    if isinstance(action, np.ndarray) and action.dtype.kind == "f" and action.shape == shape:
+        a = action.astype(float)  # the common case (a policy's float array), checked in one sum
+        if math.isfinite(a.sum()):
+            return a
     try:
         if action is None:  # np.asarray would make an object array
             raise TypeError

@@ -134,6 +134,11 @@ def check_applied_input(u_applied, u_safe, limit, shield: str, rows=None) -> Non
         return  # no sub-env applied an input in this step (all were being reset)
     if u_applied is None:
         raise ShieldBypassError(f"{shield} cannot check the applied input: the step's info has no 'u'")
+    if rows is None and isinstance(u_applied, np.ndarray) and u_applied.shape == np.shape(u_safe):
+        # One env: compare on floats (a third of the numpy version's cost, on every step).
+        tolerance = _APPLIED_INPUT_RTOL * float(limit)
+        if all(abs(x - y) <= tolerance for x, y in zip(u_applied.tolist(), u_safe.tolist())):
+            return
     u_applied, u_safe, limit = np.asarray(u_applied, dtype=float), np.asarray(u_safe), np.asarray(limit, dtype=float)
     tolerance = _APPLIED_INPUT_RTOL * (limit[:, None] if limit.ndim else limit)
     differs = np.abs(u_applied - u_safe) > tolerance if u_applied.shape == u_safe.shape else np.True_
