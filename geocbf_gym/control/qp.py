@@ -385,9 +385,11 @@ def _single_row(problem: QPProblem) -> QPResult | None:
 
 def _require_finite(problem: QPProblem) -> None:
     """ValueError naming the non-finite data of ``problem`` (one sum finds any NaN or inf)."""
-    total = problem.u_proposed.sum() + problem.cbf_a.sum() + problem.cbf_b.sum() + problem.limit
+    # On floats: a few numpy reductions would cost more than the shield's usual solve.
+    total = sum(problem.u_proposed.tolist()) + sum(problem.cbf_a.ravel().tolist()) + sum(problem.cbf_b.tolist())
+    total += problem.limit
     if problem.clf_a is not None:
-        total += problem.clf_a.sum() + problem.clf_b
+        total += sum(problem.clf_a.tolist()) + problem.clf_b
     if math.isfinite(total) and problem.limit > 0:
         return
     parts = {"u_proposed": problem.u_proposed, "cbf_a": problem.cbf_a, "cbf_b": problem.cbf_b, "limit": problem.limit}
