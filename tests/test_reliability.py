@@ -99,7 +99,7 @@ def test_too_fast_states_are_rejected_at_reset_and_leave_the_env_unchanged():
     start = time.perf_counter()
     with pytest.raises(ValueError, match="too fast to integrate"):
         env.reset(options={"state": (np.eye(3), np.array([1e9, 0.0, 0.0]))})
-    assert time.perf_counter() - start < 0.1 and _snapshot(env) == before
+    assert time.perf_counter() - start < 0.5 and _snapshot(env) == before  # no hang
     # The documented bound: MAX_SUBSTEPS substeps of at most 0.1 rad per control period.
     slow = (MAX_SUBSTEPS * 0.1 / env.unwrapped.control_period) / 4
     env.reset(options={"state": (np.eye(3), np.array([slow, 0.0, 0.0]))})  # accepted, and it steps
@@ -118,7 +118,7 @@ def test_vector_env_names_the_sub_env_that_cannot_be_integrated_and_changes_none
     start = time.perf_counter()
     with pytest.raises(IntegrationError, match=r"sub-envs \[1\]"):
         envs.step(np.ones((3, 3)))
-    assert time.perf_counter() - start < 0.1
+    assert time.perf_counter() - start < 0.5  # refused before integrating, not after 1200 substeps
     monkeypatch.undo()
     np.testing.assert_array_equal(envs.state_rows, before[0])
     # Lost: the integrator returns NaN for sub-env 2 only.

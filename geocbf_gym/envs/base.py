@@ -57,7 +57,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from geocbf_gym.envs.scenarios import ACTION_LIMITS, SCENARIO_NAMES, Scenario, make_scenario
+from geocbf_gym.envs.scenarios import ACTION_LIMITS, GAINS, SCENARIO_NAMES, Gains, Scenario, make_scenario
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem
 
 __all__ = ["ManifoldSafetyEnv", "validated_action_array", "validated_flag", "validated_period"]
@@ -217,6 +217,19 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         """Physical input per unit action (N, normalised input or N·m)."""
         return self.scenario.action_limit
 
+    @property
+    def scenario_gains(self) -> Gains:
+        """The controller gains of this env's scenarios, known before any reset (a shield
+        validates its own against them): the fixed scenario's, or those every random scenario of
+        the manifold shares."""
+        return self._fixed_scenario.gains if self._fixed_scenario is not None else GAINS[self.system.manifold]
+
+    @property
+    def scenario_action_limit(self) -> float:
+        """The action limit of this env's scenarios, known before any reset (as ``scenario_gains``)."""
+        fixed = self._fixed_scenario
+        return fixed.action_limit if fixed is not None else ACTION_LIMITS[self.system.manifold]
+
     def per_region(self, values) -> np.ndarray:
         """Per-region values (g, g_min, a shield's h) as ``info`` reports them: an array of
         ``max_regions`` slots, +inf in the slots the scenario does not use (module docstring)."""
@@ -278,27 +291,24 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             q, v = options["state"]
         except (TypeError, ValueError):
             raise ValueError("options['state'] must be a pair (q, v) of arrays") from None
+        return self.validated_start_state(q, v)
+
+    def validated_start_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """``(q, v)`` as float copies if an episode may start there: on the manifold, within the
+        float32 observation's range, and slow enough that one control period under the largest
+        input of the box needs at most ``MAX_SUBSTEPS`` substeps; a ValueError otherwise."""
         q, v = self.system.validate_state(q, v)
         largest = float(max(np.max(np.abs(q)), np.max(np.abs(v))))
         if largest > _FLOAT32_MAX:
             raise ValueError(
                 f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
             )
-        self.require_integrable(self.system.flatten_state(q, v))
-        return q, v
-
-    def require_integrable(self, x) -> None:
-        """Raise ValueError if one control period from the flat state ``x`` under the largest
-        input of the box could need more than ``MAX_SUBSTEPS`` substeps (module docstring)."""
-        limit = (
-            self._fixed_scenario.action_limit
-            if self._fixed_scenario is not None
-            else ACTION_LIMITS[self.system.manifold]
-        )
+        limit = self.scenario_action_limit
         try:
-            self.system.substeps_for(x, (limit, limit, limit), self.control_period, self.substeps)
+            self.system.substeps_for(self.system.flatten_state(q, v), (limit, limit, limit), self.control_period, 1)
         except IntegrationError as exc:
             raise ValueError(f"options['state'] moves too fast to integrate: {exc}") from None
+        return q, v
 
     def step(self, action):
         self._require_reset()

@@ -44,7 +44,7 @@ from geocbf_gym.systems import (
     SphericalCurve,
 )
 
-__all__ = ["ACTION_LIMITS", "SCENARIO_NAMES", "Gains", "Scenario", "make_scenario"]
+__all__ = ["ACTION_LIMITS", "GAINS", "SCENARIO_NAMES", "Gains", "Scenario", "make_scenario"]
 
 SCENARIO_NAMES = ("paper-static", "paper-moving", "random")
 
@@ -94,6 +94,8 @@ class Scenario:
 _R3_GAINS = Gains(alpha=10.0, epsilon=1.0, gamma=2.0, mu=10.0, kp=10.0, kd=8.0)
 _S2_GAINS = Gains(alpha=16.0, epsilon=1.0, gamma=3.0, mu=100.0, kp=8.0, kd=4.0)
 _SO3_GAINS = Gains(alpha=2.0, epsilon=0.2, gamma=2.0, mu=10.0, kp=2.0, kd=1.0)
+#: The gains of every paper and random scenario of a manifold (known before any draw).
+GAINS = {"R3": _R3_GAINS, "S2": _S2_GAINS, "SO3": _SO3_GAINS}
 
 # Input limits: about twice the largest input the paper's CBF-CLF-QP and PD baselines ask for
 # in the paper scenarios, so the limits shape rather than dominate the behaviour.

@@ -179,6 +179,11 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return self._ended.copy()
 
     @property
+    def scenario_gains(self):
+        """The controller gains of every sub-env's scenarios, known before any reset (envs/base.py)."""
+        return self._template.scenario_gains
+
+    @property
     def action_limit(self) -> np.ndarray:
         """Physical input per unit action of every sub-env (N,)."""
         return self._limit.copy()
@@ -341,7 +346,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         states = {}
         for i in np.flatnonzero(mask):
             try:
-                states[int(i)] = self._template._validated_reset_options({"state": (q[i], v[i])})
+                states[int(i)] = self._template.validated_start_state(q[i], v[i])
             except ValueError as exc:
                 raise ValueError(f"sub-env {int(i)}: {exc}") from None
         return states

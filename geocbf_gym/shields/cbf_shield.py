@@ -60,7 +60,6 @@ from gymnasium import spaces
 from geocbf_gym.control import BACKENDS, SafetyFilter
 from geocbf_gym.control.policies import gain_options
 from geocbf_gym.envs.base import validated_action_array, validated_flag
-from geocbf_gym.envs.scenarios import make_scenario
 
 __all__ = [
     "DEFAULT_ENERGY_LIMIT",
@@ -92,7 +91,7 @@ class ShieldBypassError(RuntimeError):
     changed the action); the shield cannot vouch for the state any more."""
 
 
-_MODEL_ATTRIBUTES = ("system", "scenario", "state", "time", "action_limit")
+_MODEL_ATTRIBUTES = ("system", "scenario", "scenario_gains", "state", "time", "action_limit")
 
 
 def filter_overrides(manifold: str, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
@@ -222,10 +221,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         overrides = filter_overrides(model.system.manifold, **options)
         self.margin, self.energy_limit = overrides["margin"], overrides["energy_limit"]
         self._overrides = overrides | {"backend": backend}
-        # Validate the gains now, before any reset: random scenarios draw their gains per
-        # manifold, so a throwaway draw gives the ones every random scenario will have.
-        gains = (model.scenario or make_scenario(model.system, "random", np.random.default_rng(0))).gains
-        self._filter = self._make_filter(gains)
+        # Validate the gains now, before any reset (the env knows its scenarios' gains already).
+        self._filter = self._make_filter(model.scenario_gains)
         self._scenario = model.scenario
         self._ready = False  # a reset of this wrapper must come first
         self.total_steps = self.total_interventions = self.total_infeasible = 0

@@ -28,7 +28,6 @@ from gymnasium.error import ResetNeeded
 from geocbf_gym.control import SafetyFilter
 from geocbf_gym.control.policies import gain_options
 from geocbf_gym.envs.base import validated_action_array, validated_flag
-from geocbf_gym.envs.scenarios import make_scenario
 from geocbf_gym.shields.cbf_shield import (
     MAX_CONTROL_PERIOD,
     check_applied_input,
@@ -39,7 +38,16 @@ from geocbf_gym.shields.cbf_shield import (
 
 __all__ = ["VectorCBFShield"]
 
-_MODEL_ATTRIBUTES = ("system", "scenarios", "state_rows", "time", "action_limit", "regions_at", "reference_at")
+_MODEL_ATTRIBUTES = (
+    "system",
+    "scenarios",
+    "scenario_gains",
+    "state_rows",
+    "time",
+    "action_limit",
+    "regions_at",
+    "reference_at",
+)
 
 
 class VectorCBFShield(gym.vector.VectorWrapper):
@@ -80,9 +88,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             **dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate),
         )
         self.margin, self.energy_limit = self._overrides["margin"], self._overrides["energy_limit"]
-        # Validate the gains now (random scenarios share theirs per manifold: a throwaway draw).
-        fixed = getattr(model, "_fixed_scenario", None)
-        self._gains = (fixed or make_scenario(model.system, "random", np.random.default_rng(0))).gains
+        # Validate the gains now, before any reset (the env knows its scenarios' gains already).
+        self._gains = model.scenario_gains
         self._filter: SafetyFilter = self._make_filter(self._gains)
         self._ready = False  # a reset of this wrapper must come first
         n = self.num_envs
