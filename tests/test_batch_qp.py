@@ -1,4 +1,5 @@
-"""The batched QP solver (control/batch_qp.py) gives the single exact solver's answers."""
+"""The batched QP (control/qp/exact.py: the single kernel run per instance) gives the single
+solver's answers, bit for bit."""
 
 import collections
 import dataclasses
@@ -6,8 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from geocbf_gym.control.batch_qp import QPBatch, solve_batch
-from geocbf_gym.control.qp import _proposal_is_optimal, solve
+from geocbf_gym.control.qp import QPBatch, solve, solve_batch
 
 from .test_qp import FAMILIES, make_instance
 
@@ -38,38 +38,33 @@ def grouped_instances(count):
 
 
 @pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
-def test_agrees_with_the_single_solver_on_random_and_degenerate_families(metric):
+def test_batch_gives_the_single_solver_bits_on_random_and_degenerate_families(metric):
     """Six families (random, several active rows, zero rows, duplicate rows, infeasible, far
-    outside the bounds), 1–3 CBF rows, with and without the CLF row: u and δ within 1e-9 of
-    qp.solve (relative to the bound), the same feasibility verdict."""
+    outside the bounds), 1–3 CBF rows, with and without the CLF row: the batch kernel runs the
+    single solver's kernel per instance, so u, δ, the verdict and the active rows are identical."""
     H, slack_weight = None, 100.0
     if metric != "identity":
         M = np.random.default_rng(1).normal(size=(3, 3))
         H, slack_weight = M @ M.T + 0.1 * np.eye(3), 1e4
-    fallbacks, counts = collections.Counter(), collections.Counter()
+    infeasible = 0
     for key, problems in grouped_instances(400).items():
         problems = [dataclasses.replace(p, H=H, slack_weight=slack_weight) for p in problems]
         result = solve_batch(batch_of(problems, H, slack_weight))
         for i, p in enumerate(problems):
             single = solve(p)
-            scale = max(1.0, p.limit)
-            assert np.max(np.abs(result.u[i] - single.u)) <= 1e-9 * scale, (key, i)
-            assert abs(result.slack[i] - single.slack) <= 1e-9 * scale, (key, i)
+            np.testing.assert_array_equal(result.u[i], single.u, err_msg=str((key, i)))
+            assert result.slack[i] == single.slack, (key, i)
             assert result.feasible[i] == single.feasible, (key, i)
-            if not result.fallback[i] and single.active:
-                assert result.kkt_residual[i] <= 1e-13
-            if not single.feasible:
-                assert result.fallback[i]  # the least-violation rule is the single solver's
-        fallbacks[key[0]] += int(np.sum(result.fallback))
-        counts[key[0]] += len(problems)
-    # Where the hard rows are feasible and independent, the batch solves nearly everything itself.
-    for family in ("several-active", "at-bounds"):
-        assert fallbacks[family] <= 0.15 * counts[family], (family, fallbacks[family], counts[family])
+            assert result.active_labels(i) == single.active, (key, i)
+            assert result.kkt_residual[i] == single.kkt_residual or np.isnan(single.kkt_residual)
+            infeasible += not single.feasible
+    assert infeasible > 100  # the least-violation rule is exercised through the batch too
 
 
-def test_several_active_rows_are_solved_in_the_batch_with_their_labels():
+def test_several_active_rows_are_solved_with_their_labels():
     """Instances with 1, 2 and 3 rows active at the optimum (all rows through one point, the
-    proposal beyond all of them): solved in the batch, with the single solver's active rows."""
+    proposal beyond all of them): the batch reports the single solver's answer and active rows,
+    and each is certified by its KKT residual."""
     sizes = collections.Counter()
     for k in (1, 2, 3):
         problems = [
@@ -77,13 +72,12 @@ def test_several_active_rows_are_solved_in_the_batch_with_their_labels():
         ]
         problems = [p for p in problems if len(p.cbf_b) == k]
         result = solve_batch(batch_of(problems))
-        # Nearly dependent active rows go to the single solver (its refinement): rarely.
-        assert np.sum(result.fallback) <= 0.02 * len(problems)
         for i, p in enumerate(problems):
             single = solve(p)
-            np.testing.assert_allclose(result.u[i], single.u, atol=1e-9 * max(1.0, p.limit))
+            np.testing.assert_array_equal(result.u[i], single.u)
             assert set(result.active_labels(i)) == set(single.active)
-            sizes[len(single.active)] += not result.fallback[i]
+            assert result.kkt_residual[i] <= 1e-12
+            sizes[len(single.active)] += 1
     assert min(sizes[1], sizes[2], sizes[3]) > 50
 
 
@@ -111,7 +105,12 @@ def test_proposals_that_satisfy_every_row_come_back_unchanged():
     problems = [make_instance(seed, "random") for seed in range(1000)]
     problems = [dataclasses.replace(p, H=None, clf_a=None) for p in problems if len(p.cbf_b) == 1]
     result = solve_batch(batch_of(problems))
-    unchanged = [i for i, p in enumerate(problems) if _proposal_is_optimal(p)]
+
+    def satisfies_every_row(p):
+        inside = np.all(np.abs(p.u_proposed) <= p.limit)
+        return inside and np.all(p.cbf_a @ p.u_proposed + p.cbf_b >= 0.0)
+
+    unchanged = [i for i, p in enumerate(problems) if satisfies_every_row(p)]
     assert len(unchanged) > 20
     for i in unchanged:
         np.testing.assert_array_equal(result.u[i], problems[i].u_proposed)

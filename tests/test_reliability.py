@@ -21,8 +21,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
-from geocbf_gym.control.batch_qp import QPBatch, solve_batch
-from geocbf_gym.control.qp import QPProblem, solve
+from geocbf_gym.control.qp import QPBatch, QPProblem, solve, solve_batch
 from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield, ShieldBypassError, VectorCBFShield
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError
 from geocbf_gym.train import cli

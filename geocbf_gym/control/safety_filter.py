@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geocbf_gym.control import batch_qp, qp
+from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import (
     BarrierRows,
     LyapunovRow,
@@ -60,7 +60,7 @@ class BatchFilterResult:
     """:class:`FilterResult` for N states: the batched QP result and the CBF values h (N, K)
     (+inf in unused region slots, like g)."""
 
-    qp: batch_qp.BatchQPResult
+    qp: qp.BatchQPResult
     h: np.ndarray
     solve_seconds: float
 
@@ -193,7 +193,7 @@ class SafetyFilter:
         and ``active`` (N, K) (False: the slot is unused, its row is dropped); ``reference``: a
         PointSample with leading axis N; ``u_proposed`` (N, 3) or None for u_ff; ``limit`` (N,).
         The rows come from the same float code as :meth:`solve`, run on rows of N numbers, and
-        :func:`~geocbf_gym.control.batch_qp.solve_batch` gives the single solver's answers."""
+        :func:`~geocbf_gym.control.qp.solve_batch` solves them with the one exact solver."""
         system = self.system
         n, k = np.shape(active)
         mu, kappa = self.mu, self.linear_rate
@@ -222,7 +222,7 @@ class SafetyFilter:
             V, psi0, psi1, u_ff = lyapunov_row_flat(
                 system, x, tuple(rows_of(part) for part in reference), self.alpha, self.epsilon
             )
-        batch = batch_qp.QPBatch(
+        batch = qp.QPBatch(
             u_proposed=np.stack(u_ff, axis=-1) if u_proposed is None else np.asarray(u_proposed, dtype=float),
             cbf_a=np.stack(cbf_a, axis=1),
             cbf_b=np.stack(cbf_b, axis=1),
@@ -235,6 +235,6 @@ class SafetyFilter:
             cbf_labels=labels,
         )
         start = time.perf_counter()
-        result = batch_qp.solve_batch(batch)
+        result = qp.solve_batch(batch)
         elapsed = time.perf_counter() - start
         return BatchFilterResult(result, np.where(active, np.stack(h, axis=1), np.inf), elapsed)

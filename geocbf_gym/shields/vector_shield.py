@@ -4,8 +4,9 @@ It is :class:`~geocbf_gym.shields.CBFShield` applied to every sub-env of a
 :class:`~geocbf_gym.envs.ManifoldSafetyVectorEnv`: the same rows (margin, linear class-K term,
 kinetic-energy cap, optional CLF row; see ``shields/cbf_shield.py`` for why they make the
 sampled-data hold safe), built by the same float code run on rows of N states, and the same QP
-answers (``control/batch_qp.py``; ``tests/test_vector_shield.py`` holds every sub-env's safe
-action within 1e-9 of the single shield's).
+solver: ``qp.solve_batch`` runs the single shield's compiled QP kernel for every sub-env
+(``control/qp/exact.py``; ``tests/test_vector_shield.py`` holds every sub-env's safe action within
+1e-9 of the single shield's).
 
 ``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset

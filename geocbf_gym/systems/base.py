@@ -27,8 +27,8 @@ Everything above takes a leading batch axis (``q`` of shape ``(...,) + configura
 vectors ``(..., 3)``), so control code and vector envs share one implementation.
 
 **Scalar fast path.**  A single env steps one 6- or 12-dimensional state; there numpy's
-per-call overhead (about 0.5 µs per operation on a 3-vector) makes an RK4 step cost ten times
-the same arithmetic on Python floats (``geocbf benchmark``, section 3).  So each system also
+per-call overhead on 3-vectors makes an RK4 step cost several times the same arithmetic on
+Python floats (results/benchmarks.md, section 3).  So each system also
 implements its dynamics, projection and Ψ on a flat list of floats ``x = [q (row-major), v]``
 (the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.
 

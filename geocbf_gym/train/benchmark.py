@@ -7,8 +7,11 @@ machines are noisy; absolute times move with the load).  Sections:
    paper and random scenarios of every env) solved by our exact solver, by cvxpy + Clarabel
    (parametrised, reused) and by quadprog (an established active-set library, when installed);
    medians, ratios and agreement.
+   Our solver is timed twice: inside the compiled kernel (each instance solved 50 times in one
+   kernel call, on prebuilt arrays: the fair comparison with quadprog's solve on prebuilt arrays)
+   and as a whole call from Python (``qp.solve``: arrays, kernel, result object).
 2. **Batched QP**: the same instances drawn N at a time (N = 1, 64, 1024, 8192) and solved by
-   ``control/batch_qp.py``; time per QP and agreement with the single solver.
+   ``qp.solve_batch`` (the same kernel per instance); time per QP and agreement with ``qp.solve``.
 3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
    both, seeded random actions).
 4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024).
@@ -34,7 +37,8 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import Adversarial, qp
-from geocbf_gym.control.batch_qp import QPBatch, solve_batch
+from geocbf_gym.control.qp import QPBatch, solve_batch
+from geocbf_gym.control.qp.exact import batch_arrays, solve_many
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import RigidBodyPendulum, SphericalPendulum
@@ -77,15 +81,13 @@ def machine() -> str:
 
 # ----------------------------------------------------------------------------- 1, 2: the QP
 def record_instances(steps: int) -> list[qp.QPProblem]:
-    """QP problems the shield actually solves, captured by wrapping the solver."""
+    """QP problems the shield actually solves, captured through the solver's problem hook."""
     captured: list[qp.QPProblem] = []
-    original = qp.solve
 
-    def recording(problem):
+    def recording(problem, _result):
         captured.append(problem)
-        return original(problem)
 
-    qp.solve = recording
+    qp.problem_hooks.append(recording)
     try:
         for env_id in geocbf_gym.ENV_IDS:
             for scenario in SCENARIO_NAMES:
@@ -101,7 +103,7 @@ def record_instances(steps: int) -> list[qp.QPProblem]:
                         if terminated or truncated:  # an ended episode is reset before the next step
                             env.reset()
     finally:
-        qp.solve = original
+        qp.problem_hooks.remove(recording)
     return captured
 
 
@@ -123,9 +125,14 @@ def qp_section(problems: list[qp.QPProblem]) -> tuple[list[str], dict[str, float
     active = np.array([len(r.active) > 0 for r in exact])
     for p in problems[:50]:  # build and warm every cached cvxpy problem shape
         qp.solve_cvxpy(p)
-    t_ours = _each(qp.solve, problems)
+    t_ours = _kernel_times(problems)
+    t_call = _each(qp.solve, problems)
     t_cvxpy = _each(qp.solve_cvxpy, problems)
-    rows = [("ours (exact active-set, Python floats)", t_ours), ("cvxpy + Clarabel", t_cvxpy)]
+    rows = [
+        ("ours, inside the compiled kernel", t_ours),
+        ("ours, a whole qp.solve call from Python", t_call),
+        ("cvxpy + Clarabel", t_cvxpy),
+    ]
     worst_cvxpy, unsolved = 0.0, 0
     for problem, mine in zip(problems, exact):
         reference, _ = qp.solve_cvxpy(problem)
@@ -166,14 +173,36 @@ def qp_section(problems: list[qp.QPProblem]) -> tuple[list[str], dict[str, float
         f"(it did not on {unsolved} of {len(problems)})"
         + (f"; against quadprog {worst_quadprog:.1e}." if t_quadprog is not None else "; quadprog not installed."),
     ]
-    return lines, {"qp_median_us": np.median(t_ours) * 1e6, "qp_speedup": np.median(t_cvxpy) / np.median(t_ours)}
+    return lines, {
+        "qp_median_us": np.median(t_ours) * 1e6,
+        "qp_call_median_us": np.median(t_call) * 1e6,
+        "qp_speedup": np.median(t_cvxpy) / np.median(t_ours),
+        "qp_vs_quadprog": np.median(t_quadprog) / np.median(t_ours) if t_quadprog is not None else float("nan"),
+    }
 
 
-def _stacked(problems: list[qp.QPProblem]) -> QPBatch:
-    """Shield instances of 1–4 hard rows as one batch: rows padded to the widest, masked off."""
+def _kernel_times(problems: list[qp.QPProblem], repeats: int = 50) -> np.ndarray:
+    """Seconds per solve of each instance inside the kernel: one kernel call solves ``repeats``
+    copies of it from prebuilt arrays (the call's own overhead is spread over the copies)."""
+    times = np.empty(len(problems))
+    for i, problem in enumerate(problems):
+        copies = _stacked([problem] * repeats, problem.H, problem.slack_weight, problem.clf_a is not None)
+        arrays = batch_arrays(copies)
+        u = np.empty((repeats, len(problem.u_proposed)))
+        active = np.empty((repeats, len(copies.labels)), dtype=bool)
+        solve_many(*arrays, u, active)  # compiled already; this warms the caches
+        start = time.perf_counter()
+        solve_many(*arrays, u, active)
+        times[i] = (time.perf_counter() - start) / repeats
+    return times
+
+
+def _stacked(problems: list[qp.QPProblem], H=None, slack_weight: float = 100.0, use_clf: bool = False) -> QPBatch:
+    """Instances of 1–4 hard rows as one batch: rows padded to the widest, masked off (the CLF
+    row, H and λ of the first, shared by all)."""
     k = max(len(p.cbf_b) for p in problems)
-    n = len(problems)
-    cbf_a, cbf_b, mask = np.zeros((n, k, 3)), np.zeros((n, k)), np.zeros((n, k), dtype=bool)
+    n, m = len(problems), len(problems[0].u_proposed)
+    cbf_a, cbf_b, mask = np.zeros((n, k, m)), np.zeros((n, k)), np.zeros((n, k), dtype=bool)
     for i, p in enumerate(problems):
         cbf_a[i, : len(p.cbf_b)], cbf_b[i, : len(p.cbf_b)], mask[i, : len(p.cbf_b)] = p.cbf_a, p.cbf_b, True
     return QPBatch(
@@ -182,15 +211,18 @@ def _stacked(problems: list[qp.QPProblem]) -> QPBatch:
         cbf_b=cbf_b,
         limit=np.array([p.limit for p in problems]),
         cbf_mask=mask,
+        clf_a=np.array([p.clf_a for p in problems]) if use_clf else None,
+        clf_b=np.array([p.clf_b for p in problems]) if use_clf else None,
+        H=H,
+        slack_weight=slack_weight,
     )
 
 
 def batch_section(problems: list[qp.QPProblem], sizes: tuple[int, ...]) -> tuple[list[str], dict[str, float]]:
     rng = np.random.default_rng(0)
     lines = [
-        "| N | µs per batch (median of 5) | µs per QP | fallbacks to the single solver "
-        "| max |u − u_single| / max(1, |u|) |",
-        "|---|---|---|---|---|",
+        "| N | µs per batch (median of 5) | µs per QP | max |u − u_single| / max(1, |u|) |",
+        "|---|---|---|---|",
     ]
     per_qp = {}
     for n in sizes:
@@ -205,7 +237,7 @@ def batch_section(problems: list[qp.QPProblem], sizes: tuple[int, ...]) -> tuple
         t = float(np.median(times))
         worst = max(_relative(result.u[i], qp.solve(p).u) for i, p in enumerate(chosen))
         per_qp[n] = t / n * 1e6
-        lines.append(f"| {n} | {t * 1e6:,.0f} | {t / n * 1e6:.2f} | {int(result.fallback.sum())} | {worst:.1e} |")
+        lines.append(f"| {n} | {t * 1e6:,.0f} | {t / n * 1e6:.2f} | {worst:.1e} |")
     return lines, {"batch_us_per_qp": per_qp.get(1024, per_qp[max(per_qp)])}
 
 
@@ -399,36 +431,60 @@ def drift_section(steps: int) -> tuple[list[str], dict[str, float]]:
 
 # ----------------------------------------------------------------------------- the report
 def _targets(numbers: dict[str, float]) -> list[str]:
+    def row(name, budget, value, met, fmt):
+        return (name, budget, fmt.format(value), met)
+
+    quadprog = numbers["qp_vs_quadprog"]
     rows = [
-        ("one QP, median", "≤ 10 µs", f"{numbers['qp_median_us']:.1f} µs", numbers["qp_median_us"] <= 10),
-        ("one QP vs cvxpy + Clarabel", "≥ 100x", f"{numbers['qp_speedup']:.0f}x", numbers["qp_speedup"] >= 100),
-        (
+        row(
+            "one QP inside the kernel, median",
+            "≤ 1 µs",
+            numbers["qp_median_us"],
+            numbers["qp_median_us"] <= 1,
+            "{:.2f} µs",
+        ),
+        row(
+            "one qp.solve call from Python, median",
+            "≤ 5 µs",
+            numbers["qp_call_median_us"],
+            numbers["qp_call_median_us"] <= 5,
+            "{:.1f} µs",
+        ),
+        row("one QP vs cvxpy + Clarabel", "≥ 500x", numbers["qp_speedup"], numbers["qp_speedup"] >= 500, "{:.0f}x"),
+        row("one QP vs quadprog's solve on prebuilt arrays", "> 1x", quadprog, quadprog > 1, "{:.1f}x"),
+        row(
             "batched QP at N = 1024, per QP",
-            "≤ 0.5 µs",
-            f"{numbers['batch_us_per_qp']:.2f} µs",
-            numbers["batch_us_per_qp"] <= 0.5,
+            "≤ 0.2 µs",
+            numbers["batch_us_per_qp"],
+            numbers["batch_us_per_qp"] <= 0.2,
+            "{:.2f} µs",
         ),
-        ("env step / Pendulum-v1 (worst env)", "≤ 5", f"{numbers['env_ratio']:.2f}", numbers["env_ratio"] <= 5),
-        (
+        row("env step / Pendulum-v1 (worst env)", "≤ 1.5", numbers["env_ratio"], numbers["env_ratio"] <= 1.5, "{:.2f}"),
+        row(
             "shielded / unshielded step, single env (worst)",
-            "≤ 1.5",
-            f"{numbers['shield_ratio']:.2f}",
-            numbers["shield_ratio"] <= 1.5,
+            "≤ 1.3",
+            numbers["shield_ratio"],
+            numbers["shield_ratio"] <= 1.3,
+            "{:.2f}",
         ),
-        (
+        row(
             "shielded / unshielded step, vector env N = 1024 (worst)",
-            "≤ 1.5",
-            f"{numbers['vector_shield_ratio']:.2f}",
-            numbers["vector_shield_ratio"] <= 1.5,
+            "≤ 1.25",
+            numbers["vector_shield_ratio"],
+            numbers["vector_shield_ratio"] <= 1.25,
+            "{:.2f}",
         ),
-        (
+        row(
             "vector env sub-env step / Pendulum-v1 (worst)",
-            "≤ 0.2",
-            f"{numbers['vector_ratio']:.3f}",
-            numbers["vector_ratio"] <= 0.2,
+            "≤ 0.05",
+            numbers["vector_ratio"],
+            numbers["vector_ratio"] <= 0.05,
+            "{:.3f}",
         ),
-        ("shielded / unshielded PPO throughput", "≥ 0.8", f"{numbers['ppo_ratio']:.2f}", numbers["ppo_ratio"] >= 0.8),
-        ("manifold drift after the steps above", "≤ 1e-12", f"{numbers['drift']:.1e}", numbers["drift"] <= 1e-12),
+        row(
+            "shielded / unshielded PPO throughput", "≥ 0.9", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.9, "{:.2f}"
+        ),
+        row("manifold drift after the steps above", "≤ 1e-12", numbers["drift"], numbers["drift"] <= 1e-12, "{:.1e}"),
     ]
     lines = ["| target (DESIGN.md) | budget | measured | met |", "|---|---|---|---|"]
     lines += [
@@ -473,7 +529,7 @@ def run(sizes: Sizes, progress=print) -> str:
         "",
         *qp_lines,
         "",
-        "## 2. Batched QP (control/batch_qp.py)",
+        "## 2. Batched QP (qp.solve_batch: the same kernel per instance)",
         "",
         *batch_lines,
         "",

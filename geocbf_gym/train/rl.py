@@ -22,9 +22,9 @@ vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shi
 :class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv` (one ``monitor_vector`` file);
 ``"dummy"`` builds SB3's ``DummyVecEnv`` of single shielded envs (one ``monitor_<i>`` file per
 env).  Both give the learner the same observations, rewards and infos (tests/test_train.py).
-A native step costs about 1 ms of numpy overhead whatever N, so it pays from about 16 envs on
-(measured, shielded S²: 258 µs per sub-env at N = 8 against 145 µs for single envs; 79 against
-254 at N = 32); the default ``"auto"`` picks native from ``NATIVE_FROM_ENVS`` envs on.
+A native step has a fixed overhead whatever N, so it pays only from some tens of envs on
+(results/benchmarks.md, PPO section); the default ``"auto"`` picks native from
+``NATIVE_FROM_ENVS`` envs on.
 
 Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
 in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running

@@ -1,0 +1,137 @@
+"""The CBF-CLF-QP with input bounds: one instance (:class:`QPProblem`), N of them
+(:class:`QPBatch`), and their answers.
+
+Problem, over the input u ∈ Rᵐ and the CLF slack δ:
+
+    minimise   ½ (u − u_p)ᵀ H (u − u_p) + ½ λ δ²
+    subject to ψ0·u + ψ1 + η V ≤ δ                  (CLF row, soft; optional)
+               φ0_i·u + φ1_i + μ h_i³ ≥ 0           (CBF rows, hard, one per region)
+               −ū ≤ u_j ≤ ū                         (input bounds, hard)
+
+With u_p = u_ff this is the paper's CBF-CLF-QP exactly; a shield puts the policy's action in u_p.
+``cbf_a``/``cbf_b`` hold the CBF rows as ``cbf_a @ u + cbf_b >= 0`` (φ1 + μh³ folded into b) and
+``clf_a``/``clf_b`` the CLF row as ``clf_a @ u + clf_b <= δ``.  The solver is in
+:mod:`~geocbf_gym.control.qp.exact`; the rows are named in every answer: ``"clf"``, ``"cbf:i"``
+(or the problem's ``cbf_labels``), ``"u_max:j"``, ``"u_min:j"``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["BatchQPResult", "QPBatch", "QPProblem", "QPResult", "box_labels"]
+
+
+def box_labels(m: int) -> tuple[str, ...]:
+    """Names of the 2m bound rows, in the solver's order (u_max:0, u_min:0, u_max:1, ...)."""
+    return tuple(label for j in range(m) for label in (f"u_max:{j}", f"u_min:{j}"))
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """One instance of the QP in the module docstring (physical units).
+
+    ``u_proposed`` (m,); ``cbf_a`` (k, m) and ``cbf_b`` (k,); ``clf_a`` (m,) and ``clf_b``, or
+    ``clf_a=None`` without a CLF row; ``H`` (m, m) symmetric positive definite, None for the
+    identity; ``slack_weight`` λ; ``cbf_labels`` names the CBF rows (default ``"cbf:i"``)."""
+
+    u_proposed: np.ndarray
+    cbf_a: np.ndarray
+    cbf_b: np.ndarray
+    limit: float
+    clf_a: np.ndarray | None = None
+    clf_b: float = 0.0
+    H: np.ndarray | None = None
+    slack_weight: float = 100.0
+    cbf_labels: tuple[str, ...] | None = None
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Names of all rows in the solver's order: "clf" (if any), the CBF rows, the bounds."""
+        k = len(self.cbf_b)
+        cbf = self.cbf_labels or tuple(f"cbf:{i}" for i in range(k))
+        return (("clf",) if self.clf_a is not None else ()) + tuple(cbf) + box_labels(len(self.u_proposed))
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """The answer to one :class:`QPProblem`.
+
+    ``feasible`` is False where the hard rows cannot all hold; ``u`` then follows the
+    least-violation rule (:mod:`~geocbf_gym.control.qp.exact`).  ``active`` names the rows active
+    at the solution.  ``kkt_residual`` is the largest violation of the KKT conditions of the problem
+    solved, relative to its scale (for the least-violation rule: of its second stage's
+    constraints, relative to ū; NaN if no candidate could be certified)."""
+
+    u: np.ndarray
+    slack: float
+    feasible: bool
+    active: tuple[str, ...]
+    kkt_residual: float
+    iterations: int
+
+
+@dataclass(frozen=True)
+class QPBatch:
+    """N instances of :class:`QPProblem` with one row layout (physical units).
+
+    ``u_proposed`` (N, m); ``cbf_a`` (N, k, m) and ``cbf_b`` (N, k); ``cbf_mask`` (N, k) bool,
+    the rows each instance has (None: all; a vector env's sub-envs may have fewer regions than
+    slots); ``limit`` (N,); ``clf_a`` (N, m) and ``clf_b`` (N,), or None without a CLF row;
+    ``H`` and ``slack_weight`` are shared by all instances."""
+
+    u_proposed: np.ndarray
+    cbf_a: np.ndarray
+    cbf_b: np.ndarray
+    limit: np.ndarray
+    cbf_mask: np.ndarray | None = None
+    clf_a: np.ndarray | None = None
+    clf_b: np.ndarray | None = None
+    H: np.ndarray | None = None
+    slack_weight: float = 100.0
+    cbf_labels: tuple[str, ...] | None = None
+
+    def problem(self, i: int) -> QPProblem:
+        """Instance i as a single :class:`QPProblem` (its present rows only)."""
+        k = self.cbf_b.shape[1]
+        rows = np.ones(k, dtype=bool) if self.cbf_mask is None else np.asarray(self.cbf_mask[i], dtype=bool)
+        cbf = self.cbf_labels or tuple(f"cbf:{j}" for j in range(k))
+        return QPProblem(
+            u_proposed=self.u_proposed[i],
+            cbf_a=self.cbf_a[i][rows],
+            cbf_b=self.cbf_b[i][rows],
+            limit=float(self.limit[i]),
+            clf_a=None if self.clf_a is None else self.clf_a[i],
+            clf_b=0.0 if self.clf_b is None else float(self.clf_b[i]),
+            H=self.H,
+            slack_weight=self.slack_weight,
+            cbf_labels=tuple(label for label, present in zip(cbf, rows) if present),
+        )
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Names of all rows in order: "clf" (with a CLF row), the CBF rows, the bounds."""
+        k = self.cbf_b.shape[1]
+        cbf = self.cbf_labels or tuple(f"cbf:{i}" for i in range(k))
+        return (("clf",) if self.clf_a is not None else ()) + tuple(cbf) + box_labels(self.u_proposed.shape[1])
+
+
+@dataclass(frozen=True)
+class BatchQPResult:
+    """Per instance: ``u`` (N, m), ``slack`` (N,), ``feasible`` (N,), ``active`` (N, rows) over
+    ``labels``, ``kkt_residual`` (N,) and ``iterations`` (N,): each instance is the answer of the
+    one exact solver, as :func:`~geocbf_gym.control.qp.solve` gives it."""
+
+    u: np.ndarray
+    slack: np.ndarray
+    feasible: np.ndarray
+    active: np.ndarray
+    labels: tuple[str, ...]
+    kkt_residual: np.ndarray
+    iterations: np.ndarray
+
+    def active_labels(self, i: int) -> tuple[str, ...]:
+        """Labels of the rows active in instance i (as ``QPResult.active``)."""
+        return tuple(label for label, on in zip(self.labels, self.active[i]) if on)
