@@ -2,6 +2,10 @@
 
 import dataclasses
 import itertools
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -203,3 +207,32 @@ def test_agrees_with_cvxpy_clarabel_where_clarabel_solves():
     assert worst < 1e-6, worst
     # Clarabel reports some instances infeasible or stalls (counted, not hidden); most it solves.
     assert solved >= 200, (solved, unsolved)
+
+
+def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
+    """NUMBA_DISABLE_JIT=1 (for debugging) runs the same kernels as Python: the same answers on
+    feasible and infeasible instances (the least-violation rule's pseudo-inverse is numpy's there,
+    LAPACK's compiled, so those agree to rounding)."""
+    cases = [(seed, family) for family in FAMILIES for seed in range(6)]
+    script = (
+        "import json, sys; sys.path.insert(0, 'tests'); import numba; assert numba.config.DISABLE_JIT\n"
+        "from test_qp import make_instance; from geocbf_gym.control.qp import solve\n"
+        f"cases = {cases!r}\n"
+        "print(json.dumps([[solve(make_instance(s, f)).u.tolist(), solve(make_instance(s, f)).feasible] "
+        "for s, f in cases]))"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        env=os.environ | {"NUMBA_DISABLE_JIT": "1"},
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    interpreted = json.loads(out.stdout)
+    for (seed, family), (u, feasible) in zip(cases, interpreted):
+        problem = make_instance(seed, family)
+        compiled = solve(problem)
+        assert feasible == compiled.feasible, (seed, family)
+        np.testing.assert_allclose(u, compiled.u, rtol=0, atol=1e-9 * max(1.0, problem.limit), err_msg=family)

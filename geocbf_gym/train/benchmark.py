@@ -19,6 +19,11 @@ machines are noisy; absolute times move with the load).  Sections:
 6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
    the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
 7. **Manifold drift** after 10⁶ integrator steps (the float path the envs step).
+8. **Start-up**: a fresh Python process imports the package, makes a shielded env and takes its
+   first step, once with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty folder: every
+   kernel compiles) and once with that cache filled.  An installed package caches its kernels in
+   ``__pycache__`` next to its sources (or in ``NUMBA_CACHE_DIR`` where that is set); ``.ci/run``'s
+   clean checkout therefore starts cold once and fills its own cache.
 
 ``--quick`` shrinks every size (a smoke run; its numbers are not the budget's).
 """
@@ -27,6 +32,8 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -429,6 +436,32 @@ def drift_section(steps: int) -> tuple[list[str], dict[str, float]]:
     return lines, {"drift": worst}
 
 
+# ----------------------------------------------------------------------------- 8: start-up
+_FIRST_SHIELDED_STEP = (
+    "import gymnasium as gym, geocbf_gym; from geocbf_gym.shields import CBFShield; "
+    "env = CBFShield(gym.make('geocbf/Pendulum3D-v0')); env.reset(seed=0); env.step(env.action_space.sample())"
+)
+
+
+def startup_section() -> tuple[list[str], dict[str, float]]:
+    """Seconds from starting a Python process to its first shielded step, cold and warm cache."""
+    seconds = {}
+    with tempfile.TemporaryDirectory() as cache:
+        environment = os.environ | {"NUMBA_CACHE_DIR": cache}
+        for name in ("empty cache", "filled cache"):
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-c", _FIRST_SHIELDED_STEP], env=environment, check=True)
+            seconds[name] = time.perf_counter() - start
+    lines = [
+        "A fresh process: import geocbf_gym, make a shielded Pendulum3D-v0, reset, one step.",
+        "",
+        "| numba cache | seconds to the first shielded step |",
+        "|---|---|",
+        *(f"| {name} | {value:.1f} |" for name, value in seconds.items()),
+    ]
+    return lines, {"startup_cold_s": seconds["empty cache"], "startup_warm_s": seconds["filled cache"]}
+
+
 # ----------------------------------------------------------------------------- the report
 def _targets(numbers: dict[str, float]) -> list[str]:
     def row(name, budget, value, met, fmt):
@@ -485,6 +518,20 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             "shielded / unshielded PPO throughput", "≥ 0.9", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.9, "{:.2f}"
         ),
         row("manifold drift after the steps above", "≤ 1e-12", numbers["drift"], numbers["drift"] <= 1e-12, "{:.1e}"),
+        row(
+            "first shielded step of a fresh process, empty numba cache",
+            "≤ 30 s",
+            numbers["startup_cold_s"],
+            numbers["startup_cold_s"] <= 30,
+            "{:.1f} s",
+        ),
+        row(
+            "first shielded step of a fresh process, filled cache",
+            "≤ 3 s",
+            numbers["startup_warm_s"],
+            numbers["startup_warm_s"] <= 3,
+            "{:.1f} s",
+        ),
     ]
     lines = ["| target (DESIGN.md) | budget | measured | met |", "|---|---|---|---|"]
     lines += [
@@ -513,6 +560,9 @@ def run(sizes: Sizes, progress=print) -> str:
     numbers |= n
     progress("integrating 10^6 steps for the drift ...")
     drift_lines, n = drift_section(sizes.drift_steps)
+    numbers |= n
+    progress("timing start-up in fresh processes, empty and filled numba cache ...")
+    startup_lines, n = startup_section()
     numbers |= n
     sections = [
         "# Benchmarks",
@@ -552,5 +602,9 @@ def run(sizes: Sizes, progress=print) -> str:
         "## 7. Manifold drift",
         "",
         *drift_lines,
+        "",
+        "## 8. Start-up",
+        "",
+        *startup_lines,
     ]
     return "\n".join(sections) + "\n"
