@@ -590,7 +590,7 @@ def solve_instance(
         residual = _kkt_residual(A, b, R, nz, z, y, order, n_active, max_violation)
     # Rows hold to ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
     for j in range(m):
-        value = u_p[j] + (z[j] if identity else _row_dot(T, z, j, m))
+        value = u_p[j] + (z[j] if identity else _dot(T[j], z, m))  # (T w)_j
         u_out[j] = min(max(value, -limit), limit)
     for i in range(n_active):
         if y[order[i]] > 0.0:
@@ -605,15 +605,6 @@ def _column_dot(T, a, col, m):
     s = 0.0
     for j in range(m):
         s += T[j, col] * a[j]
-    return s
-
-
-@_jit
-def _row_dot(T, w, row, m):
-    """(T w)_row."""
-    s = 0.0
-    for j in range(m):
-        s += T[row, j] * w[j]
     return s
 
 
