@@ -1,13 +1,13 @@
 """The interface every manifold system provides, and the integrator they share.
 
-A fully actuated simple mechanical system (SPEC.md §1) has a configuration ``q`` on a manifold
+A fully actuated simple mechanical system has a configuration ``q`` on a manifold
 M, a velocity ``v`` (R³ coordinates of the tangent space: q̇ on R³ and S², the body rate Ω on
 SO(3)) and an input ``u ∈ R³``.  Each system supplies
 
 * its dynamics ``(q̇, v̇) = f(q, v, u)`` and a projection back onto M after each step;
 * its **configuration-error interface** (:meth:`ManifoldSystem.error_kinematics`): for the
   state and a moving point ``c(t)`` on M (a reference or a region centre, given with its
-  first two derivatives), the quantities of SPEC.md §1 that every CBF and CLF is built from:
+  first two derivatives), the quantities that every CBF and CLF is built from (``control/certificates.py``):
 
   ======================  ====================================================================
   ``psi``                 configuration error Ψ(q, c) ≥ 0
@@ -117,7 +117,7 @@ class ErrorKinematics:
 
     @property
     def psi_dot(self) -> np.ndarray:
-        """dΨ/dt = ⟨d₁Ψ, e_v⟩ (SPEC.md §1)."""
+        """dΨ/dt = ⟨d₁Ψ, e_v⟩ (the chain rule along the motion: d₁Ψ is Ψ's derivative in q)."""
         return np.vecdot(self.e_q, self.e_v)
 
 

@@ -1,4 +1,4 @@
-"""``geocbf benchmark``: the performance budget of DESIGN.md, measured side by side in one run.
+"""``geocbf benchmark``: the performance budget (the report's first table), measured side by side in one run.
 
 Every number that is compared is measured in the same run, and the report gives ratios (these
 machines are noisy; absolute times move with the load).  Sections:
@@ -533,7 +533,7 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             "{:.1f} s",
         ),
     ]
-    lines = ["| target (DESIGN.md) | budget | measured | met |", "|---|---|---|---|"]
+    lines = ["| target | budget | measured | met |", "|---|---|---|---|"]
     lines += [
         f"| {name} | {budget} | {measured} | {'yes' if met else '**no**'} |" for name, budget, measured, met in rows
     ]
