@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from geocbf_gym.control import barrier_rows, lyapunov_row
+from geocbf_gym.control import barrier_rows, lyapunov_rows
+from geocbf_gym.control.certificates import energy_rows
 from geocbf_gym.systems import SafetyRegion, ScalarCurve
 
+from . import oracles
 from .conftest import SYSTEMS, moving_points, random_state
 from .test_error_kinematics import _derivatives, _rel_err
 
@@ -53,9 +55,9 @@ def test_v_dot_is_affine_in_the_input_as_finite_differences_show(system, index):
 
         def v_along(dt, q=q, v=v, u=u, t=t):
             q1, v1 = system.step(q, v, u, dt)
-            return [lyapunov_row(system, q1, v1, reference.sample(t + dt), ALPHA, EPSILON).V]
+            return [lyapunov_rows(system, q1, v1, t + dt, reference, ALPHA, EPSILON).V]
 
-        row = lyapunov_row(system, q, v, reference.sample(t), ALPHA, EPSILON)
+        row = lyapunov_rows(system, q, v, t, reference, ALPHA, EPSILON)
         (v_dot,) = _derivatives(v_along)
         assert _rel_err(v_dot, row.psi0 @ u + row.psi1) < 1e-6
 
@@ -82,7 +84,7 @@ def test_point_mass_closed_forms(keep_out):
     np.testing.assert_allclose(
         rows.phi1[0], GAMMA * g_dot + s * (b_ddot - 2 * r_dot @ r_dot + 2 * r @ c_ddot), rtol=1e-12
     )
-    row = lyapunov_row(system, q, v, (c, c_dot, c_ddot), ALPHA, EPSILON)
+    row = lyapunov_rows(system, q, v, 1.9, moving_points("R3")[2], ALPHA, EPSILON)
     e, e_dot = q - c, v - c_dot
     np.testing.assert_allclose(row.V, 0.5 * m * e_dot @ e_dot + 0.5 * ALPHA * e @ e + EPSILON * e @ e_dot, rtol=1e-12)
     np.testing.assert_allclose(row.psi0, e_dot + EPSILON / m * e, rtol=1e-12)
@@ -102,7 +104,7 @@ def test_spherical_pendulum_closed_forms(keep_out):
     np.testing.assert_allclose(rows.phi0[0], s * (c - (q @ c) * q), atol=1e-15)  # projected (SPEC §7.3)
     phi1 = GAMMA * g_dot + s * (b_ddot - (v @ v) * (q @ c) + 2 * v @ c_dot + q @ c_ddot)
     np.testing.assert_allclose(rows.phi1[0], phi1, rtol=1e-12)
-    row = lyapunov_row(system, q, v, (c, c_dot, c_ddot), ALPHA, EPSILON)
+    row = lyapunov_rows(system, q, v, 1.9, moving_points("S2")[2], ALPHA, EPSILON)
     kin = system.error_kinematics(q, v, (c, c_dot, c_ddot))
     np.testing.assert_allclose(
         row.V, 0.5 * kin.e_v @ kin.e_v + 0.5 * ALPHA * kin.psi + EPSILON * kin.e_q @ kin.e_v, rtol=1e-12
@@ -129,7 +131,7 @@ def test_rigid_body_closed_forms(keep_out):
     bracket = J_inv @ np.cross(J @ omega, omega) + np.cross(omega, Rt.T @ omega_c) - Rt.T @ omega_c_dot
     phi1 = GAMMA * g_dot + s * (b_ddot - kin.e_v @ C @ kin.e_v - kin.e_q @ bracket)
     np.testing.assert_allclose(rows.phi1[0], phi1, rtol=1e-12)
-    row = lyapunov_row(system, R, omega, point, ALPHA, EPSILON)
+    row = lyapunov_rows(system, R, omega, 1.9, moving_points("SO3")[2], ALPHA, EPSILON)
     np.testing.assert_allclose(row.V, 0.5 * kin.e_v @ J @ kin.e_v + ALPHA * kin.psi + EPSILON * kin.e_q @ kin.e_v)
     np.testing.assert_allclose(row.psi0, kin.e_v + EPSILON * J_inv @ kin.e_q, atol=1e-15)
     expected = ALPHA * kin.e_q @ kin.e_v + EPSILON * kin.e_v @ C @ kin.e_v
@@ -156,28 +158,25 @@ def test_margin_tightens_g_by_exactly_m(system):
     np.testing.assert_allclose(tight.phi0, plain.phi0)
 
 
-def test_scalar_fast_path_equals_the_batched_construction(system):
-    from geocbf_gym.control.certificates import barrier_rows_flat, energy_row_flat, lyapunov_row_flat
-
+def test_the_compiled_rows_equal_the_numpy_oracle(system):
     regions = [_region(system.manifold, i, ko) for i, ko in ((0, False), (1, True), (2, True))]
     reference = moving_points(system.manifold)[1]
     rng = np.random.default_rng(4)
     for _ in range(10):
         q, v = random_state(system, rng)
         t = float(rng.uniform(0, 10))
-        x = system.flatten_state(q, v)
         rows = barrier_rows(system, q, v, t, regions, GAMMA, margin=0.01)
-        flat = barrier_rows_flat(system, x, t, regions, GAMMA, margin=0.01)
-        for name, values in zip(("g", "g_dot", "h", "phi0", "phi1"), flat):
-            np.testing.assert_allclose(np.array(values), getattr(rows, name), rtol=1e-12, atol=1e-13)
-        row = lyapunov_row(system, q, v, reference.sample(t), ALPHA, EPSILON)
-        V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), ALPHA, EPSILON)
-        np.testing.assert_allclose([V, psi1], [row.V, row.psi1], rtol=1e-12, atol=1e-13)
-        np.testing.assert_allclose(psi0, row.psi0, rtol=1e-12, atol=1e-13)
-        kin = system.error_kinematics(q, v, reference.sample(t))
-        np.testing.assert_allclose(u_ff, kin.feedforward, rtol=1e-12, atol=1e-13)
+        for k, region in enumerate(regions):
+            expected = oracles.barrier_row(system, q, v, t, region, GAMMA, margin=0.01)
+            for name, value in zip(("g", "g_dot", "h", "phi0", "phi1"), expected):
+                np.testing.assert_allclose(getattr(rows, name)[k], value, rtol=1e-12, atol=1e-13)
+        row = lyapunov_rows(system, q, v, t, reference, ALPHA, EPSILON)
+        V, psi0, psi1, u_ff = oracles.lyapunov_row(system, q, v, t, reference, ALPHA, EPSILON)
+        np.testing.assert_allclose([row.V, row.psi1], [V, psi1], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(row.psi0, psi0, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(row.feedforward, u_ff, rtol=1e-12, atol=1e-13)
         # Energy: E = ½vᵀMv and Ė = a·u + b against finite differences along the motion.
-        E, a, b = energy_row_flat(system, x)
+        E, a, b = energy_rows(system, q, v)
         assert E == pytest.approx(system.kinetic_energy(q, v), rel=1e-12)
         u = rng.normal(size=3)
 

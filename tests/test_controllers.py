@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import geocbf_gym
-from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_row
+from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_rows
 from geocbf_gym.train.reproduce import SCENARIOS, simulate
 
 from .conftest import random_state
@@ -36,7 +36,7 @@ def test_clf_min_norm_matches_its_closed_form_when_the_bounds_are_inactive():
         env.reset(options={"state": (q, v)})
         action = policy(env)
         ref = env.scenario.reference.sample(0.0)
-        row = lyapunov_row(env.system, q, v, ref, gains.alpha, gains.epsilon)
+        row = lyapunov_rows(env.system, q, v, 0.0, env.scenario.reference, gains.alpha, gains.epsilon)
         u_ff = env.system.error_kinematics(q, v, ref).feedforward
         c = row.psi0 @ u_ff + row.psi1 + gains.eta * row.V
         u = u_ff - max(c, 0.0) * row.psi0 / (row.psi0 @ row.psi0 + 1.0 / gains.slack_weight)

@@ -6,6 +6,7 @@ import pytest
 from geocbf_gym.geometry import so3
 from geocbf_gym.systems import HarmonicPoint, RotationCurve, ScalarCurve, SphericalCurve
 
+from . import oracles
 from .conftest import moving_points
 
 H = 1e-3
@@ -70,14 +71,14 @@ def test_scalar_curve_derivatives_and_bounds():
     assert low <= min(values) and max(values) <= high
 
 
-def test_flat_and_sample_agree():
+def test_the_compiled_curves_agree_with_the_numpy_oracle():
+    # The kernel evaluates a curve from its parameter row; the oracle from its fields, in matrix form.
     for manifold in ("R3", "S2", "SO3"):
         for curve in moving_points(manifold):
-            value, rate, accel = curve.flat(2.3)
-            sample = curve.sample(2.3)
-            np.testing.assert_allclose(np.ravel(sample.value), value, atol=0)
-            np.testing.assert_allclose(sample.rate, rate, atol=0)
-            np.testing.assert_allclose(sample.accel, accel, atol=0)
+            for t in (0.0, 2.3, 17.9):
+                sample, expected = curve.sample(t), oracles.curve_sample(curve, t)
+                for part, reference in zip(sample, expected):
+                    np.testing.assert_allclose(part, reference, rtol=1e-13, atol=1e-14)
 
 
 def test_constant_curves_do_not_move():

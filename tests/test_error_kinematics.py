@@ -1,11 +1,12 @@
 """The configuration-error interface against finite differences along simulated trajectories
-(relative error < 1e-6) and against the closed forms of SPEC.md §2–4."""
+(relative error < 1e-6) and against the closed forms of the numpy oracle (tests/oracles.py)."""
 
 import numpy as np
 import pytest
 
 from geocbf_gym.geometry import s2, so3
 
+from . import oracles
 from .conftest import SYSTEMS, moving_points, random_state
 
 H = 1e-3  # Richardson-extrapolated central differences: truncation ~H⁴ ≈ 1e-12, rounding ~1e-13
@@ -172,23 +173,29 @@ def test_rigid_body_closed_forms():
     assert _rel_err(so3.vee(Rd.T @ R_dot), omega_d) < 1e-6
 
 
-def test_scalar_fast_path_equals_the_batched_error_kinematics(system):
+def test_the_compiled_interface_equals_the_numpy_oracle(system):
     rng = np.random.default_rng(12)
     for curve in moving_points(system.manifold):
         for _ in range(5):
             q, v = random_state(system, rng)
             t = float(rng.uniform(0, 10))
-            x = system.flatten_state(q, v)
-            kin = system.error_kinematics(q, v, curve.sample(t))
-            psi, e_q, e_v, e_q_dot, drift, feedforward = system.error_kinematics_flat(x, curve.flat(t))
-            assert psi == pytest.approx(float(kin.psi), abs=1e-14)
-            for flat, full in (
-                (e_q, kin.e_q),
-                (e_v, kin.e_v),
-                (e_q_dot, kin.e_q_dot),
-                (drift, kin.drift),
-                (feedforward, kin.feedforward),
-            ):
-                np.testing.assert_allclose(flat, full, rtol=1e-12, atol=1e-13)
-            w = rng.normal(size=3)
-            np.testing.assert_allclose(system.input_transpose_flat(x, tuple(w)), kin.input_matrix.T @ w, atol=1e-13)
+            point = curve.sample(t)
+            kin = system.error_kinematics(q, v, point)
+            expected = oracles.error_kinematics(system, q, v, point)
+            assert float(kin.psi) == pytest.approx(float(expected.psi), abs=1e-14)
+            for name in ("e_q", "e_v", "e_q_dot", "drift", "feedforward", "input_matrix"):
+                np.testing.assert_allclose(getattr(kin, name), getattr(expected, name), rtol=1e-12, atol=1e-13)
+
+
+def test_the_batched_interface_is_each_state_alone(system):
+    rng = np.random.default_rng(13)
+    curve = moving_points(system.manifold)[1]
+    states = [random_state(system, rng) for _ in range(4)]
+    q, v = np.stack([s[0] for s in states]), np.stack([s[1] for s in states])
+    times = [0.3, 1.1, 2.9, 7.0]
+    points = [curve.sample(t) for t in times]
+    batch = system.error_kinematics(q, v, tuple(np.stack(parts) for parts in zip(*points)))
+    for i in range(4):
+        alone = system.error_kinematics(q[i], v[i], points[i])
+        for name in ("psi", "e_q", "e_v", "e_q_dot", "drift", "feedforward", "input_matrix"):
+            np.testing.assert_array_equal(getattr(batch, name)[i], getattr(alone, name))

@@ -14,6 +14,7 @@ import time
 import warnings
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from gymnasium.error import ResetNeeded
@@ -34,7 +35,7 @@ SCENARIOS = ("paper-static", "paper-moving", "random")
 def _snapshot(env):
     """Everything a rejected call must leave alone: state, time, scenario and the RNG's state."""
     model = env.unwrapped
-    state = model.state_flat if model._x is not None else None
+    state = model.state_flat.tolist() if model._was_reset else None
     return state, model.time, model.scenario, json.dumps(model.np_random.bit_generator.state, default=str)
 
 
@@ -51,20 +52,41 @@ def test_long_period_keeps_the_rotation_on_so3_and_never_reports_a_lost_state_as
             assert np.linalg.norm(R.T @ R - np.eye(3)) <= 1e-12  # was 3.5e120 after one step
             steps += 1
     assert steps >= 2  # the first steps integrate (they used to blow up at once)
-    assert env.unwrapped.state_flat == before  # the failed step left the state as it was
+    np.testing.assert_array_equal(env.unwrapped.state_flat, before)  # the failed step left the state as it was
+
+
+def _lossy(env_id: str, trigger: float):
+    """``env_id``'s env with an integrator that loses the state (NaN) in every RK4 stage whose
+    held input has u_0 = ``trigger``: the system's own kernels, but a derivative that turns NaN
+    there, so the loss happens inside the compiled step, as a real blow-up would."""
+    env_class = type(gym.make(env_id).unwrapped)
+    base = env_class._make_system(None)
+    derivative = base.kernels.derivative
+
+    @numba.njit
+    def lossy_derivative(x, u, p, out):
+        derivative(x, u, p, out)
+        if u[0] == trigger:
+            out[0] = math.nan
+
+    system_class = type(
+        "Lossy" + type(base).__name__, (type(base),), {"kernels": base.kernels._replace(derivative=lossy_derivative)}
+    )
+    lossy_env = type("Lossy" + env_class.__name__, (env_class,), {"_make_system": lambda self: system_class()})
+    return lossy_env
 
 
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
-def test_non_finite_state_is_an_error_and_not_a_safe_step(env_id, monkeypatch):
+def test_non_finite_state_is_an_error_and_not_a_safe_step(env_id):
     # A lost state (NaN from the integrator) used to give violation=False, cost=0.0.
-    env = gym.make(env_id)
+    env = _lossy(
+        env_id, trigger=0.5 * geocbf_gym.envs.scenarios.ACTION_LIMITS[gym.make(env_id).unwrapped.system.manifold]
+    )()
     env.reset(seed=0)
     env.step(np.zeros(3))
     before = _snapshot(env)
-    system = env.unwrapped.system
-    monkeypatch.setattr(system, "step_flat", lambda x, u, dt: [math.nan] * len(x))
     with pytest.raises(IntegrationError, match="non-finite"):
-        env.step(np.zeros(3))
+        env.step(np.array([0.5, 0.0, 0.0]))
     assert _snapshot(env) == before
 
 
@@ -105,33 +127,29 @@ def test_too_fast_states_are_rejected_at_reset_and_leave_the_env_unchanged():
     env.step(np.zeros(3))
 
 
-def test_vector_env_names_the_sub_env_that_cannot_be_integrated_and_changes_none(monkeypatch):
-    envs = gym.make_vec("geocbf/Pendulum3D-v0", num_envs=3, vectorization_mode="vector_entry_point").unwrapped
+def test_vector_env_names_the_sub_env_that_cannot_be_integrated_and_changes_none():
+    # The Pendulum3D integrator made lossy at u_0 = 2 N·m (action 0.5 × 4 N·m).
+    lossy = _lossy("geocbf/Pendulum3D-v0", trigger=2.0)
+    vector_class = type("LossyVector", (geocbf_gym.envs.Pendulum3DVectorEnv,), {"single_env_class": lossy})
+    envs = vector_class(3)
     envs.reset(seed=0)
     envs.step(np.full((3, 3), 0.3))
-    before = envs.state_rows, envs.time
     # Too fast: sub-env 1 set spinning at 6000 rad/s (reset would refuse it; 1200 substeps needed).
     q, v = envs.state
     v[1] = [6000.0, 0.0, 0.0]
-    monkeypatch.setattr(envs, "_x", np.array(envs.system.state_rows(q, v)))
+    envs._core.X[1] = envs.system.flatten_state(q[1], v[1])
+    before = envs.state_flat, envs.time
     start = time.perf_counter()
     with pytest.raises(IntegrationError, match=r"sub-envs \[1\]"):
         envs.step(np.ones((3, 3)))
     assert time.perf_counter() - start < 0.5  # refused before integrating, not after 1200 substeps
-    monkeypatch.undo()
-    np.testing.assert_array_equal(envs.state_rows, before[0])
+    np.testing.assert_array_equal(envs.state_flat, before[0])
+    envs._core.X[1] = envs.system.flatten_state(q[1], np.zeros(3))
+    before = envs.state_flat, envs.time
     # Lost: the integrator returns NaN for sub-env 2 only.
-    original = envs.system.step_rows
-
-    def lose_column_2(x, u, dt):
-        x = original(x, u, dt)
-        x[:, 2] = math.nan
-        return x
-
-    monkeypatch.setattr(envs.system, "step_rows", lose_column_2)
     with pytest.raises(IntegrationError, match=r"sub-envs \[2\]: the state became non-finite"):
-        envs.step(np.zeros((3, 3)))
-    np.testing.assert_array_equal(envs.state_rows, before[0])
+        envs.step(np.array([[0.25, 0, 0], [0.25, 0, 0], [0.5, 0, 0]]))
+    np.testing.assert_array_equal(envs.state_flat, before[0])
     np.testing.assert_array_equal(envs.time, before[1])
 
 
@@ -269,10 +287,10 @@ def test_rejected_vector_reset_with_a_bad_seed_resets_no_sub_env():
     envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=3, vectorization_mode="vector_entry_point").unwrapped
     envs.reset(seed=0)
     envs.step(np.full((3, 3), 0.4))
-    before = envs.state_rows, envs.time, [rng.bit_generator.state for rng in envs._rngs]
+    before = envs.state_flat, envs.time, [rng.bit_generator.state for rng in envs._rngs]
     with pytest.raises(ValueError, match=r"sub-envs \[2\]"):
         envs.reset(seed=[1, 2, -1])
-    np.testing.assert_array_equal(envs.state_rows, before[0])
+    np.testing.assert_array_equal(envs.state_flat, before[0])
     np.testing.assert_array_equal(envs.time, before[1])
     assert [rng.bit_generator.state for rng in envs._rngs] == before[2]
 
@@ -444,7 +462,7 @@ def test_bad_shield_gains_with_random_scenarios_fail_at_construction():
     inner = gym.make("geocbf/SphericalPendulum-v0", scenario="random")
     with pytest.raises(ValueError, match="gamma"):
         CBFShield(inner, gamma=-1.0)
-    assert inner.unwrapped._x is None  # the inner env was never reset
+    assert not inner.unwrapped._was_reset  # the inner env was never reset
     with pytest.raises(ValueError, match="mu"):
         VectorCBFShield(
             gym.make_vec("geocbf/SphericalPendulum-v0", 2, vectorization_mode="vector_entry_point", scenario="random"),
@@ -502,7 +520,8 @@ def test_every_scenario_reports_three_region_slots_so_infos_batch_across_scenari
             assert values.shape == (3,) and np.all(np.isfinite(values[:k])) and np.all(values[k:] == math.inf)
         infos.append(step_info["g"])
         # The observation shows unused slots as zeros with active flag 0 (finite for a learner).
-        slot = env.unwrapped._region_size
+        system = env.unwrapped.system
+        slot = system.configuration_size + system.velocity_dim + 5  # c, ċ, b, ḃ, s, active, g
         start = obs.shape[0] - 1 - 3 * slot
         for i in range(k, 3):
             assert np.all(obs[start + i * slot : start + (i + 1) * slot] == 0.0)

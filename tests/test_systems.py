@@ -1,11 +1,12 @@
 """Dynamics and integrator of the three systems: manifold drift, conservation, convergence order,
-and the agreement of the batched numpy path with the scalar fast path."""
+the compiled kernels against the numpy oracle, and batches against single states."""
 
 import numpy as np
 import pytest
 
 from geocbf_gym.geometry import so3
 
+from . import oracles
 from .conftest import SYSTEMS, moving_points, random_state
 
 
@@ -15,22 +16,54 @@ def _simulate(system, q, v, u, dt, steps):
     return q, v
 
 
-def test_flat_path_matches_numpy_path(system):
+def _oracle_project(system, q, v):
+    """The nearest point of the manifold (S²: q/|q|, v tangent; SO(3): the polar factor by SVD)."""
+    if system.manifold == "S2":
+        q = q / np.linalg.norm(q)
+        return q, v - (q @ v) * q
+    if system.manifold == "SO3":
+        U, _, Vt = np.linalg.svd(q)
+        return U @ Vt, v
+    return q, v
+
+
+def _oracle_step(system, q, v, u, dt):
+    """RK4 on the oracle dynamics, then the oracle projection."""
+
+    def f(state):
+        q_dot, v_dot = oracles.dynamics(system, *state, u)
+        return q_dot, v_dot
+
+    def plus(state, k, h):
+        return state[0] + h * k[0], state[1] + h * k[1]
+
+    k1 = f((q, v))
+    k2 = f(plus((q, v), k1, dt / 2))
+    k3 = f(plus((q, v), k2, dt / 2))
+    k4 = f(plus((q, v), k3, dt))
+    q1 = q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+    v1 = v + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return _oracle_project(system, q1, v1)
+
+
+def test_kernels_match_the_numpy_oracle(system):
     rng = np.random.default_rng(0)
     for _ in range(20):
         q, v = random_state(system, rng, speed=2.0)
         u = rng.normal(size=3) * 3
-        x = system.flatten_state(q, v)
+        q_dot, v_dot = system.dynamics(q, v, u)
+        expected = oracles.dynamics(system, q, v, u)
+        np.testing.assert_allclose(q_dot, expected[0], atol=1e-13)
+        np.testing.assert_allclose(v_dot, expected[1], atol=1e-13)
         q1, v1 = system.step(q, v, u, 0.01)
-        qf, vf = system.unflatten_state(system.step_flat(x, tuple(u), 0.01))
-        np.testing.assert_allclose(qf, q1, atol=1e-14)
-        np.testing.assert_allclose(vf, v1, atol=1e-13)
-        qd, vd = system.dynamics(q, v, u)
-        np.testing.assert_allclose(system.derivative_flat(x, tuple(u)), np.concatenate([np.ravel(qd), vd]), atol=1e-13)
+        q2, v2 = _oracle_step(system, q, v, u, 0.01)
+        np.testing.assert_allclose(q1, q2, atol=1e-13)
+        np.testing.assert_allclose(v1, v2, atol=1e-12)
         for curve in moving_points(system.manifold):
-            value = curve.flat(0.7)[0]
             point = curve.sample(0.7)
-            np.testing.assert_allclose(system.psi_flat(x, value), system.psi(q, point.value), atol=1e-14)
+            np.testing.assert_allclose(
+                system.psi(q, point.value), oracles.error_kinematics(system, q, v, point).psi, atol=1e-14
+            )
 
 
 def test_batched_dynamics_match_single_states(system):
@@ -53,15 +86,13 @@ def test_manifold_drift_stays_at_rounding_level(manifold):
     system = SYSTEMS[manifold]
     rng = np.random.default_rng(2)
     q, v = random_state(system, rng, speed=3.0)
-    x = system.flatten_state(q, v)
     worst = 0.0
     for i in range(10_000):
         sign = 1.0 if (i // 100) % 2 == 0 else -1.0
-        x = system.step_flat(x, (2.0 * sign, -1.0 * sign, 0.5 * sign), 0.01)
+        q, v = system.step(q, v, np.array([2.0, -1.0, 0.5]) * sign, 0.01)
         if i % 100 == 0:
-            worst = max(worst, float(system.manifold_drift(*system.unflatten_state(x))))
+            worst = max(worst, float(system.manifold_drift(q, v)))
     assert worst <= 1e-12
-    q, v = system.unflatten_state(x)
     assert system.manifold_drift(q, v) <= 1e-12
 
 
@@ -69,23 +100,29 @@ def test_unprojected_rk4_does_drift():
     # The projection is what keeps the drift at rounding level: without it RK4 leaves SO(3).
     system = SYSTEMS["SO3"]
     x = system.flatten_state(np.eye(3), np.array([3.0, -2.0, 1.0]))
-    zero = (0.0, 0.0, 0.0)
+    zero = np.zeros(3)
+
+    def f(x):
+        q_dot, v_dot = system.dynamics(*system.unflatten_state(x), zero)
+        return system.flatten_state(q_dot, v_dot)
+
     for _ in range(10_000):
-        k1 = system.derivative_flat(x, zero)
-        k2 = system.derivative_flat([a + 0.005 * b for a, b in zip(x, k1)], zero)
-        k3 = system.derivative_flat([a + 0.005 * b for a, b in zip(x, k2)], zero)
-        k4 = system.derivative_flat([a + 0.01 * b for a, b in zip(x, k3)], zero)
-        x = [a + 0.01 / 6 * (b + 2 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+        k1 = f(x)
+        k2 = f(x + 0.005 * k1)
+        k3 = f(x + 0.005 * k2)
+        k4 = f(x + 0.01 * k3)
+        x = x + 0.01 / 6 * (k1 + 2 * (k2 + k3) + k4)
     assert so3.orthogonality_error(system.unflatten_state(x)[0]) > 1e-10
 
 
 def _worst_relative_drift(system, x, invariants, dt, seconds=50.0):
     """Largest relative change of each invariant over ``seconds`` of unforced motion."""
-    initial = invariants(*system.unflatten_state(x))
+    q, v = system.unflatten_state(x)
+    initial = invariants(q, v)
     worst = np.zeros(len(initial))
     for _ in range(round(seconds / dt)):
-        x = system.step_flat(x, (0.0, 0.0, 0.0), dt)
-        now = invariants(*system.unflatten_state(x))
+        q, v = system.step(q, v, np.zeros(3), dt)
+        now = invariants(q, v)
         worst = np.maximum(worst, [np.linalg.norm(a - b) / np.linalg.norm(b) for a, b in zip(now, initial)])
     return worst
 
@@ -157,10 +194,10 @@ def test_invalid_parameters_and_states_are_rejected():
         SYSTEMS["R3"].validate_state(np.array([np.nan, 0, 0]), np.zeros(3))
 
 
-def test_batched_step_is_the_flat_step_bit_for_bit(system):
-    """The batched step runs the flat code on component rows (systems/base.py), so each state of
-    a batch, with its own step length, comes out with exactly the bits of the float path; the
-    fast spins make the SO(3) projection take different numbers of Newton–Schulz steps per state."""
+def test_a_batch_steps_each_state_as_alone_bit_for_bit(system):
+    """Each state of a batch, with its own step length, comes out with exactly the bits of the
+    same state stepped alone; the fast spins make the SO(3) projection take different numbers of
+    Newton–Schulz steps per state."""
     rng = np.random.default_rng(7)
     states = [random_state(system, rng, speed=speed) for speed in (0.0, 0.5, 3.0, 20.0, 60.0)]
     q = np.stack([s[0] for s in states])
@@ -169,13 +206,11 @@ def test_batched_step_is_the_flat_step_bit_for_bit(system):
     dt = np.array([0.001, 0.005, 0.01, 0.02, 0.04])
     qb, vb = system.step(q, v, u, dt)
     for i in range(5):
-        x = system.step_flat(system.flatten_state(q[i], v[i]), tuple(u[i].tolist()), float(dt[i]))
-        qi, vi = system.unflatten_state(x)
+        qi, vi = system.step(q[i], v[i], u[i], float(dt[i]))
         np.testing.assert_array_equal(qb[i], qi)
         np.testing.assert_array_equal(vb[i], vi)
-    # Ψ of every pair, broadcast over two batch axes, is psi_flat's sum to the bit.
+    # Ψ of every pair, broadcast over two batch axes, is each pair's Ψ to the bit.
     psi = system.psi(q[:, None], q[None])
-    n = system.state_size - 3
     for i in range(5):
         for j in range(5):
-            assert psi[i, j] == system.psi_flat(system.flatten_state(q[i], v[i]), np.ravel(q[j]).tolist()[:n])
+            assert psi[i, j] == system.psi(q[i], q[j])

@@ -9,7 +9,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode
 
 import geocbf_gym
-from geocbf_gym.control.certificates import barrier_row_flat
+from geocbf_gym.control import barrier_rows
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 
@@ -24,23 +24,15 @@ def make_vec(env_id, num_envs, shielded=True, **kwargs):
 
 
 def adversarial_actions(envs, rng):
-    """Full force toward the nearest unsafe region of every sub-env (control.Adversarial, batched)."""
+    """Full force toward the nearest unsafe region of every sub-env (control.Adversarial, per sub-env)."""
     model = envs.unwrapped
-    regions = model.regions_at()
-    x = model.state_rows
-    n, k = regions.active.shape
-    g, directions = [], []
-    for slot in range(k):
-        centre = tuple(part[:, slot].reshape(n, -1).T for part in regions.centre)
-        radius = tuple(r[:, slot] for r in regions.radius)
-        g_k, _, _, phi0, _ = barrier_row_flat(model.system, x, centre, radius, regions.sign[:, slot], 1.0)
-        g.append(np.where(regions.active[:, slot], g_k, np.inf))
-        directions.append(-np.sign(np.stack(phi0, axis=-1)))
-    nearest = np.argmin(np.stack(g, axis=1), axis=1)
-    action = np.stack(directions, axis=1)[np.arange(n), nearest]
-    at_centre = ~np.any(action, axis=1)  # φ0 = 0: any direction is as bad
-    action[at_centre] = rng.choice([-1.0, 1.0], size=(int(at_centre.sum()), 3))
-    return action
+    q, v = model.state
+    actions = np.empty((model.num_envs, 3))
+    for i, (scenario, t) in enumerate(zip(model.scenarios, model.time)):
+        rows = barrier_rows(model.system, q[i], v[i], float(t), scenario.regions, 1.0)
+        direction = -np.sign(rows.phi0[int(np.argmin(rows.g))])
+        actions[i] = direction if np.any(direction) else rng.choice([-1.0, 1.0], size=3)  # φ0 = 0 at a centre
+    return actions
 
 
 @pytest.mark.parametrize(("env_id", "scenario"), CASES)
@@ -137,11 +129,11 @@ def test_bad_input_is_rejected_and_changes_nothing():
         envs.step(np.zeros((3, 3)))
     envs.reset(seed=0)
     envs.step(np.full((3, 3), 0.3))
-    before = envs.unwrapped.state_rows, envs.unwrapped.time
+    before = envs.unwrapped.state_flat, envs.unwrapped.time
     for actions in (np.zeros((2, 3)), np.full((3, 3), np.nan), np.full((3, 3), np.inf)):
         with pytest.raises(ValueError, match="proposed actions"):
             envs.step(actions)
-    np.testing.assert_array_equal(envs.unwrapped.state_rows, before[0])
+    np.testing.assert_array_equal(envs.unwrapped.state_flat, before[0])
     np.testing.assert_array_equal(envs.unwrapped.time, before[1])
     with pytest.raises(TypeError, match="geocbf vector env"):
         VectorCBFShield(gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync"))

@@ -1,8 +1,8 @@
 """Control: the generic CBF and CLF (``certificates``), the QP and its exact solver (``qp``),
 the safety filter that assembles them (``safety_filter``) and the baseline policies
-(``policies``).  Pure numpy; never imports gymnasium (DESIGN.md)."""
+(``policies``).  Compiled kernels and numpy; never imports gymnasium."""
 
-from geocbf_gym.control.certificates import BarrierRows, LyapunovRow, barrier_rows, lyapunov_row
+from geocbf_gym.control.certificates import BarrierRows, LyapunovRow, barrier_rows, lyapunov_rows
 from geocbf_gym.control.policies import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, filter_for
 from geocbf_gym.control.qp import QPProblem, QPResult
 from geocbf_gym.control.safety_filter import BACKENDS, FilterResult, SafetyFilter
@@ -21,5 +21,5 @@ __all__ = [
     "SafetyFilter",
     "barrier_rows",
     "filter_for",
-    "lyapunov_row",
+    "lyapunov_rows",
 ]

@@ -1,9 +1,9 @@
-"""The generic CBF (eqs. 13–17) and CLF (eqs. 4, 19), built from a system's error interface.
+"""The generic CBF (eqs. 13–17), CLF (eqs. 4, 19) and energy rows, compiled once for every system.
 
-Nothing here knows which manifold it works on: every quantity comes from
-:meth:`~geocbf_gym.systems.ManifoldSystem.error_kinematics`, which returns, for the state
-(q, v) and a moving point c(t), Ψ, e_q = d₁Ψ, e_v, ė_q and the affine form ė_v = B u + drift
-(SPEC.md §1).  With them, for a region g = s(b(t) − Ψ(q, c(t))) (eq. 9):
+Nothing here knows which manifold it works on: every quantity comes from a system's ``errors``
+kernel (``systems/kernels.py``), which gives, for the state x and a moving point c(t), Ψ,
+e_q = d₁Ψ, e_v, ė_q, the drift of ė_v = B u + drift and u_ff, and from its ``input_transpose``
+kernel (Bᵀw).  With them, for a region g = s(b(t) − Ψ(q, c(t))) (eq. 9):
 
 * ġ = s(ḃ − e_q·e_v)                                       (since Ψ̇ = e_q·e_v)
 * h = γ g + ġ                                              (eq. 13, β = identity)
@@ -12,7 +12,7 @@ Nothing here knows which manifold it works on: every quantity comes from
 * the CBF condition (eq. 15) is ḣ + μ h³ ≥ 0.
 
 For the reference q_d(t), the CLF of eq. 4 is V = a_Ψ Ψ + ½ e_vᵀ M e_v + a_c e_q·e_v with the
-system's metric M and
+system's (diagonal) metric M and
 
 * **V̇ = ψ0·u + ψ1**, ψ0 = Bᵀ(M e_v + a_c e_q),
   ψ1 = a_Ψ e_q·e_v + (M e_v + a_c e_q)·drift + a_c ė_q·e_v;
@@ -21,9 +21,15 @@ system's metric M and
 The paper writes V with gains (α, ε) and per-system constants (eqs. 21, 25, 28); each system's
 ``clf_weights(α, ε)`` turns them into (a_Ψ, a_c), so V here is exactly the paper's V.
 
+The kinetic energy E = ½vᵀMv has Ė = (BᵀMv)·u + (Mv)·f, with f the drift of the error interface
+at the state's own configuration held still (then e_v = v and ė_v = B u + f, the free dynamics).
+
 A sampled-data ``margin`` m ≥ 0 tightens every region to g − m ≥ 0 (b → b − s m): the QP then
 keeps the tightened set invariant, and m absorbs what the zero-order hold between control
 instants can lose (see ``shields``).
+
+:func:`barrier_row`, :func:`lyapunov_row` and :func:`energy_row` are the kernels;
+:func:`barrier_rows`, :func:`lyapunov_rows` and :func:`energy_rows` give them to Python for one state.
 """
 
 from __future__ import annotations
@@ -33,18 +39,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geocbf_gym.systems import ManifoldSystem, PointSample, SafetyRegion
+from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
+from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
     "BarrierRows",
     "LyapunovRow",
-    "barrier_row_flat",
+    "barrier_row",
     "barrier_rows",
-    "barrier_rows_flat",
-    "energy_row_flat",
+    "energy_row",
+    "energy_rows",
     "lyapunov_row",
-    "lyapunov_row_flat",
-    "stack_samples",
+    "lyapunov_rows",
 ]
 
 
@@ -61,18 +68,115 @@ class BarrierRows:
 
 @dataclass(frozen=True)
 class LyapunovRow:
-    """CLF data for the reference: V and V̇ = ψ0·u + ψ1."""
+    """CLF data for the reference: V and V̇ = ψ0·u + ψ1, with the reference's u_ff."""
 
     V: float
     psi0: np.ndarray  # (m,)
     psi1: float
+    feedforward: np.ndarray  # (m,)
 
 
-def stack_samples(samples: Sequence[PointSample]) -> PointSample:
-    """Stack point samples along a new leading axis, so that one call handles all of them."""
-    return PointSample(*(np.stack(parts) for parts in zip(*samples)))
+# ----------------------------------------------------------------------------- kernels
+@jit
+def _dot(a, a_at, b, b_at, n):
+    """Σ_j a[a_at + j] b[b_at + j] for j < n."""
+    s = 0.0
+    for j in range(n):
+        s += a[a_at + j] * b[b_at + j]
+    return s
 
 
+@jit
+def barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, work, phi0):
+    """``(g, ġ, h, φ1)`` of one region row at time t, with φ0 written into ``phi0`` (m,).
+
+    ``out`` is an errors buffer (``kernels.errors_size``), ``work`` a scratch vector of nv."""
+    value, rate, accel = np.empty(16), np.empty(8), np.empty(8)
+    kernels.sample_curve(region[: kernels.CURVE_ROW], t, value, rate, accel)
+    b, b_dot, b_ddot = kernels.sample_scalar(region, kernels.CURVE_ROW + 1, t)
+    s = region[2 * kernels.CURVE_ROW]
+    errors(x, value, rate, accel, p, out)
+    nv = work.shape[0]
+    eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
+    g = s * (b - out[0]) - margin
+    g_dot = s * (b_dot - _dot(out, eq, out, ev, nv))
+    for j in range(nv):
+        work[j] = out[eq + j]
+    input_transpose(x, work, p, phi0)
+    for j in range(phi0.shape[0]):
+        phi0[j] = -s * phi0[j]
+    phi1 = gamma * g_dot + s * (b_ddot - _dot(out, eqd, out, ev, nv) - _dot(out, eq, out, drift, nv))
+    return g, g_dot, gamma * g + g_dot, phi1
+
+
+@jit
+def lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward):
+    """``(V, ψ1)`` of the CLF for the reference curve row at time t, with ψ0 and the
+    reference's u_ff written into ``psi0`` and ``feedforward`` (m,)."""
+    value, rate, accel = np.empty(16), np.empty(8), np.empty(8)
+    kernels.sample_curve(reference, t, value, rate, accel)
+    errors(x, value, rate, accel, p, out)
+    nv = work.shape[0]
+    m = psi0.shape[0]
+    eq, ev, eqd, drift, uff = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv
+    psi_dot = _dot(out, eq, out, ev, nv)
+    energy = 0.0
+    for j in range(nv):
+        work[j] = metric[j] * out[ev + j] + a_c * out[eq + j]  # the momentum M e_v + a_c e_q
+        energy += metric[j] * out[ev + j] * out[ev + j]
+    V = a_psi * out[0] + 0.5 * energy + a_c * psi_dot
+    psi1 = a_psi * psi_dot + _dot(work, 0, out, drift, nv) + a_c * _dot(out, eqd, out, ev, nv)
+    input_transpose(x, work, p, psi0)
+    for j in range(m):
+        feedforward[j] = out[uff + j]
+    return V, psi1
+
+
+@jit
+def energy_row(errors, input_transpose, x, p, metric, out, work, gradient):
+    """``(E, b)`` of the kinetic energy E = ½vᵀMv, Ė = a·u + b, with a = BᵀMv written into
+    ``gradient`` (m,)."""
+    nv = work.shape[0]
+    nc = x.shape[0] - nv
+    value, still = np.empty(16), np.zeros(8)
+    for j in range(nc):
+        value[j] = x[j]
+    errors(x, value, still, still, p, out)
+    energy = 0.0
+    free = 0.0
+    for j in range(nv):
+        work[j] = metric[j] * x[nc + j]
+        energy += work[j] * x[nc + j]
+        free += work[j] * out[1 + 3 * nv + j]
+    input_transpose(x, work, p, gradient)
+    return 0.5 * energy, free
+
+
+@jit
+def _barrier_rows_of(errors, input_transpose, x, p, regions, t, gamma, margin, nv, g, g_dot, h, phi0, phi1):
+    out = np.empty(kernels.errors_size(nv, phi0.shape[1]))
+    work = np.empty(nv)
+    for k in range(regions.shape[0]):
+        g[k], g_dot[k], h[k], phi1[k] = barrier_row(
+            errors, input_transpose, x, p, regions[k], t, gamma, margin, out, work, phi0[k]
+        )
+
+
+@jit
+def _energy_row_of(errors, input_transpose, x, p, metric, gradient):
+    out = np.empty(kernels.errors_size(metric.shape[0], gradient.shape[0]))
+    work = np.empty(metric.shape[0])
+    return energy_row(errors, input_transpose, x, p, metric, out, work, gradient)
+
+
+@jit
+def _lyapunov_row_of(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, psi0, feedforward):
+    out = np.empty(kernels.errors_size(metric.shape[0], psi0.shape[0]))
+    work = np.empty(metric.shape[0])
+    return lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward)
+
+
+# ----------------------------------------------------------------------------- Python
 def barrier_rows(
     system: ManifoldSystem,
     q: np.ndarray,
@@ -83,97 +187,34 @@ def barrier_rows(
     margin: float = 0.0,
 ) -> BarrierRows:
     """g, ġ, h and the affine form of ḣ for every region at time t (module docstring)."""
-    k = len(regions)
-    centres = stack_samples([region.centre.sample(t) for region in regions])
-    radii = np.array([region.radius.sample(t) for region in regions], dtype=float).reshape(k, 3)  # b, ḃ, b̈
-    sign = np.array([region.sign for region in regions], dtype=float)
-    kin = system.error_kinematics(np.broadcast_to(q, (k, *np.shape(q))), np.broadcast_to(v, (k, 3)), centres)
-    return _rows_from_kinematics(kin, radii, sign, gamma, margin)
+    x = system.flatten_state(q, v)
+    rows = region_rows(regions, len(regions))
+    k, m = len(regions), system.input_dim
+    g, g_dot, h, phi1 = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    phi0 = np.empty((k, m))
+    args = (x, system.parameters, rows, float(t), float(gamma), float(margin), system.velocity_dim)
+    args += (g, g_dot, h, phi0, phi1)
+    system.bound(_barrier_rows_of, ("errors", "input_transpose"), *args)(*args)
+    return BarrierRows(g=g, g_dot=g_dot, h=h, phi0=phi0, phi1=phi1)
 
 
-def _rows_from_kinematics(kin, radii, sign, gamma, margin) -> BarrierRows:
-    b, b_dot, b_ddot = radii[:, 0], radii[:, 1], radii[:, 2]
-    g = sign * (b - kin.psi) - margin
-    g_dot = sign * (b_dot - kin.psi_dot)
-    psi_ddot_free = np.vecdot(kin.e_q_dot, kin.e_v) + np.vecdot(kin.e_q, kin.drift)
-    phi0 = -sign[:, None] * np.matvec(np.swapaxes(kin.input_matrix, -1, -2), kin.e_q)
-    phi1 = gamma * g_dot + sign * (b_ddot - psi_ddot_free)
-    return BarrierRows(g=g, g_dot=g_dot, h=gamma * g + g_dot, phi0=phi0, phi1=phi1)
-
-
-def lyapunov_row(
-    system: ManifoldSystem, q: np.ndarray, v: np.ndarray, reference: PointSample, alpha: float, epsilon: float
+def lyapunov_rows(
+    system: ManifoldSystem, q: np.ndarray, v: np.ndarray, t: float, reference: MovingPoint, alpha: float, epsilon: float
 ) -> LyapunovRow:
-    """V and the affine form of V̇ for tracking ``reference`` (module docstring, eq. 4)."""
-    kin = system.error_kinematics(q, v, reference)
-    return _lyapunov_from_kinematics(system, kin, alpha, epsilon)
-
-
-def _lyapunov_from_kinematics(system, kin, alpha, epsilon) -> LyapunovRow:
+    """V, the affine form of V̇ and u_ff for tracking ``reference`` at time t (module docstring)."""
+    x = system.flatten_state(q, v)
     a_psi, a_c = system.clf_weights(alpha, epsilon)
-    M = system.metric
-    momentum = M @ kin.e_v + a_c * kin.e_q
-    psi_dot = kin.e_q @ kin.e_v
-    V = a_psi * kin.psi + 0.5 * kin.e_v @ M @ kin.e_v + a_c * psi_dot
-    psi0 = kin.input_matrix.T @ momentum
-    psi1 = a_psi * psi_dot + momentum @ kin.drift + a_c * (kin.e_q_dot @ kin.e_v)
-    return LyapunovRow(V=float(V), psi0=psi0, psi1=float(psi1))
+    psi0, feedforward = np.empty(system.input_dim), np.empty(system.input_dim)
+    args = (x, system.parameters, system.metric_diagonal, reference.row, float(t), float(a_psi), float(a_c))
+    args += (psi0, feedforward)
+    V, psi1 = system.bound(_lyapunov_row_of, ("errors", "input_transpose"), *args)(*args)
+    return LyapunovRow(V=float(V), psi0=psi0, psi1=float(psi1), feedforward=feedforward)
 
 
-# ----------------------------------------------------------------------------- scalar fast path
-# The same construction on Python floats for one state, from the systems' error_kinematics_flat
-# (numpy's per-call overhead would dominate a single shield step; tests hold the two equal).
-def _dot3(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def barrier_rows_flat(system: ManifoldSystem, x, t: float, regions, gamma: float, margin: float = 0.0):
-    """``(g, g_dot, h, phi0, phi1)`` as lists over the regions (phi0: 3-tuples), as
-    :func:`barrier_rows`."""
-    rows = [
-        barrier_row_flat(system, x, region.centre.flat(t), region.radius.flat(t), region.sign, gamma, margin)
-        for region in regions
-    ]
-    return tuple(list(column) for column in zip(*rows)) if rows else ([], [], [], [], [])
-
-
-def barrier_row_flat(system: ManifoldSystem, x, centre, radius, sign, gamma: float, margin: float = 0.0):
-    """``(g, g_dot, h, phi0, phi1)`` of one region with centre sample ``centre = (c, ċ, c̈)``
-    (a curve's ``flat(t)``), radius sample ``(b, ḃ, b̈)`` and sign s.
-
-    Plain arithmetic, so it also runs on component rows (``systems/base.py``): the batched
-    shield calls it with x as rows of N states and the samples as rows of N regions."""
-    psi, e_q, e_v, e_q_dot, drift, _ = system.error_kinematics_flat(x, centre)
-    b, b_dot, b_ddot = radius
-    s = sign
-    g = s * (b - psi) - margin
-    g_dot = s * (b_dot - _dot3(e_q, e_v))
-    a = system.input_transpose_flat(x, e_q)
-    phi1 = gamma * g_dot + s * (b_ddot - _dot3(e_q_dot, e_v) - _dot3(e_q, drift))
-    return g, g_dot, gamma * g + g_dot, (-s * a[0], -s * a[1], -s * a[2]), phi1
-
-
-def lyapunov_row_flat(system: ManifoldSystem, x, reference, alpha: float, epsilon: float):
-    """``(V, psi0, psi1, u_ff)`` for ``reference = curve.flat(t)``, as :func:`lyapunov_row`
-    (on floats, or on component rows like :func:`barrier_row_flat`)."""
-    psi, e_q, e_v, e_q_dot, drift, feedforward = system.error_kinematics_flat(x, reference)
-    a_psi, a_c = system.clf_weights(alpha, epsilon)
-    m0, m1, m2 = system.metric_diagonal
-    momentum = (m0 * e_v[0] + a_c * e_q[0], m1 * e_v[1] + a_c * e_q[1], m2 * e_v[2] + a_c * e_q[2])
-    psi_dot = _dot3(e_q, e_v)
-    V = a_psi * psi + 0.5 * (m0 * e_v[0] ** 2 + m1 * e_v[1] ** 2 + m2 * e_v[2] ** 2) + a_c * psi_dot
-    psi1 = a_psi * psi_dot + _dot3(momentum, drift) + a_c * _dot3(e_q_dot, e_v)
-    return V, system.input_transpose_flat(x, momentum), psi1, feedforward
-
-
-def energy_row_flat(system: ManifoldSystem, x):
-    """Kinetic energy E = ½vᵀMv and Ė = a·u + b, from the error kinematics at the state's own
-    configuration held still (then e_v = v and ė_v = B u + f, the free dynamics); on floats or
-    on component rows."""
-    n = len(x) - 3
-    v = x[n:]
-    still = (0.0, 0.0, 0.0)
-    _, _, _, _, free, _ = system.error_kinematics_flat(x, (tuple(x[:n]), still, still))
-    m0, m1, m2 = system.metric_diagonal
-    momentum = (m0 * v[0], m1 * v[1], m2 * v[2])
-    return 0.5 * _dot3(momentum, v), system.input_transpose_flat(x, momentum), _dot3(momentum, free)
+def energy_rows(system: ManifoldSystem, q: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """``(E, a, b)``: the kinetic energy and Ė = a·u + b at the state (module docstring)."""
+    x = system.flatten_state(q, v)
+    gradient = np.empty(system.input_dim)
+    args = (x, system.parameters, system.metric_diagonal, gradient)
+    E, b = system.bound(_energy_row_of, ("errors", "input_transpose"), *args)(*args)
+    return float(E), gradient, float(b)

@@ -2,7 +2,9 @@
 
 :class:`SafetyFilter` is what the shield and the baseline policies share.  Given the state, the
 time, the regions and the reference it builds the rows of :mod:`~geocbf_gym.control.certificates`
-(on the scalar fast path: one state at a time) and solves the QP of :mod:`~geocbf_gym.control.qp`:
+and solves the QP of :mod:`~geocbf_gym.control.qp`, all in one compiled kernel
+(:func:`shield_kernel`) that loops over a batch of states: one shield is a batch of one, the
+vector shield a batch of N, so the two give the same bits by construction:
 
 * CBF row i: φ0_i·u + φ1_i + μ h_i³ + κ h_i ≥ 0 (hard), with h_i from the margin-tightened
   g_i − m; the paper's condition (eq. 15) is κ = 0.  A linear term κ > 0 (the shield's
@@ -31,37 +33,213 @@ from dataclasses import dataclass
 import numpy as np
 
 from geocbf_gym.control import qp
-from geocbf_gym.control.certificates import (
-    BarrierRows,
-    LyapunovRow,
-    barrier_row_flat,
-    barrier_rows_flat,
-    energy_row_flat,
-    lyapunov_row_flat,
-)
-from geocbf_gym.systems import ManifoldSystem
+from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
+from geocbf_gym.control.qp.exact import solve_instance
+from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
+from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.regions import region_rows
 
-__all__ = ["BACKENDS", "BatchFilterResult", "FilterResult", "SafetyFilter"]
+__all__ = ["BACKENDS", "FilterBatch", "FilterResult", "SafetyFilter", "shield_kernel"]
 
 BACKENDS = ("active-set", "cvxpy")
+
+# Entries of the settings array the kernel reads.
+_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
+
+
+@jit
+def shield_kernel(
+    errors,
+    input_transpose,
+    X,
+    p,
+    metric,
+    regions,
+    references,
+    times,
+    u_proposed,
+    proposed,
+    limit,
+    settings,
+    use_clf,
+    use_energy,
+    H,
+    T,
+    identity,
+    cbf_a,
+    cbf_b,
+    present,
+    clf_a,
+    clf_b,
+    h,
+    V,
+    feedforward,
+    u_p,
+    u,
+    active,
+    status,
+    slack,
+    residual,
+    iterations,
+):
+    """For every state i: the CBF rows of its K region slots (inactive slots are absent), the
+    energy row (``use_energy``), the reference's CLF row and u_ff when needed (``use_clf``, or no
+    proposal: ``proposed[i]`` False proposes u_ff), then the QP by ``qp.exact.solve_instance``.
+
+    Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
+    ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed) and the QP's answer."""
+    n = X.shape[0]
+    m = u.shape[1]
+    nv = metric.shape[0]
+    k = regions.shape[1]
+    out = np.empty(kernels.errors_size(nv, m))
+    work = np.empty(nv)
+    gamma, mu, kappa, margin = settings[_GAMMA], settings[_MU], settings[_KAPPA], settings[_MARGIN]
+    for i in range(n):
+        x = X[i]
+        t = times[i]
+        for slot in range(k):
+            region = regions[i, slot]
+            if region[2 * kernels.CURVE_ROW + 1] == 0.0:
+                present[i, slot] = False
+                h[i, slot] = np.inf
+                cbf_b[i, slot] = 0.0
+                cbf_a[i, slot] = 0.0
+                continue
+            row = cbf_a[i, slot]
+            _, _, h_i, phi1 = barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, work, row)
+            present[i, slot] = True
+            h[i, slot] = h_i
+            cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i
+        present[i, k] = use_energy
+        if use_energy:
+            # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
+            E, free = energy_row(errors, input_transpose, x, p, metric, out, work, cbf_a[i, k])
+            for j in range(m):
+                cbf_a[i, k, j] = -cbf_a[i, k, j]
+            cbf_b[i, k] = settings[_E_RATE] * (settings[_E_MAX] - E) - free
+        else:
+            cbf_a[i, k] = 0.0
+            cbf_b[i, k] = 0.0
+        if use_clf or not proposed[i]:
+            V[i], psi1 = lyapunov_row(
+                errors,
+                input_transpose,
+                x,
+                p,
+                metric,
+                references[i],
+                t,
+                settings[_A_PSI],
+                settings[_A_C],
+                out,
+                work,
+                clf_a[i],
+                feedforward[i],
+            )
+            clf_b[i] = psi1 + settings[_ETA] * V[i]
+        else:
+            V[i] = np.nan
+            feedforward[i] = np.nan
+            clf_a[i] = 0.0
+            clf_b[i] = 0.0
+        if proposed[i]:
+            u_p[i] = u_proposed[i]
+        else:
+            u_p[i] = feedforward[i]
+        status[i], slack[i], residual[i], iterations[i] = solve_instance(
+            u_p[i],
+            cbf_a[i],
+            cbf_b[i],
+            present[i],
+            limit[i],
+            use_clf,
+            clf_a[i],
+            clf_b[i],
+            H,
+            T,
+            identity,
+            settings[_LAMBDA],
+            u[i],
+            active[i],
+        )
+
+
+class FilterBatch:
+    """The arrays of :func:`shield_kernel` for N states with K region slots: the inputs the caller
+    fills (``X`` (N, state_size), ``regions`` (N, K, REGION_ROW), ``references`` (N, CURVE_ROW),
+    ``times`` (N,), ``u_proposed`` (N, m), ``proposed`` (N,) bool, ``limit`` (N,)) and the outputs
+    of the last :meth:`SafetyFilter.run`.  A caller may replace an input array by another of the
+    same type and shape (the vector shield passes the vector env's region rows, a read-only view)."""
+
+    def __init__(self, system: ManifoldSystem, n: int, slots: int, use_clf: bool, use_energy: bool) -> None:
+        m = system.input_dim
+        rows = slots + 1  # the region slots and the energy row
+        self.slots = slots
+        self.X = np.zeros((n, system.state_size))
+        self.regions = np.zeros((n, slots, kernels.REGION_ROW))
+        self.references = np.zeros((n, kernels.CURVE_ROW))
+        self.times = np.zeros(n)
+        self.u_proposed = np.zeros((n, m))
+        self.proposed = np.ones(n, dtype=np.bool_)
+        self.limit = np.ones(n)
+        self.cbf_a = np.zeros((n, rows, m))
+        self.cbf_b = np.zeros((n, rows))
+        self.present = np.zeros((n, rows), dtype=np.bool_)
+        self.clf_a = np.zeros((n, m))
+        self.clf_b = np.zeros(n)
+        self.h = np.zeros((n, slots))
+        self.V = np.zeros(n)
+        self.feedforward = np.zeros((n, m))
+        self.u_p = np.zeros((n, m))
+        self.u = np.zeros((n, m))
+        self.labels = (
+            (("clf",) if use_clf else ()) + tuple(f"cbf:{i}" for i in range(slots)) + ("energy",) + qp.box_labels(m)
+        )
+        self.active = np.zeros((n, len(self.labels)), dtype=np.bool_)
+        self.status = np.zeros(n, dtype=np.int64)
+        self.slack = np.zeros(n)
+        self.residual = np.zeros(n)
+        self.iterations = np.zeros(n, dtype=np.int64)
+        self.kernel = None  # the compiled shield kernel, bound at the first run
+
+    def problem(self, i: int, H, slack_weight: float, use_clf: bool) -> qp.QPProblem:
+        """The QP instance of state i of the last call (its present rows only)."""
+        rows = self.present[i]
+        return qp.QPProblem(
+            u_proposed=self.u_p[i].copy(),
+            cbf_a=self.cbf_a[i][rows].copy(),
+            cbf_b=self.cbf_b[i][rows].copy(),
+            cbf_labels=tuple(label for label, on in zip(self.labels[int(use_clf) :], rows) if on),
+            limit=float(self.limit[i]),
+            clf_a=self.clf_a[i].copy() if use_clf else None,
+            clf_b=float(self.clf_b[i]) if use_clf else 0.0,
+            H=H,
+            slack_weight=slack_weight,
+        )
+
+    def result(self, i: int) -> qp.QPResult:
+        """The QP answer of state i as a :class:`~geocbf_gym.control.qp.QPResult`."""
+        active = tuple(label for label, on in zip(self.labels, self.active[i]) if on)
+        return qp.QPResult(
+            self.u[i].copy(),
+            float(self.slack[i]),
+            bool(self.status[i] == 1),
+            active,
+            float(self.residual[i]),
+            int(self.iterations[i]),
+        )
 
 
 @dataclass(frozen=True)
 class FilterResult:
+    """One state's answer: the QP result, h of each region, and V and u_ff of the reference
+    (None when neither the CLF row nor u_ff was needed)."""
+
     qp: qp.QPResult
-    barriers: BarrierRows
-    lyapunov: LyapunovRow | None  # None when neither the CLF row nor u_ff was needed
-    feedforward: np.ndarray | None  # u_ff of the reference at this state (None as lyapunov)
-    solve_seconds: float
-
-
-@dataclass(frozen=True)
-class BatchFilterResult:
-    """:class:`FilterResult` for N states: the batched QP result and the CBF values h (N, K)
-    (+inf in unused region slots, like g)."""
-
-    qp: qp.BatchQPResult
     h: np.ndarray
+    V: float | None
+    feedforward: np.ndarray | None
     solve_seconds: float
 
 
@@ -75,7 +253,7 @@ class SafetyFilter:
     """CBF-CLF-QP for one system (see module docstring); the gains are validated here.
 
     ``gamma``, ``mu`` (CBF), ``alpha``, ``epsilon``, ``eta`` (CLF), ``slack_weight`` (λ), ``H``
-    (3×3 symmetric positive definite cost, None for the identity), ``margin`` (m ≥ 0),
+    (m×m symmetric positive definite cost, None for the identity), ``margin`` (m ≥ 0),
     ``use_clf`` and ``backend`` ("active-set" or "cvxpy").
     """
 
@@ -109,8 +287,9 @@ class SafetyFilter:
         self.margin = float(margin)
         if H is not None:
             H = np.array(H, dtype=float)
-            if H.shape != (3, 3) or not np.all(np.isfinite(H)):
-                raise ValueError(f"H must be a finite 3x3 matrix, got shape {H.shape}")
+            m = system.input_dim
+            if H.shape != (m, m) or not np.all(np.isfinite(H)):
+                raise ValueError(f"H must be a finite {m}x{m} matrix, got shape {H.shape}")
             asymmetry = float(np.max(np.abs(H - H.T)))
             if asymmetry > 1e-12 * float(np.max(np.abs(H))):  # relative, rounding only: H = M @ M.T passes
                 raise ValueError(
@@ -119,7 +298,7 @@ class SafetyFilter:
             H = 0.5 * (H + H.T)
             if np.min(np.linalg.eigvalsh(H)) <= 0:
                 raise ValueError(f"H must be positive definite, got eigenvalues {np.linalg.eigvalsh(H)}")
-            if np.array_equal(H, np.eye(3)):
+            if np.array_equal(H, np.eye(m)):
                 H = None  # the identity has the fastest path
         self.H = H
         if backend not in BACKENDS:
@@ -134,107 +313,132 @@ class SafetyFilter:
             raise ValueError(f"linear_rate must be a non-negative finite number, got {linear_rate!r}")
         self.linear_rate = float(linear_rate)
 
-    def solve(self, q, v, t: float, regions, reference, u_proposed: np.ndarray | None, limit: float) -> FilterResult:
-        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly).
+        a_psi, a_c = system.clf_weights(self.alpha, self.epsilon)
+        self.settings = np.array(
+            [
+                self.gamma,
+                self.mu,
+                self.linear_rate,
+                self.margin,
+                a_psi,
+                a_c,
+                self.eta,
+                np.inf if self.energy_limit is None else self.energy_limit,
+                self.energy_rate,
+                self.slack_weight,
+            ]
+        )
+        self._metric = qp.metric_arrays(self.H, system.input_dim)
 
-        The rows come from the scalar fast path (``certificates.*_flat``), equal to the batched
-        :func:`~geocbf_gym.control.certificates.barrier_rows` and ``lyapunov_row`` to rounding."""
+    def batch(self, n: int, slots: int) -> FilterBatch:
+        """The arrays for :meth:`run` on n states with ``slots`` region slots each."""
+        return FilterBatch(self.system, n, slots, self.use_clf, self.energy_limit is not None)
+
+    def run(self, batch: FilterBatch) -> float:
+        """Solve the QP of every state of ``batch`` (its inputs filled in), into its outputs;
+        returns the seconds the solve took.
+
+        Raises ValueError for data with no answer (a non-finite state gives non-finite rows)."""
+        H, T, identity = self._metric
+        args = (
+            batch.X,
+            self.system.parameters,
+            self.system.metric_diagonal,
+            batch.regions,
+            batch.references,
+            batch.times,
+            batch.u_proposed,
+            batch.proposed,
+            batch.limit,
+            self.settings,
+            self.use_clf,
+            self.energy_limit is not None,
+            H,
+            T,
+            identity,
+            batch.cbf_a,
+            batch.cbf_b,
+            batch.present,
+            batch.clf_a,
+            batch.clf_b,
+            batch.h,
+            batch.V,
+            batch.feedforward,
+            batch.u_p,
+            batch.u,
+            batch.active,
+            batch.status,
+            batch.slack,
+            batch.residual,
+            batch.iterations,
+        )
+        if batch.kernel is None:  # bound once per batch, for the types of its arrays
+            batch.kernel = self.system.bound(shield_kernel, ("errors", "input_transpose"), *args)
+        start = time.perf_counter()
+        batch.kernel(*args)
+        elapsed = time.perf_counter() - start
+        if self.backend == "cvxpy" or qp.problem_hooks or np.any(batch.status < 0):
+            self._after_kernel(batch)
+        return elapsed
+
+    def _after_kernel(self, batch: FilterBatch) -> None:
+        """What a plain shield step does not need: errors for data with no answer, the cvxpy
+        reference backend (its answer replaces the exact one), and the problem hooks."""
+        bad = np.flatnonzero(batch.status < 0)
+        if len(bad):
+            i = int(bad[0])
+            where = f" (states {bad.tolist()})" if len(batch.status) > 1 else ""
+            if batch.status[i] == qp.STATUS_BAD_LIMIT:
+                raise ValueError(f"the input bound must be positive{where}, got limit={batch.limit[i]!r}")
+            raise ValueError(
+                f"QP data must be finite{where}: the state, its regions or the proposal are not finite "
+                "(a lost state has no safe input)"
+            )
+        for i in range(len(batch.status)):
+            problem = batch.problem(i, self.H, self.slack_weight, self.use_clf)
+            result = batch.result(i)
+            if self.backend == "cvxpy":
+                reference, _status = qp.solve_cvxpy(problem)
+                if reference is not None:  # Clarabel gave no solution: keep the exact answer, flagged
+                    result = reference
+                else:
+                    result = qp.QPResult(result.u, result.slack, False, result.active, result.kkt_residual, 0)
+                batch.u[i], batch.slack[i], batch.status[i] = result.u, result.slack, 1 if result.feasible else 0
+                batch.active[i] = [label in result.active for label in batch.labels]
+                batch.residual[i] = result.kkt_residual
+            for hook in qp.problem_hooks:
+                hook(problem, result)
+
+    def solve(
+        self,
+        q,
+        v,
+        t: float,
+        regions: tuple[SafetyRegion, ...],
+        reference: MovingPoint,
+        u_proposed: np.ndarray | None,
+        limit: float,
+    ) -> FilterResult:
+        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly) for one state."""
         return self.solve_flat(self.system.flatten_state(q, v), t, regions, reference, u_proposed, limit)
 
-    def solve_flat(self, x, t: float, regions, reference, u_proposed, limit: float) -> FilterResult:
+    def solve_flat(self, x, t: float, regions, reference: MovingPoint, u_proposed, limit: float) -> FilterResult:
         """:meth:`solve` for the flat state ``x = [q (row-major), v]`` (an env's ``state_flat``)."""
-        system = self.system
-        g, g_dot, h, phi0, phi1 = barrier_rows_flat(system, x, t, regions, self.gamma, self.margin)
-        # The reference's row is needed for the CLF row and for u_ff (no proposal); a plain
-        # shield needs neither, and skipping it saves a quarter of its cost.
+        batch = self.batch(1, len(regions))
+        batch.X[0] = x
+        batch.regions[0] = region_rows(regions, len(regions))
+        batch.references[0] = reference.row
+        batch.times[0] = t
+        batch.proposed[0] = u_proposed is not None
+        if u_proposed is not None:
+            batch.u_proposed[0] = u_proposed
+        batch.limit[0] = limit
+        elapsed = self.run(batch)
         needs_reference = self.use_clf or u_proposed is None
-        if needs_reference:
-            V, psi0, psi1, u_ff = lyapunov_row_flat(system, x, reference.flat(t), self.alpha, self.epsilon)
-        mu, kappa = self.mu, self.linear_rate
-        cbf_a = list(phi0)
-        cbf_b = [p1 + mu * hi**3 + kappa * hi for p1, hi in zip(phi1, h)]
-        labels = tuple(f"cbf:{i}" for i in range(len(regions)))
-        if self.energy_limit is not None:
-            # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
-            E, E_dot_a, E_dot_b = energy_row_flat(system, x)
-            cbf_a.append((-E_dot_a[0], -E_dot_a[1], -E_dot_a[2]))
-            cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
-            labels += ("energy",)
-        u_ff = np.array(u_ff) if needs_reference else None
-        problem = qp.QPProblem(
-            u_proposed=u_ff if u_proposed is None else np.asarray(u_proposed, dtype=float),
-            cbf_a=np.array(cbf_a, dtype=float).reshape(len(cbf_b), 3),
-            cbf_b=np.array(cbf_b, dtype=float),
-            cbf_labels=labels,
-            limit=float(limit),
-            clf_a=np.array(psi0) if self.use_clf else None,
-            clf_b=psi1 + self.eta * V if self.use_clf else 0.0,
-            H=self.H,
-            slack_weight=self.slack_weight,
+        return FilterResult(
+            qp=batch.result(0),
+            h=batch.h[0].copy(),
+            V=float(batch.V[0]) if needs_reference else None,
+            feedforward=batch.feedforward[0].copy() if needs_reference else None,
+            solve_seconds=elapsed,
         )
-        start = time.perf_counter()
-        if self.backend == "active-set":
-            result = qp.solve(problem)
-        else:
-            result, _status = qp.solve_cvxpy(problem)
-            if result is None:  # Clarabel gave no solution: fall back to the exact solver, flagged
-                exact = qp.solve(problem)
-                result = qp.QPResult(exact.u, exact.slack, False, exact.active, exact.kkt_residual, exact.iterations)
-        elapsed = time.perf_counter() - start
-        barriers = BarrierRows(np.array(g), np.array(g_dot), np.array(h), problem.cbf_a[: len(g)], np.array(phi1))
-        lyapunov = LyapunovRow(V, np.array(psi0), psi1) if needs_reference else None
-        return FilterResult(result, barriers, lyapunov, u_ff, elapsed)
-
-    def solve_batch(self, x, centres, radii, sign, active, reference, u_proposed, limit) -> BatchFilterResult:
-        """:meth:`solve` for N states at once (the vector shield), active-set backend only.
-
-        ``x``: the states as component rows (``systems/base.py``); ``centres``: a PointSample of
-        the region centres with leading axes (N, K); ``radii``: (b, ḃ, b̈), each (N, K); ``sign``
-        and ``active`` (N, K) (False: the slot is unused, its row is dropped); ``reference``: a
-        PointSample with leading axis N; ``u_proposed`` (N, 3) or None for u_ff; ``limit`` (N,).
-        The rows come from the same float code as :meth:`solve`, run on rows of N numbers, and
-        :func:`~geocbf_gym.control.qp.solve_batch` solves them with the one exact solver."""
-        system = self.system
-        n, k = np.shape(active)
-        mu, kappa = self.mu, self.linear_rate
-
-        def rows_of(part, slot=None):  # a PointSample part (N, [K,] ...) as component rows
-            part = part if slot is None else part[:, slot]
-            return part.reshape(n, -1).T
-
-        cbf_a, cbf_b, h = [], [], []
-        for slot in range(k):
-            centre = tuple(rows_of(part, slot) for part in centres)
-            radius = tuple(r[:, slot] for r in radii)
-            _, _, h_i, phi0, phi1 = barrier_row_flat(system, x, centre, radius, sign[:, slot], self.gamma, self.margin)
-            cbf_a.append(np.stack(phi0, axis=-1))
-            cbf_b.append(phi1 + mu * h_i**3 + kappa * h_i)
-            h.append(h_i)
-        mask = np.array(active, dtype=bool)
-        labels = tuple(f"cbf:{i}" for i in range(k))
-        if self.energy_limit is not None:
-            E, E_dot_a, E_dot_b = energy_row_flat(system, x)
-            cbf_a.append(-np.stack(E_dot_a, axis=-1))
-            cbf_b.append(self.energy_rate * (self.energy_limit - E) - E_dot_b)
-            mask = np.concatenate((mask, np.ones((n, 1), dtype=bool)), axis=1)
-            labels += ("energy",)
-        if self.use_clf or u_proposed is None:  # as in solve(): only then is the reference's row needed
-            V, psi0, psi1, u_ff = lyapunov_row_flat(
-                system, x, tuple(rows_of(part) for part in reference), self.alpha, self.epsilon
-            )
-        batch = qp.QPBatch(
-            u_proposed=np.stack(u_ff, axis=-1) if u_proposed is None else np.asarray(u_proposed, dtype=float),
-            cbf_a=np.stack(cbf_a, axis=1),
-            cbf_b=np.stack(cbf_b, axis=1),
-            limit=np.broadcast_to(np.asarray(limit, dtype=float), (n,)),
-            cbf_mask=mask,
-            clf_a=np.stack(psi0, axis=-1) if self.use_clf else None,
-            clf_b=psi1 + self.eta * V if self.use_clf else None,
-            H=self.H,
-            slack_weight=self.slack_weight,
-            cbf_labels=labels,
-        )
-        start = time.perf_counter()
-        result = qp.solve_batch(batch)
-        elapsed = time.perf_counter() - start
-        return BatchFilterResult(result, np.where(active, np.stack(h, axis=1), np.inf), elapsed)

@@ -9,7 +9,7 @@ from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv, Pendulum3DVectorEnv
 from geocbf_gym.envs.point_mass_3d import PointMass3DEnv, PointMass3DVectorEnv
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, make_scenario
 from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv, SphericalPendulumVectorEnv
-from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv, RegionSamples
+from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 
 __all__ = [
     "SCENARIO_NAMES",
@@ -20,7 +20,6 @@ __all__ = [
     "Pendulum3DVectorEnv",
     "PointMass3DEnv",
     "PointMass3DVectorEnv",
-    "RegionSamples",
     "Scenario",
     "SphericalPendulumEnv",
     "SphericalPendulumVectorEnv",

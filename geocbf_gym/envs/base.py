@@ -58,11 +58,20 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from geocbf_gym.envs.scenarios import ACTION_LIMITS, GAINS, SCENARIO_NAMES, Gains, Scenario, make_scenario
-from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem
+from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem, kernels
+from geocbf_gym.systems.regions import region_rows
 
-__all__ = ["ManifoldSafetyEnv", "validated_action_array", "validated_flag", "validated_period"]
+__all__ = [
+    "TRACKING_WEIGHTS",
+    "EnvKernels",
+    "ManifoldSafetyEnv",
+    "validated_action_array",
+    "validated_flag",
+    "validated_period",
+]
 
-_TRACKING_WEIGHTS = (1.0, 0.1, 0.01)  # Ψ, |e_v|², |a|² (module docstring)
+#: Weights of Ψ, |e_v|² and |a|² in the reward (module docstring).
+TRACKING_WEIGHTS = np.array([1.0, 0.1, 0.01])
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -106,6 +115,121 @@ def validated_action_array(action, shape: tuple[int, ...], what: str = "action")
             raise ValueError(f"{what} must be finite; sub-envs {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}")
         raise ValueError(f"{what} must be finite, got {a}")
     return a
+
+
+class EnvKernels:
+    """The compiled step of N envs of one system (``systems/kernels.py``), with the arrays the
+    kernels read and write: the single env holds one of N = 1, the vector env one of N.
+
+    Row i of every array is env i: ``X`` (N, state_size) the flat states, ``regions``
+    (N, K, REGION_ROW), ``references`` (N, CURVE_ROW), ``steps`` (N,) the control periods taken,
+    ``horizon`` (N,), and the outputs of the last call."""
+
+    def __init__(self, system: ManifoldSystem, n: int, slots: int, observation_size: int) -> None:
+        self.system = system
+        nx, m = system.state_size, system.input_dim
+        self.X = np.zeros((n, nx))
+        self.U = np.zeros((n, m))
+        self.A = np.zeros((n, m))
+        self.regions = np.zeros((n, slots, kernels.REGION_ROW))
+        self.references = np.zeros((n, kernels.CURVE_ROW))
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.horizon = np.ones(n)
+        self.stepping = np.ones(n, dtype=np.bool_)
+        self.g_min = np.zeros((n, slots))
+        self.status = np.zeros(n, dtype=np.int64)
+        self.obs = np.zeros((n, observation_size), dtype=np.float32)
+        self.g = np.zeros((n, slots))
+        self.tracking = np.zeros((n, 2))
+        self.reward = np.zeros(n)
+        self.times = np.zeros(n)
+        p, nv = system.parameters, system.velocity_dim
+        self._step = system.bound(
+            kernels.step,
+            ("derivative", "project", "rate_bound", "psi", "errors"),
+            *self._step_arguments(0.02, 1),
+        )
+        self._advance = system.bound(
+            kernels.advance, ("derivative", "project", "rate_bound", "psi"), *self._advance_arguments(0.02, 1)
+        )
+        self._observe = system.bound(kernels.observe, ("errors", "psi"), *self._observe_arguments())
+        self._p, self._nv = p, nv
+
+    def _step_arguments(self, period: float, minimum: int) -> tuple:
+        system = self.system
+        return (
+            self.X,
+            self.U,
+            self.A,
+            system.parameters,
+            system.velocity_dim,
+            self.regions,
+            self.references,
+            self.steps,
+            period,
+            minimum,
+            self.horizon,
+            TRACKING_WEIGHTS,
+            self.stepping,
+            self.g_min,
+            self.status,
+            self.obs,
+            self.g,
+            self.tracking,
+            self.reward,
+        )
+
+    def _advance_arguments(self, period: float, minimum: int) -> tuple:
+        return (
+            self.X,
+            self.U,
+            self.system.parameters,
+            self.regions,
+            self.steps,
+            period,
+            minimum,
+            self.stepping,
+            self.g_min,
+            self.status,
+        )
+
+    def _observe_arguments(self) -> tuple:
+        system = self.system
+        return (
+            self.X,
+            system.parameters,
+            system.velocity_dim,
+            system.input_dim,
+            self.regions,
+            self.references,
+            self.times,
+            self.horizon,
+            self.obs,
+            self.g,
+            self.tracking,
+        )
+
+    def step(self, period: float, minimum: int) -> None:
+        """``kernels.step`` on the arrays: advance the stepping envs in place (only those whose
+        ``status`` is ``STEP_OK``), observe every env and compute the rewards."""
+        self._step(*self._step_arguments(period, minimum))
+
+    def advance(self, period: float, minimum: int) -> None:
+        """``kernels.advance`` on the arrays (no observation)."""
+        self._advance(*self._advance_arguments(period, minimum))
+
+    def observe(self, period: float) -> None:
+        """``kernels.observe`` of every env at its time ``steps · period``."""
+        np.multiply(self.steps, period, out=self.times)
+        self._observe(*self._observe_arguments())
+
+    def load(self, i: int, scenario: Scenario, q: np.ndarray, v: np.ndarray) -> None:
+        """Env i starts an episode of ``scenario`` at (q, v)."""
+        self.X[i] = self.system.flatten_state(q, v)
+        self.steps[i] = 0
+        self.horizon[i] = scenario.horizon
+        self.regions[i] = region_rows(scenario.regions, self.regions.shape[1])
+        self.references[i] = scenario.reference.row
 
 
 class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -163,14 +287,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
 
         self.action_space = spaces.Box(-1.0, 1.0, (self.system.input_dim,), np.float32)
         q_size = int(np.prod(self.system.configuration_shape))
-        self._point_size = q_size + self.system.velocity_dim  # a moving point: value and rate
-        self._region_size = self._point_size + 5
         self.observation_space = self._observation_space(q_size)
 
         self.scenario: Scenario = self._fixed_scenario  # type: ignore[assignment]  # set at reset for random
-        self._x: list[float] | None = None  # flat state [q, v] (systems/base.py, scalar fast path)
-        self._padding = [[0.0] * (self._region_size * (self.max_regions - k)) for k in range(self.max_regions + 1)]
-        self._step_count = 0
+        # The compiled step of a batch of one (systems/kernels.py): the vector env runs the same.
+        self._core = EnvKernels(self.system, 1, self.max_regions, self.observation_space.shape[0])
+        self._was_reset = False
         self._episode_over = False  # terminated or truncated at the last step: only reset() may follow
         self._renderer = None
         self._trace: list[np.ndarray] = []
@@ -198,19 +320,19 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def time(self) -> float:
         """Current time t in seconds."""
-        return self._step_count * self.control_period
+        return int(self._core.steps[0]) * self.control_period
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the current configuration and velocity ``(q, v)``."""
         self._require_reset()
-        return self.system.unflatten_state(self._x)
+        return self.system.unflatten_state(self._core.X[0])
 
     @property
-    def state_flat(self) -> list[float]:
-        """The state as the flat list ``[q (row-major), v]`` (``systems/base.py``), a copy."""
+    def state_flat(self) -> np.ndarray:
+        """The state as the flat array ``[q (row-major), v]`` (``systems/base.py``), a copy."""
         self._require_reset()
-        return list(self._x)
+        return self._core.X[0].copy()
 
     @property
     def action_limit(self) -> float:
@@ -240,16 +362,6 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         """g_i(t, q) for every region of the current scenario, shape (k,)."""
         return np.array([region.g(self.system, q, t) for region in self.scenario.regions])
 
-    def _constraints_flat(self, x: list[float], t: float) -> tuple[list[float], list]:
-        """g_i(t, x) on the flat state, with the regions' centre and radius samples reused by the observation."""
-        psi = self.system.psi_flat
-        values, samples = [], []
-        for region in self.scenario.regions:
-            centre, radius = region.centre.flat(t), region.radius.flat(t)
-            values.append(region.sign * (radius[0] - psi(x, centre[0])))
-            samples.append((centre, radius))
-        return values, samples
-
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode.
@@ -264,17 +376,16 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         scenario = self._fixed_scenario or make_scenario(self.system, "random", self.np_random)
         q, v = state if state is not None else (scenario.initial_configuration.copy(), scenario.initial_velocity.copy())
         self.scenario = scenario
-        self._x = self.system.flatten_state(q, v)
-        self._step_count = 0
+        core = self._core
+        core.load(0, scenario, q, v)
+        self._was_reset = True
         self._episode_over = False
         self._steps_per_episode = max(1, round(scenario.horizon / self.control_period))
-        g, samples = self._constraints_flat(self._x, 0.0)
+        core.observe(self.control_period)
         self._trace = [q] if self.render_mode is not None else []
         if self.render_mode == "human":
             self.render()
-        reference = scenario.reference.flat(0.0)
-        tracking = self.system.error_kinematics_flat(self._x, reference)
-        return self._observation(0.0, g, samples, reference, tracking), {"g": self.per_region(g), "t": 0.0}
+        return core.obs[0].copy(), {"g": core.g[0].copy(), "t": 0.0}
 
     def _validated_reset_options(self, options) -> tuple[np.ndarray, np.ndarray] | None:
         """The start state of ``options`` (None without one), or a ValueError naming the problem."""
@@ -303,9 +414,9 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(
                 f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
             )
-        limit = self.scenario_action_limit
+        largest_input = np.full(self.system.input_dim, self.scenario_action_limit)
         try:
-            self.system.substeps_for(self.system.flatten_state(q, v), (limit, limit, limit), self.control_period, 1)
+            self.system.substeps_for(self.system.flatten_state(q, v), largest_input, self.control_period, 1)
         except IntegrationError as exc:
             raise ValueError(f"options['state'] moves too fast to integrate: {exc}") from None
         return q, v
@@ -316,58 +427,44 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ResetNeeded(f"the episode ended (terminated or truncated) at t = {self.time:g} s; call reset()")
         a = self._validated_action(action)
         u = self.scenario.action_limit * a
-        u_flat = tuple(u.tolist())
-        x = self._x
-        # Enough substeps that none turns the body by more than MAX_TURN_PER_SUBSTEP anywhere in
-        # the period (accuracy and the projection's convergence both need it); raises at once
-        # (IntegrationError) when that would take more than MAX_SUBSTEPS.
-        substeps = self.system.substeps_for(x, u_flat, self.control_period, self.substeps)
-        dt = self.control_period / substeps
-        t0, step = self.time, self.system.step_flat
-        t_next = (self._step_count + 1) * self.control_period
-        g_min = None
-        for i in range(1, substeps + 1):
-            x = step(x, u_flat, dt)
-            # The last substep ends at the env's next time exactly (not t0 + n·dt, which can differ
-            # in the last bit), so the shield's samples at env.time hit the curves' memo.
-            g, samples = self._constraints_flat(x, t0 + i * dt if i < substeps else t_next)
-            g_min = g if g_min is None else [min(a_, b_) for a_, b_ in zip(g_min, g)]
-        # A NaN compares False with everything, so a lost state would read as "no violation":
-        # a non-finite state or g is an error (one sum propagates any NaN or inf).
-        if not math.isfinite(sum(x) + sum(g_min)):
+        core = self._core
+        core.A[0] = a
+        core.U[0] = u
+        # One kernel integrates the period (enough RK4 substeps that none turns the body by more
+        # than MAX_TURN_PER_SUBSTEP, the constraints checked after each), observes and rewards.
+        # It writes the state only if the whole period succeeded.
+        core.step(self.control_period, self.substeps)
+        status = int(core.status[0])
+        if status != kernels.STEP_OK:
+            if status == kernels.STEP_TOO_FAST:  # the same rule in Python raises, naming the speed
+                self.system.substeps_for(core.X[0], u, self.control_period, self.substeps)
+            q, v = self.state
             raise IntegrationError(
-                f"the state became non-finite in one control period from {self.system.unflatten_state(self._x)} under "
-                f"u = {u}; the state is left unchanged"
+                f"the state became non-finite in one control period from q={q}, v={v} under u = {u}; "
+                "the state is left unchanged"
             )
-        # Commit only after the whole step succeeded: a failure above leaves the state as it was.
-        self._x = x
-        self._step_count += 1
+        core.steps[0] += 1
         t = self.time
-        violation = min(g_min) < 0.0
-        reference = self.scenario.reference.flat(t)
-        tracking = self.system.error_kinematics_flat(x, reference)
-        psi, e_v = tracking[0], tracking[2]
-        w_psi, w_ev, w_a = _TRACKING_WEIGHTS
-        ev_sq = e_v[0] * e_v[0] + e_v[1] * e_v[1] + e_v[2] * e_v[2]
-        reward = -(w_psi * psi + w_ev * ev_sq + w_a * float(a @ a)) * self.control_period
+        g_min = core.g_min[0].copy()
+        violation = bool(g_min.min() < 0.0)
         terminated = self.terminate_on_violation and violation
         # The episode length depends on the scenario (10, 20 or 48 s), so the env truncates
         # itself at the scenario horizon rather than relying on a registered TimeLimit.
-        truncated = self._step_count >= self._steps_per_episode
+        truncated = int(core.steps[0]) >= self._steps_per_episode
         self._episode_over = terminated or truncated
         info = {
-            "g": self.per_region(g),
-            "g_min": self.per_region(g_min),
+            "g": core.g[0].copy(),
+            "g_min": g_min,
             "violation": violation,
             "cost": 1.0 if violation else 0.0,
             "u": u,
             "t": t,
         }
         if self.render_mode is not None:
-            self._trace.append(self.system.unflatten_state(x)[0])
+            self._trace.append(self.state[0])
             if self.render_mode == "human":
                 self.render()
-        return self._observation(t, g, samples, reference, tracking), reward, terminated, truncated, info
+        return core.obs[0].copy(), float(core.reward[0]), terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:
@@ -389,29 +486,10 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     # ------------------------------------------------------------------ internals
 
     def _require_reset(self) -> None:
-        if self._x is None:
+        if not self._was_reset:
             raise ResetNeeded("call reset() before step() or render()")
 
     def _validated_action(self, action) -> np.ndarray:
         a = validated_action_array(action, self.action_space.shape)
         # Finite actions outside [-1, 1] are clipped, as Box-action envs conventionally do.
         return np.clip(a, -1.0, 1.0)
-
-    def _observation(self, t: float, g: list[float], samples: list, reference, tracking) -> np.ndarray:
-        """The observation of the module docstring, from the flat state, this time's region
-        samples, the reference sample and the tracking errors (``error_kinematics_flat``)."""
-        ref_value, ref_rate, _ = reference
-        psi, e_q, e_v = tracking[0], tracking[1], tracking[2]
-        obs = list(self._x)
-        obs += ref_value
-        obs += ref_rate
-        obs.append(psi)
-        obs += e_q
-        obs += e_v
-        for region, g_i, ((c, c_rate, _), (b, b_rate, _)) in zip(self.scenario.regions, g, samples):
-            obs += c
-            obs += c_rate
-            obs += (b, b_rate, region.sign, 1.0, g_i)
-        obs += self._padding[len(samples)]
-        obs.append(t / self.scenario.horizon)
-        return np.array(obs, dtype=np.float32)

@@ -2,27 +2,17 @@
 
 ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` builds a
 :class:`ManifoldSafetyVectorEnv`.  Sub-env i is the single env of ``envs/base.py`` in every
-respect (spaces, scenario draws, substeps, observation, reward, ``info`` keys); the difference is
-that its state lives in row i of batched arrays and one numpy call advances all N:
-
-* the state is held as *component rows* (row k: component k of every sub-env's flat state,
-  ``systems/base.py``) and stepped, checked and observed by the single env's own float code
-  (``step_flat``, ``psi_flat``, ``error_kinematics_flat``), which is plain arithmetic and so runs
-  unchanged on rows of N numbers: the sub-envs follow the single env's trajectories bit for bit;
-* the region centres, radii and the references of all sub-envs are held in
-  :class:`~geocbf_gym.systems.curves.CurveStack` objects (one slot per sub-env and region
-  slot) and evaluated together;
-* the adaptive substeps are per sub-env, as in the single env: sub-env i takes the n_i RK4
-  steps of Δ/n_i that ``ManifoldSystem.substeps_for`` gives its state and input; the batch runs
-  max n_i substeps and holds the rows that are done.  A sub-env that cannot be integrated (too
-  fast, or non-finite) raises :class:`~geocbf_gym.systems.IntegrationError` naming it, and no
-  sub-env changes.
+respect (spaces, scenario draws, substeps, observation, reward, ``info`` keys): both hold their
+envs in an :class:`~geocbf_gym.envs.base.EnvKernels` (the single env one of size 1) and step
+them with the same compiled kernels (``systems/kernels.py``), so sub-env i follows the single
+env's trajectory bit for bit by construction.  Each sub-env takes its own adaptive substeps, as
+the single env does.  A sub-env that cannot be integrated (too fast, or non-finite) raises
+:class:`~geocbf_gym.systems.IntegrationError` naming it, and no sub-env changes.
 
 **Seeds.**  ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed each), like
 :class:`gymnasium.vector.SyncVectorEnv`; each sub-env draws its random scenarios from its own
-generator, so the vector env reproduces N single envs with those seeds: the states exactly,
-the observations and infos to rounding (numpy's and Python's sine may differ in the last bit;
-``tests/test_vector_env.py`` holds them within 1e-12 relative).
+generator, so the vector env reproduces N single envs with those seeds exactly: states,
+observations, rewards and infos (``tests/test_vector_env.py``).
 
 **Autoreset** follows Gymnasium 1.x (``autoreset_mode``, default ``AutoresetMode.NEXT_STEP``):
 with NEXT_STEP, the step after a sub-env's episode ended resets it (its action is ignored, its
@@ -38,14 +28,14 @@ single env.  Every rejected call (bad actions, seeds, reset options) leaves ever
 time and its RNG as they were.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
-(N,), :attr:`state` (and :attr:`state_rows`), :attr:`action_limit` (N,),
-:attr:`autoreset_pending`, :meth:`regions_at` and :meth:`reference_at`.
+(N,), :attr:`state` (and :attr:`state_flat`), :attr:`action_limit` (N,),
+:attr:`autoreset_pending`, and the kernels' rows of the regions and references
+(:attr:`region_rows`, :attr:`reference_rows`).
 Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -54,25 +44,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from geocbf_gym.envs.base import _TRACKING_WEIGHTS, ManifoldSafetyEnv, validated_action_array
+from geocbf_gym.envs.base import TRACKING_WEIGHTS, EnvKernels, ManifoldSafetyEnv, validated_action_array
 from geocbf_gym.envs.scenarios import Scenario, make_scenario
-from geocbf_gym.systems import IntegrationError, PointSample, ScalarCurve
+from geocbf_gym.systems import IntegrationError, kernels
 
-__all__ = ["ManifoldSafetyVectorEnv", "RegionSamples"]
-
-
-@dataclass(frozen=True)
-class RegionSamples:
-    """The region slots of every sub-env at one time each: arrays with leading axes (N, K).
-
-    ``radius`` is ``(b, ḃ, b̈)``; ``active[i, k]`` is False for a slot sub-env i does not use
-    (its entries repeat the sub-env's first region, frozen at t = 0, so that every number stays
-    finite)."""
-
-    centre: PointSample
-    radius: tuple[np.ndarray, np.ndarray, np.ndarray]
-    sign: np.ndarray
-    active: np.ndarray
+__all__ = ["ManifoldSafetyVectorEnv"]
 
 
 class ManifoldSafetyVectorEnv(VectorEnv):
@@ -133,18 +109,12 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._fixed_scenario = template._fixed_scenario
         self.max_regions = template.max_regions
         self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
-        k = self._slots
-        self._x = np.zeros((self.system.state_size, n))  # component rows (module docstring)
-        self._steps = np.zeros(n, dtype=np.int64)
+        self._core = EnvKernels(self.system, n, self._slots, self.single_observation_space.shape[0])
         self._episode_steps = np.ones(n, dtype=np.int64)
-        self._horizon = np.ones(n)
         self._limit = np.ones(n)
-        self._sign = np.ones((n, k))
-        self._active = np.zeros((n, k), dtype=bool)
+        self._active = np.zeros((n, self._slots), dtype=bool)
         self._scenarios: list[Scenario | None] = [None] * n
         self._rngs: list[np.random.Generator | None] = [None] * n
-        self._centres = self._radii = self._reference = None  # curve stacks, made at the first reset
-        self._observations = np.zeros((n, *self.single_observation_space.shape), np.float32)
         self._ended = np.zeros(n, dtype=bool)  # episode ended at the last step (autoreset pending)
         self._was_reset = False
 
@@ -158,19 +128,32 @@ class ManifoldSafetyVectorEnv(VectorEnv):
     @property
     def time(self) -> np.ndarray:
         """Current time of every sub-env (N,), in seconds."""
-        return self._steps * self.control_period
+        return self._core.steps * self.control_period
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """The configurations (N, ...) and velocities (N, 3), as new arrays."""
         self._require_reset()
-        return self.system.rows_to_state(self._x)
+        return self.system.unflatten_state(self._core.X)
 
     @property
-    def state_rows(self) -> np.ndarray:
-        """The flat states as component rows (state_size, N) (``systems/base.py``), a copy."""
+    def state_flat(self) -> np.ndarray:
+        """The flat states (N, state_size) (``systems/base.py``), a copy."""
         self._require_reset()
-        return self._x.copy()
+        return self._core.X.copy()
+
+    @property
+    def region_rows(self) -> np.ndarray:
+        """Every sub-env's region slots as kernel rows (N, K, REGION_ROW) (``systems/kernels.py``;
+        unused slots have active flag 0), a read-only view."""
+        self._require_reset()
+        return _read_only(self._core.regions)
+
+    @property
+    def reference_rows(self) -> np.ndarray:
+        """Every sub-env's reference as a curve row (N, CURVE_ROW), a read-only view."""
+        self._require_reset()
+        return _read_only(self._core.references)
 
     @property
     def autoreset_pending(self) -> np.ndarray:
@@ -187,24 +170,6 @@ class ManifoldSafetyVectorEnv(VectorEnv):
     def action_limit(self) -> np.ndarray:
         """Physical input per unit action of every sub-env (N,)."""
         return self._limit.copy()
-
-    def regions_at(self, t: np.ndarray | None = None) -> RegionSamples:
-        """The region slots of every sub-env at times ``t`` (N,) (default: now, the samples the
-        last observation was built from; treat the arrays as read-only)."""
-        self._require_reset()
-        if t is None:
-            return self._now[0]
-        times = np.repeat(np.asarray(t, dtype=float), self._slots)
-        shape = (self.num_envs, self._slots)
-        value, rate, accel = self._centres.sample(times)
-        centre = PointSample(*(part.reshape(shape + part.shape[1:]) for part in (value, rate, accel)))
-        radius = tuple(part.reshape(shape) for part in self._radii.sample(times))
-        return RegionSamples(centre, radius, self._sign, self._active)
-
-    def reference_at(self, t: np.ndarray | None = None) -> PointSample:
-        """The reference of every sub-env at times ``t`` (N,) (default: now, as :meth:`regions_at`)."""
-        self._require_reset()
-        return self._now[1] if t is None else self._reference.sample(np.asarray(t, dtype=float))
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -250,8 +215,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._was_reset = True
         self._ended[mask] = False
         obs, g = self._observe()
-        self._observations = obs
-        return obs.copy(), self._reset_info(g, mask)
+        return obs, self._reset_info(g, mask)
 
     def step(self, actions):
         self._require_reset()
@@ -265,25 +229,16 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         stepping = ~resetting
         all_stepping = not resetting.any()
         u = self._limit[:, None] * a
-        x, g_min = self._integrate(u, stepping)
-        # Commit only after the whole step succeeded (a failure above leaves the state as it was).
-        if all_stepping:
-            self._x, self._steps = x, self._steps + 1
-        else:
-            self._x[:, stepping] = x[:, stepping]
-            self._steps[stepping] += 1
+        g_min = self._integrate(u, a, stepping)
         violation = np.min(g_min, axis=1) < 0.0
         for i in np.flatnonzero(resetting):
             self._reset_one(int(i), None, None)
         obs, g = self._observe()
-        psi, e_v = self._tracking
-        w_psi, w_ev, w_a = _TRACKING_WEIGHTS
-        e0, e1, e2 = e_v
-        a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-        reward = -(w_psi * psi + w_ev * (e0 * e0 + e1 * e1 + e2 * e2) + w_a * (a0 * a0 + a1 * a1 + a2 * a2))
-        reward = np.where(stepping, reward * self.control_period, 0.0)
+        core = self._core
+        kernels.rewards(core.tracking, core.A, TRACKING_WEIGHTS, self.control_period, core.reward)
+        reward = np.where(stepping, core.reward, 0.0)
         terminated = stepping & violation & self.terminate_on_violation
-        truncated = stepping & (self._steps >= self._episode_steps)
+        truncated = stepping & (self._core.steps >= self._episode_steps)
         ended = terminated | truncated
 
         info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
@@ -318,8 +273,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 info[f"_{key}"] = info[f"_{key}"] & ~ended
             ended = np.zeros_like(ended)
         self._ended = ended
-        self._observations = obs
-        return obs.copy(), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def close_extras(self, **kwargs: Any) -> None:
         self._template.close()
@@ -357,118 +311,45 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             self._rngs[i], _ = seeding.np_random(seed)
         scenario = self._fixed_scenario or make_scenario(self.system, "random", self._rngs[i])
         q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
-        self._x[:, i] = self.system.flatten_state(q, v)
-        self._steps[i] = 0
+        self._core.load(i, scenario, q, v)
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
-        self._horizon[i] = scenario.horizon
         self._limit[i] = scenario.action_limit
-        if self._scenarios[i] is not scenario:
-            self._load_scenario(i, scenario)
+        self._active[i] = [slot < len(scenario.regions) for slot in range(self._slots)]
         self._scenarios[i] = scenario
 
-    def _load_scenario(self, i: int, scenario: Scenario) -> None:
-        """Write sub-env i's regions and reference into the curve stacks."""
-        k = self._slots
-        regions = scenario.regions
-        if self._centres is None:
-            n = self.num_envs
-            self._centres = type(regions[0].centre).stack(n * k)
-            self._radii = type(regions[0].radius).stack(n * k)
-            self._reference = type(scenario.reference).stack(n)
-        # Unused slots hold the first region frozen at t = 0 (constant curves cost nothing to sample).
-        first = regions[0]
-        padding_centre = type(first.centre).constant(first.centre.sample(0.0).value)
-        padding_radius = ScalarCurve.constant(first.radius.sample(0.0).value)
-        for slot in range(k):
-            used = slot < len(regions)
-            self._centres[i * k + slot] = regions[slot].centre if used else padding_centre
-            self._radii[i * k + slot] = regions[slot].radius if used else padding_radius
-            self._sign[i, slot] = (regions[slot] if used else first).sign
-            self._active[i, slot] = used
-        self._reference[i] = scenario.reference
+    def _integrate(self, u: np.ndarray, a: np.ndarray, stepping: np.ndarray) -> np.ndarray:
+        """One control period for every stepping sub-env (the single env's kernel); returns
+        g_min (N, K) over its substeps.
 
-    def _constraints(self, x, t: np.ndarray, regions: RegionSamples | None = None) -> np.ndarray:
-        """g (N, K) of the rows x at times t (N,), unused slots +inf (never the min):
-        ``psi_flat`` on the rows broadcast against the (N, K) rows of the centres.  Without
-        ``regions`` (samples at t), only the centres' and radii's values are computed."""
-        shape = (self.num_envs, self._slots)
-        if regions is None:
-            times = np.repeat(t, self._slots)
-            centre = self._centres.values(times).reshape((*shape, -1))
-            radius = self._radii.values(times).reshape(shape)
-        else:
-            centre, radius = regions.centre.value.reshape((*shape, -1)), regions.radius[0]
-        psi = self.system.psi_flat(x[:, :, None], np.moveaxis(centre, -1, 0))
-        return np.where(self._active, self._sign * (radius - psi), np.inf)
-
-    def _integrate(self, u: np.ndarray, stepping: np.ndarray):
-        """One control period for every sub-env: the rows after it and g_min over its substeps.
-
-        Raises :class:`IntegrationError` naming the stepping sub-envs that cannot be integrated
-        (the rows of sub-envs about to be reset are not checked: their result is discarded)."""
-        system, period = self.system, self.control_period
-        x = self._x
-        u_rows = np.ascontiguousarray(u.T)
-        steps = np.flatnonzero(stepping)
-        substeps = np.full(self.num_envs, self.substeps, dtype=np.int64)
-        try:
-            substeps[steps] = system.substeps_for(x[:, steps], u_rows[:, steps], period, self.substeps)
-        except IntegrationError as exc:
-            raise IntegrationError(
-                f"sub-envs {steps[exc.columns].tolist()}: {exc}", steps[exc.columns].tolist()
-            ) from None
-        dt = period / substeps
-        t0 = self.time
-        t_next = (self._steps + 1) * self.control_period
-        uniform = bool(np.all(substeps == substeps[0]))
-        g_min = None
-        for i in range(1, int(substeps.max()) + 1):
-            x_next = system.step_rows(x, u_rows, dt)
-            # The last substep ends at the next time exactly, as in the single env (envs/base.py).
-            g = self._constraints(x_next, np.where(i == substeps, t_next, t0 + i * dt))
-            if uniform:
-                x = x_next
-                g_min = g if g_min is None else np.minimum(g_min, g)
-            else:  # sub-envs that took all their substeps hold their state and g_min
-                moving = i <= substeps
-                x = np.where(moving, x_next, x)
-                g_min = g if g_min is None else np.where(moving[:, None], np.minimum(g_min, g), g_min)
-        # A NaN g would read as "no violation": a non-finite state or g is an error (envs/base.py).
-        lost = stepping & ~np.isfinite(x.sum(axis=0) + np.where(self._active, g_min, 0.0).sum(axis=1))
-        if lost.any():
-            bad = np.flatnonzero(lost).tolist()
+        Raises :class:`IntegrationError` naming the stepping sub-envs that cannot be integrated;
+        then no sub-env changes (the rows of sub-envs about to be reset are not stepped)."""
+        core = self._core
+        before = core.X.copy()
+        core.U[:] = u
+        core.A[:] = a
+        core.stepping[:] = stepping
+        core.advance(self.control_period, self.substeps)
+        failed = np.flatnonzero(stepping & (core.status != kernels.STEP_OK))
+        if len(failed):
+            core.X[:] = before
+            bad = failed.tolist()
+            if np.any(core.status[failed] == kernels.STEP_TOO_FAST):
+                fast = failed[core.status[failed] == kernels.STEP_TOO_FAST]
+                try:
+                    self.system.substeps_for(core.X[fast], u[fast], self.control_period, self.substeps)
+                except IntegrationError as exc:
+                    raise IntegrationError(f"sub-envs {bad}: {exc}", bad) from None
             raise IntegrationError(
                 f"sub-envs {bad}: the state became non-finite in one control period; no sub-env changed", bad
             )
-        return x, g_min
+        core.steps[stepping] += 1
+        return core.g_min.copy()
 
     def _observe(self):
-        """The observation of every sub-env and g (N, K): the single env's ``_observation``
-        (envs/base.py) column by column, from the same float code run on rows."""
-        n, k = self.num_envs, self._slots
-        t = self.time
-        x = self._x
-        regions = self.regions_at(t)
-        g = self._constraints(x, t, regions)
-        reference = self.reference_at(t)
-        self._now = (regions, reference)  # what regions_at() and reference_at() return until the next step
-        ref_value = reference.value.reshape(n, -1).T
-        tracking = self.system.error_kinematics_flat(x, (ref_value, reference.rate.T, reference.accel.T))
-        psi, e_q, e_v = tracking[0], tracking[1], tracking[2]
-        self._tracking = (psi, e_v)
-        columns = [*x, *ref_value, *reference.rate.T, psi, *e_q, *e_v]
-        active = regions.active.astype(float)
-        centre = regions.centre.value.reshape(n, k, -1)
-        g_shown = np.where(regions.active, g, 0.0)
-        for slot in range(k):
-            on = active[:, slot]
-            slot_columns = [*centre[:, slot].T, *regions.centre.rate[:, slot].T]
-            slot_columns += [regions.radius[0][:, slot], regions.radius[1][:, slot], regions.sign[:, slot], on]
-            columns += [column * on for column in slot_columns]  # unused slots are zero
-            columns.append(g_shown[:, slot])
-        obs = np.stack(columns, axis=1)
-        padding = np.zeros((n, self.single_observation_space.shape[0] - obs.shape[1] - 1))
-        return np.concatenate((obs, padding, (t / self._horizon)[:, None]), axis=1).astype(np.float32), g
+        """The observation (a new array) and g (N, K) of every sub-env (the single env's kernel)."""
+        core = self._core
+        core.observe(self.control_period)
+        return core.obs.copy(), core.g.copy()
 
     def _public_g(self, g: np.ndarray) -> np.ndarray:
         return np.where(self._active, g, np.inf)  # unused slots: +inf, as the single env (envs/base.py)
@@ -477,6 +358,12 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""
         info = {"g": np.where(mask[:, None], self._public_g(g), 0.0), "t": np.where(mask, self.time, 0.0)}
         return {**info, "_g": mask.copy(), "_t": mask.copy()}
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.setflags(write=False)
+    return view
 
 
 def _is_seed(seed) -> bool:

@@ -51,6 +51,7 @@ Gymnasium's SyncVectorEnv batches these reports too (``wrappers=[CBFShield]``).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -60,6 +61,7 @@ from gymnasium import spaces
 from geocbf_gym.control import BACKENDS, SafetyFilter
 from geocbf_gym.control.policies import gain_options
 from geocbf_gym.envs.base import validated_action_array, validated_flag
+from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
     "DEFAULT_ENERGY_LIMIT",
@@ -150,11 +152,11 @@ def check_applied_input(u_applied, u_safe, limit, shield: str, rows=None) -> Non
         )
 
 
-def require_unit_box(space, shield: str) -> None:
-    """The geocbf envs' action space Box(-1, 1, (3,)), or a TypeError naming the shield."""
-    unit_box = isinstance(space, spaces.Box) and space.shape == (3,)
+def require_unit_box(space, shield: str, inputs: int) -> None:
+    """The geocbf envs' action space Box(-1, 1, (inputs,)), or a TypeError naming the shield."""
+    unit_box = isinstance(space, spaces.Box) and space.shape == (inputs,)
     if not (unit_box and np.all(space.low == -1) and np.all(space.high == 1)):
-        raise TypeError(f"{shield} expects the Box(-1, 1, (3,)) action space of the geocbf envs, got {space}")
+        raise TypeError(f"{shield} expects the Box(-1, 1, ({inputs},)) action space of the geocbf envs, got {space}")
 
 
 class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -212,7 +214,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(
                 f"CBFShield needs a geocbf env exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
-        require_unit_box(env.action_space, "CBFShield")
+        require_unit_box(env.action_space, "CBFShield", model.system.input_dim)
         require_no_action_wrappers(env, "CBFShield")
         require_supported_period(model.control_period, "CBFShield", self.max_control_period)
         if backend not in BACKENDS:
@@ -223,6 +225,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._overrides = overrides | {"backend": backend}
         # Validate the gains now, before any reset (the env knows its scenarios' gains already).
         self._filter = self._make_filter(model.scenario_gains)
+        self._slots = getattr(model, "max_regions", None)
+        self._batch = None  # the filter's arrays for this env, made at reset
         self._scenario = model.scenario
         self._ready = False  # a reset of this wrapper must come first
         self.total_steps = self.total_interventions = self.total_infeasible = 0
@@ -235,46 +239,55 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _make_filter(self, gains) -> SafetyFilter:
         model = self.env.unwrapped
+        self._filter_gains = gains
         return SafetyFilter(model.system, use_clf=self.use_clf, **(gain_options(gains) | self._overrides))
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         model = self.env.unwrapped
-        if model.scenario is not self._scenario:
-            self._filter = self._make_filter(model.scenario.gains)
-            self._scenario = model.scenario
+        scenario = model.scenario
+        if scenario is not self._scenario or self._batch is None:
+            if scenario.gains != self._filter_gains:
+                self._filter = self._make_filter(scenario.gains)
+            self._batch = self._filter.batch(1, self._slots or len(scenario.regions))
+            self._batch.regions[0] = region_rows(scenario.regions, self._batch.slots)
+            self._batch.references[0] = scenario.reference.row
+            self._scenario = scenario
         self._ready = True
         self.episode_interventions = self.episode_infeasible = 0
         return obs, info
 
     def shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
         """The safe action for ``action`` at the env's current state, and the shield's report."""
-        a = validated_action_array(action, (3,), "proposed action")
+        if not self._ready:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        a = validated_action_array(action, self.env.action_space.shape, "proposed action")
         model = self.env.unwrapped
         limit = model.action_limit
         u_proposed = limit * np.clip(a, -1.0, 1.0)
-        scenario = model.scenario
-        x = model.state_flat if hasattr(model, "state_flat") else model.system.flatten_state(*model.state)
-        result = self._filter.solve_flat(x, model.time, scenario.regions, scenario.reference, u_proposed, limit)
-        u_safe = result.qp.u
-        correction = float(np.linalg.norm(u_safe - u_proposed))
+        batch = self._batch
+        batch.X[0] = model.state_flat if hasattr(model, "state_flat") else model.system.flatten_state(*model.state)
+        batch.times[0] = model.time
+        batch.u_proposed[0] = u_proposed
+        batch.limit[0] = limit
+        self.total_solve_seconds += self._filter.run(batch)
+        u_safe = batch.u[0].copy()
+        difference = u_safe - u_proposed
+        correction = math.sqrt(float(difference @ difference))
         report = {
             "u_proposed": u_proposed,
             "u_safe": u_safe,
             "intervened": correction > 1e-12 * limit,
             "correction": correction,
-            "slack": result.qp.slack,
-            "feasible": result.qp.feasible,
-            "active": result.qp.active,
-            "h": model.per_region(result.barriers.h) if hasattr(model, "per_region") else result.barriers.h,
-            "kkt_residual": result.qp.kkt_residual,
+            "slack": float(batch.slack[0]),
+            "feasible": bool(batch.status[0] == 1),
+            "active": tuple(label for label, on in zip(batch.labels, batch.active[0].tolist()) if on),
+            "h": batch.h[0].copy(),
+            "kkt_residual": float(batch.residual[0]),
         }
-        self.total_solve_seconds += result.solve_seconds
         return np.clip(u_safe / limit, -1.0, 1.0), report
 
     def step(self, action):
-        if not self._ready:
-            raise gym.error.ResetNeeded("call reset() before step()")
         safe_action, report = self.shield(action)
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
         check_applied_input(info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "CBFShield")

@@ -43,11 +43,11 @@ _MODEL_ATTRIBUTES = (
     "system",
     "scenarios",
     "scenario_gains",
-    "state_rows",
+    "state_flat",
     "time",
     "action_limit",
-    "regions_at",
-    "reference_at",
+    "region_rows",
+    "reference_rows",
 )
 
 
@@ -80,7 +80,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
                 f"VectorCBFShield needs a geocbf vector env (gym.make_vec(..., vectorization_mode="
                 f"'vector_entry_point')) exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
-        require_unit_box(env.single_action_space, "VectorCBFShield")
+        require_unit_box(env.single_action_space, "VectorCBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
         self.use_clf = validated_flag("use_clf", use_clf)
         self._overrides = filter_overrides(
@@ -92,6 +92,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         # Validate the gains now, before any reset (the env knows its scenarios' gains already).
         self._gains = model.scenario_gains
         self._filter: SafetyFilter = self._make_filter(self._gains)
+        self._batch = self._filter.batch(self.num_envs, model.max_regions)
         self._ready = False  # a reset of this wrapper must come first
         n = self.num_envs
         self.total_steps = self.total_interventions = self.total_infeasible = 0
@@ -114,6 +115,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             raise ValueError("VectorCBFShield needs the same controller gains in every sub-env's scenario")
         if gains != self._gains:
             self._filter, self._gains = self._make_filter(gains), gains
+            self._batch = self._filter.batch(self.num_envs, self.env.unwrapped.max_regions)
         self._ready = True
         mask = (
             np.ones(self.num_envs, dtype=bool) if not options or "reset_mask" not in options else options["reset_mask"]
@@ -126,36 +128,32 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         """The safe actions (N, 3) for the proposed ``actions`` at the current states, and the report."""
         if not self._ready:
             raise ResetNeeded("call reset() before step()")
-        a = validated_action_array(actions, (self.num_envs, 3), "proposed actions")
+        a = validated_action_array(actions, (self.num_envs, *self.single_action_space.shape), "proposed actions")
         model = self.env.unwrapped
         limit = model.action_limit
         u_proposed = limit[:, None] * np.clip(a, -1.0, 1.0)
-        regions = model.regions_at()
-        result = self._filter.solve_batch(
-            model.state_rows,
-            regions.centre,
-            regions.radius,
-            regions.sign,
-            regions.active,
-            model.reference_at(),
-            u_proposed,
-            limit,
-        )
-        u_safe = result.qp.u
+        batch = self._batch
+        batch.X = model.state_flat
+        batch.regions = model.region_rows  # the env's rows (a read-only view), not a copy
+        batch.references = model.reference_rows
+        batch.times = model.time
+        batch.u_proposed = u_proposed
+        batch.limit = limit
+        self.total_solve_seconds += self._filter.run(batch)
+        u_safe = batch.u.copy()
         correction = np.sqrt(np.sum((u_safe - u_proposed) ** 2, axis=1))
         report = {
             "u_proposed": u_proposed,
             "u_safe": u_safe,
             "intervened": correction > 1e-12 * limit,
             "correction": correction,
-            "slack": result.qp.slack,
-            "feasible": result.qp.feasible,
-            "active": result.qp.active,
-            "labels": result.qp.labels,
-            "h": result.h,
-            "kkt_residual": result.qp.kkt_residual,
+            "slack": batch.slack.copy(),
+            "feasible": batch.status == 1,
+            "active": batch.active.copy(),
+            "labels": batch.labels,
+            "h": batch.h.copy(),
+            "kkt_residual": batch.residual.copy(),
         }
-        self.total_solve_seconds += result.solve_seconds
         return np.clip(u_safe / limit[:, None], -1.0, 1.0), report
 
     def step(self, actions):

@@ -1,8 +1,9 @@
-"""The three simple mechanical systems of SPEC.md §2–4 and their moving data.
+"""The three simple mechanical systems and their moving data.
 
 ``PointMass`` (R³), ``SphericalPendulum`` (S²) and ``RigidBodyPendulum`` (SO(3)) share the
-interface of :class:`ManifoldSystem`: dynamics, a manifold-preserving RK4 step and the
-configuration-error interface from which ``control/`` builds every CBF and CLF.
+interface of :class:`ManifoldSystem`: compiled kernels for the dynamics, a manifold-preserving
+RK4 step and the configuration-error interface from which ``control/`` builds every CBF and CLF
+(``systems/kernels.py``).
 """
 
 from geocbf_gym.systems.base import (
@@ -11,9 +12,9 @@ from geocbf_gym.systems.base import (
     ErrorKinematics,
     IntegrationError,
     ManifoldSystem,
+    SystemKernels,
 )
 from geocbf_gym.systems.curves import (
-    CurveStack,
     HarmonicPoint,
     MovingPoint,
     PointSample,
@@ -29,7 +30,6 @@ from geocbf_gym.systems.spherical_pendulum import SphericalPendulum
 __all__ = [
     "MAX_SUBSTEPS",
     "MAX_TURN_PER_SUBSTEP",
-    "CurveStack",
     "ErrorKinematics",
     "HarmonicPoint",
     "IntegrationError",
@@ -43,4 +43,5 @@ __all__ = [
     "ScalarCurve",
     "SphericalCurve",
     "SphericalPendulum",
+    "SystemKernels",
 ]

@@ -1,57 +1,47 @@
-"""The interface every manifold system provides, and the integrator they share.
+"""The interface every manifold system provides, on top of its compiled kernels.
 
-A fully actuated simple mechanical system has a configuration ``q`` on a manifold
-M, a velocity ``v`` (R³ coordinates of the tangent space: q̇ on R³ and S², the body rate Ω on
-SO(3)) and an input ``u ∈ R³``.  Each system supplies
+A fully actuated simple mechanical system has a configuration ``q`` on a manifold M, a velocity
+``v`` (``velocity_dim`` coordinates of the tangent space: q̇ on R³ and S², the body rate Ω on
+SO(3)) and an input ``u`` (``input_dim`` components).  A system is one file in ``systems/``: its
+six compiled kernels (``systems/kernels.py``: dynamics, projection, rate bound, Ψ, the
+configuration-error interface and Bᵀ) and this class, which holds its parameters and metadata
+and offers the kernels to Python on numpy arrays with any leading batch axes.
 
-* its dynamics ``(q̇, v̇) = f(q, v, u)`` and a projection back onto M after each step;
-* its **configuration-error interface** (:meth:`ManifoldSystem.error_kinematics`): for the
-  state and a moving point ``c(t)`` on M (a reference or a region centre, given with its
-  first two derivatives), the quantities that every CBF and CLF is built from (``control/certificates.py``):
+The **configuration-error interface** (:meth:`ManifoldSystem.error_kinematics`): for the state
+and a moving point ``c(t)`` on M (a reference or a region centre, given with its first two
+derivatives) it returns what every CBF and CLF is built from (``control/certificates.py``):
 
-  ======================  ====================================================================
-  ``psi``                 configuration error Ψ(q, c) ≥ 0
-  ``e_q``                 position error d₁Ψ(q, c), in velocity coordinates
-  ``e_v``                 velocity error e_v = v − T ċ
-  ``e_q_dot``             time derivative of e_q along the motion
-  ``input_matrix`` (B)    ė_v = B u + ``drift``: the input enters the velocity error
-  ``drift``               the input-free part of ė_v
-  ``feedforward``         u_ff with B u_ff + drift = 0: the input that makes c an exact
-                          trajectory (tangential part only)
-  ======================  ====================================================================
+======================  ====================================================================
+``psi``                 configuration error Ψ(q, c) ≥ 0
+``e_q``                 position error d₁Ψ(q, c), in velocity coordinates
+``e_v``                 velocity error e_v = v − T ċ
+``e_q_dot``             time derivative of e_q along the motion
+``input_matrix`` (B)    ė_v = B u + ``drift``: the input enters the velocity error
+``drift``               the input-free part of ė_v
+``feedforward``         u_ff with B u_ff + drift = 0: the input that makes c an exact
+                        trajectory (tangential part only)
+======================  ====================================================================
 
-  so that ``Ψ̇ = e_q · e_v`` and ``Ψ̈ = e_q_dot · e_v + e_q · (B u + drift)``, affine in u.
-  ``metric`` (M) is the kinetic-energy matrix used in ⟪e_v, e_v⟫ = e_vᵀ M e_v (eq. 4).
+so that ``Ψ̇ = e_q · e_v`` and ``Ψ̈ = e_q_dot · e_v + e_q · (B u + drift)``, affine in u.
+``metric`` (M) is the kinetic-energy matrix used in ⟪e_v, e_v⟫ = e_vᵀ M e_v; it is diagonal for
+every system here (``metric_diagonal``, what the kernels use).
 
-Everything above takes a leading batch axis (``q`` of shape ``(...,) + configuration_shape``,
-vectors ``(..., 3)``), so control code and vector envs share one implementation.
-
-**Scalar fast path.**  A single env steps one 6- or 12-dimensional state; there numpy's
-per-call overhead on 3-vectors makes an RK4 step cost several times the same arithmetic on
-Python floats (results/benchmarks.md, section 3).  So each system also
-implements its dynamics, projection and Ψ on a flat list of floats ``x = [q (row-major), v]``
-(the ``*_flat`` methods); :meth:`ManifoldSystem.step_flat` is the same RK4 + projection.
-
-**One stepping code for one state and for a batch.**  The flat methods are plain arithmetic,
-so they run unchanged on *component rows*: a list whose entry k is an array holding component k
-of every state of a batch (:meth:`~ManifoldSystem.state_rows`).  The batched
-:meth:`~ManifoldSystem.step` and :meth:`~ManifoldSystem.project` and the vector envs step that
-way, so a batch and N single envs follow bit-identical trajectories by construction (IEEE
-arithmetic is exactly rounded, and :func:`sqrt` is correctly rounded on both).  The batched
-:meth:`~ManifoldSystem.psi` sums in the flat order too (:func:`dot3`); the other batched
-quantities (error kinematics) agree with their flat versions to rounding.
+The flat state is ``x = [q (row-major), v]``, ``state_size`` numbers; a batch of states is an
+array (N, state_size).  Closed-form numpy statements of the same formulas live in
+``tests/oracles.py``, where the tests compare the kernels with them.
 """
 
 from __future__ import annotations
 
 import abc
-import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
+from geocbf_gym.systems import kernels
 from geocbf_gym.systems.curves import PointSample
+from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, jit
 
 __all__ = [
     "MAX_SUBSTEPS",
@@ -59,31 +49,36 @@ __all__ = [
     "ErrorKinematics",
     "IntegrationError",
     "ManifoldSystem",
+    "SystemKernels",
     "dot3",
-    "sqrt",
 ]
 
-#: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
-#: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
-MAX_TURN_PER_SUBSTEP = 0.1
-#: Most RK4 substeps one control period may take.  A period that would need more (a body
-#: spinning faster than ``MAX_SUBSTEPS · MAX_TURN_PER_SUBSTEP / Δ`` rad/s, 5000 rad/s at
-#: Δ = 20 ms) raises :class:`IntegrationError` at once instead of hanging or losing the state.
-MAX_SUBSTEPS = 1000
+
+class SystemKernels(NamedTuple):
+    """A system's six compiled kernels, in the order and with the signatures of
+    ``systems/kernels.py``'s module docstring."""
+
+    derivative: object
+    project: object
+    rate_bound: object
+    psi: object
+    errors: object
+    input_transpose: object
 
 
 class IntegrationError(RuntimeError):
     """The integrator cannot advance the state faithfully: the motion is too fast for
     ``MAX_SUBSTEPS`` substeps, or the state became non-finite.  Raised before the state changes.
 
-    ``columns``: for component rows, the columns (sub-envs) concerned; None for one state."""
+    ``columns``: for a batch, the sub-envs concerned; None for one state."""
 
     def __init__(self, message: str, columns: list[int] | None = None) -> None:
         super().__init__(message)
         self.columns = columns
 
 
-def _too_fast_message(turn: float, period: float) -> str:
+def too_fast_message(turn: float, period: float) -> str:
+    """Why a control period of ``period`` s cannot be integrated when it needs ``turn`` substeps."""
     return (
         f"one control period of {period:g} s would need {turn:.3g} RK4 substeps of at most {MAX_TURN_PER_SUBSTEP} rad "
         f"each, more than MAX_SUBSTEPS={MAX_SUBSTEPS} (the body turns faster than "
@@ -91,15 +86,8 @@ def _too_fast_message(turn: float, period: float) -> str:
     )
 
 
-def sqrt(x):
-    """√x of a float (math.sqrt, fast) or of an array (np.sqrt); both are correctly rounded, so
-    the flat path gives the same bits on floats and on component arrays."""
-    return math.sqrt(x) if isinstance(x, float) else np.sqrt(x)
-
-
 def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a·b over the last axis (length 3), summed left to right as the float path sums
-    (``np.vecdot`` may pair or fuse the terms differently, which changes the last bit)."""
+    """a·b over the last axis (length 3), summed left to right."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
@@ -121,8 +109,64 @@ class ErrorKinematics:
         return np.vecdot(self.e_q, self.e_v)
 
 
+# ----------------------------------------------------------------------------- batch loops
+# What the Python methods below run: one system kernel per row of a batch.
+@jit
+def _derivative_rows(derivative, X, U, p, out):
+    for i in range(X.shape[0]):
+        derivative(X[i], U[i], p, out[i])
+
+
+@jit
+def _project_rows(project, X, p):
+    for i in range(X.shape[0]):
+        project(X[i], p)
+
+
+@jit
+def _step_rows(derivative, project, X, U, p, dt):
+    nx = X.shape[1]
+    k1, k2, k3, k4, stage = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
+    for i in range(X.shape[0]):
+        kernels.rk4_step(derivative, project, X[i], U[i], p, dt[i], k1, k2, k3, k4, stage)
+
+
+@jit
+def _psi_rows(psi, X, C, p, out):
+    for i in range(X.shape[0]):
+        out[i] = psi(X[i], C[i], p)
+
+
+@jit
+def _errors_rows(errors, X, C, C_rate, C_accel, p, out):
+    for i in range(X.shape[0]):
+        errors(X[i], C[i], C_rate[i], C_accel[i], p, out[i])
+
+
+@jit
+def _input_transpose_rows(input_transpose, X, W, p, out):
+    for i in range(X.shape[0]):
+        input_transpose(X[i], W[i], p, out[i])
+
+
+@jit
+def _substeps_rows(rate_bound, X, U, p, period, minimum, turn, out):
+    for i in range(X.shape[0]):
+        turn[i] = rate_bound(X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)
+        out[i] = kernels.substep_count(rate_bound, X[i], U[i], p, period, minimum)
+
+
+def _rows(a: np.ndarray, width: int) -> np.ndarray:
+    """``a`` (..., width) as a C-contiguous float array (N, width)."""
+    return np.ascontiguousarray(np.reshape(np.asarray(a, dtype=float), (-1, width)))
+
+
 class ManifoldSystem(abc.ABC):
-    """A fully actuated mechanical system on a manifold, with its configuration errors."""
+    """A fully actuated mechanical system on a manifold, with its configuration errors.
+
+    A subclass sets the class attributes below and ``kernels``, stores its parameter array in
+    ``self.parameters`` (what its kernels read as ``p``) and implements the numpy metadata at the
+    end of the class (metric, CLF weights, drift from the manifold, region measures, sampling)."""
 
     #: Short name used in scenarios and reports ("R3", "S2", "SO3").
     manifold: ClassVar[str]
@@ -130,136 +174,172 @@ class ManifoldSystem(abc.ABC):
     configuration_shape: ClassVar[tuple[int, ...]]
     velocity_dim: ClassVar[int] = 3
     input_dim: ClassVar[int] = 3
+    #: The compiled kernels (``systems/kernels.py``).
+    kernels: ClassVar[SystemKernels]
+    #: The parameter array the kernels read (set by each instance).
+    parameters: np.ndarray
 
-    # ------------------------------------------------------------------ dynamics
-    @abc.abstractmethod
-    def dynamics(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Time derivatives ``(q̇, v̇)`` of the state under input ``u``."""
+    # ------------------------------------------------------------------ sizes and layout
+    @property
+    def configuration_size(self) -> int:
+        """Entries of one configuration (3, or 9 for a rotation): also a curve value's length."""
+        return int(np.prod(self.configuration_shape))
 
-    @abc.abstractmethod
-    def project(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return the state moved back onto the manifold (and v onto its tangent space)."""
-
-    def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """One classical Runge–Kutta (RK4) step in the embedding, then :meth:`project`.
-
-        The input is held constant over the step (zero-order hold).  RK4 alone leaves the
-        manifold by O(dt⁵) per step; the projection removes that, so the drift stays at
-        rounding level however many steps are taken, and the local error stays O(dt⁵)
-        (the projection moves the state by no more than the RK4 error).  ``dt`` is a float or,
-        for a batch of states, an array of one step length per state (the vector envs).
-        """
-        x = self.step_flat(self.state_rows(q, v), self.input_rows(u), np.asarray(dt, dtype=float))
-        return self.rows_to_state(x)
-
-    # ------------------------------------------------------------------ component rows
-    def state_rows(self, q: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
-        """A batch of states as the flat path's rows: row k holds component k of every state."""
-        rows = [q[(..., *index)] for index in np.ndindex(*self.configuration_shape)]
-        return rows + [v[..., k] for k in range(self.velocity_dim)]
-
-    def input_rows(self, u: np.ndarray) -> tuple[np.ndarray, ...]:
-        """A batch of inputs as rows (component k of every input)."""
-        return tuple(u[..., k] for k in range(self.input_dim))
-
-    def rows_to_state(self, x) -> tuple[np.ndarray, np.ndarray]:
-        """Inverse of :meth:`state_rows`: ``(q, v)`` with the batch axes first."""
-        n = self.state_size - self.velocity_dim
-        q = np.stack(x[:n], axis=-1)
-        return q.reshape(q.shape[:-1] + self.configuration_shape), np.stack(x[n:], axis=-1)
-
-    # ------------------------------------------------------------------ scalar fast path
     @property
     def state_size(self) -> int:
         """Length of the flat state ``x = [q (row-major), v]``."""
-        return int(np.prod(self.configuration_shape)) + self.velocity_dim
+        return self.configuration_size + self.velocity_dim
 
-    def flatten_state(self, q: np.ndarray, v: np.ndarray) -> list[float]:
-        return np.ravel(q).tolist() + np.ravel(v).tolist()
+    def flatten_state(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``x = [q (row-major), v]`` as a new float array; with leading batch axes (..., state_size)."""
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        batch = q.shape[: q.ndim - len(self.configuration_shape)]
+        return np.concatenate((q.reshape((*batch, -1)), v.reshape((*batch, -1))), axis=-1)
 
-    def unflatten_state(self, x: list[float]) -> tuple[np.ndarray, np.ndarray]:
-        n = self.state_size - self.velocity_dim
-        return np.array(x[:n]).reshape(self.configuration_shape), np.array(x[n:])
-
-    @abc.abstractmethod
-    def derivative_flat(self, x: list[float], u: tuple[float, float, float]) -> tuple[float, ...]:
-        """:meth:`dynamics` on the flat state: ``ẋ`` as a tuple of floats."""
-
-    @abc.abstractmethod
-    def project_flat(self, x: list[float]) -> list[float]:
-        """:meth:`project` on the flat state."""
-
-    @abc.abstractmethod
-    def psi_flat(self, x: list[float], c: tuple[float, ...]) -> float:
-        """Ψ(q, c) with ``c`` flat (a curve's ``flat(t)[0]``)."""
-
-    @abc.abstractmethod
-    def rate_bound_flat(self, x, u, duration):
-        """An upper bound on the angular speed (rad/s) that the exact motion from the flat state
-        ``x`` under the input ``u`` held for ``duration`` seconds can reach: it sets how many RK4
-        substeps one control period needs (:meth:`substeps_for`).  Zero for systems whose step is
-        exact at any speed (the point mass).  Plain arithmetic, so it runs on component rows."""
-
-    def substeps_for(self, x, u, period: float, minimum: int):
-        """The substep count of one control period from ``x`` under the held input ``u``:
-        ``n = max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ = :meth:`rate_bound_flat`, so that
-        no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP`` at any time of the period.
-
-        On component rows it returns one count per column.  Raises :class:`IntegrationError` where
-        more than ``MAX_SUBSTEPS`` would be needed (or the bound is not finite), before any work."""
-        turn = self.rate_bound_flat(x, u, period) * (period / MAX_TURN_PER_SUBSTEP)
-        if isinstance(turn, float):
-            if not turn <= MAX_SUBSTEPS:  # also catches NaN
-                raise IntegrationError(_too_fast_message(turn, period))
-            return max(minimum, math.ceil(turn))
-        turn = np.asarray(turn, dtype=float)
-        bad = ~(turn <= MAX_SUBSTEPS)
-        if bad.any():
-            columns = np.flatnonzero(bad)
-            raise IntegrationError(_too_fast_message(float(turn[columns[0]]), period), columns.tolist())
-        return np.maximum(minimum, np.ceil(turn)).astype(np.int64)
-
-    @abc.abstractmethod
-    def error_kinematics_flat(self, x: list[float], point) -> tuple:
-        """:meth:`error_kinematics` on floats, for one state and ``point = curve.flat(t)``:
-        ``(psi, e_q, e_v, e_q_dot, drift, feedforward)``, the vectors as 3-tuples."""
-
-    @abc.abstractmethod
-    def input_transpose_flat(self, x: list[float], w) -> tuple[float, float, float]:
-        """Bᵀw for the input matrix B of ė_v = B u + drift at the flat state x."""
+    def unflatten_state(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse of :meth:`flatten_state` (new arrays, batch axes first)."""
+        x = np.asarray(x, dtype=float)
+        n = self.configuration_size
+        return x[..., :n].reshape(x.shape[:-1] + self.configuration_shape).copy(), x[..., n:].copy()
 
     @property
-    def metric_diagonal(self) -> tuple[float, float, float]:
-        """The diagonal of M (diagonal for the three systems here), as floats (computed once)."""
+    def metric_diagonal(self) -> np.ndarray:
+        """The diagonal of M as a read-only float array (M is diagonal for the systems here)."""
         diagonal = self.__dict__.get("_metric_diagonal")
         if diagonal is None:
-            diagonal = self.__dict__["_metric_diagonal"] = tuple(np.diag(self.metric).tolist())
+            metric = np.asarray(self.metric, dtype=float)
+            if not np.array_equal(metric, np.diag(np.diag(metric))):
+                raise ValueError(f"{self.manifold}: the kernels need a diagonal metric, got {metric}")
+            diagonal = np.ascontiguousarray(np.diag(metric))
+            diagonal.setflags(write=False)
+            self.__dict__["_metric_diagonal"] = diagonal
         return diagonal
 
-    def step_flat(self, x: list[float], u: tuple[float, float, float], dt: float) -> list[float]:
-        """:meth:`step` (RK4, then projection) on the flat state."""
-        f = self.derivative_flat
-        half = 0.5 * dt
-        k1 = f(x, u)
-        k2 = f([a + half * b for a, b in zip(x, k1)], u)
-        k3 = f([a + half * b for a, b in zip(x, k2)], u)
-        k4 = f([a + dt * b for a, b in zip(x, k3)], u)
-        sixth = dt / 6.0
-        return self.project_flat([a + sixth * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)])
+    def bound(self, kernel, uses: tuple[str, ...], *example):
+        """The generic ``kernel`` with its leading arguments bound to this system's kernels named
+        in ``uses`` (``SystemKernels`` fields, in the kernel's order), compiled for the argument
+        types of ``example`` once per system class (``kernels.bind``)."""
+        cache = type(self).__dict__.get("_bound")
+        if cache is None:
+            cache = {}
+            type.__setattr__(type(self), "_bound", cache)
+        key = (kernel, uses, tuple(_argument_key(a) for a in example))
+        entry = cache.get(key)
+        if entry is None:
+            functions = tuple(getattr(self.kernels, name) for name in uses)
+            entry = cache[key] = kernels.bind(kernel, functions, example)
+        return entry
 
-    def step_rows(self, x: np.ndarray, u, dt) -> np.ndarray:
-        """:meth:`step_flat` on a 2-D array of component rows (state_size, N), with one step
-        length per column: the same operations in the same order, each on a whole array, so every
-        column gets the float path's bits (what the vector envs step)."""
-        f = self.derivative_flat
-        half = 0.5 * dt
-        k1 = np.array(f(x, u))
-        k2 = np.array(f(x + half * k1, u))
-        k3 = np.array(f(x + half * k2, u))
-        k4 = np.array(f(x + dt * k3, u))
-        sixth = dt / 6.0
-        return np.array(self.project_flat(x + sixth * (k1 + 2.0 * (k2 + k3) + k4)))
+    # ------------------------------------------------------------------ kernels on numpy arrays
+    def _state_rows(self, q, v) -> tuple[np.ndarray, tuple[int, ...]]:
+        x = self.flatten_state(q, v)
+        return _rows(x, self.state_size), x.shape[:-1]
 
+    def dynamics(self, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Time derivatives ``(q̇, v̇)`` of the state under input ``u`` (the ``derivative`` kernel)."""
+        X, batch = self._state_rows(q, v)
+        U = _rows(np.broadcast_to(u, (*batch, self.input_dim)), self.input_dim)
+        out = np.empty_like(X)
+        self.bound(_derivative_rows, ("derivative",), X, U, self.parameters, out)(X, U, self.parameters, out)
+        return self.unflatten_state(out.reshape((*batch, -1)))
+
+    def project(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The state moved back onto the manifold (and v onto its tangent space)."""
+        X, batch = self._state_rows(q, v)
+        self.bound(_project_rows, ("project",), X, self.parameters)(X, self.parameters)
+        return self.unflatten_state(X.reshape((*batch, -1)))
+
+    def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt) -> tuple[np.ndarray, np.ndarray]:
+        """One RK4 step of length ``dt`` (a float, or one per state of a batch) under the held
+        input ``u``, then the projection: the envs' integrator (``kernels.rk4_step``)."""
+        X, batch = self._state_rows(q, v)
+        U = _rows(np.broadcast_to(u, (*batch, self.input_dim)), self.input_dim)
+        steps = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=float), batch).reshape(-1))
+        self.bound(_step_rows, ("derivative", "project"), X, U, self.parameters, steps)(X, U, self.parameters, steps)
+        return self.unflatten_state(X.reshape((*batch, -1)))
+
+    def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Configuration error Ψ(q, c) ≥ 0, zero iff q = c (broadcast over leading axes)."""
+        shape = self.configuration_shape
+        q, c = np.broadcast_arrays(np.asarray(q, dtype=float), np.asarray(c, dtype=float))
+        batch = q.shape[: q.ndim - len(shape)]
+        n = self.configuration_size
+        X = np.zeros((int(np.prod(batch)), self.state_size))
+        X[:, :n] = q.reshape(-1, n)
+        C = _rows(c, n)
+        out = np.empty(len(X))
+        self.bound(_psi_rows, ("psi",), X, C, self.parameters, out)(X, C, self.parameters, out)
+        return out.reshape(batch)
+
+    def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample) -> ErrorKinematics:
+        """Errors of the state ``(q, v)`` with respect to the moving point ``point`` (module
+        docstring); state and point broadcast over their leading axes."""
+        c, c_rate, c_accel = (np.asarray(part, dtype=float) for part in point)
+        nq, nv, m = self.configuration_size, self.velocity_dim, self.input_dim
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        batch = np.broadcast_shapes(
+            q.shape[: q.ndim - len(self.configuration_shape)],
+            v.shape[:-1],
+            c.shape[: c.ndim - len(self.configuration_shape)],
+            c_rate.shape[:-1],
+            c_accel.shape[:-1],
+        )
+        q = np.broadcast_to(q, (*batch, *self.configuration_shape))
+        X = _rows(self.flatten_state(q, np.broadcast_to(v, (*batch, nv))), self.state_size)
+        C = _rows(np.broadcast_to(c, (*batch, *self.configuration_shape)), nq)
+        C_rate = _rows(np.broadcast_to(c_rate, (*batch, c_rate.shape[-1])), c_rate.shape[-1])
+        C_accel = _rows(np.broadcast_to(c_accel, (*batch, c_accel.shape[-1])), c_accel.shape[-1])
+        out = np.empty((len(X), kernels.errors_size(nv, m)))
+        p = self.parameters
+        self.bound(_errors_rows, ("errors",), X, C, C_rate, C_accel, p, out)(X, C, C_rate, C_accel, p, out)
+        parts = np.split(out, [1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv], axis=1)
+        psi, e_q, e_v, e_q_dot, drift, feedforward = (part.reshape((*batch, -1)) for part in parts)
+        return ErrorKinematics(
+            psi=psi[..., 0],
+            e_q=e_q,
+            e_v=e_v,
+            e_q_dot=e_q_dot,
+            input_matrix=self.input_matrix(q),
+            drift=drift,
+            feedforward=feedforward,
+        )
+
+    def input_transpose(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Bᵀw at configuration q (broadcast over leading axes)."""
+        q, w = np.asarray(q, dtype=float), np.asarray(w, dtype=float)
+        batch = np.broadcast_shapes(q.shape[: q.ndim - len(self.configuration_shape)], w.shape[:-1])
+        q = np.broadcast_to(q, (*batch, *self.configuration_shape))
+        X = _rows(self.flatten_state(q, np.zeros((*batch, self.velocity_dim))), self.state_size)
+        W = _rows(np.broadcast_to(w, (*batch, self.velocity_dim)), self.velocity_dim)
+        out = np.empty((len(X), self.input_dim))
+        self.bound(_input_transpose_rows, ("input_transpose",), X, W, self.parameters, out)(X, W, self.parameters, out)
+        return out.reshape((*batch, self.input_dim))
+
+    def input_matrix(self, q: np.ndarray) -> np.ndarray:
+        """B (..., velocity_dim, input_dim) of ė_v = B u + drift, from the Bᵀ kernel."""
+        q = np.asarray(q, dtype=float)
+        eye = np.eye(self.velocity_dim)
+        batch = q.shape[: q.ndim - len(self.configuration_shape)]
+        columns = self.input_transpose(np.expand_dims(q, len(batch)), eye)  # row j: Bᵀe_j
+        return np.swapaxes(columns.reshape((*batch, self.velocity_dim, self.input_dim)), -1, -2)
+
+    def substeps_for(self, x, u, period: float, minimum: int):
+        """The substep count of one control period from the flat state ``x`` under the held
+        input ``u`` (``kernels.substep_count``); one count per row for a batch (N, state_size).
+        Raises :class:`IntegrationError` where more than ``MAX_SUBSTEPS`` would be needed."""
+        x = np.asarray(x, dtype=float)
+        X = _rows(x, self.state_size)
+        U = _rows(np.broadcast_to(u, (len(X), self.input_dim)), self.input_dim)
+        turn, out = np.empty(len(X)), np.empty(len(X), dtype=np.int64)
+        args = (X, U, self.parameters, float(period), int(minimum), turn, out)
+        self.bound(_substeps_rows, ("rate_bound",), *args)(*args)
+        bad = np.flatnonzero(out < 0)
+        if len(bad):
+            message = too_fast_message(float(turn[bad[0]]), period)
+            raise IntegrationError(message, None if x.ndim == 1 else bad.tolist())
+        return int(out[0]) if x.ndim == 1 else out
+
+    # ------------------------------------------------------------------ numpy metadata
     @abc.abstractmethod
     def manifold_drift(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Distance of the state from the manifold (|‖q‖ − 1| on S², ‖RᵀR − I‖ on SO(3))."""
@@ -273,14 +353,6 @@ class ManifoldSystem(abc.ABC):
     @abc.abstractmethod
     def clf_weights(self, alpha: float, epsilon: float) -> tuple[float, float]:
         """(a_Ψ, a_c) of V = a_Ψ Ψ + ½⟪e_v, e_v⟫ + a_c e_q·e_v that give the paper's CLF with gains α, ε."""
-
-    @abc.abstractmethod
-    def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """Configuration error Ψ(q, c) ≥ 0, zero iff q = c."""
-
-    @abc.abstractmethod
-    def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample) -> ErrorKinematics:
-        """Errors of the state ``(q, v)`` with respect to the moving point ``point`` (see module)."""
 
     @abc.abstractmethod
     def psi_to_distance(self, psi):
@@ -314,3 +386,13 @@ class ManifoldSystem(abc.ABC):
         if drift > tol:
             raise ValueError(f"{self.manifold} state is off the manifold by {drift:.3g}, expected <= {tol:g}")
         return q, v
+
+
+def _argument_key(argument):
+    """What the compiled specialisation of a bound kernel depends on (numba's type of the
+    argument, without the cost of ``numba.typeof``): dtype, rank, layout and writability of
+    arrays, the Python type of scalars."""
+    if isinstance(argument, np.ndarray):
+        flags = argument.flags
+        return (argument.dtype.str, argument.ndim, flags.c_contiguous, flags.writeable)
+    return type(argument)

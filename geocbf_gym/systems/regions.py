@@ -1,4 +1,4 @@
-"""Safety regions: g(t, q) = s (b(t) − Ψ(q, c(t))) ≥ 0 (SPEC.md §1, eq. 9).
+"""Safety regions: g(t, q) = s (b(t) − Ψ(q, c(t))) ≥ 0 (eq. 9 of the paper).
 
 ``s = +1`` (``keep_out=False``) makes the inside of the Ψ-ball of "radius" b around the
 centre c safe; ``s = −1`` (``keep_out=True``) makes the outside safe.  The centre is any
@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geocbf_gym.systems import kernels
 from geocbf_gym.systems.curves import MovingPoint, ScalarCurve
 
-__all__ = ["SafetyRegion"]
+__all__ = ["SafetyRegion", "region_rows"]
 
 
 @dataclass(frozen=True)
@@ -31,3 +32,20 @@ class SafetyRegion:
     def g(self, system, q: np.ndarray, t: float) -> np.ndarray:
         """Constraint value g(t, q); negative means the state is unsafe."""
         return self.sign * (self.radius.sample(t).value - system.psi(q, self.centre.sample(t).value))
+
+    @property
+    def row(self) -> np.ndarray:
+        """The region as the kernels read it (``systems/kernels.py``): centre row, radius row,
+        sign, active flag 1."""
+        return np.concatenate((self.centre.row, self.radius.row, [self.sign, 1.0]))
+
+
+def region_rows(regions, slots: int) -> np.ndarray:
+    """``slots`` region rows (slots, REGION_ROW): region i in row i, zero rows (active flag 0,
+    never evaluated) in the slots the regions do not fill."""
+    if len(regions) > slots:
+        raise ValueError(f"{len(regions)} regions do not fit in {slots} slots")
+    rows = np.zeros((slots, kernels.REGION_ROW))
+    for i, region in enumerate(regions):
+        rows[i] = region.row
+    return rows

@@ -18,7 +18,7 @@ machines are noisy; absolute times move with the load).  Sections:
 5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
 6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
    the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
-7. **Manifold drift** after 10⁶ integrator steps (the float path the envs step).
+7. **Manifold drift** after 10⁶ integrator steps (the compiled RK4 step the envs take).
 8. **Start-up**: a fresh Python process imports the package, makes a shielded env and takes its
    first step, once with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty folder: every
    kernel compiles) and once with that cache filled.  An installed package caches its kernels in
@@ -341,22 +341,6 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
                 f"| {env_id} | {scenario} | {plain * 1e6:.1f} | {shielded * 1e6:.1f} | {shielded / plain:.2f} "
                 f"| {vplain * 1e6:.2f} | {vshielded * 1e6:.2f} | {vshielded / vplain:.2f} |"
             )
-    env_lines += [
-        "",
-        "Why the single env steps the float path: one RK4 substep of one state through numpy arrays "
-        "(the batched path with a batch of one) against the same code on Python floats.",
-        "",
-        "| system | numpy arrays µs | Python floats µs | floats faster by |",
-        "|---|---|---|---|",
-    ]
-    rng = np.random.default_rng(0)
-    for env_id in geocbf_gym.ENV_IDS:
-        system = gym.make(env_id).unwrapped.system
-        q, v, u = system.random_configuration(rng), np.zeros(3), rng.normal(size=3)
-        x, u_flat = system.flatten_state(q, v), tuple(u.tolist())
-        t_numpy = float(np.median(_each(lambda _, s=system, q=q, v=v, u=u: s.step(q, v, u, 0.01), range(2000))))
-        t_flat = float(np.median(_each(lambda _, s=system, x=x, u=u_flat: s.step_flat(x, u, 0.01), range(2000))))
-        env_lines.append(f"| {system.manifold} | {t_numpy * 1e6:.1f} | {t_flat * 1e6:.1f} | {t_numpy / t_flat:.1f}x |")
     again = time_env("Pendulum-v1", sizes.env_steps)
     env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
     numbers = {
@@ -407,21 +391,21 @@ def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
 # ----------------------------------------------------------------------------- 7: drift
 def drift(system, steps: int, dt: float = 0.01) -> tuple[float, float, float]:
     """(final drift, worst sampled drift, seconds) of a fast motion (|v| ≈ 3 rad/s) under an input
-    that flips sign every second, stepped by the float path."""
+    that flips sign every second, stepped by the envs' compiled RK4 step (``kernels.rk4_step``)."""
     rng = np.random.default_rng(0)
     q = system.random_configuration(rng)
     v = 3.0 * rng.normal(size=3) / np.sqrt(3)
     if system.manifold == "S2":
         v -= (v @ q) * q
-    x = system.flatten_state(q, v)
     worst = 0.0
     start = time.perf_counter()
+    u = np.array([0.5, -0.3, 0.2])
     for i in range(steps):
         sign = 1.0 if (i // 100) % 2 == 0 else -1.0
-        x = system.step_flat(x, (0.5 * sign, -0.3 * sign, 0.2 * sign), dt)
+        q, v = system.step(q, v, sign * u, dt)
         if i % 1000 == 0:
-            worst = max(worst, float(system.manifold_drift(*system.unflatten_state(x))))
-    final = float(system.manifold_drift(*system.unflatten_state(x)))
+            worst = max(worst, float(system.manifold_drift(q, v)))
+    final = float(system.manifold_drift(q, v))
     return final, max(worst, final), time.perf_counter() - start
 
 

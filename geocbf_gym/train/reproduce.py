@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import geocbf_gym
-from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_row
+from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_rows
 
 CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
 COLOURS = {"CLF min-norm": "tab:blue", "geometric PD": "tab:orange", "CBF-CLF-QP": "tab:green"}
@@ -65,7 +65,7 @@ def simulate(env_id: str, scenario: str, controller: str) -> Trace:
     def sample_state():
         q, v = env.state
         ref = sc.reference.sample(env.time)
-        V = lyapunov_row(system, q, v, ref, gains.alpha, gains.epsilon).V
+        V = lyapunov_rows(system, q, v, env.time, sc.reference, gains.alpha, gains.epsilon).V
         return q, V, float(system.psi(q, ref.value)), env.constraint_values(ref.value, env.time)
 
     q, V, psi, g_ref = sample_state()

@@ -2,12 +2,22 @@
 solver (:mod:`~geocbf_gym.control.qp.exact`: one algorithm for one instance and for a batch) and
 the reference backends cvxpy + Clarabel and quadprog (:mod:`~geocbf_gym.control.qp.reference`)."""
 
-from geocbf_gym.control.qp.exact import ROW_TOL, metric_arrays, problem_hooks, solve, solve_batch
+from geocbf_gym.control.qp.exact import (
+    ROW_TOL,
+    STATUS_BAD_LIMIT,
+    STATUS_NONFINITE,
+    metric_arrays,
+    problem_hooks,
+    solve,
+    solve_batch,
+)
 from geocbf_gym.control.qp.problem import BatchQPResult, QPBatch, QPProblem, QPResult, box_labels
 from geocbf_gym.control.qp.reference import quadprog_arrays, solve_cvxpy, solve_quadprog
 
 __all__ = [
     "ROW_TOL",
+    "STATUS_BAD_LIMIT",
+    "STATUS_NONFINITE",
     "BatchQPResult",
     "QPBatch",
     "QPProblem",

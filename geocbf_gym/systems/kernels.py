@@ -1,0 +1,381 @@
+"""The compiled core: curves, the integrator and the env's step, written once as numba kernels.
+
+Every formula of the simulation exists here once, as a scalar kernel compiled by numba
+(``cache=True``: compiled on first use, then loaded from the on-disk cache).  A single env and a
+native vector env call the same kernels, the single env with a batch of one, so sub-env i of a
+vector env and a single env with the same seed follow the same bits by construction.
+
+**System kernels.**  A system (``systems/point_mass.py``, ...) supplies six compiled functions,
+all on a flat state ``x = [q (row-major), v]`` and the system's parameter array ``p``:
+
+=====================================  ==========================================================
+``derivative(x, u, p, out)``           ẋ = f(x, u) into ``out``
+``project(x, p)``                      moves x back onto the manifold, in place
+``rate_bound(x, u, duration, p)``      a bound on the angular speed the motion from x under the
+                                       held u reaches within ``duration`` (0: exact at any speed)
+``psi(x, c, p)``                       the configuration error Ψ(q, c), c a curve value
+``errors(x, c, c_rate, c_accel, p,     the configuration-error interface for a moving point:
+out)``                                 ``out = [Ψ, e_q, e_v, ė_q, drift, u_ff]``
+``input_transpose(x, w, p, out)``      Bᵀw for ė_v = B u + drift
+=====================================  ==========================================================
+
+with e_q = d₁Ψ, e_v the velocity error, ė_v = B u + drift, and u_ff the input that makes the
+point an exact trajectory (docs: the configuration-error interface, ``systems/base.py``).  The
+generic kernels below receive these functions as arguments; numba compiles one specialisation
+per system and caches it.  Nothing assumes 3 inputs or 3 velocity components: the sizes come
+from the arrays (``nv`` velocities, ``m`` inputs).
+
+**Curves** are parameter rows of ``CURVE_ROW`` numbers (``curves.py`` builds them): the kind
+code, then the kind's parameters.  :func:`sample_curve` evaluates any kind; a region is a row
+of ``REGION_ROW`` numbers: its centre curve, its radius curve, its sign s and an active flag
+(0 for an unused slot).
+
+**Calling a kernel from Python** through numba's dispatcher costs microseconds when arguments
+are functions (it types every argument on every call); :func:`bind` compiles a kernel once for
+a system's functions and returns its native entry point, which costs a fraction of that.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+
+__all__ = [
+    "CURVE_ROW",
+    "HARMONIC",
+    "MAX_SUBSTEPS",
+    "MAX_TURN_PER_SUBSTEP",
+    "REGION_ROW",
+    "ROTATION",
+    "SCALAR",
+    "SPHERICAL",
+    "STEP_NONFINITE",
+    "STEP_OK",
+    "STEP_TOO_FAST",
+    "advance",
+    "bind",
+    "errors_size",
+    "jit",
+    "observe",
+    "rewards",
+    "rk4_step",
+    "sample_curve",
+    "sample_scalar",
+    "step",
+    "substep_count",
+]
+
+#: The decorator of every kernel of the library: compiled without fast-math (IEEE semantics, so
+#: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
+jit = numba.njit(cache=True, fastmath=False)
+
+#: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
+#: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
+MAX_TURN_PER_SUBSTEP = 0.1
+#: Most RK4 substeps one control period may take.  A period that would need more (a body
+#: spinning faster than ``MAX_SUBSTEPS · MAX_TURN_PER_SUBSTEP / Δ`` rad/s, 5000 rad/s at
+#: Δ = 20 ms) is refused before integrating (``STEP_TOO_FAST``).
+MAX_SUBSTEPS = 1000
+
+# Curve kinds (the first entry of a curve row) and the row length.
+SCALAR, HARMONIC, SPHERICAL, ROTATION = 0, 1, 2, 3
+CURVE_ROW = 36
+#: A region row: centre curve, radius curve, sign s, active flag.
+REGION_ROW = 2 * CURVE_ROW + 2
+_SIGN = 2 * CURVE_ROW
+_ACTIVE = 2 * CURVE_ROW + 1
+# Scratch sizes for curve samples (a rotation's value has 9 entries, its rate 3).
+_VALUE = 16
+_RATE = 8
+
+
+@jit
+def errors_size(nv, m):
+    """Length of an ``errors`` output: Ψ, then e_q, e_v, ė_q, drift (nv each), then u_ff (m)."""
+    return 1 + 4 * nv + m
+
+
+# Status codes of a step, per env.
+STEP_OK, STEP_TOO_FAST, STEP_NONFINITE = 0, 1, 2
+
+
+# ----------------------------------------------------------------------------- curves
+@jit
+def sample_scalar(row, offset, t):
+    """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
+    parameters at ``row[offset:offset + 5]``."""
+    arg = row[offset + 3] * t + row[offset + 4]
+    s = row[offset + 2] * math.sin(arg)
+    value = row[offset] + row[offset + 1] * t + s
+    rate = row[offset + 1] + row[offset + 2] * row[offset + 3] * math.cos(arg)
+    return value, rate, -row[offset + 3] * row[offset + 3] * s
+
+
+@jit
+def _rotate(row, offset, x0, x1, x2, out, at):
+    """out[at:at+3] = F x for the 3×3 matrix F stored row-major at ``row[offset:]``."""
+    out[at] = row[offset] * x0 + row[offset + 1] * x1 + row[offset + 2] * x2
+    out[at + 1] = row[offset + 3] * x0 + row[offset + 4] * x1 + row[offset + 5] * x2
+    out[at + 2] = row[offset + 6] * x0 + row[offset + 7] * x1 + row[offset + 8] * x2
+
+
+@jit
+def sample_curve(row, t, value, rate, accel):
+    """Value, first and second derivative of the curve ``row`` at time t (module docstring).
+
+    Scalars write one entry of each; points of R³ and S² three (ambient derivatives); rotations
+    R_c row-major (nine) with the body rate Ω_c and Ω̇_c (three each)."""
+    kind = int(row[0])
+    if kind == SCALAR:
+        value[0], rate[0], accel[0] = sample_scalar(row, 1, t)
+    elif kind == HARMONIC:
+        # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
+        for k in range(3):
+            value[k], rate[k], accel[k] = sample_scalar(row, 1 + 5 * k, t)
+    elif kind == SPHERICAL:
+        # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
+        th, th_d, th_dd = sample_scalar(row, 1, t)
+        ph, ph_d, ph_dd = sample_scalar(row, 6, t)
+        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
+        a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
+        _rotate(row, 11, st * cp, st * sp, ct, value, 0)
+        _rotate(row, 11, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate, 0)
+        _rotate(
+            row,
+            11,
+            -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
+            -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
+            -ct * c - st * th_dd,
+            accel,
+            0,
+        )
+    else:
+        # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
+        th, th_d, th_dd = sample_scalar(row, 1, t)
+        s, c1 = math.sin(th), 1.0 - math.cos(th)
+        for k in range(9):
+            value[k] = row[6 + k] + s * row[15 + k] + c1 * row[24 + k]
+        for k in range(3):
+            rate[k] = th_d * row[33 + k]
+            accel[k] = th_dd * row[33 + k]
+
+
+# ----------------------------------------------------------------------------- integrator
+@jit
+def rk4_step(derivative, project, x, u, p, dt, k1, k2, k3, k4, stage):
+    """One classical Runge–Kutta step of ẋ = f(x, u) with u held, then the projection, in place.
+
+    RK4 leaves the manifold by O(dt⁵) per step; the projection removes that, so the drift stays
+    at rounding level however many steps are taken."""
+    n = x.shape[0]
+    half = 0.5 * dt
+    derivative(x, u, p, k1)
+    for j in range(n):
+        stage[j] = x[j] + half * k1[j]
+    derivative(stage, u, p, k2)
+    for j in range(n):
+        stage[j] = x[j] + half * k2[j]
+    derivative(stage, u, p, k3)
+    for j in range(n):
+        stage[j] = x[j] + dt * k3[j]
+    derivative(stage, u, p, k4)
+    sixth = dt / 6.0
+    for j in range(n):
+        x[j] = x[j] + sixth * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
+    project(x, p)
+
+
+@jit
+def substep_count(rate_bound, x, u, p, period, minimum):
+    """``max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ the system's rate bound over the
+    period, so that no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP``; −1 where
+    that would take more than ``MAX_SUBSTEPS`` (or the bound is not finite)."""
+    turn = rate_bound(x, u, period, p) * (period / MAX_TURN_PER_SUBSTEP)
+    if not turn <= MAX_SUBSTEPS:  # also catches NaN
+        return -1
+    return max(minimum, math.ceil(turn))
+
+
+@jit
+def _constraint(psi, x, region, t, p, value, rate, accel):
+    """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot)."""
+    if region[_ACTIVE] == 0.0:
+        return np.inf
+    sample_curve(region[:CURVE_ROW], t, value, rate, accel)
+    b = sample_scalar(region, CURVE_ROW + 1, t)[0]
+    return region[_SIGN] * (b - psi(x, value, p))
+
+
+@jit
+def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, period, minimum, stepping, g_min, status):
+    """One control period for every env i with ``stepping[i]``: X[i] advanced in place under the
+    held input U[i], g_min[i] the least g of each region over the substeps, status[i] a
+    ``STEP_*`` code.  An env that cannot be integrated (too fast, or the state or g became
+    non-finite) keeps its row: X[i] is written only when the whole period succeeded.
+
+    The substeps of env i are Δ/n_i with n_i from :func:`substep_count`; substep j ends at
+    t0 + jΔ/n_i, the last one exactly at the next control instant (steps[i] + 1)Δ."""
+    nx = X.shape[1]
+    k1, k2, k3, k4 = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
+    stage, x = np.empty(nx), np.empty(nx)
+    value, rate, accel = np.empty(_VALUE), np.empty(_RATE), np.empty(_RATE)
+    n_regions = regions.shape[1]
+    for i in range(X.shape[0]):
+        status[i] = STEP_OK
+        if not stepping[i]:
+            continue
+        n = substep_count(rate_bound, X[i], U[i], p, period, minimum)
+        if n < 0:
+            status[i] = STEP_TOO_FAST
+            continue
+        x[:] = X[i]
+        dt = period / n
+        t0 = steps[i] * period
+        t_next = (steps[i] + 1) * period
+        for k in range(n_regions):
+            g_min[i, k] = np.inf
+        for j in range(1, n + 1):
+            rk4_step(derivative, project, x, U[i], p, dt, k1, k2, k3, k4, stage)
+            t = t0 + j * dt if j < n else t_next
+            for k in range(n_regions):
+                g_min[i, k] = min(g_min[i, k], _constraint(psi, x, regions[i, k], t, p, value, rate, accel))
+        # A NaN compares False with everything, so a lost state would read as "no violation":
+        # one sum propagates any NaN or inf of the state or of an active g.
+        total = 0.0
+        for j in range(nx):
+            total += x[j]
+        for k in range(n_regions):
+            if regions[i, k, _ACTIVE] != 0.0:
+                total += g_min[i, k]
+        if not math.isfinite(total):
+            status[i] = STEP_NONFINITE
+            continue
+        X[i] = x
+
+
+@jit
+def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
+    """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
+    unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
+
+    Layout: x, the reference's value and rate, Ψ, e_q, e_v, per region slot c, ċ, b, ḃ, s, the
+    active flag and g (all zero in an unused slot), then t / horizon.  ``nv`` velocities and ``m``
+    inputs; the configuration has nx − nv entries, as do the curve values."""
+    nx = X.shape[1]
+    nc = nx - nv
+    value, rate, accel = np.empty(_VALUE), np.empty(_RATE), np.empty(_RATE)
+    n_regions = regions.shape[1]
+    out = np.empty(errors_size(nv, m))
+    for i in range(X.shape[0]):
+        x = X[i]
+        t = times[i]
+        row = obs[i]
+        at = 0
+        for j in range(nx):
+            row[at] = x[j]
+            at += 1
+        sample_curve(references[i], t, value, rate, accel)
+        for j in range(nc):
+            row[at] = value[j]
+            at += 1
+        for j in range(nv):
+            row[at] = rate[j]
+            at += 1
+        errors(x, value, rate, accel, p, out)
+        row[at] = out[0]
+        at += 1
+        ev_sq = 0.0
+        for j in range(nv):
+            row[at] = out[1 + j]  # e_q
+            row[at + nv] = out[1 + nv + j]  # e_v
+            ev_sq += out[1 + nv + j] * out[1 + nv + j]
+            at += 1
+        at += nv
+        tracking[i, 0] = out[0]
+        tracking[i, 1] = ev_sq
+        for k in range(n_regions):
+            region = regions[i, k]
+            if region[_ACTIVE] == 0.0:
+                g[i, k] = np.inf
+                row[at : at + nc + nv + 5] = 0.0
+                at += nc + nv + 5
+                continue
+            sample_curve(region[:CURVE_ROW], t, value, rate, accel)
+            b, b_rate, _ = sample_scalar(region, CURVE_ROW + 1, t)
+            g_k = region[_SIGN] * (b - psi(x, value, p))
+            g[i, k] = g_k
+            for j in range(nc):
+                row[at] = value[j]
+                at += 1
+            for j in range(nv):
+                row[at] = rate[j]
+                at += 1
+            row[at], row[at + 1], row[at + 2], row[at + 3], row[at + 4] = b, b_rate, region[_SIGN], 1.0, g_k
+            at += 5
+        row[at] = t / horizon[i]
+
+
+@jit
+def rewards(tracking, A, weights, period, out):
+    """The reward of every env: ``−(w_Ψ Ψ + w_v |e_v|² + w_a |a|²) Δ`` with (Ψ, |e_v|²) from
+    :func:`observe` and the action A[i] in [−1, 1]^m."""
+    for i in range(A.shape[0]):
+        a_sq = 0.0
+        for j in range(A.shape[1]):
+            a_sq += A[i, j] * A[i, j]
+        out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
+
+
+@jit
+def step(
+    derivative,
+    project,
+    rate_bound,
+    psi,
+    errors,
+    X,
+    U,
+    A,
+    p,
+    nv,
+    regions,
+    references,
+    steps,
+    period,
+    minimum,
+    horizon,
+    weights,
+    stepping,
+    g_min,
+    status,
+    obs,
+    g,
+    tracking,
+    reward,
+):
+    """A whole env step for every env: :func:`advance`, then :func:`observe` at the new times
+    and :func:`rewards` (an env that did not step is observed at its old time)."""
+    advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, period, minimum, stepping, g_min, status)
+    n = X.shape[0]
+    times = np.empty(n)
+    for i in range(n):
+        times[i] = (steps[i] + (1 if stepping[i] and status[i] == STEP_OK else 0)) * period
+    observe(errors, psi, X, p, nv, U.shape[1], regions, references, times, horizon, obs, g, tracking)
+    rewards(tracking, A, weights, period, reward)
+
+
+# ----------------------------------------------------------------------------- Python binding
+def bind(kernel, functions: tuple, example: tuple):
+    """``kernel`` with its leading function arguments fixed to ``functions``, compiled for the
+    types of ``example`` (the remaining arguments), as a fast callable (module docstring).
+
+    The kernel is compiled (or loaded from the cache) here, once; with ``NUMBA_DISABLE_JIT=1`` the
+    plain Python function is bound instead."""
+    if not isinstance(kernel, numba.core.registry.CPUDispatcher):
+        return functools.partial(kernel, *functions)
+    signature = tuple(numba.typeof(argument) for argument in (*functions, *example))
+    kernel.compile(signature)
+    return functools.partial(kernel.overloads[signature].entry_point, *functions)

@@ -1,0 +1,203 @@
+"""A fourth system defined entirely in this file — a point mass in R³ with a different mass per
+axis — run through the library's env, shield and vector shield without touching a library file.
+
+The system is its six kernels (docs: adding a system) and a :class:`ManifoldSystem` subclass;
+the env is a :class:`ManifoldSafetyEnv` subclass given a :class:`Scenario`.  The generic kernels
+(integrator, observation, CBF/CLF/energy rows, QP) are the library's, compiled for these
+functions.  The properties checked are the ones the three systems have: the error interface
+against finite differences, zero violations under an adversarial policy shielded (and many
+without the shield), and a vector env that is N single envs bit for bit.
+"""
+
+import gymnasium as gym
+import numba
+import numpy as np
+import pytest
+
+from geocbf_gym.control import Adversarial
+from geocbf_gym.envs import ManifoldSafetyEnv, ManifoldSafetyVectorEnv
+from geocbf_gym.envs.scenarios import Gains, Scenario
+from geocbf_gym.shields import CBFShield, VectorCBFShield
+from geocbf_gym.systems import HarmonicPoint, ManifoldSystem, SafetyRegion, ScalarCurve, SystemKernels
+
+from .test_error_kinematics import _derivatives, _rel_err
+
+
+# Kinetic energy ½ vᵀ diag(p) v, q̈ = u / p: Ψ = |q − c|², e_q = 2(q − c), e_v = q̇ − ċ,
+# ė_v = diag(p)⁻¹ u − c̈, u_ff = diag(p) c̈.
+@numba.njit
+def derivative(x, u, p, out):
+    for k in range(3):
+        out[k] = x[3 + k]
+        out[3 + k] = u[k] / p[k]
+
+
+@numba.njit
+def project(x, p):
+    pass
+
+
+@numba.njit
+def rate_bound(x, u, duration, p):
+    return 0.0
+
+
+@numba.njit
+def psi(x, c, p):
+    return (x[0] - c[0]) ** 2 + (x[1] - c[1]) ** 2 + (x[2] - c[2]) ** 2
+
+
+@numba.njit
+def errors(x, c, c_rate, c_accel, p, out):
+    out[0] = psi(x, c, p)
+    for k in range(3):
+        out[1 + k] = 2.0 * (x[k] - c[k])
+        out[4 + k] = x[3 + k] - c_rate[k]
+        out[7 + k] = 2.0 * (x[3 + k] - c_rate[k])
+        out[10 + k] = -c_accel[k]
+        out[13 + k] = p[k] * c_accel[k]
+
+
+@numba.njit
+def input_transpose(x, w, p, out):
+    for k in range(3):
+        out[k] = w[k] / p[k]
+
+
+class AnisotropicMass(ManifoldSystem):
+    manifold = "R3-anisotropic"
+    configuration_shape = (3,)
+    kernels = SystemKernels(derivative, project, rate_bound, psi, errors, input_transpose)
+
+    def __init__(self, masses=(1.0, 2.5, 6.0)) -> None:
+        self.parameters = np.array(masses, dtype=float)
+
+    @property
+    def metric(self):
+        return np.diag(self.parameters)
+
+    def manifold_drift(self, q, v):
+        return np.zeros(np.shape(q)[:-1])
+
+    def clf_weights(self, alpha, epsilon):
+        return (0.5 * alpha, 0.5 * epsilon)
+
+    def psi_to_distance(self, psi):
+        return np.sqrt(np.maximum(psi, 0.0))
+
+    def region_measure(self, b):
+        return 4.0 / 3.0 * np.pi * b**1.5
+
+    def random_configuration(self, rng, scale=1.0):
+        return scale * rng.uniform(-1, 1, 3)
+
+
+def scenario() -> Scenario:
+    return Scenario(
+        name="custom",
+        manifold=AnisotropicMass.manifold,
+        regions=(
+            SafetyRegion(HarmonicPoint.constant([0.0, 0.0, 0.0]), ScalarCurve(offset=2.5**2)),
+            SafetyRegion(
+                HarmonicPoint(
+                    offset=[0.0, 0.0, 0.5], amplitude=[0.6, 0.6, 0], frequency=[0.4, 0.4, 0], phase=[1.57, 0, 0]
+                ),
+                ScalarCurve.constant(0.5**2),
+                keep_out=True,
+            ),
+        ),
+        reference=HarmonicPoint(amplitude=[-1.5, 1.5, 0.5], frequency=[1.0, 1.0, 0.5], phase=[0, 1.57, 0]),
+        initial_configuration=np.array([1.5, 0.0, 0.0]),
+        initial_velocity=np.zeros(3),
+        horizon=10.0,
+        action_limit=30.0,
+        gains=Gains(alpha=10.0, epsilon=1.0, gamma=2.0, mu=10.0, kp=10.0, kd=8.0),
+    )
+
+
+class AnisotropicEnv(ManifoldSafetyEnv):
+    def _make_system(self):
+        return AnisotropicMass()
+
+
+class AnisotropicVectorEnv(ManifoldSafetyVectorEnv):
+    single_env_class = AnisotropicEnv
+
+
+# A new system has no shield defaults in the library: the shield is told its sampled-data margin
+# and energy cap (about 3 m/s for the heaviest axis).
+SHIELD = {"margin": 0.02, "energy_limit": 20.0}
+
+
+def test_the_error_interface_matches_finite_differences():
+    system = AnisotropicMass()
+    curve = scenario().reference
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q, v, u, t = rng.normal(size=3), rng.normal(size=3), 5 * rng.normal(size=3), float(rng.uniform(0, 5))
+        kin = system.error_kinematics(q, v, curve.sample(t))
+
+        def along(dt, q=q, v=v, u=u, t=t):
+            q1, v1 = system.step(q, v, u, dt)
+            moved = system.error_kinematics(q1, v1, curve.sample(t + dt))
+            return moved.psi, moved.e_q, moved.e_v
+
+        psi_dot, eq_dot, ev_dot = _derivatives(along)
+        assert _rel_err(psi_dot, kin.psi_dot) < 1e-6
+        assert _rel_err(eq_dot, kin.e_q_dot) < 1e-6
+        assert _rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6
+        np.testing.assert_allclose(kin.input_matrix @ kin.feedforward + kin.drift, 0.0, atol=1e-12)
+
+
+def _violations(env, steps=1000):
+    env.reset(seed=0)
+    policy = Adversarial(0)
+    violations = infeasible = 0
+    for _ in range(steps):
+        *_, terminated, truncated, info = env.step(policy(env.unwrapped))
+        violations += info["violation"]
+        infeasible += not info.get("shield", {"feasible": True})["feasible"]
+        if terminated or truncated:
+            env.reset()
+    return violations, infeasible
+
+
+def test_the_shield_keeps_the_new_system_safe_and_the_raw_env_is_not():
+    shielded = CBFShield(gym.wrappers.PassiveEnvChecker(AnisotropicEnv(scenario())), **SHIELD)
+    assert _violations(shielded) == (0, 0)
+    violations, _ = _violations(AnisotropicEnv(scenario()))
+    assert violations > 100
+
+
+def test_the_vector_env_and_shield_are_single_envs_bit_for_bit():
+    n, steps = 4, 120
+    envs = VectorCBFShield(AnisotropicVectorEnv(n, scenario()), **SHIELD)
+    singles = [CBFShield(AnisotropicEnv(scenario()), **SHIELD) for _ in range(n)]
+    obs, _ = envs.reset(seed=0)
+    for i, single in enumerate(singles):
+        np.testing.assert_array_equal(single.reset(seed=i)[0], obs[i])
+    rng = np.random.default_rng(1)
+    violations = 0
+    for _ in range(steps):
+        actions = rng.uniform(-1, 1, (n, 3))
+        obs, reward, _, _, info = envs.step(actions)
+        violations += int(info["violation"].sum())
+        for i, single in enumerate(singles):
+            single_obs, single_reward, _, _, single_info = single.step(actions[i])
+            np.testing.assert_array_equal(single_obs, obs[i])
+            assert single_reward == reward[i]
+            np.testing.assert_array_equal(single_info["shield"]["u_safe"], info["shield"]["u_safe"][i])
+    assert violations == 0
+
+
+@pytest.mark.parametrize("checker", ["gymnasium", "sb3"])
+def test_check_env_passes(checker):
+    env = CBFShield(AnisotropicEnv(scenario()), **SHIELD)
+    if checker == "gymnasium":
+        from gymnasium.utils.env_checker import check_env
+
+        check_env(env, skip_render_check=True)
+    else:
+        from stable_baselines3.common.env_checker import check_env
+
+        check_env(env, warn=True)
