@@ -201,7 +201,8 @@ def substep_count(rate_bound, x, u, p, period, minimum):
 
 @jit
 def _constraint(psi, x, region, t, p, value, rate, accel):
-    """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot)."""
+    """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot); the centre's sample
+    at t is left in ``value``, ``rate``, ``accel``."""
     if region[_ACTIVE] == 0.0:
         return np.inf
     sample_curve(region[:CURVE_ROW], t, value, rate, accel)
@@ -257,6 +258,16 @@ def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, perio
 
 
 @jit
+def _write_point(row, at, value, rate, nc, nv):
+    """A moving point's value (nc entries) and rate (nv) into ``row`` from ``at``; the next index."""
+    for j in range(nc):
+        row[at + j] = value[j]
+    for j in range(nv):
+        row[at + nc + j] = rate[j]
+    return at + nc + nv
+
+
+@jit
 def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
     """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
     unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
@@ -278,12 +289,7 @@ def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, 
             row[at] = x[j]
             at += 1
         sample_curve(references[i], t, value, rate, accel)
-        for j in range(nc):
-            row[at] = value[j]
-            at += 1
-        for j in range(nv):
-            row[at] = rate[j]
-            at += 1
+        at = _write_point(row, at, value, rate, nc, nv)
         errors(x, value, rate, accel, p, out)
         row[at] = out[0]
         at += 1
@@ -303,16 +309,10 @@ def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, 
                 row[at : at + nc + nv + 5] = 0.0
                 at += nc + nv + 5
                 continue
-            sample_curve(region[:CURVE_ROW], t, value, rate, accel)
+            g_k = _constraint(psi, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
             b, b_rate, _ = sample_scalar(region, CURVE_ROW + 1, t)
-            g_k = region[_SIGN] * (b - psi(x, value, p))
             g[i, k] = g_k
-            for j in range(nc):
-                row[at] = value[j]
-                at += 1
-            for j in range(nv):
-                row[at] = rate[j]
-                at += 1
+            at = _write_point(row, at, value, rate, nc, nv)
             row[at], row[at + 1], row[at + 2], row[at + 3], row[at + 4] = b, b_rate, region[_SIGN], 1.0, g_k
             at += 5
         row[at] = t / horizon[i]
