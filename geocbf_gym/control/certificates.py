@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.kernels import generic, jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
@@ -86,7 +86,7 @@ def _dot(a, a_at, b, b_at, n):
     return s
 
 
-@jit
+@generic
 def barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, work, phi0):
     """``(g, ġ, h, φ1)`` of one region row at time t, with φ0 written into ``phi0`` (m,).
 
@@ -109,7 +109,7 @@ def barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, wo
     return g, g_dot, gamma * g + g_dot, phi1
 
 
-@jit
+@generic
 def lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward):
     """``(V, ψ1)`` of the CLF for the reference curve row at time t, with ψ0 and the
     reference's u_ff written into ``psi0`` and ``feedforward`` (m,)."""
@@ -132,7 +132,7 @@ def lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c
     return V, psi1
 
 
-@jit
+@generic
 def energy_row(errors, input_transpose, x, p, metric, out, work, gradient):
     """``(E, b)`` of the kinetic energy E = ½vᵀMv, Ė = a·u + b, with a = BᵀMv written into
     ``gradient`` (m,)."""
@@ -152,7 +152,7 @@ def energy_row(errors, input_transpose, x, p, metric, out, work, gradient):
     return 0.5 * energy, free
 
 
-@jit
+@generic
 def _barrier_rows_of(errors, input_transpose, x, p, regions, t, gamma, margin, nv, g, g_dot, h, phi0, phi1):
     out = np.empty(kernels.errors_size(nv, phi0.shape[1]))
     work = np.empty(nv)
@@ -162,14 +162,14 @@ def _barrier_rows_of(errors, input_transpose, x, p, regions, t, gamma, margin, n
         )
 
 
-@jit
+@generic
 def _energy_row_of(errors, input_transpose, x, p, metric, gradient):
     out = np.empty(kernels.errors_size(metric.shape[0], gradient.shape[0]))
     work = np.empty(metric.shape[0])
     return energy_row(errors, input_transpose, x, p, metric, out, work, gradient)
 
 
-@jit
+@generic
 def _lyapunov_row_of(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, psi0, feedforward):
     out = np.empty(kernels.errors_size(metric.shape[0], psi0.shape[0]))
     work = np.empty(metric.shape[0])

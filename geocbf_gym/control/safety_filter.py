@@ -36,7 +36,7 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
 from geocbf_gym.control.qp.exact import solve_instance
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.kernels import generic
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = ["BACKENDS", "FilterBatch", "FilterResult", "SafetyFilter", "shield_kernel"]
@@ -47,7 +47,7 @@ BACKENDS = ("active-set", "cvxpy")
 _GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
 
 
-@jit
+@generic
 def shield_kernel(
     errors,
     input_transpose,

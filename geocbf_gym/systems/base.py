@@ -41,7 +41,7 @@ import numpy as np
 
 from geocbf_gym.systems import kernels
 from geocbf_gym.systems.curves import PointSample
-from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, jit
+from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, generic
 
 __all__ = [
     "MAX_SUBSTEPS",
@@ -111,19 +111,19 @@ class ErrorKinematics:
 
 # ----------------------------------------------------------------------------- batch loops
 # What the Python methods below run: one system kernel per row of a batch.
-@jit
+@generic
 def _derivative_rows(derivative, X, U, p, out):
     for i in range(X.shape[0]):
         derivative(X[i], U[i], p, out[i])
 
 
-@jit
+@generic
 def _project_rows(project, X, p):
     for i in range(X.shape[0]):
         project(X[i], p)
 
 
-@jit
+@generic
 def _step_rows(derivative, project, X, U, p, dt):
     nx = X.shape[1]
     k1, k2, k3, k4, stage = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
@@ -131,25 +131,25 @@ def _step_rows(derivative, project, X, U, p, dt):
         kernels.rk4_step(derivative, project, X[i], U[i], p, dt[i], k1, k2, k3, k4, stage)
 
 
-@jit
+@generic
 def _psi_rows(psi, X, C, p, out):
     for i in range(X.shape[0]):
         out[i] = psi(X[i], C[i], p)
 
 
-@jit
+@generic
 def _errors_rows(errors, X, C, C_rate, C_accel, p, out):
     for i in range(X.shape[0]):
         errors(X[i], C[i], C_rate[i], C_accel[i], p, out[i])
 
 
-@jit
+@generic
 def _input_transpose_rows(input_transpose, X, W, p, out):
     for i in range(X.shape[0]):
         input_transpose(X[i], W[i], p, out[i])
 
 
-@jit
+@generic
 def _substeps_rows(rate_bound, X, U, p, period, minimum, turn, out):
     for i in range(X.shape[0]):
         turn[i] = rate_bound(X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)

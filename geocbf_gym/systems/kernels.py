@@ -30,6 +30,10 @@ code, then the kind's parameters.  :func:`sample_curve` evaluates any kind; a re
 of ``REGION_ROW`` numbers: its centre curve, its radius curve, its sign s and an active flag
 (0 for an unused slot).
 
+**Caching.**  Kernels without function arguments (curves, the systems' kernels, the QP) are
+cached on disk (``jit``); the generic ones are compiled once per process (``generic``: numba's
+cache does not find a kernel again whose arguments are functions).
+
 **Calling a kernel from Python** through numba's dispatcher costs microseconds when arguments
 are functions (it types every argument on every call); :func:`bind` compiles a kernel once for
 a system's functions and returns its native entry point, which costs a fraction of that.
@@ -58,6 +62,7 @@ __all__ = [
     "advance",
     "bind",
     "errors_size",
+    "generic",
     "jit",
     "observe",
     "rewards",
@@ -68,9 +73,15 @@ __all__ = [
     "substep_count",
 ]
 
-#: The decorator of every kernel of the library: compiled without fast-math (IEEE semantics, so
-#: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
+#: The decorator of the library's kernels that take no function arguments: compiled without
+#: fast-math (IEEE semantics, so NaN checks work and results do not depend on the machine's vector
+#: width) and cached on disk.
 jit = numba.njit(cache=True, fastmath=False)
+#: The decorator of the generic kernels, which receive a system's kernels as arguments: the same,
+#: but not cached.  numba 0.68 keys a function-typed argument by the function object's address,
+#: so such a kernel misses the on-disk cache in every new process and would add a new cache file
+#: each time; it is compiled once per process instead (measured in the benchmark's start-up).
+generic = numba.njit(cache=False, fastmath=False)
 
 #: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
 #: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
@@ -164,7 +175,7 @@ def sample_curve(row, t, value, rate, accel):
 
 
 # ----------------------------------------------------------------------------- integrator
-@jit
+@generic
 def rk4_step(derivative, project, x, u, p, dt, k1, k2, k3, k4, stage):
     """One classical Runge–Kutta step of ẋ = f(x, u) with u held, then the projection, in place.
 
@@ -188,7 +199,7 @@ def rk4_step(derivative, project, x, u, p, dt, k1, k2, k3, k4, stage):
     project(x, p)
 
 
-@jit
+@generic
 def substep_count(rate_bound, x, u, p, period, minimum):
     """``max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ the system's rate bound over the
     period, so that no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP``; −1 where
@@ -199,7 +210,7 @@ def substep_count(rate_bound, x, u, p, period, minimum):
     return max(minimum, math.ceil(turn))
 
 
-@jit
+@generic
 def _constraint(psi, x, region, t, p, value, rate, accel):
     """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot); the centre's sample
     at t is left in ``value``, ``rate``, ``accel``."""
@@ -210,7 +221,7 @@ def _constraint(psi, x, region, t, p, value, rate, accel):
     return region[_SIGN] * (b - psi(x, value, p))
 
 
-@jit
+@generic
 def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, period, minimum, stepping, g_min, status):
     """One control period for every env i with ``stepping[i]``: X[i] advanced in place under the
     held input U[i], g_min[i] the least g of each region over the substeps, status[i] a
@@ -267,7 +278,7 @@ def _write_point(row, at, value, rate, nc, nv):
     return at + nc + nv
 
 
-@jit
+@generic
 def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
     """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
     unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
@@ -329,7 +340,7 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@jit
+@generic
 def step(
     derivative,
     project,
