@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import generic, jit
+from geocbf_gym.systems.kernels import jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
@@ -86,36 +86,35 @@ def _dot(a, a_at, b, b_at, n):
     return s
 
 
-@generic
-def barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, work, phi0):
+@jit
+def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, rate, accel):
     """``(g, ġ, h, φ1)`` of one region row at time t, with φ0 written into ``phi0`` (m,).
 
-    ``out`` is an errors buffer (``kernels.errors_size``), ``work`` a scratch vector of nv."""
-    value, rate, accel = np.empty(16), np.empty(8), np.empty(8)
+    Scratch: ``out`` an errors buffer (``kernels.errors_size``), ``work`` a vector of nv, and
+    ``value``, ``rate``, ``accel`` curve-sample buffers (``kernels.sample_buffers``)."""
     kernels.sample_curve(region[: kernels.CURVE_ROW], t, value, rate, accel)
     b, b_dot, b_ddot = kernels.sample_scalar(region, kernels.CURVE_ROW + 1, t)
     s = region[2 * kernels.CURVE_ROW]
-    errors(x, value, rate, accel, p, out)
+    kernels.errors_of(system, x, value, rate, accel, p, out)
     nv = work.shape[0]
     eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
     g = s * (b - out[0]) - margin
     g_dot = s * (b_dot - _dot(out, eq, out, ev, nv))
     for j in range(nv):
         work[j] = out[eq + j]
-    input_transpose(x, work, p, phi0)
+    kernels.input_transpose_of(system, x, work, p, phi0)
     for j in range(phi0.shape[0]):
         phi0[j] = -s * phi0[j]
     phi1 = gamma * g_dot + s * (b_ddot - _dot(out, eqd, out, ev, nv) - _dot(out, eq, out, drift, nv))
     return g, g_dot, gamma * g + g_dot, phi1
 
 
-@generic
-def lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward):
+@jit
+def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward, value, rate, accel):
     """``(V, ψ1)`` of the CLF for the reference curve row at time t, with ψ0 and the
-    reference's u_ff written into ``psi0`` and ``feedforward`` (m,)."""
-    value, rate, accel = np.empty(16), np.empty(8), np.empty(8)
+    reference's u_ff written into ``psi0`` and ``feedforward`` (m,); scratch as :func:`barrier_row`."""
     kernels.sample_curve(reference, t, value, rate, accel)
-    errors(x, value, rate, accel, p, out)
+    kernels.errors_of(system, x, value, rate, accel, p, out)
     nv = work.shape[0]
     m = psi0.shape[0]
     eq, ev, eqd, drift, uff = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv
@@ -126,54 +125,60 @@ def lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c
         energy += metric[j] * out[ev + j] * out[ev + j]
     V = a_psi * out[0] + 0.5 * energy + a_c * psi_dot
     psi1 = a_psi * psi_dot + _dot(work, 0, out, drift, nv) + a_c * _dot(out, eqd, out, ev, nv)
-    input_transpose(x, work, p, psi0)
+    kernels.input_transpose_of(system, x, work, p, psi0)
     for j in range(m):
         feedforward[j] = out[uff + j]
     return V, psi1
 
 
-@generic
-def energy_row(errors, input_transpose, x, p, metric, out, work, gradient):
+@jit
+def energy_row(system, x, p, metric, out, work, gradient, value, still):
     """``(E, b)`` of the kinetic energy E = ½vᵀMv, Ė = a·u + b, with a = BᵀMv written into
-    ``gradient`` (m,)."""
+    ``gradient`` (m,).  Scratch: ``out``, ``work`` as :func:`barrier_row`, ``value`` a curve-value
+    buffer and ``still`` a zero rate buffer (``kernels.sample_buffers``, the rate zeroed)."""
     nv = work.shape[0]
     nc = x.shape[0] - nv
-    value, still = np.empty(16), np.zeros(8)
+    still[:] = 0.0
     for j in range(nc):
         value[j] = x[j]
-    errors(x, value, still, still, p, out)
+    kernels.errors_of(system, x, value, still, still, p, out)
     energy = 0.0
     free = 0.0
     for j in range(nv):
         work[j] = metric[j] * x[nc + j]
         energy += work[j] * x[nc + j]
         free += work[j] * out[1 + 3 * nv + j]
-    input_transpose(x, work, p, gradient)
+    kernels.input_transpose_of(system, x, work, p, gradient)
     return 0.5 * energy, free
 
 
-@generic
-def _barrier_rows_of(errors, input_transpose, x, p, regions, t, gamma, margin, nv, g, g_dot, h, phi0, phi1):
+@jit
+def _barrier_rows_of(system, x, p, regions, t, gamma, margin, nv, g, g_dot, h, phi0, phi1):
     out = np.empty(kernels.errors_size(nv, phi0.shape[1]))
     work = np.empty(nv)
+    value, rate, accel = kernels.sample_buffers()
     for k in range(regions.shape[0]):
         g[k], g_dot[k], h[k], phi1[k] = barrier_row(
-            errors, input_transpose, x, p, regions[k], t, gamma, margin, out, work, phi0[k]
+            system, x, p, regions[k], t, gamma, margin, out, work, phi0[k], value, rate, accel
         )
 
 
-@generic
-def _energy_row_of(errors, input_transpose, x, p, metric, gradient):
+@jit
+def _energy_row_of(system, x, p, metric, gradient):
     out = np.empty(kernels.errors_size(metric.shape[0], gradient.shape[0]))
     work = np.empty(metric.shape[0])
-    return energy_row(errors, input_transpose, x, p, metric, out, work, gradient)
+    value, still, _ = kernels.sample_buffers()
+    return energy_row(system, x, p, metric, out, work, gradient, value, still)
 
 
-@generic
-def _lyapunov_row_of(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, psi0, feedforward):
+@jit
+def _lyapunov_row_of(system, x, p, metric, reference, t, a_psi, a_c, psi0, feedforward):
     out = np.empty(kernels.errors_size(metric.shape[0], psi0.shape[0]))
     work = np.empty(metric.shape[0])
-    return lyapunov_row(errors, input_transpose, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward)
+    value, rate, accel = kernels.sample_buffers()
+    return lyapunov_row(
+        system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward, value, rate, accel
+    )
 
 
 # ----------------------------------------------------------------------------- Python
@@ -194,7 +199,7 @@ def barrier_rows(
     phi0 = np.empty((k, m))
     args = (x, system.parameters, rows, float(t), float(gamma), float(margin), system.velocity_dim)
     args += (g, g_dot, h, phi0, phi1)
-    system.bound(_barrier_rows_of, ("errors", "input_transpose"), *args)(*args)
+    system.bound(_barrier_rows_of, *args)(*args)
     return BarrierRows(g=g, g_dot=g_dot, h=h, phi0=phi0, phi1=phi1)
 
 
@@ -207,7 +212,7 @@ def lyapunov_rows(
     psi0, feedforward = np.empty(system.input_dim), np.empty(system.input_dim)
     args = (x, system.parameters, system.metric_diagonal, reference.row, float(t), float(a_psi), float(a_c))
     args += (psi0, feedforward)
-    V, psi1 = system.bound(_lyapunov_row_of, ("errors", "input_transpose"), *args)(*args)
+    V, psi1 = system.bound(_lyapunov_row_of, *args)(*args)
     return LyapunovRow(V=float(V), psi0=psi0, psi1=float(psi1), feedforward=feedforward)
 
 
@@ -216,5 +221,5 @@ def energy_rows(system: ManifoldSystem, q: np.ndarray, v: np.ndarray) -> tuple[f
     x = system.flatten_state(q, v)
     gradient = np.empty(system.input_dim)
     args = (x, system.parameters, system.metric_diagonal, gradient)
-    E, b = system.bound(_energy_row_of, ("errors", "input_transpose"), *args)(*args)
+    E, b = system.bound(_energy_row_of, *args)(*args)
     return float(E), gradient, float(b)

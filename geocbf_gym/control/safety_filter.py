@@ -27,6 +27,7 @@ CBF-CLF-QP has none.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -36,7 +37,7 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
 from geocbf_gym.control.qp.exact import solve_instance
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import generic
+from geocbf_gym.systems.kernels import jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = ["BACKENDS", "FilterBatch", "FilterResult", "SafetyFilter", "shield_kernel"]
@@ -47,10 +48,9 @@ BACKENDS = ("active-set", "cvxpy")
 _GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
 
 
-@generic
+@jit
 def shield_kernel(
-    errors,
-    input_transpose,
+    system,
     X,
     p,
     metric,
@@ -94,6 +94,7 @@ def shield_kernel(
     k = regions.shape[1]
     out = np.empty(kernels.errors_size(nv, m))
     work = np.empty(nv)
+    value, rate, accel = kernels.sample_buffers()
     gamma, mu, kappa, margin = settings[_GAMMA], settings[_MU], settings[_KAPPA], settings[_MARGIN]
     for i in range(n):
         x = X[i]
@@ -107,14 +108,14 @@ def shield_kernel(
                 cbf_a[i, slot] = 0.0
                 continue
             row = cbf_a[i, slot]
-            _, _, h_i, phi1 = barrier_row(errors, input_transpose, x, p, region, t, gamma, margin, out, work, row)
+            _, _, h_i, phi1 = barrier_row(system, x, p, region, t, gamma, margin, out, work, row, value, rate, accel)
             present[i, slot] = True
             h[i, slot] = h_i
             cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i
         present[i, k] = use_energy
         if use_energy:
             # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
-            E, free = energy_row(errors, input_transpose, x, p, metric, out, work, cbf_a[i, k])
+            E, free = energy_row(system, x, p, metric, out, work, cbf_a[i, k], value, rate)
             for j in range(m):
                 cbf_a[i, k, j] = -cbf_a[i, k, j]
             cbf_b[i, k] = settings[_E_RATE] * (settings[_E_MAX] - E) - free
@@ -123,8 +124,7 @@ def shield_kernel(
             cbf_b[i, k] = 0.0
         if use_clf or not proposed[i]:
             V[i], psi1 = lyapunov_row(
-                errors,
-                input_transpose,
+                system,
                 x,
                 p,
                 metric,
@@ -136,6 +136,9 @@ def shield_kernel(
                 work,
                 clf_a[i],
                 feedforward[i],
+                value,
+                rate,
+                accel,
             )
             clf_b[i] = psi1 + settings[_ETA] * V[i]
         else:
@@ -169,8 +172,9 @@ class FilterBatch:
     """The arrays of :func:`shield_kernel` for N states with K region slots: the inputs the caller
     fills (``X`` (N, state_size), ``regions`` (N, K, REGION_ROW), ``references`` (N, CURVE_ROW),
     ``times`` (N,), ``u_proposed`` (N, m), ``proposed`` (N,) bool, ``limit`` (N,)) and the outputs
-    of the last :meth:`SafetyFilter.run`.  A caller may replace an input array by another of the
-    same type and shape (the vector shield passes the vector env's region rows, a read-only view)."""
+    of the last :meth:`SafetyFilter.run`.  A caller fills the inputs in place, or replaces them by
+    other arrays of the same type and shape with :meth:`replace` (the vector shield passes the
+    vector env's region rows, a read-only view, not a copy)."""
 
     def __init__(self, system: ManifoldSystem, n: int, slots: int, use_clf: bool, use_energy: bool) -> None:
         m = system.input_dim
@@ -201,7 +205,14 @@ class FilterBatch:
         self.slack = np.zeros(n)
         self.residual = np.zeros(n)
         self.iterations = np.zeros(n, dtype=np.int64)
-        self.kernel = None  # the compiled shield kernel, bound at the first run
+        self.call = None  # the compiled shield kernel bound to these arrays (SafetyFilter.run)
+        self.call_filter = None
+
+    def replace(self, **inputs: np.ndarray) -> None:
+        """Replace input arrays by others of the same type and shape (e.g. ``X=``, ``regions=``)."""
+        for name, array in inputs.items():
+            setattr(self, name, array)
+        self.call = None
 
     def problem(self, i: int, H, slack_weight: float, use_clf: bool) -> qp.QPProblem:
         """The QP instance of state i of the last call (its present rows only)."""
@@ -339,6 +350,19 @@ class SafetyFilter:
         returns the seconds the solve took.
 
         Raises ValueError for data with no answer (a non-finite state gives non-finite rows)."""
+        call = batch.call
+        if call is None or batch.call_filter is not self:
+            call = self._bind(batch)
+        start = time.perf_counter()
+        call()
+        elapsed = time.perf_counter() - start
+        if self.backend == "cvxpy" or qp.problem_hooks or batch.status.min() < 0:
+            self._after_kernel(batch)
+        return elapsed
+
+    def _bind(self, batch: FilterBatch):
+        """The compiled shield kernel with every argument fixed to ``batch``'s arrays and this
+        filter's settings (kept on the batch until its arrays are replaced: ``FilterBatch.replace``)."""
         H, T, identity = self._metric
         args = (
             batch.X,
@@ -372,14 +396,9 @@ class SafetyFilter:
             batch.residual,
             batch.iterations,
         )
-        if batch.kernel is None:  # bound once per batch, for the types of its arrays
-            batch.kernel = self.system.bound(shield_kernel, ("errors", "input_transpose"), *args)
-        start = time.perf_counter()
-        batch.kernel(*args)
-        elapsed = time.perf_counter() - start
-        if self.backend == "cvxpy" or qp.problem_hooks or np.any(batch.status < 0):
-            self._after_kernel(batch)
-        return elapsed
+        batch.call = functools.partial(self.system.bound(shield_kernel, *args), *args)
+        batch.call_filter = self
+        return batch.call
 
     def _after_kernel(self, batch: FilterBatch) -> None:
         """What a plain shield step does not need: errors for data with no answer, the cvxpy

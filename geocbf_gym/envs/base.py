@@ -94,9 +94,12 @@ def validated_action_array(action, shape: tuple[int, ...], what: str = "action")
     """``action`` as a float array of ``shape``, finite, from a real numeric (integer or float) input.
 
     Complex (the imaginary part would be dropped), boolean, string and object inputs are rejected."""
-    if isinstance(action, np.ndarray) and action.dtype.kind == "f" and action.shape == shape:
-        a = action.astype(float)  # the common case (a policy's float array), checked in one sum
-        if math.isfinite(a.sum()):
+    if isinstance(action, np.ndarray) and action.dtype.kind == "f" and action.shape == shape and action.ndim == 1:
+        # The common case (a policy's float vector), checked in one Python sum: a NaN or inf makes
+        # it non-finite, and so may an overflow of large finite entries, which the full check
+        # below then accepts.
+        a = action.astype(float)
+        if math.isfinite(sum(a.tolist())):
             return a
     try:
         if action is None:  # np.asarray would make an object array
@@ -143,17 +146,9 @@ class EnvKernels:
         self.tracking = np.zeros((n, 2))
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
-        p, nv = system.parameters, system.velocity_dim
-        self._step = system.bound(
-            kernels.step,
-            ("derivative", "project", "rate_bound", "psi", "errors"),
-            *self._step_arguments(0.02, 1),
-        )
-        self._advance = system.bound(
-            kernels.advance, ("derivative", "project", "rate_bound", "psi"), *self._advance_arguments(0.02, 1)
-        )
-        self._observe = system.bound(kernels.observe, ("errors", "psi"), *self._observe_arguments())
-        self._p, self._nv = p, nv
+        self._step = system.bound(kernels.step, *self._step_arguments(0.02, 1))
+        self._advance = system.bound(kernels.advance, *self._advance_arguments(0.02, 1))
+        self._observe = system.bound(kernels.observe, *self._observe_arguments())
 
     def _step_arguments(self, period: float, minimum: int) -> tuple:
         system = self.system
@@ -492,4 +487,4 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def _validated_action(self, action) -> np.ndarray:
         a = validated_action_array(action, self.action_space.shape)
         # Finite actions outside [-1, 1] are clipped, as Box-action envs conventionally do.
-        return np.clip(a, -1.0, 1.0)
+        return np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's Python wrapper costs more than the work

@@ -159,6 +159,11 @@ def require_unit_box(space, shield: str, inputs: int) -> None:
         raise TypeError(f"{shield} expects the Box(-1, 1, ({inputs},)) action space of the geocbf envs, got {space}")
 
 
+def _active_labels(labels: tuple[str, ...], flags: list[bool]) -> tuple[str, ...]:
+    """The labels of the active rows (most steps have none)."""
+    return tuple(label for label, on in zip(labels, flags) if on) if True in flags else ()
+
+
 class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Safety shield for the geocbf envs (see the module docstring).
 
@@ -264,7 +269,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         a = validated_action_array(action, self.env.action_space.shape, "proposed action")
         model = self.env.unwrapped
         limit = model.action_limit
-        u_proposed = limit * np.clip(a, -1.0, 1.0)
+        u_proposed = limit * np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's wrapper costs more than the work
         batch = self._batch
         batch.X[0] = model.state_flat if hasattr(model, "state_flat") else model.system.flatten_state(*model.state)
         batch.times[0] = model.time
@@ -281,11 +286,11 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "correction": correction,
             "slack": float(batch.slack[0]),
             "feasible": bool(batch.status[0] == 1),
-            "active": tuple(label for label, on in zip(batch.labels, batch.active[0].tolist()) if on),
+            "active": _active_labels(batch.labels, batch.active[0].tolist()),
             "h": batch.h[0].copy(),
             "kkt_residual": float(batch.residual[0]),
         }
-        return np.clip(u_safe / limit, -1.0, 1.0), report
+        return np.minimum(np.maximum(u_safe / limit, -1.0), 1.0), report
 
     def step(self, action):
         safe_action, report = self.shield(action)

@@ -133,12 +133,14 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         limit = model.action_limit
         u_proposed = limit[:, None] * np.clip(a, -1.0, 1.0)
         batch = self._batch
-        batch.X = model.state_flat
-        batch.regions = model.region_rows  # the env's rows (a read-only view), not a copy
-        batch.references = model.reference_rows
-        batch.times = model.time
-        batch.u_proposed = u_proposed
-        batch.limit = limit
+        batch.replace(  # the env's rows (read-only views), not copies
+            X=model.state_flat,
+            regions=model.region_rows,
+            references=model.reference_rows,
+            times=model.time,
+            u_proposed=u_proposed,
+            limit=limit,
+        )
         self.total_solve_seconds += self._filter.run(batch)
         u_safe = batch.u.copy()
         correction = np.sqrt(np.sum((u_safe - u_proposed) ** 2, axis=1))

@@ -34,14 +34,30 @@ array (N, state_size).  Closed-form numpy statements of the same formulas live i
 from __future__ import annotations
 
 import abc
+import hashlib
+import inspect
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from geocbf_gym.systems import kernels
 from geocbf_gym.systems.curves import PointSample
-from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, generic
+from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, jit
+
+# The library's files whose kernels a generic kernel compiled for a system may contain.
+_PACKAGE = Path(__file__).resolve().parents[1]
+_KERNEL_SOURCES = tuple(
+    str(_PACKAGE / name)
+    for name in (
+        "systems/kernels.py",
+        "systems/base.py",
+        "control/certificates.py",
+        "control/safety_filter.py",
+        "control/qp/exact.py",
+    )
+)
 
 __all__ = [
     "MAX_SUBSTEPS",
@@ -111,49 +127,49 @@ class ErrorKinematics:
 
 # ----------------------------------------------------------------------------- batch loops
 # What the Python methods below run: one system kernel per row of a batch.
-@generic
-def _derivative_rows(derivative, X, U, p, out):
+@jit
+def _derivative_rows(system, X, U, p, out):
     for i in range(X.shape[0]):
-        derivative(X[i], U[i], p, out[i])
+        kernels.derivative_of(system, X[i], U[i], p, out[i])
 
 
-@generic
-def _project_rows(project, X, p):
+@jit
+def _project_rows(system, X, p):
     for i in range(X.shape[0]):
-        project(X[i], p)
+        kernels.project_of(system, X[i], p)
 
 
-@generic
-def _step_rows(derivative, project, X, U, p, dt):
+@jit
+def _step_rows(system, X, U, p, dt):
     nx = X.shape[1]
     k1, k2, k3, k4, stage = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
     for i in range(X.shape[0]):
-        kernels.rk4_step(derivative, project, X[i], U[i], p, dt[i], k1, k2, k3, k4, stage)
+        kernels.rk4_step(system, X[i], U[i], p, dt[i], k1, k2, k3, k4, stage)
 
 
-@generic
-def _psi_rows(psi, X, C, p, out):
+@jit
+def _psi_rows(system, X, C, p, out):
     for i in range(X.shape[0]):
-        out[i] = psi(X[i], C[i], p)
+        out[i] = kernels.psi_of(system, X[i], C[i], p)
 
 
-@generic
-def _errors_rows(errors, X, C, C_rate, C_accel, p, out):
+@jit
+def _errors_rows(system, X, C, C_rate, C_accel, p, out):
     for i in range(X.shape[0]):
-        errors(X[i], C[i], C_rate[i], C_accel[i], p, out[i])
+        kernels.errors_of(system, X[i], C[i], C_rate[i], C_accel[i], p, out[i])
 
 
-@generic
-def _input_transpose_rows(input_transpose, X, W, p, out):
+@jit
+def _input_transpose_rows(system, X, W, p, out):
     for i in range(X.shape[0]):
-        input_transpose(X[i], W[i], p, out[i])
+        kernels.input_transpose_of(system, X[i], W[i], p, out[i])
 
 
-@generic
-def _substeps_rows(rate_bound, X, U, p, period, minimum, turn, out):
+@jit
+def _substeps_rows(system, X, U, p, period, minimum, turn, out):
     for i in range(X.shape[0]):
-        turn[i] = rate_bound(X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)
-        out[i] = kernels.substep_count(rate_bound, X[i], U[i], p, period, minimum)
+        turn[i] = kernels.rate_bound_of(system, X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)
+        out[i] = kernels.substep_count(system, X[i], U[i], p, period, minimum)
 
 
 def _rows(a: np.ndarray, width: int) -> np.ndarray:
@@ -215,19 +231,34 @@ class ManifoldSystem(abc.ABC):
             self.__dict__["_metric_diagonal"] = diagonal
         return diagonal
 
-    def bound(self, kernel, uses: tuple[str, ...], *example):
-        """The generic ``kernel`` with its leading arguments bound to this system's kernels named
-        in ``uses`` (``SystemKernels`` fields, in the kernel's order), compiled for the argument
-        types of ``example`` once per system class (``kernels.bind``)."""
+    @classmethod
+    def token(cls) -> kernels.SystemToken:
+        """The :class:`~geocbf_gym.systems.kernels.SystemToken` through which generic kernels call
+        this class's kernels (one per class).  Its key is the class's name and a digest of the
+        sources its compiled code comes from: the files of its six kernels and the library's
+        kernel modules, so that an edit to any of them compiles afresh instead of loading a
+        stale cache entry."""
+        token = cls.__dict__.get("_token")
+        if token is None:
+            files = {inspect.getsourcefile(getattr(k, "py_func", k)) for k in cls.kernels} | set(_KERNEL_SOURCES)
+            digest = hashlib.sha256()
+            for name in sorted(files):
+                digest.update(Path(name).read_bytes())
+            token = kernels.SystemToken(f"{cls.__module__}.{cls.__qualname__}:{digest.hexdigest()[:16]}", cls.kernels)
+            type.__setattr__(cls, "_token", token)
+        return token
+
+    def bound(self, kernel, *example):
+        """The generic ``kernel`` with its leading ``system`` argument bound to this system,
+        compiled for the argument types of ``example`` once per system class (``kernels.bind``)."""
         cache = type(self).__dict__.get("_bound")
         if cache is None:
             cache = {}
             type.__setattr__(type(self), "_bound", cache)
-        key = (kernel, uses, tuple(_argument_key(a) for a in example))
+        key = (kernel, tuple(_argument_key(a) for a in example))
         entry = cache.get(key)
         if entry is None:
-            functions = tuple(getattr(self.kernels, name) for name in uses)
-            entry = cache[key] = kernels.bind(kernel, functions, example)
+            entry = cache[key] = kernels.bind(kernel, self.token(), example)
         return entry
 
     # ------------------------------------------------------------------ kernels on numpy arrays
@@ -240,13 +271,13 @@ class ManifoldSystem(abc.ABC):
         X, batch = self._state_rows(q, v)
         U = _rows(np.broadcast_to(u, (*batch, self.input_dim)), self.input_dim)
         out = np.empty_like(X)
-        self.bound(_derivative_rows, ("derivative",), X, U, self.parameters, out)(X, U, self.parameters, out)
+        self.bound(_derivative_rows, X, U, self.parameters, out)(X, U, self.parameters, out)
         return self.unflatten_state(out.reshape((*batch, -1)))
 
     def project(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The state moved back onto the manifold (and v onto its tangent space)."""
         X, batch = self._state_rows(q, v)
-        self.bound(_project_rows, ("project",), X, self.parameters)(X, self.parameters)
+        self.bound(_project_rows, X, self.parameters)(X, self.parameters)
         return self.unflatten_state(X.reshape((*batch, -1)))
 
     def step(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +286,7 @@ class ManifoldSystem(abc.ABC):
         X, batch = self._state_rows(q, v)
         U = _rows(np.broadcast_to(u, (*batch, self.input_dim)), self.input_dim)
         steps = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=float), batch).reshape(-1))
-        self.bound(_step_rows, ("derivative", "project"), X, U, self.parameters, steps)(X, U, self.parameters, steps)
+        self.bound(_step_rows, X, U, self.parameters, steps)(X, U, self.parameters, steps)
         return self.unflatten_state(X.reshape((*batch, -1)))
 
     def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -268,7 +299,7 @@ class ManifoldSystem(abc.ABC):
         X[:, :n] = q.reshape(-1, n)
         C = _rows(c, n)
         out = np.empty(len(X))
-        self.bound(_psi_rows, ("psi",), X, C, self.parameters, out)(X, C, self.parameters, out)
+        self.bound(_psi_rows, X, C, self.parameters, out)(X, C, self.parameters, out)
         return out.reshape(batch)
 
     def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample) -> ErrorKinematics:
@@ -291,7 +322,7 @@ class ManifoldSystem(abc.ABC):
         C_accel = _rows(np.broadcast_to(c_accel, (*batch, c_accel.shape[-1])), c_accel.shape[-1])
         out = np.empty((len(X), kernels.errors_size(nv, m)))
         p = self.parameters
-        self.bound(_errors_rows, ("errors",), X, C, C_rate, C_accel, p, out)(X, C, C_rate, C_accel, p, out)
+        self.bound(_errors_rows, X, C, C_rate, C_accel, p, out)(X, C, C_rate, C_accel, p, out)
         parts = np.split(out, [1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv], axis=1)
         psi, e_q, e_v, e_q_dot, drift, feedforward = (part.reshape((*batch, -1)) for part in parts)
         return ErrorKinematics(
@@ -312,7 +343,7 @@ class ManifoldSystem(abc.ABC):
         X = _rows(self.flatten_state(q, np.zeros((*batch, self.velocity_dim))), self.state_size)
         W = _rows(np.broadcast_to(w, (*batch, self.velocity_dim)), self.velocity_dim)
         out = np.empty((len(X), self.input_dim))
-        self.bound(_input_transpose_rows, ("input_transpose",), X, W, self.parameters, out)(X, W, self.parameters, out)
+        self.bound(_input_transpose_rows, X, W, self.parameters, out)(X, W, self.parameters, out)
         return out.reshape((*batch, self.input_dim))
 
     def input_matrix(self, q: np.ndarray) -> np.ndarray:
@@ -332,7 +363,7 @@ class ManifoldSystem(abc.ABC):
         U = _rows(np.broadcast_to(u, (len(X), self.input_dim)), self.input_dim)
         turn, out = np.empty(len(X)), np.empty(len(X), dtype=np.int64)
         args = (X, U, self.parameters, float(period), int(minimum), turn, out)
-        self.bound(_substeps_rows, ("rate_bound",), *args)(*args)
+        self.bound(_substeps_rows, *args)(*args)
         bad = np.flatnonzero(out < 0)
         if len(bad):
             message = too_fast_message(float(turn[bad[0]]), period)

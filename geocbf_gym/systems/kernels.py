@@ -20,23 +20,29 @@ out)``                                 ``out = [Ψ, e_q, e_v, ė_q, drift, u_ff]
 =====================================  ==========================================================
 
 with e_q = d₁Ψ, e_v the velocity error, ė_v = B u + drift, and u_ff the input that makes the
-point an exact trajectory (docs: the configuration-error interface, ``systems/base.py``).  The
-generic kernels below receive these functions as arguments; numba compiles one specialisation
-per system and caches it.  Nothing assumes 3 inputs or 3 velocity components: the sizes come
-from the arrays (``nv`` velocities, ``m`` inputs).
+point an exact trajectory (docs: the configuration-error interface, ``systems/base.py``).
+Nothing assumes 3 inputs or 3 velocity components: the sizes come from the arrays (``nv``
+velocities, ``m`` inputs).
+
+**Generic kernels reach a system through a token.**  They take a first argument ``system``, a
+:class:`SystemToken`, and call ``derivative_of(system, ...)`` and the other five stubs; numba
+resolves each stub to that system's kernel when it compiles the generic kernel for the token's
+type (an ``overload``), so the call is direct and inlined, and one specialisation per system is
+compiled and cached on disk.  (Passing the kernels themselves as arguments would compile too,
+but numba keys a function argument by the function object's address: the cache would miss in
+every new process and gain a file each time.)  The token's key names the system and a digest
+of the sources its code comes from (``ManifoldSystem.token``), so an edited kernel never loads
+a stale cache entry.
 
 **Curves** are parameter rows of ``CURVE_ROW`` numbers (``curves.py`` builds them): the kind
 code, then the kind's parameters.  :func:`sample_curve` evaluates any kind; a region is a row
 of ``REGION_ROW`` numbers: its centre curve, its radius curve, its sign s and an active flag
 (0 for an unused slot).
 
-**Caching.**  Kernels without function arguments (curves, the systems' kernels, the QP) are
-cached on disk (``jit``); the generic ones are compiled once per process (``generic``: numba's
-cache does not find a kernel again whose arguments are functions).
-
-**Calling a kernel from Python** through numba's dispatcher costs microseconds when arguments
-are functions (it types every argument on every call); :func:`bind` compiles a kernel once for
-a system's functions and returns its native entry point, which costs a fraction of that.
+**Calling a kernel from Python** through numba's dispatcher types every argument on every call
+(microseconds for the envs' twenty-odd arrays); :func:`bind` compiles a kernel once for a
+system's token and argument types and returns its native entry point, which costs a fraction
+of that.
 """
 
 from __future__ import annotations
@@ -59,29 +65,30 @@ __all__ = [
     "STEP_NONFINITE",
     "STEP_OK",
     "STEP_TOO_FAST",
+    "SystemToken",
     "advance",
     "bind",
+    "derivative_of",
+    "errors_of",
     "errors_size",
-    "generic",
+    "input_transpose_of",
     "jit",
     "observe",
+    "project_of",
+    "psi_of",
+    "rate_bound_of",
     "rewards",
     "rk4_step",
+    "sample_buffers",
     "sample_curve",
     "sample_scalar",
     "step",
     "substep_count",
 ]
 
-#: The decorator of the library's kernels that take no function arguments: compiled without
-#: fast-math (IEEE semantics, so NaN checks work and results do not depend on the machine's vector
-#: width) and cached on disk.
+#: The decorator of every kernel of the library: compiled without fast-math (IEEE semantics, so
+#: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
 jit = numba.njit(cache=True, fastmath=False)
-#: The decorator of the generic kernels, which receive a system's kernels as arguments: the same,
-#: but not cached.  numba 0.68 keys a function-typed argument by the function object's address,
-#: so such a kernel misses the on-disk cache in every new process and would add a new cache file
-#: each time; it is compiled once per process instead (measured in the benchmark's start-up).
-generic = numba.njit(cache=False, fastmath=False)
 
 #: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
 #: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
@@ -111,6 +118,87 @@ def errors_size(nv, m):
 
 # Status codes of a step, per env.
 STEP_OK, STEP_TOO_FAST, STEP_NONFINITE = 0, 1, 2
+
+
+# ----------------------------------------------------------------------------- systems
+class SystemType(numba.types.Type):
+    """The numba type of a :class:`SystemToken`: it names one system's kernels (by ``key``), so a
+    generic kernel compiled for it calls them directly (inlined) and numba's disk cache finds the
+    compiled kernel again in a new process (a type equal by name, not by object identity)."""
+
+    def __init__(self, key: str) -> None:
+        self.system_key = key
+        super().__init__(name=f"System({key})")
+
+
+numba.extending.register_model(SystemType)(numba.core.datamodel.models.OpaqueModel)
+
+
+@numba.extending.unbox(SystemType)
+def _unbox_system(typ, obj, c):
+    return numba.extending.NativeValue(c.context.get_dummy_value())  # the type carries everything
+
+
+_REGISTRY: dict[str, object] = {}
+
+
+class SystemToken:
+    """The argument through which a generic kernel reaches one system's six kernels.
+
+    ``key`` must change whenever compiled code could: the system's name plus a digest of the
+    sources of its kernels and of the library's kernel modules (``systems/base.py`` makes it), so
+    a stale cache entry is never found.  A key already registered for other kernels in this
+    process gets a counter appended."""
+
+    def __init__(self, key: str, system_kernels) -> None:
+        base, n = key, 1
+        while key in _REGISTRY and _REGISTRY[key] is not system_kernels:
+            n += 1
+            key = f"{base}#{n}"
+        _REGISTRY[key] = system_kernels
+        self.key = key
+        self.kernels = system_kernels
+        self.numba_type = SystemType(key)
+
+
+@numba.extending.typeof_impl.register(SystemToken)
+def _typeof_token(token, context):
+    return token.numba_type
+
+
+def _dispatch(name: str):
+    """A stub ``<name>_of(system, *args)`` that calls the system's kernel ``name``: in plain
+    Python through the token, and in compiled code resolved at compile time (numba ``overload``)."""
+
+    def stub(system, *args):
+        return getattr(system.kernels, name)(*args)
+
+    stub.__name__ = stub.__qualname__ = f"{name}_of"
+
+    @numba.extending.overload(stub, jit_options={"cache": True})
+    def _overload(system, *args):
+        kernel = getattr(_REGISTRY[system.system_key], name)
+
+        def implementation(system, *args):
+            return kernel(*args)
+
+        return implementation
+
+    return stub
+
+
+derivative_of = _dispatch("derivative")
+project_of = _dispatch("project")
+rate_bound_of = _dispatch("rate_bound")
+psi_of = _dispatch("psi")
+errors_of = _dispatch("errors")
+input_transpose_of = _dispatch("input_transpose")
+
+
+@jit
+def sample_buffers():
+    """Scratch ``(value, rate, accel)`` for :func:`sample_curve`, large enough for every kind."""
+    return np.empty(_VALUE), np.empty(_RATE), np.empty(_RATE)
 
 
 # ----------------------------------------------------------------------------- curves
@@ -175,54 +263,54 @@ def sample_curve(row, t, value, rate, accel):
 
 
 # ----------------------------------------------------------------------------- integrator
-@generic
-def rk4_step(derivative, project, x, u, p, dt, k1, k2, k3, k4, stage):
+@jit
+def rk4_step(system, x, u, p, dt, k1, k2, k3, k4, stage):
     """One classical Runge–Kutta step of ẋ = f(x, u) with u held, then the projection, in place.
 
     RK4 leaves the manifold by O(dt⁵) per step; the projection removes that, so the drift stays
     at rounding level however many steps are taken."""
     n = x.shape[0]
     half = 0.5 * dt
-    derivative(x, u, p, k1)
+    derivative_of(system, x, u, p, k1)
     for j in range(n):
         stage[j] = x[j] + half * k1[j]
-    derivative(stage, u, p, k2)
+    derivative_of(system, stage, u, p, k2)
     for j in range(n):
         stage[j] = x[j] + half * k2[j]
-    derivative(stage, u, p, k3)
+    derivative_of(system, stage, u, p, k3)
     for j in range(n):
         stage[j] = x[j] + dt * k3[j]
-    derivative(stage, u, p, k4)
+    derivative_of(system, stage, u, p, k4)
     sixth = dt / 6.0
     for j in range(n):
         x[j] = x[j] + sixth * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
-    project(x, p)
+    project_of(system, x, p)
 
 
-@generic
-def substep_count(rate_bound, x, u, p, period, minimum):
+@jit
+def substep_count(system, x, u, p, period, minimum):
     """``max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ the system's rate bound over the
     period, so that no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP``; −1 where
     that would take more than ``MAX_SUBSTEPS`` (or the bound is not finite)."""
-    turn = rate_bound(x, u, period, p) * (period / MAX_TURN_PER_SUBSTEP)
+    turn = rate_bound_of(system, x, u, period, p) * (period / MAX_TURN_PER_SUBSTEP)
     if not turn <= MAX_SUBSTEPS:  # also catches NaN
         return -1
     return max(minimum, math.ceil(turn))
 
 
-@generic
-def _constraint(psi, x, region, t, p, value, rate, accel):
+@jit
+def _constraint(system, x, region, t, p, value, rate, accel):
     """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot); the centre's sample
     at t is left in ``value``, ``rate``, ``accel``."""
     if region[_ACTIVE] == 0.0:
         return np.inf
     sample_curve(region[:CURVE_ROW], t, value, rate, accel)
     b = sample_scalar(region, CURVE_ROW + 1, t)[0]
-    return region[_SIGN] * (b - psi(x, value, p))
+    return region[_SIGN] * (b - psi_of(system, x, value, p))
 
 
-@generic
-def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, period, minimum, stepping, g_min, status):
+@jit
+def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, status):
     """One control period for every env i with ``stepping[i]``: X[i] advanced in place under the
     held input U[i], g_min[i] the least g of each region over the substeps, status[i] a
     ``STEP_*`` code.  An env that cannot be integrated (too fast, or the state or g became
@@ -233,13 +321,13 @@ def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, perio
     nx = X.shape[1]
     k1, k2, k3, k4 = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
     stage, x = np.empty(nx), np.empty(nx)
-    value, rate, accel = np.empty(_VALUE), np.empty(_RATE), np.empty(_RATE)
+    value, rate, accel = sample_buffers()
     n_regions = regions.shape[1]
     for i in range(X.shape[0]):
         status[i] = STEP_OK
         if not stepping[i]:
             continue
-        n = substep_count(rate_bound, X[i], U[i], p, period, minimum)
+        n = substep_count(system, X[i], U[i], p, period, minimum)
         if n < 0:
             status[i] = STEP_TOO_FAST
             continue
@@ -250,10 +338,10 @@ def advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, perio
         for k in range(n_regions):
             g_min[i, k] = np.inf
         for j in range(1, n + 1):
-            rk4_step(derivative, project, x, U[i], p, dt, k1, k2, k3, k4, stage)
+            rk4_step(system, x, U[i], p, dt, k1, k2, k3, k4, stage)
             t = t0 + j * dt if j < n else t_next
             for k in range(n_regions):
-                g_min[i, k] = min(g_min[i, k], _constraint(psi, x, regions[i, k], t, p, value, rate, accel))
+                g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel))
         # A NaN compares False with everything, so a lost state would read as "no violation":
         # one sum propagates any NaN or inf of the state or of an active g.
         total = 0.0
@@ -278,8 +366,8 @@ def _write_point(row, at, value, rate, nc, nv):
     return at + nc + nv
 
 
-@generic
-def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
+@jit
+def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
     """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
     unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
 
@@ -288,7 +376,7 @@ def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, 
     inputs; the configuration has nx − nv entries, as do the curve values."""
     nx = X.shape[1]
     nc = nx - nv
-    value, rate, accel = np.empty(_VALUE), np.empty(_RATE), np.empty(_RATE)
+    value, rate, accel = sample_buffers()
     n_regions = regions.shape[1]
     out = np.empty(errors_size(nv, m))
     for i in range(X.shape[0]):
@@ -301,7 +389,7 @@ def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, 
             at += 1
         sample_curve(references[i], t, value, rate, accel)
         at = _write_point(row, at, value, rate, nc, nv)
-        errors(x, value, rate, accel, p, out)
+        errors_of(system, x, value, rate, accel, p, out)
         row[at] = out[0]
         at += 1
         ev_sq = 0.0
@@ -320,7 +408,7 @@ def observe(errors, psi, X, p, nv, m, regions, references, times, horizon, obs, 
                 row[at : at + nc + nv + 5] = 0.0
                 at += nc + nv + 5
                 continue
-            g_k = _constraint(psi, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
+            g_k = _constraint(system, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
             b, b_rate, _ = sample_scalar(region, CURVE_ROW + 1, t)
             g[i, k] = g_k
             at = _write_point(row, at, value, rate, nc, nv)
@@ -340,13 +428,9 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@generic
+@jit
 def step(
-    derivative,
-    project,
-    rate_bound,
-    psi,
-    errors,
+    system,
     X,
     U,
     A,
@@ -369,24 +453,23 @@ def step(
 ):
     """A whole env step for every env: :func:`advance`, then :func:`observe` at the new times
     and :func:`rewards` (an env that did not step is observed at its old time)."""
-    advance(derivative, project, rate_bound, psi, X, U, p, regions, steps, period, minimum, stepping, g_min, status)
+    advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, status)
     n = X.shape[0]
     times = np.empty(n)
     for i in range(n):
         times[i] = (steps[i] + (1 if stepping[i] and status[i] == STEP_OK else 0)) * period
-    observe(errors, psi, X, p, nv, U.shape[1], regions, references, times, horizon, obs, g, tracking)
+    observe(system, X, p, nv, U.shape[1], regions, references, times, horizon, obs, g, tracking)
     rewards(tracking, A, weights, period, reward)
 
 
 # ----------------------------------------------------------------------------- Python binding
-def bind(kernel, functions: tuple, example: tuple):
-    """``kernel`` with its leading function arguments fixed to ``functions``, compiled for the
-    types of ``example`` (the remaining arguments), as a fast callable (module docstring).
-
-    The kernel is compiled (or loaded from the cache) here, once; with ``NUMBA_DISABLE_JIT=1`` the
-    plain Python function is bound instead."""
+def bind(kernel, token: SystemToken, example: tuple):
+    """``kernel`` with its leading ``system`` argument fixed to ``token``, compiled (or loaded from
+    the cache) for the types of ``example`` (the remaining arguments), as a fast callable: its
+    native entry point, without numba's per-call typing of the arguments (module docstring).
+    With ``NUMBA_DISABLE_JIT=1`` the plain Python function is bound instead."""
     if not isinstance(kernel, numba.core.registry.CPUDispatcher):
-        return functools.partial(kernel, *functions)
-    signature = tuple(numba.typeof(argument) for argument in (*functions, *example))
+        return functools.partial(kernel, token)
+    signature = (token.numba_type, *(numba.typeof(argument) for argument in example))
     kernel.compile(signature)
-    return functools.partial(kernel.overloads[signature].entry_point, *functions)
+    return functools.partial(kernel.overloads[signature].entry_point, token)

@@ -101,33 +101,37 @@ def _psi(x, c, p):
 
 @jit
 def _errors(x, c, c_rate, c_accel, p, out):
-    # R̃ = R_cᵀR, entries t_ij = Σ_k (R_c)_ki R_kj.
-    t = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            t[i, j] = c[i] * x[j] + c[3 + i] * x[3 + j] + c[6 + i] * x[6 + j]
-    trace = t[0, 0] + t[1, 1] + t[2, 2]
+    # R̃ = R_cᵀR, entries tij = Σ_k (R_c)_ki R_kj (scalars: no allocation on this hot path).
+    t00 = c[0] * x[0] + c[3] * x[3] + c[6] * x[6]
+    t01 = c[0] * x[1] + c[3] * x[4] + c[6] * x[7]
+    t02 = c[0] * x[2] + c[3] * x[5] + c[6] * x[8]
+    t10 = c[1] * x[0] + c[4] * x[3] + c[7] * x[6]
+    t11 = c[1] * x[1] + c[4] * x[4] + c[7] * x[7]
+    t12 = c[1] * x[2] + c[4] * x[5] + c[7] * x[8]
+    t20 = c[2] * x[0] + c[5] * x[3] + c[8] * x[6]
+    t21 = c[2] * x[1] + c[5] * x[4] + c[8] * x[7]
+    t22 = c[2] * x[2] + c[5] * x[5] + c[8] * x[8]
+    trace = t00 + t11 + t22
     W0, W1, W2 = x[9], x[10], x[11]
-    # R̃ᵀΩ_c and R̃ᵀΩ̇_c: (R̃ᵀy)_i = Σ_j t_ji y_j.
-    pc = np.empty(3)
-    sc = np.empty(3)
-    for i in range(3):
-        pc[i] = t[0, i] * c_rate[0] + t[1, i] * c_rate[1] + t[2, i] * c_rate[2]
-        sc[i] = t[0, i] * c_accel[0] + t[1, i] * c_accel[1] + t[2, i] * c_accel[2]
-    e0, e1, e2 = W0 - pc[0], W1 - pc[1], W2 - pc[2]
+    # R̃ᵀΩ_c and R̃ᵀΩ̇_c: (R̃ᵀy)_i = Σ_j tji y_j.
+    w0, w1, w2 = c_rate[0], c_rate[1], c_rate[2]
+    a0, a1, a2 = c_accel[0], c_accel[1], c_accel[2]
+    p0, p1, p2 = t00 * w0 + t10 * w1 + t20 * w2, t01 * w0 + t11 * w1 + t21 * w2, t02 * w0 + t12 * w1 + t22 * w2
+    s0, s1, s2 = t00 * a0 + t10 * a1 + t20 * a2, t01 * a0 + t11 * a1 + t21 * a2, t02 * a0 + t12 * a1 + t22 * a2
+    e0, e1, e2 = W0 - p0, W1 - p1, W2 - p2
     out[0] = 0.5 * (3.0 - trace)
-    out[1], out[2], out[3] = 0.5 * (t[2, 1] - t[1, 2]), 0.5 * (t[0, 2] - t[2, 0]), 0.5 * (t[1, 0] - t[0, 1])  # e_R
+    out[1], out[2], out[3] = 0.5 * (t21 - t12), 0.5 * (t02 - t20), 0.5 * (t10 - t01)  # e_R
     out[4], out[5], out[6] = e0, e1, e2  # e_Ω
     # ė_R = C e_Ω with C = ½(tr(R̃) I − R̃ᵀ).
-    out[7] = 0.5 * (trace * e0 - (t[0, 0] * e0 + t[1, 0] * e1 + t[2, 0] * e2))
-    out[8] = 0.5 * (trace * e1 - (t[0, 1] * e0 + t[1, 1] * e1 + t[2, 1] * e2))
-    out[9] = 0.5 * (trace * e2 - (t[0, 2] * e0 + t[1, 2] * e1 + t[2, 2] * e2))
+    out[7] = 0.5 * (trace * e0 - (t00 * e0 + t10 * e1 + t20 * e2))
+    out[8] = 0.5 * (trace * e1 - (t01 * e0 + t11 * e1 + t21 * e2))
+    out[9] = 0.5 * (trace * e2 - (t02 * e0 + t12 * e1 + t22 * e2))
     J0, J1, J2 = p[0], p[1], p[2]
     j0, j1, j2 = J0 * W0, J1 * W1, J2 * W2
     # drift = J⁻¹(JΩ × Ω) + Ω × R̃ᵀΩ_c − R̃ᵀΩ̇_c, and τ_ff = −J drift.
-    d0 = (j1 * W2 - j2 * W1) / J0 + (W1 * pc[2] - W2 * pc[1]) - sc[0]
-    d1 = (j2 * W0 - j0 * W2) / J1 + (W2 * pc[0] - W0 * pc[2]) - sc[1]
-    d2 = (j0 * W1 - j1 * W0) / J2 + (W0 * pc[1] - W1 * pc[0]) - sc[2]
+    d0 = (j1 * W2 - j2 * W1) / J0 + (W1 * p2 - W2 * p1) - s0
+    d1 = (j2 * W0 - j0 * W2) / J1 + (W2 * p0 - W0 * p2) - s1
+    d2 = (j0 * W1 - j1 * W0) / J2 + (W0 * p1 - W1 * p0) - s2
     out[10], out[11], out[12] = d0, d1, d2
     out[13], out[14], out[15] = -J0 * d0, -J1 * d1, -J2 * d2
 
