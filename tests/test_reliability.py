@@ -139,6 +139,7 @@ def test_vector_env_names_the_sub_env_that_cannot_be_integrated_and_changes_none
     v[1] = [6000.0, 0.0, 0.0]
     envs._core.X[1] = envs.system.flatten_state(q[1], v[1])
     before = envs.state_flat, envs.time
+    envs.system.substeps_for(np.zeros_like(before[0]), np.zeros((3, 3)), envs.control_period, 1)  # compile it first
     start = time.perf_counter()
     with pytest.raises(IntegrationError, match=r"sub-envs \[1\]"):
         envs.step(np.ones((3, 3)))

@@ -71,6 +71,7 @@ __all__ = [
     "derivative_of",
     "errors_of",
     "errors_size",
+    "inline",
     "input_transpose_of",
     "jit",
     "observe",
@@ -89,6 +90,10 @@ __all__ = [
 #: The decorator of every kernel of the library: compiled without fast-math (IEEE semantics, so
 #: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
 jit = numba.njit(cache=True, fastmath=False)
+#: The decorator of a system's six kernels (and of small helpers on hot paths): ``jit``, inlined
+#: into the kernels that call them, which saves the tens of nanoseconds a call with array
+#: arguments costs (measured: 45 ns against 2 ns for the point mass's derivative).
+inline = numba.njit(cache=True, fastmath=False, inline="always")
 
 #: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
 #: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
@@ -166,33 +171,81 @@ def _typeof_token(token, context):
     return token.numba_type
 
 
-def _dispatch(name: str):
-    """A stub ``<name>_of(system, *args)`` that calls the system's kernel ``name``: in plain
-    Python through the token, and in compiled code resolved at compile time (numba ``overload``)."""
-
-    def stub(system, *args):
-        return getattr(system.kernels, name)(*args)
-
-    stub.__name__ = stub.__qualname__ = f"{name}_of"
-
-    @numba.extending.overload(stub, jit_options={"cache": True})
-    def _overload(system, *args):
-        kernel = getattr(_REGISTRY[system.system_key], name)
-
-        def implementation(system, *args):
-            return kernel(*args)
-
-        return implementation
-
-    return stub
+# The six stubs ``<kernel>_of(system, ...)``: in plain Python they call the token's kernel; in
+# compiled code numba replaces each by its overload, which picks the system's kernel at compile
+# time and is inlined (``inline="always"``; the arguments are spelled out because numba inlines no
+# call with ``*args``).
+_OVERLOAD = {"inline": "always", "jit_options": {"cache": True}}
 
 
-derivative_of = _dispatch("derivative")
-project_of = _dispatch("project")
-rate_bound_of = _dispatch("rate_bound")
-psi_of = _dispatch("psi")
-errors_of = _dispatch("errors")
-input_transpose_of = _dispatch("input_transpose")
+def _kernel(system, name: str):
+    return getattr(_REGISTRY[system.system_key], name)
+
+
+def derivative_of(system, x, u, p, out):
+    """ẋ = f(x, u) of ``system`` into ``out``."""
+    system.kernels.derivative(x, u, p, out)
+
+
+@numba.extending.overload(derivative_of, **_OVERLOAD)
+def _derivative_of(system, x, u, p, out):
+    kernel = _kernel(system, "derivative")
+    return lambda system, x, u, p, out: kernel(x, u, p, out)
+
+
+def project_of(system, x, p):
+    """``system``'s projection of x onto its manifold, in place."""
+    system.kernels.project(x, p)
+
+
+@numba.extending.overload(project_of, **_OVERLOAD)
+def _project_of(system, x, p):
+    kernel = _kernel(system, "project")
+    return lambda system, x, p: kernel(x, p)
+
+
+def rate_bound_of(system, x, u, duration, p):
+    """``system``'s bound on the angular speed within ``duration``."""
+    return system.kernels.rate_bound(x, u, duration, p)
+
+
+@numba.extending.overload(rate_bound_of, **_OVERLOAD)
+def _rate_bound_of(system, x, u, duration, p):
+    kernel = _kernel(system, "rate_bound")
+    return lambda system, x, u, duration, p: kernel(x, u, duration, p)
+
+
+def psi_of(system, x, c, p):
+    """``system``'s configuration error Ψ(q, c)."""
+    return system.kernels.psi(x, c, p)
+
+
+@numba.extending.overload(psi_of, **_OVERLOAD)
+def _psi_of(system, x, c, p):
+    kernel = _kernel(system, "psi")
+    return lambda system, x, c, p: kernel(x, c, p)
+
+
+def errors_of(system, x, c, c_rate, c_accel, p, out):
+    """``system``'s error interface for the moving point (c, ċ, c̈) into ``out``."""
+    system.kernels.errors(x, c, c_rate, c_accel, p, out)
+
+
+@numba.extending.overload(errors_of, **_OVERLOAD)
+def _errors_of(system, x, c, c_rate, c_accel, p, out):
+    kernel = _kernel(system, "errors")
+    return lambda system, x, c, c_rate, c_accel, p, out: kernel(x, c, c_rate, c_accel, p, out)
+
+
+def input_transpose_of(system, x, w, p, out):
+    """Bᵀw of ``system`` into ``out``."""
+    system.kernels.input_transpose(x, w, p, out)
+
+
+@numba.extending.overload(input_transpose_of, **_OVERLOAD)
+def _input_transpose_of(system, x, w, p, out):
+    kernel = _kernel(system, "input_transpose")
+    return lambda system, x, w, p, out: kernel(x, w, p, out)
 
 
 @jit
@@ -202,10 +255,12 @@ def sample_buffers():
 
 
 # ----------------------------------------------------------------------------- curves
-@jit
+@inline
 def sample_scalar(row, offset, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
     parameters at ``row[offset:offset + 5]``."""
+    if row[offset + 2] == 0.0:  # no oscillation (most centres and radii): skip the sine and cosine
+        return row[offset] + row[offset + 1] * t, row[offset + 1], 0.0
     arg = row[offset + 3] * t + row[offset + 4]
     s = row[offset + 2] * math.sin(arg)
     value = row[offset] + row[offset + 1] * t + s
@@ -213,7 +268,7 @@ def sample_scalar(row, offset, t):
     return value, rate, -row[offset + 3] * row[offset + 3] * s
 
 
-@jit
+@inline
 def _rotate(row, offset, x0, x1, x2, out, at):
     """out[at:at+3] = F x for the 3×3 matrix F stored row-major at ``row[offset:]``."""
     out[at] = row[offset] * x0 + row[offset + 1] * x1 + row[offset + 2] * x2

@@ -22,7 +22,7 @@ import numpy as np
 
 from geocbf_gym.geometry import so3
 from geocbf_gym.systems.base import ManifoldSystem, SystemKernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.kernels import inline
 
 __all__ = ["RigidBodyPendulum"]
 
@@ -31,7 +31,7 @@ _ONE_STEP_DRIFT = 1e-8
 _MAX_PROJECTION_STEPS = 4
 
 
-@jit
+@inline
 def _derivative(x, u, p, out):
     # Ṙ = R hat(Ω): row i of Ṙ is (row i of R) × Ω; Ω̇ = (JΩ × Ω + τ)/J (a division, as J⁻¹ is
     # applied everywhere else).
@@ -48,7 +48,7 @@ def _derivative(x, u, p, out):
     out[11] = (j0 * w1 - j1 * w0 + u[2]) / J2
 
 
-@jit
+@inline
 def _project(x, p):
     # Newton–Schulz steps R ← R(3I − RᵀR)/2 toward the polar factor.  Convergence is quadratic
     # (error ε → about ¾ε²), so one step takes an RK4 drift of ε ≤ 1e-8 to rounding; a second is
@@ -79,7 +79,7 @@ def _project(x, p):
     x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8] = a, b, c, d, e, f, g, h, i
 
 
-@jit
+@inline
 def _rate_bound(x, u, duration, p):
     # With E = ½ΩᵀJΩ: Ė = Ω·τ (the gyroscopic term does no work) and |Ω|² ≤ 2E/J_min, so
     # d√E/dt ≤ |τ|/√(2 J_min) and |Ω(t)| ≤ √(2E₀/J_min) + |τ| t / J_min.
@@ -90,7 +90,7 @@ def _rate_bound(x, u, duration, p):
     return energy_term + math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) * (duration / j_min)
 
 
-@jit
+@inline
 def _psi(x, c, p):
     # ½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2.
     total = 0.0
@@ -99,7 +99,7 @@ def _psi(x, c, p):
     return 0.5 * (3.0 - total)
 
 
-@jit
+@inline
 def _errors(x, c, c_rate, c_accel, p, out):
     # R̃ = R_cᵀR, entries tij = Σ_k (R_c)_ki R_kj (scalars: no allocation on this hot path).
     t00 = c[0] * x[0] + c[3] * x[3] + c[6] * x[6]
@@ -136,7 +136,7 @@ def _errors(x, c, c_rate, c_accel, p, out):
     out[13], out[14], out[15] = -J0 * d0, -J1 * d1, -J2 * d2
 
 
-@jit
+@inline
 def _input_transpose(x, w, p, out):
     out[0], out[1], out[2] = w[0] / p[0], w[1] / p[1], w[2] / p[2]  # B = J⁻¹ is diagonal
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 import numpy as np
 
 from geocbf_gym.systems.base import ManifoldSystem, SystemKernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.kernels import inline
 
 __all__ = ["PointMass"]
 
 
-@jit
+@inline
 def _derivative(x, u, p, out):
     inv_m = 1.0 / p[0]
     for k in range(3):
@@ -25,23 +25,23 @@ def _derivative(x, u, p, out):
         out[3 + k] = u[k] * inv_m
 
 
-@jit
+@inline
 def _project(x, p):
     pass  # R³ is flat: nothing to project
 
 
-@jit
+@inline
 def _rate_bound(x, u, duration, p):
     return 0.0  # nothing turns: RK4 is exact for the held input (q is quadratic in t)
 
 
-@jit
+@inline
 def _psi(x, c, p):
     r0, r1, r2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
     return r0 * r0 + r1 * r1 + r2 * r2
 
 
-@jit
+@inline
 def _errors(x, c, c_rate, c_accel, p, out):
     m = p[0]
     psi = 0.0
@@ -57,7 +57,7 @@ def _errors(x, c, c_rate, c_accel, p, out):
     out[0] = psi
 
 
-@jit
+@inline
 def _input_transpose(x, w, p, out):
     inv_m = 1.0 / p[0]
     for k in range(3):
