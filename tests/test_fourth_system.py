@@ -9,6 +9,8 @@ against finite differences, zero violations under an adversarial policy shielded
 without the shield), and a vector env that is N single envs bit for bit.
 """
 
+import warnings
+
 import gymnasium as gym
 import numba
 import numpy as np
@@ -68,6 +70,8 @@ class AnisotropicMass(ManifoldSystem):
     manifold = "R3-anisotropic"
     configuration_shape = (3,)
     kernels = SystemKernels(derivative, project, rate_bound, psi, errors, input_transpose)
+    shield_margin = 0.02
+    shield_energy_limit = 20.0  # about 3 m/s along the heaviest axis
 
     def __init__(self, masses=(1.0, 2.5, 6.0)) -> None:
         self.parameters = np.array(masses, dtype=float)
@@ -124,11 +128,6 @@ class AnisotropicVectorEnv(ManifoldSafetyVectorEnv):
     single_env_class = AnisotropicEnv
 
 
-# A new system has no shield defaults in the library: the shield is told its sampled-data margin
-# and energy cap (about 3 m/s for the heaviest axis).
-SHIELD = {"margin": 0.02, "energy_limit": 20.0}
-
-
 def test_the_error_interface_matches_finite_differences():
     system = AnisotropicMass()
     curve = scenario().reference
@@ -163,7 +162,7 @@ def _violations(env, steps=1000):
 
 
 def test_the_shield_keeps_the_new_system_safe_and_the_raw_env_is_not():
-    shielded = CBFShield(gym.wrappers.PassiveEnvChecker(AnisotropicEnv(scenario())), **SHIELD)
+    shielded = CBFShield(gym.wrappers.PassiveEnvChecker(AnisotropicEnv(scenario())))
     assert _violations(shielded) == (0, 0)
     violations, _ = _violations(AnisotropicEnv(scenario()))
     assert violations > 100
@@ -171,8 +170,8 @@ def test_the_shield_keeps_the_new_system_safe_and_the_raw_env_is_not():
 
 def test_the_vector_env_and_shield_are_single_envs_bit_for_bit():
     n, steps = 4, 120
-    envs = VectorCBFShield(AnisotropicVectorEnv(n, scenario()), **SHIELD)
-    singles = [CBFShield(AnisotropicEnv(scenario()), **SHIELD) for _ in range(n)]
+    envs = VectorCBFShield(AnisotropicVectorEnv(n, scenario()))
+    singles = [CBFShield(AnisotropicEnv(scenario())) for _ in range(n)]
     obs, _ = envs.reset(seed=0)
     for i, single in enumerate(singles):
         np.testing.assert_array_equal(single.reset(seed=i)[0], obs[i])
@@ -192,12 +191,21 @@ def test_the_vector_env_and_shield_are_single_envs_bit_for_bit():
 
 @pytest.mark.parametrize("checker", ["gymnasium", "sb3"])
 def test_check_env_passes(checker):
-    env = CBFShield(AnisotropicEnv(scenario()), **SHIELD)
-    if checker == "gymnasium":
+    if checker == "gymnasium":  # the raw env, as gymnasium asks; SB3's checker takes the shielded one
         from gymnasium.utils.env_checker import check_env
 
-        check_env(env, skip_render_check=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(AnisotropicEnv(scenario()), skip_render_check=True)
     else:
         from stable_baselines3.common.env_checker import check_env
 
-        check_env(env, warn=True)
+        check_env(CBFShield(AnisotropicEnv(scenario())), warn=True)
+
+
+def test_a_system_without_shield_defaults_must_be_given_them():
+    bare = type("Bare", (AnisotropicMass,), {"shield_margin": None})
+    env_class = type("BareEnv", (AnisotropicEnv,), {"_make_system": lambda self: bare()})
+    with pytest.raises(ValueError, match="declares no shield_margin; give the shield margin="):
+        CBFShield(env_class(scenario()))
+    CBFShield(env_class(scenario()), margin=0.02)  # given explicitly, it is accepted

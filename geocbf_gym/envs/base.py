@@ -297,7 +297,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         active flags, ±1 for s, t/T ≥ 0; the rest is unbounded, written as float32's largest
         value (gymnasium warns on infinite bounds)."""
         big = float(np.finfo(np.float32).max)
-        q_bound = 1.0 if self.system.manifold in ("S2", "SO3") else big
+        bound = self.system.configuration_bound
+        q_bound = big if bound is None else bound
         v = self.system.velocity_dim
         point_low, point_high = [-q_bound] * q_size + [-big] * v, [q_bound] * q_size + [big] * v
         region_low = [*point_low, -big, -big, -1.0, 0.0, -big]  # c, ċ, b, ḃ, s, active, g

@@ -3,9 +3,7 @@ geometric CBF(-CLF)-QP (``geocbf_gym.control``); :class:`VectorCBFShield` does t
 native vector env, all N QPs at once."""
 
 from geocbf_gym.shields.cbf_shield import (
-    DEFAULT_ENERGY_LIMIT,
     DEFAULT_LINEAR_RATE,
-    DEFAULT_MARGIN,
     MAX_CONTROL_PERIOD,
     CBFShield,
     ShieldBypassError,
@@ -13,9 +11,7 @@ from geocbf_gym.shields.cbf_shield import (
 from geocbf_gym.shields.vector_shield import VectorCBFShield
 
 __all__ = [
-    "DEFAULT_ENERGY_LIMIT",
     "DEFAULT_LINEAR_RATE",
-    "DEFAULT_MARGIN",
     "MAX_CONTROL_PERIOD",
     "CBFShield",
     "ShieldBypassError",

@@ -64,20 +64,13 @@ from geocbf_gym.envs.base import validated_action_array, validated_flag
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
-    "DEFAULT_ENERGY_LIMIT",
     "DEFAULT_LINEAR_RATE",
-    "DEFAULT_MARGIN",
     "MAX_CONTROL_PERIOD",
     "CBFShield",
     "ShieldBypassError",
     "filter_overrides",
 ]
 
-# Tightening of every region, in units of g (SPEC's Ψ units), per manifold (module docstring).
-DEFAULT_MARGIN = {"R3": 0.02, "S2": 0.01, "SO3": 0.01}
-# Kinetic-energy cap E_max = ½ vᵀMv (control/safety_filter.py): about 3 m/s for the 2.5 kg mass,
-# 2 rad/s on S², |Ω| of 1.4–3.2 rad/s (by axis) on SO(3).
-DEFAULT_ENERGY_LIMIT = {"R3": 12.0, "S2": 2.0, "SO3": 0.5}
 # κ of the linear class-K term added to μh³ (control/safety_filter.py), in 1/s.
 DEFAULT_LINEAR_RATE = 20.0
 # Longest control period (s) at which the defaults are measured to keep every episode safe
@@ -96,14 +89,24 @@ class ShieldBypassError(RuntimeError):
 _MODEL_ATTRIBUTES = ("system", "scenario", "scenario_gains", "state", "time", "action_limit")
 
 
-def filter_overrides(manifold: str, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
+def filter_overrides(system, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
     """The :class:`~geocbf_gym.control.SafetyFilter` keywords a shield sets over the scenario's
-    gains: the gains given (not None), H, and the sampled-data choices with their per-manifold
-    defaults (module docstring)."""
+    gains: the gains given (not None), H, and the sampled-data choices, by default the system's
+    own (``shield_margin``, ``shield_energy_limit``; module docstring)."""
+
+    def default(name: str, given):
+        if given is not None:
+            return given
+        value = getattr(system, name, None)
+        if value is None:
+            option = name.removeprefix("shield_")
+            raise ValueError(f"{type(system).__name__} declares no {name}; give the shield {option}= explicitly")
+        return value
+
     return {name: value for name, value in gains.items() if value is not None} | {
         "H": H,
-        "margin": DEFAULT_MARGIN[manifold] if margin is None else margin,
-        "energy_limit": DEFAULT_ENERGY_LIMIT[manifold] if energy_limit is None else energy_limit,
+        "margin": default("shield_margin", margin),
+        "energy_limit": default("shield_energy_limit", energy_limit),
         "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
     }
 
@@ -173,9 +176,10 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gamma, mu: CBF gains (default: the scenario's, SPEC.md §6).
         alpha, epsilon, eta, slack_weight: CLF gains and λ (default: the scenario's).
         H: 3×3 symmetric positive definite cost metric (default identity).
-        margin: region tightening m ≥ 0 for sampled-data safety (default ``DEFAULT_MARGIN``).
+        margin: region tightening m ≥ 0 for sampled-data safety (default: the system's
+            ``shield_margin``).
         energy_limit: kinetic-energy cap E_max that keeps the CBF rows feasible under the input
-            bounds (default ``DEFAULT_ENERGY_LIMIT``; ``math.inf`` turns it off; see
+            bounds (default: the system's ``shield_energy_limit``; ``math.inf`` turns it off; see
             control/safety_filter.py).
         linear_rate: κ of the linear class-K term κh added to μh³ (default
             ``DEFAULT_LINEAR_RATE``; 0 gives the paper's condition).
@@ -225,7 +229,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.use_clf = validated_flag("use_clf", use_clf)
-        overrides = filter_overrides(model.system.manifold, **options)
+        overrides = filter_overrides(model.system, **options)
         self.margin, self.energy_limit = overrides["margin"], overrides["energy_limit"]
         self._overrides = overrides | {"backend": backend}
         # Validate the gains now, before any reset (the env knows its scenarios' gains already).

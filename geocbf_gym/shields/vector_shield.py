@@ -84,7 +84,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
         self.use_clf = validated_flag("use_clf", use_clf)
         self._overrides = filter_overrides(
-            model.system.manifold,
+            model.system,
             **dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight),
             **dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate),
         )

@@ -66,7 +66,6 @@ __all__ = [
     "IntegrationError",
     "ManifoldSystem",
     "SystemKernels",
-    "dot3",
 ]
 
 
@@ -100,11 +99,6 @@ def too_fast_message(turn: float, period: float) -> str:
         f"each, more than MAX_SUBSTEPS={MAX_SUBSTEPS} (the body turns faster than "
         f"{MAX_SUBSTEPS * MAX_TURN_PER_SUBSTEP / period:.4g} rad/s within the period); the state is left unchanged"
     )
-
-
-def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a·b over the last axis (length 3), summed left to right."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 @dataclass(frozen=True)
@@ -194,6 +188,14 @@ class ManifoldSystem(abc.ABC):
     kernels: ClassVar[SystemKernels]
     #: The parameter array the kernels read (set by each instance).
     parameters: np.ndarray
+    #: Largest |entry| of a configuration (1 on S² and SO(3)), None if unbounded: the
+    #: observation space's bound.
+    configuration_bound: ClassVar[float | None] = None
+    #: The shield's defaults for this system (``shields/cbf_shield.py``): the region tightening
+    #: m (in units of g) and the kinetic-energy cap E_max = ½vᵀMv, measured to keep every
+    #: episode safe at the 20 ms control period.  None: a shield must be given them.
+    shield_margin: ClassVar[float | None] = None
+    shield_energy_limit: ClassVar[float | None] = None
 
     # ------------------------------------------------------------------ sizes and layout
     @property

@@ -148,6 +148,9 @@ class RigidBodyPendulum(ManifoldSystem):
     manifold = "SO3"
     configuration_shape = (3, 3)
     kernels = KERNELS
+    configuration_bound = 1.0
+    shield_margin = 0.01
+    shield_energy_limit = 0.5  # |Ω| of 1.4–3.2 rad/s, by axis
 
     def __init__(self, inertia=(0.1, 0.2, 0.5)) -> None:
         inertia = np.array(inertia, dtype=float)

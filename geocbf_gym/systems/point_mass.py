@@ -71,6 +71,8 @@ class PointMass(ManifoldSystem):
     manifold = "R3"
     configuration_shape = (3,)
     kernels = KERNELS
+    shield_margin = 0.02
+    shield_energy_limit = 12.0  # about 3 m/s for the 2.5 kg mass
 
     def __init__(self, mass: float = 2.5) -> None:
         if not (np.isfinite(mass) and mass > 0):

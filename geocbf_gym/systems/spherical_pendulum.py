@@ -94,6 +94,9 @@ class SphericalPendulum(ManifoldSystem):
     manifold = "S2"
     configuration_shape = (3,)
     kernels = KERNELS
+    configuration_bound = 1.0
+    shield_margin = 0.01
+    shield_energy_limit = 2.0  # |q̇| of 2 rad/s
 
     def __init__(self) -> None:
         self.parameters = np.zeros(0)

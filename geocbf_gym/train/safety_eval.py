@@ -124,15 +124,19 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
             f"| {env_id} | {period * 1e3:g} | {'yes' if accepted else 'refused'} | {policy} | {agg['episodes']} "
             f"| {agg['violating_steps']} | {agg['g_min']:+.4f} | {agg['infeasible']} |"
         )
-    from geocbf_gym.shields import DEFAULT_ENERGY_LIMIT, DEFAULT_LINEAR_RATE, DEFAULT_MARGIN
+    from geocbf_gym.shields import DEFAULT_LINEAR_RATE
+
+    systems = [gym.make(env_id).unwrapped.system for env_id in geocbf_gym.ENV_IDS]
+    margins = {system.manifold: system.shield_margin for system in systems}
+    energy_limits = {system.manifold: system.shield_energy_limit for system in systems}
 
     text = f"""# The shield against hostile policies
 
 `geocbf safety` — every env, its two paper scenarios and {random_seeds} random scenarios
 (seeds 0–{random_seeds - 1}), full episodes, control period 20 ms.  Policies: `random` (seeded
 uniform actions) and `adversarial` (full force toward the region of least g, a = −sign(φ0)).
-A violation is g_i < 0 at any physics substep.  Shield defaults: margin {DEFAULT_MARGIN},
-kinetic-energy cap {DEFAULT_ENERGY_LIMIT}, linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
+A violation is g_i < 0 at any physics substep.  Shield defaults: margin {margins},
+kinetic-energy cap {energy_limits}, linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
 (how they achieve sampled-data safety: `geocbf_gym/shields/cbf_shield.py`).
 
 {chr(10).join(rows)}
