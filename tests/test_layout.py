@@ -52,3 +52,46 @@ def test_every_layer_is_checked():
     layers = {p.relative_to(PACKAGE).parts[0] for p in MODULES}
     assert layers <= set(ALLOWED) | {"train"}
     assert {"geometry", "systems", "envs"} <= layers
+
+
+# One place per system: a system's manifold name is written in its systems file and its
+# scenario file only, and no module branches on a system's name (issue: one compiled core).
+MANIFOLD_NAMES = {"R3", "S2", "SO3"}
+SYSTEM_FILES = {
+    "systems/point_mass.py",
+    "systems/spherical_pendulum.py",
+    "systems/pendulum3d.py",
+    "envs/scenarios/point_mass_3d.py",
+    "envs/scenarios/spherical_pendulum.py",
+    "envs/scenarios/pendulum_3d.py",
+}
+
+
+def _names_and_branches(source: str):
+    """Lines of a module's string constants naming a manifold, and of its comparisons of a
+    ``.manifold`` attribute with a constant."""
+    names, branches = [], []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Constant) and node.value in MANIFOLD_NAMES:
+            names.append(node.lineno)
+        if isinstance(node, ast.Compare):
+            sides = [node.left, *node.comparators]
+            named = any(isinstance(side, ast.Attribute) and side.attr == "manifold" for side in sides)
+            if named and any(isinstance(side, ast.Constant) for side in sides):
+                branches.append(node.lineno)
+    return names, branches
+
+
+@pytest.mark.parametrize("path", MODULES, ids=[str(p.relative_to(PACKAGE)) for p in MODULES])
+def test_no_module_outside_a_system_names_or_branches_on_one(path):
+    relative = str(path.relative_to(PACKAGE))
+    names, branches = _names_and_branches(path.read_text())
+    assert not branches, f"{relative} branches on a manifold name at lines {branches}"
+    if relative not in SYSTEM_FILES:
+        assert not names, f"{relative} names a manifold (a dict or branch per system) at lines {names}"
+
+
+def test_the_layout_check_sees_a_branch():
+    # The check itself: the code this issue removed (a dict per manifold, a branch on one) fails it.
+    names, branches = _names_and_branches('LIMITS = {"R3": 30.0}\nif system.manifold == "S2":\n    pass\n')
+    assert names == [1, 2] and branches == [2]

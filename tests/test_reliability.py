@@ -79,9 +79,7 @@ def _lossy(env_id: str, trigger: float):
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_non_finite_state_is_an_error_and_not_a_safe_step(env_id):
     # A lost state (NaN from the integrator) used to give violation=False, cost=0.0.
-    env = _lossy(
-        env_id, trigger=0.5 * geocbf_gym.envs.scenarios.ACTION_LIMITS[gym.make(env_id).unwrapped.system.manifold]
-    )()
+    env = _lossy(env_id, trigger=0.5 * gym.make(env_id).unwrapped.scenario_action_limit)()
     env.reset(seed=0)
     env.step(np.zeros(3))
     before = _snapshot(env)

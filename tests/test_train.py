@@ -56,12 +56,11 @@ def test_native_vector_env_through_the_sb3_adapter_equals_dummy_vec_env_of_singl
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from geocbf_gym.envs import make_scenario
     from geocbf_gym.train.rl import make_env, make_vector_env
 
     env_id = "geocbf/SphericalPendulum-v0"
-    system = gym.make(env_id).unwrapped.system
-    scenario = dataclasses.replace(make_scenario(system, "paper-moving", None), horizon=1.0)
+    env = gym.make(env_id).unwrapped
+    scenario = dataclasses.replace(env.scenario_family.make(env.system, "paper-moving", None), horizon=1.0)
     n = 3
     native = make_vector_env(env_id, scenario, True, n, intervention_penalty=0.5)
     dummy = DummyVecEnv([lambda: make_env(env_id, scenario, True, 0.5) for _ in range(n)])

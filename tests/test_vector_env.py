@@ -10,7 +10,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode
 
 import geocbf_gym
-from geocbf_gym.envs import ManifoldSafetyVectorEnv, make_scenario
+from geocbf_gym.envs import ManifoldSafetyVectorEnv
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 
 N = 5
@@ -23,8 +23,8 @@ def make_vec(env_id, num_envs=N, **kwargs):
 
 def short_scenario(env_id, name="paper-moving", horizon=0.5):
     """A paper scenario cut to ``horizon`` seconds, so that tests cross several autoresets."""
-    system = gym.make(env_id).unwrapped.system
-    return dataclasses.replace(make_scenario(system, name, None), horizon=horizon)
+    env = gym.make(env_id).unwrapped
+    return dataclasses.replace(env.scenario_family.make(env.system, name, None), horizon=horizon)
 
 
 def assert_close(actual, expected, what):

@@ -1,5 +1,6 @@
-"""Gymnasium environments: one env per file (with its native vector env), scenarios in
-``scenarios.py``, the shared single-env and vector-env constructions in ``base.py`` and ``vector.py``.
+"""Gymnasium environments: one env per file (with its native vector env and its view), its
+scenarios in ``scenarios/<env>.py``, the shared constructions in ``base.py`` (single env),
+``vector.py`` (vector env), ``scenarios/__init__.py`` (scenario draws) and ``rendering.py``.
 
 The envs never import ``control`` or ``shields``: the shield is optional and wraps the env.
 """
@@ -7,7 +8,7 @@ The envs never import ``control`` or ``shields``: the shield is optional and wra
 from geocbf_gym.envs.base import ManifoldSafetyEnv
 from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv, Pendulum3DVectorEnv
 from geocbf_gym.envs.point_mass_3d import PointMass3DEnv, PointMass3DVectorEnv
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, make_scenario
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
 from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv, SphericalPendulumVectorEnv
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 
@@ -21,7 +22,7 @@ __all__ = [
     "PointMass3DEnv",
     "PointMass3DVectorEnv",
     "Scenario",
+    "ScenarioFamily",
     "SphericalPendulumEnv",
     "SphericalPendulumVectorEnv",
-    "make_scenario",
 ]

@@ -1,10 +1,12 @@
 """The environment construction shared by the three systems.
 
 :class:`ManifoldSafetyEnv` is a thin Gymnasium adapter around a
-:class:`~geocbf_gym.systems.ManifoldSystem` and a
-:class:`~geocbf_gym.envs.scenarios.Scenario`; the env files only choose the system and
-document it.  One control period Δ (``control_period``, default 0.02 s) holds the action fixed
-(zero-order hold) and integrates ``substeps`` RK4 steps of Δ/substeps, more when the body turns
+:class:`~geocbf_gym.systems.ManifoldSystem` and a :class:`~geocbf_gym.envs.scenarios.Scenario`;
+each env file only chooses the system, its scenario family (``envs/scenarios/<env>.py``) and
+how its scene is drawn (``view``), and documents the env.
+
+One control period Δ (``control_period``, default 0.02 s) holds the action fixed (zero-order
+hold) and integrates ``substeps`` RK4 steps of Δ/substeps, more when the body turns
 fast: the count comes from a bound on the angular speed the held input can reach *within* the
 period (``ManifoldSystem.substeps_for``), so no substep turns the body by more than
 ``MAX_TURN_PER_SUBSTEP`` = 0.1 rad.  The constraints are checked after every substep, which is
@@ -57,7 +59,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from geocbf_gym.envs.scenarios import ACTION_LIMITS, GAINS, SCENARIO_NAMES, Gains, Scenario, make_scenario
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem, kernels
 from geocbf_gym.systems.regions import region_rows
 
@@ -239,6 +241,11 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
     max_regions: ClassVar[int] = 3
     default_substeps: ClassVar[int] = 2
+    #: The env's named scenarios (``envs/scenarios/``); None for an env that only takes a
+    #: :class:`Scenario` (as a system defined outside the library may).
+    scenario_family: ClassVar[ScenarioFamily | None] = None
+    #: How the env's scene is drawn (``envs/rendering.py``); None for an env that does not render.
+    view: ClassVar[Any] = None
 
     def __init__(
         self,
@@ -256,10 +263,14 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self.system.validate_state(scenario.initial_configuration, scenario.initial_velocity)
             self._scenario_name = "custom"
             self._fixed_scenario: Scenario | None = scenario
-        elif scenario in SCENARIO_NAMES:
+        elif isinstance(scenario, str) and scenario in SCENARIO_NAMES:
+            if self.scenario_family is None:
+                raise ValueError(f"{type(self).__name__} has no named scenarios; pass a Scenario")
             self._scenario_name = scenario
             # Paper scenarios are fixed: build them once. Random ones are drawn at every reset.
-            self._fixed_scenario = None if scenario == "random" else make_scenario(self.system, scenario, None)
+            self._fixed_scenario = (
+                None if scenario == "random" else self.scenario_family.make(self.system, scenario, None)
+            )
         else:
             raise ValueError(f"unknown scenario {scenario!r}, expected one of {SCENARIO_NAMES} or a Scenario")
         control_period = validated_period("control_period", control_period)
@@ -270,6 +281,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         terminate_on_violation = validated_flag("terminate_on_violation", terminate_on_violation)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if render_mode is not None and self.view is None:
+            raise ValueError(f"{type(self).__name__} has no view to draw with; render_mode must be None")
         if render_mode == "human":
             from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
 
@@ -339,14 +352,17 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def scenario_gains(self) -> Gains:
         """The controller gains of this env's scenarios, known before any reset (a shield
         validates its own against them): the fixed scenario's, or those every random scenario of
-        the manifold shares."""
-        return self._fixed_scenario.gains if self._fixed_scenario is not None else GAINS[self.system.manifold]
+        the family shares."""
+        return (self._fixed_scenario or self.scenario_family).gains
 
     @property
     def scenario_action_limit(self) -> float:
         """The action limit of this env's scenarios, known before any reset (as ``scenario_gains``)."""
-        fixed = self._fixed_scenario
-        return fixed.action_limit if fixed is not None else ACTION_LIMITS[self.system.manifold]
+        return (self._fixed_scenario or self.scenario_family).action_limit
+
+    def episode_scenario(self, rng: np.random.Generator) -> Scenario:
+        """The scenario of a new episode: the fixed one, or a random one drawn from ``rng``."""
+        return self._fixed_scenario or self.scenario_family.make(self.system, "random", rng)
 
     def per_region(self, values) -> np.ndarray:
         """Per-region values (g, g_min, a shield's h) as ``info`` reports them: an array of
@@ -369,7 +385,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         state = self._validated_reset_options(options)
         super().reset(seed=seed)  # gymnasium validates the seed before replacing the generator
-        scenario = self._fixed_scenario or make_scenario(self.system, "random", self.np_random)
+        scenario = self.episode_scenario(self.np_random)
         q, v = state if state is not None else (scenario.initial_configuration.copy(), scenario.initial_velocity.copy())
         self.scenario = scenario
         core = self._core
@@ -470,8 +486,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
 
         if self._renderer is None:
-            self._renderer = rendering.Renderer(self.system.manifold, human=self.render_mode == "human")
-        frame = self._renderer.draw(self)
+            self._renderer = rendering.Renderer(self.view, human=self.render_mode == "human")
+        frame = self._renderer.draw(self, self._trace)
         return frame if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:

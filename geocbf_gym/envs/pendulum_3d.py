@@ -2,11 +2,46 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.rendering import AXIS_COLOURS, SceneView, cap_angle, circle_on_sphere, draw_unit_sphere
+from geocbf_gym.envs.scenarios.pendulum_3d import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import RigidBodyPendulum
 
 __all__ = ["Pendulum3DEnv", "Pendulum3DVectorEnv"]
+
+
+class AttitudeView(SceneView):
+    """An attitude R drawn as its three body axes R e_k on the unit sphere (red, green, blue),
+    the reference's axes R_d e_k starred, and for every attitude region the circles of angle
+    arccos(1 − b) about the centre's axes R_c e_k: within a keep-in region every body axis stays
+    inside its circle (solid); a keep-out region (dashed) forbids all three inside at once."""
+
+    one_path_per_panel = True
+
+    def scene(self, ax, regions, t, history=None):
+        draw_unit_sphere(ax)
+        for region in regions:
+            R_c, angle = region.centre.sample(t).value, cap_angle(region.radius.sample(t).value)
+            style = "--" if region.keep_out else "-"
+            for k, colour in enumerate(AXIS_COLOURS):
+                ax.plot(*circle_on_sphere(R_c[:, k], angle).T, color=colour, linestyle=style, linewidth=1.2, alpha=0.7)
+
+    def path(self, ax, configurations, colour, label=None, current=False):
+        for k, axis_colour in enumerate(AXIS_COLOURS):
+            axis_path = configurations[:, :, k]
+            ax.plot(*axis_path.T, color=axis_colour, linewidth=1.6)
+            if current:
+                ax.scatter(*axis_path[-1], color=axis_colour, s=30)
+
+    def reference(self, ax, reference, times):
+        R_d = np.array([reference.sample(t).value for t in times])
+        for k, colour in enumerate(AXIS_COLOURS):
+            if len(times) > 1:
+                ax.plot(*R_d[:, :, k].T, color=colour, linestyle=":", linewidth=0.8)
+            ax.scatter(*R_d[-1, :, k], color=colour, marker="*", s=120, edgecolor="black")
 
 
 class Pendulum3DEnv(ManifoldSafetyEnv):
@@ -61,6 +96,8 @@ class Pendulum3DEnv(ManifoldSafetyEnv):
     """
 
     default_substeps = 2
+    scenario_family = SCENARIOS
+    view = AttitudeView()
 
     def _make_system(self) -> RigidBodyPendulum:
         return RigidBodyPendulum()

@@ -1,14 +1,10 @@
 """Pictures of an episode, in the style of the paper's figures (matplotlib, drawn off-screen).
 
-* R³: the path of the point mass, the safety spheres at the current time (keep-in green,
-  keep-out red), the current position and the reference.
-* S²: the unit sphere, the path on it, and the boundary circles of the cones
-  {q : 1 − q·c(t) = b(t)} (keep-in green, keep-out red, hatched on the unsafe side), the
-  current point and the reference.
-* SO(3): the three body axes R e_k traced on the unit sphere (red, green, blue), the reference
-  axes R_d e_k (stars), and for every attitude region the circles of angle θ_b = arccos(1 − b)
-  about the centre's axes R_c e_k: within a keep-in region every body axis stays inside its
-  circle; a keep-out region forbids all three being inside at once.
+Each env draws its scene through its ``view``, a :class:`SceneView` defined in the env's file:
+the frame and the safety regions at a time, a path of configurations, and the reference.  The
+env's frames (:class:`Renderer`) and the reproduction's trajectory figures
+(``train/reproduce.py``) both draw through it, so a system's picture is written once.  Colours:
+keep-in regions green, keep-out red, the reference orange (or starred).
 
 ``rgb_array`` frames are ``(height, width, 3)`` uint8 arrays of ``FRAME_SIZE``.
 """
@@ -61,11 +57,79 @@ def require_interactive_backend() -> None:
         )
 
 
-class Renderer:
-    """Draws an env's current picture; one figure reused across frames."""
+class SceneView:
+    """How one system's scene is drawn on a matplotlib 3-D axes (module docstring).
 
-    def __init__(self, manifold: str, human: bool = False) -> None:
-        self.manifold = manifold
+    ``regions`` are :class:`~geocbf_gym.systems.SafetyRegion` objects and ``reference`` a
+    :class:`~geocbf_gym.systems.MovingPoint`; configurations are arrays with a leading time axis.
+    """
+
+    #: True when a path is drawn in the view's own colours (SO(3): one per body axis), so that
+    #: several paths need one panel each.
+    one_path_per_panel: bool = False
+
+    def scene(self, ax, regions, t: float, history: np.ndarray | None = None) -> None:
+        """The frame and the regions at time ``t``; ``history`` (times) may show how they move."""
+        raise NotImplementedError
+
+    def path(self, ax, configurations: np.ndarray, colour: str, label: str | None = None, current=False) -> None:
+        """A path of configurations; ``current`` marks its last point."""
+        raise NotImplementedError
+
+    def reference(self, ax, reference, times: np.ndarray) -> None:
+        """The reference over ``times``: a marker at a single time, a dashed path over several."""
+        raise NotImplementedError
+
+
+class PointView(SceneView):
+    """A scene of points in R³ (``unit_sphere`` = False) or on the unit sphere (True): the path
+    and reference are points, the regions are drawn by :meth:`region`."""
+
+    unit_sphere: bool = False
+
+    def scene(self, ax, regions, t, history=None):
+        if self.unit_sphere:
+            draw_unit_sphere(ax)
+        for region in regions:
+            self.region(ax, region, t, history)
+
+    def region(self, ax, region, t, history) -> None:
+        raise NotImplementedError
+
+    def path(self, ax, configurations, colour, label=None, current=False):
+        ax.plot(*np.asarray(configurations).T, color=colour, linewidth=1.5, label=label)
+        if current:
+            ax.scatter(*configurations[-1], color=colour, s=30)
+
+    def reference(self, ax, reference, times):
+        points = np.array([reference.sample(t).value for t in times])
+        if len(points) == 1:
+            ax.scatter(*points[0], color="tab:orange", marker="*", s=120, label="reference")
+        else:
+            ax.plot(*points.T, color="black", linestyle="--", linewidth=1.0, label="reference")
+
+
+def draw_unit_sphere(ax) -> None:
+    """A light wireframe of the unit sphere, equal axes, no box."""
+    xs, ys, zs = sphere_mesh()
+    ax.plot_wireframe(xs, ys, zs, color="0.8", linewidth=0.4)
+    ax.set_xlim(-1, 1)
+    ax.set_ylim(-1, 1)
+    ax.set_zlim(-1, 1)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_axis_off()
+
+
+def cap_angle(b: float) -> float:
+    """The angular radius arccos(1 − b) of a region {Ψ ≤ b} with Ψ = 1 − cos(angle)."""
+    return float(np.arccos(np.clip(1.0 - b, -1.0, 1.0)))
+
+
+class Renderer:
+    """Draws an env's current picture through its ``view``; one figure reused across frames."""
+
+    def __init__(self, view: SceneView, human: bool = False) -> None:
+        self.view = view
         self.human = human
         height, width = FRAME_SIZE
         size = (width / _DPI, height / _DPI)
@@ -82,12 +146,16 @@ class Renderer:
             FigureCanvasAgg(self.figure)
         self.axes = self.figure.add_subplot(projection="3d")
 
-    def draw(self, env) -> np.ndarray:
+    def draw(self, env, trace) -> np.ndarray:
+        """The frame of ``env`` now: its regions, the path ``trace`` so far and the reference."""
         ax = self.axes
         ax.clear()
         t = env.time
-        trace = np.array(env._trace)
-        getattr(self, f"_draw_{self.manifold.lower()}")(ax, env, t, trace)
+        self.view.scene(ax, env.scenario.regions, t)
+        self.view.path(ax, np.asarray(trace), "black", "path", current=True)
+        self.view.reference(ax, env.scenario.reference, np.array([t]))
+        if not self.view.one_path_per_panel:
+            ax.legend(loc="upper left", fontsize=8)
         ax.set_title(f"{env.system.manifold} · {env.scenario.name} · t = {t:5.2f} s", fontsize=11)
         self.figure.canvas.draw()
         frame = np.asarray(self.figure.canvas.buffer_rgba())[..., :3].copy()
@@ -98,70 +166,3 @@ class Renderer:
     def close(self) -> None:
         if self.human:
             self._plt.close(self.figure)
-
-    # ------------------------------------------------------------------ per manifold
-    def _draw_r3(self, ax, env, t, trace):
-        xs, ys, zs = sphere_mesh()
-        extent = 1.0
-        for region in env.scenario.regions:
-            c = region.centre.sample(t).value
-            r = np.sqrt(max(region.radius.sample(t).value, 0.0))
-            extent = max(extent, np.abs(c).max() + r)
-            if region.keep_out:
-                ax.plot_surface(c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:red", alpha=0.45, linewidth=0)
-            else:
-                ax.plot_wireframe(
-                    c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:green", alpha=0.25, linewidth=0.5
-                )
-        ax.plot(trace[:, 0], trace[:, 1], trace[:, 2], color="black", linewidth=1.5, label="path")
-        ax.scatter(*trace[-1], color="black", s=30)
-        ref = env.scenario.reference.sample(t).value
-        ax.scatter(*ref, color="tab:orange", marker="*", s=120, label="reference")
-        ax.set_xlim(-extent, extent)
-        ax.set_ylim(-extent, extent)
-        ax.set_zlim(-extent, extent)
-        ax.set_box_aspect((1, 1, 1))
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
-        ax.legend(loc="upper left", fontsize=8)
-
-    def _unit_sphere(self, ax):
-        xs, ys, zs = sphere_mesh()
-        ax.plot_wireframe(xs, ys, zs, color="0.8", linewidth=0.4)
-        ax.set_xlim(-1, 1)
-        ax.set_ylim(-1, 1)
-        ax.set_zlim(-1, 1)
-        ax.set_box_aspect((1, 1, 1))
-        ax.set_axis_off()
-
-    def _draw_s2(self, ax, env, t, trace):
-        self._unit_sphere(ax)
-        for region in env.scenario.regions:
-            c = region.centre.sample(t).value
-            angle = np.arccos(np.clip(1.0 - region.radius.sample(t).value, -1.0, 1.0))
-            colour = "tab:red" if region.keep_out else "tab:green"
-            ax.plot(*circle_on_sphere(c, angle).T, color=colour, linewidth=2.0)
-            # Hatch the unsafe side of the boundary: inside a keep-out cap, outside a keep-in one.
-            unsafe_side = -1.0 if region.keep_out else 1.0
-            for k in (1, 2, 3):
-                hatch = np.clip(angle + unsafe_side * np.deg2rad(3.0 * k), 0.0, np.pi)
-                ax.plot(*circle_on_sphere(c, hatch).T, color=colour, linewidth=0.8, alpha=0.5 - 0.12 * k)
-        ax.plot(*trace.T, color="black", linewidth=1.5)
-        ax.scatter(*trace[-1], color="black", s=30)
-        ax.scatter(*env.scenario.reference.sample(t).value, color="tab:orange", marker="*", s=120)
-
-    def _draw_so3(self, ax, env, t, trace):
-        self._unit_sphere(ax)
-        R_d = env.scenario.reference.sample(t).value
-        for region in env.scenario.regions:
-            R_c = region.centre.sample(t).value
-            angle = np.arccos(np.clip(1.0 - region.radius.sample(t).value, -1.0, 1.0))
-            for k, colour in enumerate(AXIS_COLOURS):
-                style = "--" if region.keep_out else "-"
-                ax.plot(*circle_on_sphere(R_c[:, k], angle).T, color=colour, linestyle=style, linewidth=1.2, alpha=0.7)
-        for k, colour in enumerate(AXIS_COLOURS):
-            axis_path = trace[:, :, k]
-            ax.plot(*axis_path.T, color=colour, linewidth=1.8)
-            ax.scatter(*axis_path[-1], color=colour, s=30)
-            ax.scatter(*R_d[:, k], color=colour, marker="*", s=120, edgecolor="black")

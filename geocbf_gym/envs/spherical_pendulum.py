@@ -2,11 +2,32 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.rendering import PointView, cap_angle, circle_on_sphere
+from geocbf_gym.envs.scenarios.spherical_pendulum import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import SphericalPendulum
 
 __all__ = ["SphericalPendulumEnv", "SphericalPendulumVectorEnv"]
+
+
+class SphereView(PointView):
+    """The pendulum's path on the unit sphere and the boundary circles of the caps
+    {q : 1 − q·c(t) ≤ b(t)}, hatched on their unsafe side."""
+
+    unit_sphere = True
+
+    def region(self, ax, region, t, history):
+        c, angle = region.centre.sample(t).value, cap_angle(region.radius.sample(t).value)
+        colour = "tab:red" if region.keep_out else "tab:green"
+        ax.plot(*circle_on_sphere(c, angle).T, color=colour, linewidth=2.0)
+        # The unsafe side of the boundary: inside a keep-out cap, outside a keep-in one.
+        unsafe_side = -1.0 if region.keep_out else 1.0
+        for k in (1, 2, 3):
+            hatch = np.clip(angle + unsafe_side * np.deg2rad(3.0 * k), 0.0, np.pi)
+            ax.plot(*circle_on_sphere(c, hatch).T, color=colour, linewidth=0.8, alpha=0.5 - 0.12 * k)
 
 
 class SphericalPendulumEnv(ManifoldSafetyEnv):
@@ -63,6 +84,8 @@ class SphericalPendulumEnv(ManifoldSafetyEnv):
     """
 
     default_substeps = 2
+    scenario_family = SCENARIOS
+    view = SphereView()
 
     def _make_system(self) -> SphericalPendulum:
         return SphericalPendulum()

@@ -45,7 +45,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from geocbf_gym.envs.base import TRACKING_WEIGHTS, EnvKernels, ManifoldSafetyEnv, validated_action_array
-from geocbf_gym.envs.scenarios import Scenario, make_scenario
+from geocbf_gym.envs.scenarios import Scenario
 from geocbf_gym.systems import IntegrationError, kernels
 
 __all__ = ["ManifoldSafetyVectorEnv"]
@@ -106,7 +106,6 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(self.single_action_space, n)
 
-        self._fixed_scenario = template._fixed_scenario
         self.max_regions = template.max_regions
         self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
         self._core = EnvKernels(self.system, n, self._slots, self.single_observation_space.shape[0])
@@ -309,7 +308,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """Sub-env i starts an episode: the single env's reset, on row i of the batch."""
         if seed is not None or self._rngs[i] is None:
             self._rngs[i], _ = seeding.np_random(seed)
-        scenario = self._fixed_scenario or make_scenario(self.system, "random", self._rngs[i])
+        scenario = self._template.episode_scenario(self._rngs[i])
         q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
         self._core.load(i, scenario, q, v)
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))

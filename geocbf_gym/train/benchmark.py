@@ -394,9 +394,7 @@ def drift(system, steps: int, dt: float = 0.01) -> tuple[float, float, float]:
     that flips sign every second, stepped by the envs' compiled RK4 step (``kernels.rk4_step``)."""
     rng = np.random.default_rng(0)
     q = system.random_configuration(rng)
-    v = 3.0 * rng.normal(size=3) / np.sqrt(3)
-    if system.manifold == "S2":
-        v -= (v @ q) * q
+    q, v = system.project(q, 3.0 * rng.normal(size=system.velocity_dim) / np.sqrt(3))  # v tangent at q
     worst = 0.0
     start = time.perf_counter()
     u = np.array([0.5, -0.3, 0.2])

@@ -23,19 +23,10 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_rows
+from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 
 CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
 COLOURS = {"CLF min-norm": "tab:blue", "geometric PD": "tab:orange", "CBF-CLF-QP": "tab:green"}
-SCENARIOS = ("paper-static", "paper-moving")
-# SPEC.md §6, "observed with these settings (RK4, 1 ms)": min g of min-norm / PD.
-SPEC_BASELINE_MIN_G = {
-    ("R3", "paper-static"): "−0.69",
-    ("R3", "paper-moving"): "−0.02",
-    ("S2", "paper-static"): "−0.05",
-    ("S2", "paper-moving"): "−0.63",
-    ("SO3", "paper-static"): "−0.37 / −0.27",
-    ("SO3", "paper-moving"): "−0.21 / −0.20",
-}
 
 
 @dataclass
@@ -143,75 +134,30 @@ def constraints_figure(traces: list[Trace], title: str, path: Path) -> None:
 
 
 def trajectory_figure(env_id: str, scenario: str, traces: list[Trace], title: str, path: Path) -> None:
+    """The controllers' paths among the regions at t = 0, drawn by the env's view
+    (``envs/rendering.py``): all in one panel, or one panel each where the view colours a path
+    itself (SO(3))."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from geocbf_gym.envs.rendering import AXIS_COLOURS, circle_on_sphere, sphere_mesh
-
     env = gym.make(env_id, scenario=scenario).unwrapped
     env.reset(seed=0)
-    sc, T = env.scenario, traces[0].t[-1]
-    times = np.linspace(0.0, T, 400)
-    manifold = env.system.manifold
-    panels = traces if manifold == "SO3" else [None]
+    view, sc = env.view, env.scenario
+    times = np.linspace(0.0, traces[0].t[-1], 400)
+    panels = [[trace] for trace in traces] if view.one_path_per_panel else [traces]
     fig = plt.figure(figsize=(5.2 * len(panels), 5.0), constrained_layout=True)
-    xs, ys, zs = sphere_mesh()
-    for p, trace in enumerate(panels):
+    for p, group in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), p + 1, projection="3d")
-        if manifold == "R3":
-            for region in sc.regions:
-                c, r = region.centre.sample(0.0).value, np.sqrt(region.radius.sample(0.0).value)
-                if region.keep_out:
-                    ax.plot_surface(
-                        c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:red", alpha=0.35, linewidth=0
-                    )
-                    path_c = np.array([region.centre.sample(t).value for t in times])
-                    ax.plot(*path_c.T, color="tab:red", linestyle=":", linewidth=0.8)
-                else:
-                    ax.plot_wireframe(
-                        c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:green", alpha=0.12, linewidth=0.4
-                    )
-            ref = np.array([sc.reference.sample(t).value for t in times])
-            ax.plot(*ref.T, color="black", linestyle="--", linewidth=1.0, label="reference")
-            for tr in traces:
-                ax.plot(*tr.configurations.T, color=COLOURS[tr.controller], linewidth=1.4, label=tr.controller)
-            ax.legend(fontsize=7, loc="upper left")
-        elif manifold == "S2":
-            ax.plot_wireframe(xs, ys, zs, color="0.85", linewidth=0.3)
-            for region in sc.regions:
-                c = region.centre.sample(0.0).value
-                angle = np.arccos(np.clip(1.0 - region.radius.sample(0.0).value, -1, 1))
-                ax.plot(
-                    *circle_on_sphere(c, angle).T, color="tab:red" if region.keep_out else "tab:green", linewidth=1.8
-                )
-            ref = np.array([sc.reference.sample(t).value for t in times])
-            ax.plot(*ref.T, color="black", linestyle="--", linewidth=1.0, label="reference")
-            for tr in traces:
-                ax.plot(*tr.configurations.T, color=COLOURS[tr.controller], linewidth=1.4, label=tr.controller)
-            ax.legend(fontsize=7, loc="upper left")
+        view.scene(ax, sc.regions, 0.0, history=times)
+        view.reference(ax, sc.reference, times)
+        for trace in group:
+            view.path(ax, trace.configurations, COLOURS[trace.controller], trace.controller)
+        if view.one_path_per_panel:
+            ax.set_title(group[0].controller, fontsize=10)
         else:
-            ax.plot_wireframe(xs, ys, zs, color="0.85", linewidth=0.3)
-            R_d = sc.reference.sample(T).value
-            for region in sc.regions:
-                R_c = region.centre.sample(0.0).value
-                angle = np.arccos(np.clip(1.0 - region.radius.sample(0.0).value, -1, 1))
-                for j, colour in enumerate(AXIS_COLOURS):
-                    ax.plot(
-                        *circle_on_sphere(R_c[:, j], angle).T,
-                        color=colour,
-                        linestyle="--" if region.keep_out else "-",
-                        linewidth=1.0,
-                        alpha=0.6,
-                    )
-            for j, colour in enumerate(AXIS_COLOURS):
-                ax.plot(*trace.configurations[:, :, j].T, color=colour, linewidth=1.4)
-                ax.scatter(*R_d[:, j], color=colour, marker="*", s=110, edgecolor="black")
-            ax.set_title(trace.controller, fontsize=10)
-        ax.set_box_aspect((1, 1, 1))
-        if manifold != "R3":
-            ax.set_axis_off()
+            ax.legend(fontsize=7, loc="upper left")
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -226,11 +172,12 @@ def main(output: Path, progress=None) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     checks = []
-    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
+    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in PAPER_SCENARIOS]
     for env_id, scenario in progress(cases) if progress else cases:
         start = time.perf_counter()
         traces = [simulate(env_id, scenario, name) for name in CONTROLLERS]
-        manifold = gym.make(env_id).unwrapped.system.manifold
+        env = gym.make(env_id).unwrapped
+        manifold = env.system.manifold
         name = f"{manifold}-{scenario.removeprefix('paper-')}"
         title = f"{manifold} {scenario}"
         constraints_figure(traces, title, output / f"{name}-constraints.png")
@@ -245,7 +192,7 @@ def main(output: Path, progress=None) -> str:
         baselines_violate = all(tr.g_min.min() < 0 for tr in traces[:2])
         qp_safe = traces[2].g_min.min() >= 0 and traces[2].infeasible == 0
         checks.append(
-            f"| {title} | {SPEC_BASELINE_MIN_G[(manifold, scenario)]} "
+            f"| {title} | {env.scenario_family.baseline_min_g[scenario]} "
             f"| {traces[0].g_min.min():+.3f} / {traces[1].g_min.min():+.3f} | {traces[2].g_min.min():+.3f} "
             f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {time.perf_counter() - start:.1f} |"
         )
