@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import geocbf_gym
+from geocbf_gym.train.rollout import rollout
 
 COUNTS = (1, 2, 4, 8)
 REFERENCE = 256
@@ -24,15 +25,13 @@ REFERENCE = 256
 
 def run(env_id: str, substeps: int, actions: np.ndarray):
     env = gym.make(env_id, scenario="paper-moving", substeps=substeps)
-    _, info = env.reset(seed=0)
-    g_min = float(np.min(info["g"]))  # the start counts too: only what lies between samples is missed
+    steps = iter(actions)
     start = time.perf_counter()
-    for a in actions:
-        *_, info = env.step(a)
-        g_min = min(g_min, float(np.min(info["g_min"])))
-    elapsed = (time.perf_counter() - start) / len(actions)
+    episode = rollout(env, lambda env, obs: next(steps), 0, max_steps=len(actions))
+    elapsed = (time.perf_counter() - start) / episode.steps
     state = np.concatenate([np.ravel(x) for x in env.unwrapped.state])
-    return state, g_min, elapsed
+    # The start counts too: only what lies between samples is missed.
+    return state, min(episode.g_start, episode.g_min), elapsed
 
 
 def main() -> None:

@@ -6,11 +6,12 @@ import pytest
 
 import geocbf_gym
 from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_rows
-from geocbf_gym.train.reproduce import SCENARIOS, simulate
+from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
+from geocbf_gym.train.reproduce import simulate
 
 from .conftest import random_state
 
-CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
+CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in PAPER_SCENARIOS]
 
 
 @pytest.mark.parametrize(("env_id", "scenario"), CASES)

@@ -28,12 +28,12 @@ def _tiny(tmp_path, **overrides):
     return train(config, progress_bar=False)
 
 
-@pytest.mark.parametrize(("vectorization", "monitor"), [("native", "monitor_vector"), ("dummy", "monitor_0")])
-def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files(tmp_path, vectorization, monitor):
+@pytest.mark.parametrize("vectorization", ["native", "dummy"])
+def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files(tmp_path, vectorization):
     summary = _tiny(tmp_path, vectorization=vectorization)
     run = tmp_path / "tiny"
     assert summary["violations"] == 0 and summary["steps"] >= 512
-    for name in ("config.json", "summary.json", "model.zip", "normalization.json", f"{monitor}.monitor.csv"):
+    for name in ("config.json", "summary.json", "model.zip", "normalization.json", "monitor.monitor.csv"):
         assert (run / name).exists(), name
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
@@ -48,22 +48,21 @@ def test_the_same_policy_unshielded_does_violate(tmp_path):
 
 
 def test_native_vector_env_through_the_sb3_adapter_equals_dummy_vec_env_of_single_envs():
-    """The SB3 view of the shielded native vector env (GymnasiumVecEnv + VecSafetyStatistics +
-    VecMonitor) and SB3's DummyVecEnv of shielded single envs, same seeds and actions: the same
-    observations, rewards, dones and per-env infos, across episode ends (1 s episodes)."""
+    """The SB3 view of the shielded native vector env (GymnasiumVecEnv) and SB3's DummyVecEnv of
+    shielded single envs, each under VecSafetyStatistics and VecMonitor, same seeds and actions:
+    the same observations, rewards, dones and per-env infos, across episode ends (1 s episodes)."""
     import dataclasses
 
     import gymnasium as gym
-    from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from geocbf_gym.train.rl import make_env, make_vector_env
+    from geocbf_gym.train.rl import make_vec_env
 
     env_id = "geocbf/SphericalPendulum-v0"
     env = gym.make(env_id).unwrapped
     scenario = dataclasses.replace(env.scenario_family.make(env.system, "paper-moving", None), horizon=1.0)
     n = 3
-    native = make_vector_env(env_id, scenario, True, n, intervention_penalty=0.5)
-    dummy = DummyVecEnv([lambda: make_env(env_id, scenario, True, 0.5) for _ in range(n)])
+    native = make_vec_env(env_id, scenario, True, n, native=True, intervention_penalty=0.5)
+    dummy = make_vec_env(env_id, scenario, True, n, native=False, intervention_penalty=0.5)
     for venv in (native, dummy):
         venv.seed(7)
     np.testing.assert_allclose(native.reset(), dummy.reset(), rtol=0, atol=1e-6)
@@ -100,17 +99,26 @@ def test_the_adapter_needs_same_step_autoreset():
         GymnasiumVecEnv(gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
 
 
-def test_intervention_penalty_lowers_the_reward_by_the_documented_term(tmp_path):
-    from geocbf_gym.train.rl import make_env
+@pytest.mark.parametrize("native", [True, False])
+def test_intervention_penalty_lowers_the_reward_by_the_documented_term(native):
+    from geocbf_gym.train.rl import make_vec_env
 
-    envs = [make_env("geocbf/PointMass3D-v0", "paper-static", True, penalty) for penalty in (0.0, 2.0)]
-    for env in envs:
-        env.reset(seed=0)
-    toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
+    venvs = [
+        make_vec_env("geocbf/PointMass3D-v0", "paper-static", True, 1, native=native, intervention_penalty=penalty)
+        for penalty in (0.0, 2.0)
+    ]
+    for venv in venvs:
+        venv.seed(0)
+        venv.reset()
+    limit = venvs[0].get_attr("action_limit")[0]
+    toward = -np.array([[1.5, 0.0, 1.1]]) / np.linalg.norm([1.5, 0.0, 1.1])
+    corrected = 0
     for _ in range(60):
-        (_, r0, *_, info), (_, r1, *_) = (env.step(toward) for env in envs)
-        limit = envs[0].unwrapped.action_limit
-        assert r1 == pytest.approx(r0 - 2.0 * (info["shield"]["correction"] / limit) ** 2, rel=1e-12, abs=1e-15)
+        (_, r0, _, (info,)), (_, r1, _, _) = (venv.step(toward) for venv in venvs)
+        correction = info["shield"]["correction"]
+        corrected += correction > 0
+        assert r1[0] == pytest.approx(r0[0] - 2.0 * (correction / limit) ** 2, rel=1e-6, abs=1e-7)
+    assert corrected > 10  # the shield did correct, so the penalty was tested
 
 
 def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):
@@ -118,8 +126,8 @@ def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):
 
     _tiny(tmp_path)
     act = evaluate._model_actor(load_agent(tmp_path / "tiny"))
-    first, _ = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
-    again, _ = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
+    first = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
+    again = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
     assert first == again and first.violations == 0
 
 
@@ -162,6 +170,6 @@ def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
     image = matplotlib.image.imread(figure)
     assert image.shape[0] > 200 and image.shape[1] > 600
     assert "| 2 (native vector env) | 2,048 |" in evaluate.training_table(tmp_path, "PointMass3D")
-    # The native vector env writes one monitor file for both sub-envs: an episode of each.
-    (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor_*.monitor.csv")
+    # One monitor file for both envs: an episode of each.
+    (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor*.monitor.csv")
     assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes

@@ -344,6 +344,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._core.X[0].copy()
 
     @property
+    def tracking_error(self) -> float:
+        """Ψ(q, q_d(t)) at the current state: the reward's tracking term (module docstring)."""
+        self._require_reset()
+        return float(self._core.tracking[0, 0])
+
+    @property
     def action_limit(self) -> float:
         """Physical input per unit action (N, normalised input or N·m)."""
         return self.scenario.action_limit

@@ -43,12 +43,14 @@ import gymnasium as gym
 import numpy as np
 
 import geocbf_gym
-from geocbf_gym.control import Adversarial, qp
+from geocbf_gym.control import qp
 from geocbf_gym.control.qp import QPBatch, solve_batch
 from geocbf_gym.control.qp.exact import batch_arrays, solve_many
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import RigidBodyPendulum, SphericalPendulum
+from geocbf_gym.train.rollout import rollout
+from geocbf_gym.train.safety_eval import POLICIES, hostile_policy
 
 __all__ = ["Sizes", "run"]
 
@@ -98,17 +100,9 @@ def record_instances(steps: int) -> list[qp.QPProblem]:
     try:
         for env_id in geocbf_gym.ENV_IDS:
             for scenario in SCENARIO_NAMES:
-                for policy in ("random", "adversarial"):
+                for policy in POLICIES:
                     env = CBFShield(gym.make(env_id, scenario=scenario))
-                    env.reset(seed=1)
-                    env.action_space.seed(1)
-                    adversary = Adversarial(1)
-                    for _ in range(steps):
-                        *_, terminated, truncated, _ = env.step(
-                            env.action_space.sample() if policy == "random" else adversary(env)
-                        )
-                        if terminated or truncated:  # an ended episode is reset before the next step
-                            env.reset()
+                    rollout(env, hostile_policy(policy, 1), 1, max_steps=steps)
     finally:
         qp.problem_hooks.remove(recording)
     return captured

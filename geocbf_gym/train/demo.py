@@ -11,9 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
-
 import geocbf_gym
+from geocbf_gym.train.rollout import Episode, rollout
 
 SCENARIOS = ("paper-static", "paper-moving", "random")
 
@@ -21,27 +20,16 @@ SCENARIOS = ("paper-static", "paper-moving", "random")
 FRAME_TIME = 4.0  # seconds into the episode at which the frame is taken
 
 
-def run_episode(env_id: str, scenario: str, seed: int, render: bool = False):
+def run_episode(env_id: str, scenario: str, seed: int, render: bool = False) -> Episode:
+    """One episode of the tour's random policy (``rollout.py``), with a frame at ``FRAME_TIME``
+    if ``render``."""
     env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if render else None)
-    env.action_space.seed(seed)
-    env.reset(seed=seed)
-    g_min = np.inf
-    violations = steps = 0
-    episode_return = 0.0
-    done = False
-    frame = None
-    frame_step = round(FRAME_TIME / env.unwrapped.control_period)
-    while not done:
-        _, reward, terminated, truncated, info = env.step(0.3 * env.action_space.sample())
-        g_min = min(g_min, float(np.min(info["g_min"])))
-        violations += info["violation"]
-        episode_return += reward
-        steps += 1
-        done = terminated or truncated
-        if render and steps == frame_step:
-            frame = env.render()
-    env.close()
-    return {"steps": steps, "g_min": g_min, "violations": violations, "return": episode_return}, frame
+    try:
+        return rollout(
+            env, lambda env, obs: 0.3 * env.action_space.sample(), seed, frame_at=FRAME_TIME if render else None
+        )
+    finally:
+        env.close()
 
 
 def main(output: Path, seed: int = 0, progress=None) -> str:
@@ -55,11 +43,12 @@ def main(output: Path, seed: int = 0, progress=None) -> str:
     cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
     for env_id, scenario in progress(cases) if progress else cases:
         render = scenario == "paper-moving"
-        stats, frame = run_episode(env_id, scenario, seed, render=render)
+        episode = run_episode(env_id, scenario, seed, render=render)
         rows.append(
-            f"| {env_id} | {scenario} | {stats['steps']} | {stats['g_min']:+.3f} | {stats['violations']} "
-            f"| {stats['return']:.2f} |"
+            f"| {env_id} | {scenario} | {episode.steps} | {episode.g_min:+.3f} | {episode.violations} "
+            f"| {episode.episode_return:.2f} |"
         )
+        frame = episode.frame
         if frame is not None:
             import matplotlib.image
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -29,6 +28,7 @@ import geocbf_gym
 from geocbf_gym.control import CLFMinNorm
 from geocbf_gym.shields import CBFShield
 from geocbf_gym.train.rl import TrainConfig
+from geocbf_gym.train.rollout import Episode, rollout
 
 APPROACHES = (
     "shielded RL",
@@ -48,44 +48,16 @@ AGENT_RUNS = {
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
 
 
-@dataclass(frozen=True)
-class EpisodeResult:
-    steps: int
-    episode_return: float
-    violations: int
-    g_min: float
-    tracking_error: float  # mean Ψ(q, q_d) over the episode
-    interventions: int
-    infeasible: int
-
-
-def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, render_at: float | None = None):
-    """One episode of ``act(env, obs) -> action``; returns the result (and a frame if asked)."""
-    env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if render_at is not None else None)
+def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, frame_at: float | None = None) -> Episode:
+    """One episode of ``act(env, obs) -> action`` (``rollout.py``), with a frame at ``frame_at``
+    seconds if asked."""
+    env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if frame_at is not None else None)
     if shielded:
         env = CBFShield(env)
-    obs, _ = env.reset(seed=seed)
-    model = env.unwrapped
-    total = 0.0
-    steps = violations = interventions = infeasible = 0
-    g_min, psi_sum, frame = np.inf, 0.0, None
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(act(env, obs))
-        done = terminated or truncated
-        steps += 1
-        total += reward
-        violations += info["violation"]
-        g_min = min(g_min, float(np.min(info["g_min"])))
-        q, _ = model.state
-        psi_sum += float(model.system.psi(q, model.scenario.reference.sample(model.time).value))
-        if shielded:
-            interventions += info["shield"]["intervened"]
-            infeasible += not info["shield"]["feasible"]
-        if render_at is not None and frame is None and model.time >= render_at:
-            frame = env.render()
-    env.close()
-    return EpisodeResult(steps, total, violations, g_min, psi_sum / steps, interventions, infeasible), frame
+    try:
+        return rollout(env, act, seed, frame_at=frame_at)
+    finally:
+        env.close()
 
 
 def _model_actor(agent):
@@ -123,7 +95,7 @@ def evaluate_system(env_id: str, agents: dict, episodes: int, progress=None) -> 
         items = progress(runs, desc=f"{env_id.split('/')[1]} {name}") if progress else runs
         for scenario, seed in items:
             key = "random" if scenario == "random" else scenario
-            result, _ = run_episode(env_id, scenario, seed, act, shielded)
+            result = run_episode(env_id, scenario, seed, act, shielded)
             results.setdefault(name, {}).setdefault(key, []).append(result)
     return results
 
@@ -188,7 +160,7 @@ def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
     for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red")):
         run = agents_dir / f"{system}-ppo-{tag}"
         episodes = []
-        for monitor in sorted(run.glob("monitor_*.monitor.csv")):
+        for monitor in sorted(run.glob("monitor*.monitor.csv")):
             with monitor.open() as f:
                 next(f)  # Monitor's first line is a JSON comment
                 episodes += [
@@ -241,7 +213,9 @@ def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> 
         if "shielded RL" in agents:
             import matplotlib.image
 
-            _, frame = run_episode(env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, render_at=10.0)
+            frame = run_episode(
+                env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, frame_at=10.0
+            ).frame
             matplotlib.image.imsave(output / f"{system}-shielded-agent.png", frame)
         training = training_table(agents_dir, system)
         comparison = ""

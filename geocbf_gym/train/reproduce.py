@@ -24,6 +24,7 @@ import numpy as np
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_rows
 from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
+from geocbf_gym.train.rollout import rollout
 
 CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
 COLOURS = {"CLF min-norm": "tab:blue", "geometric PD": "tab:orange", "CBF-CLF-QP": "tab:green"}
@@ -47,50 +48,50 @@ class Trace:
 
 
 def simulate(env_id: str, scenario: str, controller: str) -> Trace:
-    env = gym.make(env_id, scenario=scenario).unwrapped
-    env.reset(seed=0)
+    """One closed-loop episode of ``controller`` in the paper scenario (seed 0), traced."""
+    env = gym.make(env_id, scenario=scenario)
+    model = env.unwrapped
     policy = CONTROLLERS[controller]()
-    system, sc = env.system, env.scenario
-    gains = sc.gains
-
-    def sample_state():
-        q, v = env.state
-        ref = sc.reference.sample(env.time)
-        V = lyapunov_rows(system, q, v, env.time, sc.reference, gains.alpha, gains.epsilon).V
-        return q, V, float(system.psi(q, ref.value)), env.constraint_values(ref.value, env.time)
-
-    q, V, psi, g_ref = sample_state()
-    ts, gs, g_mins, g_refs, Vs, psis, us, qs = [0.0], [env.constraint_values(q, 0.0)], [], [g_ref], [V], [psi], [], [q]
+    samples: dict[str, list] = {key: [] for key in ("t", "g", "g_min", "g_reference", "V", "psi", "u", "q")}
     infeasible, solves = 0, []
-    done = False
-    while not done:
+
+    def act(env, obs):
+        nonlocal infeasible
         action = policy(env)
         result = getattr(policy, "last_result", None)
         if result is not None:
             infeasible += not result.qp.feasible
             solves.append(result.solve_seconds)
-        _, _, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-        q, V, psi, g_ref = sample_state()
-        ts.append(info["t"])
+        return action
+
+    def observe(env, info):
+        system, sc, t = model.system, model.scenario, model.time
+        q, v = model.state
         k = len(sc.regions)  # info reports max_regions slots; the unused ones are +inf
-        gs.append(info["g"][:k])
-        g_mins.append(info["g_min"][:k])
-        g_refs.append(g_ref)
-        Vs.append(V)
-        psis.append(psi)
-        us.append(info["u"])
-        qs.append(q)
+        reference = sc.reference.sample(t).value
+        samples["t"].append(t)
+        samples["g"].append(info["g"][:k])
+        samples["g_reference"].append(model.constraint_values(reference, t))
+        samples["V"].append(lyapunov_rows(system, q, v, t, sc.reference, sc.gains.alpha, sc.gains.epsilon).V)
+        samples["psi"].append(float(system.psi(q, reference)))
+        samples["q"].append(q)
+        if "g_min" in info:  # a step (the reset's info has g and t only)
+            samples["g_min"].append(info["g_min"][:k])
+            samples["u"].append(info["u"])
+
+    rollout(env, act, 0, observe=observe)
+    env.close()
+    arrays = {key: np.array(values) for key, values in samples.items()}
     return Trace(
         controller,
-        np.array(ts),
-        np.array(gs),
-        np.array(g_mins),
-        np.array(g_refs),
-        np.array(Vs),
-        np.array(psis),
-        np.array(us),
-        np.array(qs),
+        arrays["t"],
+        arrays["g"],
+        arrays["g_min"],
+        arrays["g_reference"],
+        arrays["V"],
+        arrays["psi"],
+        arrays["u"],
+        arrays["q"],
         infeasible,
         solves,
     )

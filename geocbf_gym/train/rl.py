@@ -19,15 +19,15 @@ only models from a source you trust (the committed agents were trained by this p
 **Vectorisation.**  ``vectorization="native"`` makes the ``n_envs`` training envs one native
 vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), shielded by
 :class:`~geocbf_gym.shields.VectorCBFShield` (all QPs at once) and handed to SB3 through
-:class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv` (one ``monitor_vector`` file);
-``"dummy"`` builds SB3's ``DummyVecEnv`` of single shielded envs (one ``monitor_<i>`` file per
-env).  Both give the learner the same observations, rewards and infos (tests/test_train.py).
-A native step has a fixed overhead whatever N, so it pays only from some tens of envs on
-(results/benchmarks.md, PPO section); the default ``"auto"`` picks native from
-``NATIVE_FROM_ENVS`` envs on.
+:class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv`; ``"dummy"`` builds SB3's ``DummyVecEnv``
+of single shielded envs.  Both give the learner the same observations, rewards and infos
+(tests/test_train.py), through the same safety statistics and one ``VecMonitor`` file
+(:func:`make_vec_env`).  A native step has a fixed overhead whatever N, so it pays only from
+some tens of envs on (results/benchmarks.md, PPO section); the default ``"auto"`` picks native
+from ``NATIVE_FROM_ENVS`` envs on.
 
-Every step's safety data reach the logs through :class:`SafetyStatistics` (per-episode columns
-in ``monitor.csv``) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
+Every step's safety data reach the logs through
+:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics` (per-episode columns in the monitor file) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
 count of violating steps over all training steps, ``shield/*`` the intervention statistics).
 """
 
@@ -51,6 +51,7 @@ VECTORIZATIONS = ("auto", "native", "dummy")
 NATIVE_FROM_ENVS = 16  # "auto": the native vector env from this many envs on (module docstring)
 NORMALIZATION_FILE = "normalization.json"  # observation statistics the policy was trained with (plain data)
 NORMALIZATION_FORMAT = 1  # the version of that file's layout
+MONITOR_FILE = "monitor"  # the run's VecMonitor file, monitor.monitor.csv
 EPISODE_KEYS = ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min")
 
 
@@ -124,94 +125,49 @@ class TrainConfig:
         return f"{system}_{self.scenario}_{self.algorithm}_{shield}_s{self.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-class SafetyStatistics(gym.Wrapper):
-    """Adds per-episode safety columns to the final ``info`` of an episode (for ``Monitor``):
-    violating steps (``episode_cost``), interventions, infeasible QPs and min g; applies the
-    optional intervention penalty to the reward."""
-
-    def __init__(self, env: gym.Env, intervention_penalty: float = 0.0) -> None:
-        super().__init__(env)
-        self.intervention_penalty = intervention_penalty
-        self._reset_counts()
-
-    def _reset_counts(self) -> None:
-        self._cost = self._interventions = self._infeasible = 0
-        self._g_min = np.inf
-
-    def reset(self, **kwargs):
-        self._reset_counts()
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self._cost += info["violation"]
-        self._g_min = min(self._g_min, float(np.min(info["g_min"])))
-        shield = info.get("shield")
-        if shield is not None:
-            self._interventions += shield["intervened"]
-            self._infeasible += not shield["feasible"]
-            if self.intervention_penalty:
-                limit = self.env.unwrapped.action_limit
-                reward -= self.intervention_penalty * (shield["correction"] / limit) ** 2
-        if terminated or truncated:
-            info.update(
-                episode_cost=self._cost,
-                episode_interventions=self._interventions,
-                episode_infeasible=self._infeasible,
-                episode_g_min=self._g_min,
-            )
-        return obs, reward, terminated, truncated, info
-
-
-def make_env(
-    env_id: str,
-    scenario: str,
-    shielded: bool,
-    intervention_penalty: float = 0.0,
-    monitor_file: str | None = None,
-    **env_kwargs,
-) -> gym.Env:
-    """The training/evaluation env: the geocbf env, the shield (optional), safety statistics and
-    SB3's ``Monitor`` with the safety columns."""
-    from stable_baselines3.common.monitor import Monitor
-
-    env = gym.make(env_id, scenario=scenario, **env_kwargs)
-    if shielded:
-        env = CBFShield(env)
-    env = SafetyStatistics(env, intervention_penalty)
-    return Monitor(env, monitor_file, info_keywords=EPISODE_KEYS)
-
-
-def make_vector_env(
+def make_vec_env(
     env_id: str,
     scenario: str,
     shielded: bool,
     n_envs: int,
+    *,
+    native: bool,
     intervention_penalty: float = 0.0,
     monitor_file: str | None = None,
     **env_kwargs,
 ):
-    """The native counterpart of :func:`make_env` for training: ``n_envs`` sub-envs of one
-    native vector env (SAME_STEP autoreset), the batched shield (optional), as an SB3 VecEnv
-    with the safety statistics and ``VecMonitor`` (one monitor file for all sub-envs)."""
-    from gymnasium.vector import AutoresetMode
-    from stable_baselines3.common.vec_env import VecMonitor
+    """The SB3 ``VecEnv`` a run trains in (module docstring): ``n_envs`` envs, either the
+    sub-envs of one native vector env (SAME_STEP autoreset) under the batched shield, seen
+    through :class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv`, or SB3's ``DummyVecEnv`` of
+    single envs each under :class:`~geocbf_gym.shields.CBFShield`; then, for both, the safety
+    statistics (:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics`, with the optional
+    intervention penalty) and ``VecMonitor`` with the safety columns (one monitor file)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from geocbf_gym.shields import VectorCBFShield
     from geocbf_gym.train.sb3_vector import GymnasiumVecEnv, VecSafetyStatistics
 
-    envs = gym.make_vec(
-        env_id,
-        num_envs=n_envs,
-        vectorization_mode="vector_entry_point",
-        scenario=scenario,
-        autoreset_mode=AutoresetMode.SAME_STEP,
-        **env_kwargs,
-    )
-    if shielded:
-        envs = VectorCBFShield(envs)
-    venv = VecSafetyStatistics(GymnasiumVecEnv(envs), intervention_penalty)
-    return VecMonitor(venv, monitor_file, info_keywords=EPISODE_KEYS)
+    if native:
+        from gymnasium.vector import AutoresetMode
+
+        from geocbf_gym.shields import VectorCBFShield
+
+        envs = gym.make_vec(
+            env_id,
+            num_envs=n_envs,
+            vectorization_mode="vector_entry_point",
+            scenario=scenario,
+            autoreset_mode=AutoresetMode.SAME_STEP,
+            **env_kwargs,
+        )
+        venv = GymnasiumVecEnv(VectorCBFShield(envs) if shielded else envs)
+    else:
+
+        def single_env() -> gym.Env:
+            env = gym.make(env_id, scenario=scenario, **env_kwargs)
+            return CBFShield(env) if shielded else env
+
+        venv = DummyVecEnv([single_env] * n_envs)
+    return VecMonitor(VecSafetyStatistics(venv, intervention_penalty), monitor_file, info_keywords=EPISODE_KEYS)
 
 
 def _shield_logger_class():
@@ -255,7 +211,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
     config.validate()
     torch.set_num_threads(1)  # SB3 on CPU: one thread is fastest for these small networks
@@ -264,27 +220,15 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
     n_envs = config.n_envs if config.algorithm == "ppo" else 1
 
-    if config.uses_native_vector_env:
-        venv = make_vector_env(
-            config.env_id,
-            config.scenario,
-            config.shielded,
-            n_envs,
-            config.intervention_penalty,
-            str(run_dir / "monitor_vector"),
-        )
-    else:
-
-        def factory(rank: int):
-            return lambda: make_env(
-                config.env_id,
-                config.scenario,
-                config.shielded,
-                config.intervention_penalty,
-                str(run_dir / f"monitor_{rank}"),
-            )
-
-        venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    venv = make_vec_env(
+        config.env_id,
+        config.scenario,
+        config.shielded,
+        n_envs,
+        native=config.uses_native_vector_env,
+        intervention_penalty=config.intervention_penalty,
+        monitor_file=str(run_dir / MONITOR_FILE),
+    )
     venv.seed(config.seed)
     # Running normalisation of observations and returns (standard for SB3 on continuous control;
     # the tracking cost on R³ spans orders of magnitude).  Monitor, inside, records raw rewards.

@@ -9,7 +9,6 @@ min g over all substeps, interventions and infeasible QPs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -18,6 +17,7 @@ import numpy as np
 import geocbf_gym
 from geocbf_gym.control import Adversarial
 from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield
+from geocbf_gym.train.rollout import Episode, rollout
 
 POLICIES = ("random", "adversarial")
 PERIODS = (0.005, 0.01, 0.02, 0.04, 0.05, 0.1)  # control periods of the period table (s)
@@ -30,42 +30,29 @@ class _UnverifiedPeriodShield(CBFShield):
     max_control_period = math.inf
 
 
-@dataclass(frozen=True)
-class EpisodeSafety:
-    steps: int
-    violations: int  # steps with a violation at some substep
-    g_min: float
-    interventions: int
-    infeasible: int
+def hostile_policy(policy: str, seed: int):
+    """The policy named ``policy`` as a rollout policy (``rollout.py``): "random" samples the
+    (seeded) action space, "adversarial" is :class:`~geocbf_gym.control.Adversarial` seeded."""
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    if policy == "random":
+        return lambda env, obs: env.action_space.sample()
+    adversary = Adversarial(seed)
+    return lambda env, obs: adversary(env)
 
 
 def run_episode(
     env_id: str, scenario: str, seed: int, policy: str, shielded: bool, beyond_limit: bool = False, **env_kwargs
-) -> EpisodeSafety:
+) -> Episode:
     """One episode; ``beyond_limit=True`` shields past ``MAX_CONTROL_PERIOD`` (measurement only)."""
-    if policy not in POLICIES:
-        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    act = hostile_policy(policy, seed)
     env = gym.make(env_id, scenario=scenario, **env_kwargs)
     if shielded:
         env = (_UnverifiedPeriodShield if beyond_limit else CBFShield)(env)
-    env.reset(seed=seed)
-    env.action_space.seed(seed)
-    adversary = Adversarial(seed)
-    steps = violations = interventions = infeasible = 0
-    g_min = math.inf
-    done = False
-    while not done:
-        action = env.action_space.sample() if policy == "random" else adversary(env)
-        _, _, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-        steps += 1
-        violations += info["violation"]
-        g_min = min(g_min, float(np.min(info["g_min"])))
-        if shielded:
-            interventions += info["shield"]["intervened"]
-            infeasible += not info["shield"]["feasible"]
-    env.close()
-    return EpisodeSafety(steps, violations, g_min, interventions, infeasible)
+    try:
+        return rollout(env, act, seed)
+    finally:
+        env.close()
 
 
 def scenario_runs(random_seeds: int) -> list[tuple[str, int]]:
@@ -74,7 +61,7 @@ def scenario_runs(random_seeds: int) -> list[tuple[str, int]]:
 
 
 # ----------------------------------------------------------------------------- report
-def _aggregate(results: list[EpisodeSafety]) -> dict:
+def _aggregate(results: list[Episode]) -> dict:
     steps = sum(r.steps for r in results)
     return {
         "episodes": len(results),

@@ -8,8 +8,9 @@ semantics then agree exactly) and presents it as an SB3 ``VecEnv``, splitting th
 (``_key`` masks respected) into one dict per sub-env, shaped like the single env's info, with
 the shield's report as :class:`~geocbf_gym.shields.CBFShield` gives it.
 
-:class:`VecSafetyStatistics` is the vector twin of :class:`~geocbf_gym.train.rl.SafetyStatistics`
-(per-episode safety columns for ``VecMonitor``, the optional intervention penalty).
+:class:`VecSafetyStatistics` adds the per-episode safety columns for ``VecMonitor`` and the
+optional intervention penalty, over any SB3 ``VecEnv`` of geocbf envs: this adapter or SB3's
+``DummyVecEnv`` of single envs (``train/rl.py::make_vec_env`` builds both).
 
     envs = gym.make_vec(env_id, num_envs=8, vectorization_mode="vector_entry_point",
                         autoreset_mode=AutoresetMode.SAME_STEP)
@@ -122,15 +123,16 @@ class GymnasiumVecEnv(VecEnv):
 
 
 class VecSafetyStatistics(VecEnvWrapper):
-    """Per-episode safety columns (``EPISODE_KEYS`` of ``train/rl.py``) in the info of each
-    episode's last step, for ``VecMonitor``; and the optional intervention penalty
+    """Per-episode safety columns (``EPISODE_KEYS`` of ``train/rl.py``: violating steps,
+    interventions, infeasible QPs, min g) in the info of each episode's last step, for
+    ``VecMonitor``; and the optional intervention penalty
     −c·(|u_safe − u_proposed| / ū)² on the reward (module docstring of ``train/rl.py``)."""
 
     def __init__(self, venv: VecEnv, intervention_penalty: float = 0.0) -> None:
         super().__init__(venv)
         self.intervention_penalty = float(intervention_penalty)
-        self._limits = np.array(venv.get_attr("action_limit"), dtype=float)
         n = self.num_envs
+        self._limits = np.full(n, np.nan)  # read at reset: a random scenario's limit exists only then
         self._cost, self._interventions, self._infeasible = (np.zeros(n, dtype=np.int64) for _ in range(3))
         self._g_min = np.full(n, np.inf)
 
