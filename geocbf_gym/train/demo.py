@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import gymnasium as gym
+
 import geocbf_gym
 from geocbf_gym.train.rollout import Episode, rollout
 

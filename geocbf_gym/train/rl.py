@@ -27,8 +27,9 @@ some tens of envs on (results/benchmarks.md, PPO section); the default ``"auto"`
 from ``NATIVE_FROM_ENVS`` envs on.
 
 Every step's safety data reach the logs through
-:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics` (per-episode columns in the monitor file) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running
-count of violating steps over all training steps, ``shield/*`` the intervention statistics).
+:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics` (per-episode columns in the monitor
+file) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running count of
+violating steps over all training steps, ``shield/*`` the intervention statistics).
 """
 
 from __future__ import annotations

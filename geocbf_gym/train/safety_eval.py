@@ -12,7 +12,6 @@ import math
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import Adversarial
