@@ -102,13 +102,14 @@ def test_states_beyond_the_float32_observation_are_rejected_at_reset():
 def test_long_period_on_s2_returns_or_raises_within_milliseconds(period):
     env = gym.make("geocbf/SphericalPendulum-v0", control_period=period)
     env.reset(seed=0)
-    for _ in range(5):
+    for step in range(6):
         start = time.perf_counter()
         try:
             env.step(np.ones(3))
         except IntegrationError:
             pass
-        assert time.perf_counter() - start < 0.5  # used to hang (substeps from a rate of 1.5e95)
+        # Used to hang (substeps from a rate of 1.5e95); the first step may compile its path.
+        assert step == 0 or time.perf_counter() - start < 0.5
 
 
 def test_too_fast_states_are_rejected_at_reset_and_leave_the_env_unchanged():

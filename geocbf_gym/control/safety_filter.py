@@ -28,6 +28,7 @@ CBF-CLF-QP has none.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass
 
@@ -81,13 +82,15 @@ def shield_kernel(
     slack,
     residual,
     iterations,
+    correction,
 ):
     """For every state i: the CBF rows of its K region slots (inactive slots are absent), the
     energy row (``use_energy``), the reference's CLF row and u_ff when needed (``use_clf``, or no
     proposal: ``proposed[i]`` False proposes u_ff), then the QP by ``qp.exact.solve_instance``.
 
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
-    ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed) and the QP's answer."""
+    ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
+    its distance |u − u_p| from the proposal (``correction``)."""
     n = X.shape[0]
     m = u.shape[1]
     nv = metric.shape[0]
@@ -166,15 +169,21 @@ def shield_kernel(
             u[i],
             active[i],
         )
+        squared = 0.0
+        for j in range(m):
+            squared += (u[i, j] - u_p[i, j]) ** 2
+        correction[i] = math.sqrt(squared)
 
 
 class FilterBatch:
     """The arrays of :func:`shield_kernel` for N states with K region slots: the inputs the caller
     fills (``X`` (N, state_size), ``regions`` (N, K, REGION_ROW), ``references`` (N, CURVE_ROW),
     ``times`` (N,), ``u_proposed`` (N, m), ``proposed`` (N,) bool, ``limit`` (N,)) and the outputs
-    of the last :meth:`SafetyFilter.run`.  A caller fills the inputs in place, or replaces them by
-    other arrays of the same type and shape with :meth:`replace` (the vector shield passes the
-    vector env's region rows, a read-only view, not a copy)."""
+    of the last :meth:`SafetyFilter.run`: the QP data, h, V, u_ff, the answer ``u`` with its
+    ``status``, ``slack``, ``active`` rows, ``residual`` and ``iterations``, and ``correction``
+    = |u − u_p| (u_p the proposal the QP projected).  A caller fills the inputs in place, or
+    replaces them by other arrays of the same type and shape with :meth:`replace` (the vector
+    shield passes the vector env's region rows, a read-only view, not a copy)."""
 
     def __init__(self, system: ManifoldSystem, n: int, slots: int, use_clf: bool, use_energy: bool) -> None:
         m = system.input_dim
@@ -205,6 +214,7 @@ class FilterBatch:
         self.slack = np.zeros(n)
         self.residual = np.zeros(n)
         self.iterations = np.zeros(n, dtype=np.int64)
+        self.correction = np.zeros(n)
         self.call = None  # the compiled shield kernel bound to these arrays (SafetyFilter.run)
         self.call_filter = None
 
@@ -395,6 +405,7 @@ class SafetyFilter:
             batch.slack,
             batch.residual,
             batch.iterations,
+            batch.correction,
         )
         batch.call = functools.partial(self.system.bound(shield_kernel, *args), *args)
         batch.call_filter = self
@@ -425,6 +436,7 @@ class SafetyFilter:
                 batch.u[i], batch.slack[i], batch.status[i] = result.u, result.slack, 1 if result.feasible else 0
                 batch.active[i] = [label in result.active for label in batch.labels]
                 batch.residual[i] = result.kkt_residual
+                batch.correction[i] = np.linalg.norm(batch.u[i] - batch.u_p[i])
             for hook in qp.problem_hooks:
                 hook(problem, result)
 

@@ -26,13 +26,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.error import ResetNeeded
 
-from geocbf_gym.control import SafetyFilter
-from geocbf_gym.control.policies import gain_options
-from geocbf_gym.envs.base import validated_action_array, validated_flag
-from geocbf_gym.shields.cbf_shield import (
+from geocbf_gym.envs.base import validated_action_array
+from geocbf_gym.shields.core import (
     MAX_CONTROL_PERIOD,
+    ShieldCore,
     check_applied_input,
-    filter_overrides,
     require_supported_period,
     require_unit_box,
 )
@@ -82,30 +80,30 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             )
         require_unit_box(env.single_action_space, "VectorCBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
-        self.use_clf = validated_flag("use_clf", use_clf)
-        self._overrides = filter_overrides(
+        options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
+        options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate)
+        self._core = ShieldCore(
             model.system,
-            **dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight),
-            **dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate),
+            model.scenario_gains,
+            self.num_envs,
+            model.max_regions,
+            use_clf=use_clf,
+            backend="active-set",
+            options=options,
         )
-        self.margin, self.energy_limit = self._overrides["margin"], self._overrides["energy_limit"]
-        # Validate the gains now, before any reset (the env knows its scenarios' gains already).
-        self._gains = model.scenario_gains
-        self._filter: SafetyFilter = self._make_filter(self._gains)
-        self._batch = self._filter.batch(self.num_envs, model.max_regions)
+        self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit
         self._ready = False  # a reset of this wrapper must come first
-        n = self.num_envs
-        self.total_steps = self.total_interventions = self.total_infeasible = 0
-        self.total_solve_seconds = 0.0
-        self.episode_interventions = np.zeros(n, dtype=np.int64)
-        self.episode_infeasible = np.zeros(n, dtype=np.int64)
 
     #: Longest control period accepted (as ``CBFShield.max_control_period``).
     max_control_period: float = MAX_CONTROL_PERIOD
 
-    def _make_filter(self, gains) -> SafetyFilter:
-        options = gain_options(gains) | self._overrides
-        return SafetyFilter(self.env.unwrapped.system, use_clf=self.use_clf, **options)
+    # The counters, from the shared core (``shields/core.py``); the episode counts are (N,).
+    total_steps = property(lambda self: self._core.total_steps, doc="Shielded sub-env steps so far.")
+    total_interventions = property(lambda self: self._core.total_interventions, doc="Sub-env steps changed.")
+    total_infeasible = property(lambda self: self._core.total_infeasible, doc="Sub-env steps with an infeasible QP.")
+    total_solve_seconds = property(lambda self: self._core.total_solve_seconds, doc="Wall-clock time in the QPs.")
+    episode_interventions = property(lambda self: self._core.episode_interventions.copy(), doc="Per sub-env (N,).")
+    episode_infeasible = property(lambda self: self._core.episode_infeasible.copy(), doc="Per sub-env (N,).")
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -113,50 +111,28 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         gains = scenarios[0].gains
         if any(scenario.gains != gains for scenario in scenarios):
             raise ValueError("VectorCBFShield needs the same controller gains in every sub-env's scenario")
-        if gains != self._gains:
-            self._filter, self._gains = self._make_filter(gains), gains
-            self._batch = self._filter.batch(self.num_envs, self.env.unwrapped.max_regions)
+        self._core.use_gains(gains)
         self._ready = True
         mask = (
             np.ones(self.num_envs, dtype=bool) if not options or "reset_mask" not in options else options["reset_mask"]
         )
-        self.episode_interventions[mask] = 0
-        self.episode_infeasible[mask] = 0
+        self._core.start_episodes(mask)
         return obs, info
 
     def shield(self, actions) -> tuple[np.ndarray, dict[str, Any]]:
-        """The safe actions (N, 3) for the proposed ``actions`` at the current states, and the report."""
+        """The safe actions (N, m) for the proposed ``actions`` at the current states, and the report."""
         if not self._ready:
             raise ResetNeeded("call reset() before step()")
         a = validated_action_array(actions, (self.num_envs, *self.single_action_space.shape), "proposed actions")
         model = self.env.unwrapped
-        limit = model.action_limit
-        u_proposed = limit[:, None] * np.clip(a, -1.0, 1.0)
-        batch = self._batch
-        batch.replace(  # the env's rows (read-only views), not copies
+        self._core.batch.replace(  # the env's rows (read-only views), not copies
             X=model.state_flat,
             regions=model.region_rows,
             references=model.reference_rows,
             times=model.time,
-            u_proposed=u_proposed,
-            limit=limit,
         )
-        self.total_solve_seconds += self._filter.run(batch)
-        u_safe = batch.u.copy()
-        correction = np.sqrt(np.sum((u_safe - u_proposed) ** 2, axis=1))
-        report = {
-            "u_proposed": u_proposed,
-            "u_safe": u_safe,
-            "intervened": correction > 1e-12 * limit,
-            "correction": correction,
-            "slack": batch.slack.copy(),
-            "feasible": batch.status == 1,
-            "active": batch.active.copy(),
-            "labels": batch.labels,
-            "h": batch.h.copy(),
-            "kkt_residual": batch.residual.copy(),
-        }
-        return np.clip(u_safe / limit[:, None], -1.0, 1.0), report
+        safe_actions = self._core.solve(np.clip(a, -1.0, 1.0), model.action_limit)
+        return safe_actions, self._core.report()
 
     def step(self, actions):
         safe_actions, report = self.shield(actions)
@@ -167,18 +143,9 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "VectorCBFShield", applied
         )
         info["shield"], info["_shield"] = report, shielded
-        intervened = report["intervened"] & shielded
-        infeasible = ~report["feasible"] & shielded
-        self.total_steps += int(np.sum(shielded))
-        self.total_interventions += int(np.sum(intervened))
-        self.total_infeasible += int(np.sum(infeasible))
-        # A sub-env that is reset in this step (NEXT_STEP) starts its episode counts at zero.
-        self.episode_interventions = np.where(shielded, self.episode_interventions + intervened, 0)
-        self.episode_infeasible = np.where(shielded, self.episode_infeasible + infeasible, 0)
+        self._core.count(report, shielded)
         if not _next_step(self.env):  # SAME_STEP: the counts of an ended episode are in this step's report only
-            ended = terminated | truncated
-            self.episode_interventions[ended] = 0
-            self.episode_infeasible[ended] = 0
+            self._core.start_episodes(terminated | truncated)
         return obs, reward, terminated, truncated, info
 
 

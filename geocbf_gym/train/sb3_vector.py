@@ -26,6 +26,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from geocbf_gym.shields.core import report_row
+
 __all__ = ["GymnasiumVecEnv", "VecSafetyStatistics"]
 
 _PER_ENV_SKIP = ("final_obs", "final_info")
@@ -35,8 +37,8 @@ def _split_info(info: dict[str, Any], i: int, n: int) -> dict[str, Any]:
     """Sub-env i's entries of a batched Gymnasium info dict (those its ``_key`` mask allows).
 
     Arrays with a leading axis of length n give their row i; a nested dict is split the same
-    way; the shield's ``active`` mask becomes the tuple of active row labels (as the single
-    shield reports it), and its shared ``labels`` are dropped."""
+    way, except the shield's report, which becomes the single shield's report of sub-env i
+    (``shields/core.py::report_row``)."""
     out: dict[str, Any] = {}
     for key, value in info.items():
         if key.startswith("_") or key in _PER_ENV_SKIP:
@@ -44,11 +46,10 @@ def _split_info(info: dict[str, Any], i: int, n: int) -> dict[str, Any]:
         mask = info.get(f"_{key}")
         if mask is not None and not mask[i]:
             continue
-        if isinstance(value, dict):
+        if key == "shield":
+            out[key] = report_row(value, i)
+        elif isinstance(value, dict):
             out[key] = _split_info(value, i, n)
-            if "labels" in value and "active" in value:
-                out[key]["active"] = tuple(label for label, on in zip(value["labels"], value["active"][i]) if on)
-                out[key].pop("labels", None)
         elif isinstance(value, np.ndarray) and value.ndim >= 1 and len(value) == n:
             row = value[i]
             out[key] = row.item() if np.ndim(row) == 0 else row
