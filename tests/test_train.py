@@ -173,3 +173,43 @@ def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
     # One monitor file for both envs: an episode of each.
     (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor*.monitor.csv")
     assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes
+
+
+def _train_config_from(argv):
+    import dataclasses
+
+    args = build_parser().parse_args(["train", *argv])
+    return TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+
+
+def test_the_train_command_line_is_the_train_config():
+    # Every field is an option with the field's default, so the two cannot drift apart.
+    assert _train_config_from([]) == TrainConfig()
+    config = _train_config_from(
+        ["--env", "geocbf/Pendulum3D-v0", "--no-shield", "--steps", "2_000", "--net-arch", "32", "16"]
+        + ["--learning-rate", "1e-3", "--name", "run", "--intervention-penalty", "0.5", "--vectorization", "native"]
+    )
+    expected = TrainConfig(
+        env_id="geocbf/Pendulum3D-v0",
+        shielded=False,
+        total_timesteps=2000,
+        net_arch=[32, 16],
+        learning_rate=1e-3,
+        name="run",
+        intervention_penalty=0.5,
+        vectorization="native",
+    )
+    assert config == expected
+    assert _train_config_from(["--no-shielded"]).shielded is False and _train_config_from(["--shield"]).shielded
+
+
+def test_every_train_config_field_is_documented_in_the_help(capsys):
+    import dataclasses
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--help"])
+    text = capsys.readouterr().out
+    for field in dataclasses.fields(TrainConfig):
+        option = "--" + field.name.replace("_", "-")
+        assert option in text, option
+    assert "Adam step size" in text and "``" not in text and ":class:" not in text

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
+import inspect
+import itertools
 import json
+import re
 import sys
+import textwrap
+import typing
 from pathlib import Path
 
 
@@ -45,22 +52,47 @@ def _safety(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from geocbf_gym.train.rl import TrainConfig, train
 
-    config = TrainConfig(
-        env_id=args.env,
-        scenario=args.scenario,
-        algorithm=args.algorithm,
-        shielded=not args.no_shield,
-        total_timesteps=args.steps,
-        n_envs=args.n_envs,
-        vectorization=args.vectorization,
-        seed=args.seed,
-        intervention_penalty=args.intervention_penalty,
-        output=args.output,
-        name=args.name,
-    )
+    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     summary = train(config, progress_bar=True)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _field_docs(config_class) -> dict[str, str]:
+    """The docstring under each field of a dataclass (the string right after its annotation)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(config_class))).body[0].body
+    docs = {}
+    for field, after in itertools.pairwise(body):
+        documented = isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+        if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name) and documented:
+            text = " ".join(str(after.value.value).split())
+            # Plain text for a terminal: :class:`~a.b.C` reads C, ``x`` reads x.
+            text = re.sub(r":\w+:`~?([\w.]+)`", lambda match: match.group(1).split(".")[-1], text)
+            docs[field.target.id] = text.replace("``", "")
+    return docs
+
+
+def add_config_options(parser: argparse.ArgumentParser, config_class, aliases: dict[str, tuple[str, ...]]) -> None:
+    """One option per field of the dataclass ``config_class``, so the command line cannot drift
+    from it: ``--field-name`` (and the field's ``aliases``), typed from the annotation (a bool is
+    ``--x``/``--no-x``, a list takes several values, ``T | None`` takes a T), the field's default,
+    and its docstring as the help.  Values are checked by the config's own ``validate``."""
+    hints = typing.get_type_hints(config_class)
+    docs = _field_docs(config_class)
+    for field in dataclasses.fields(config_class):
+        kind = hints[field.name]
+        default = field.default_factory() if field.default is dataclasses.MISSING else field.default
+        flags = [f"--{field.name.replace('_', '-')}", *aliases.get(field.name, ())]
+        options = {"dest": field.name, "default": default}
+        options["help"] = docs.get(field.name, "").replace("%", "%%") + " (default: %(default)s)"
+        if kind is bool:
+            parser.add_argument(*flags, action=argparse.BooleanOptionalAction, **options)
+        elif typing.get_origin(kind) is list:
+            (item,) = typing.get_args(kind)
+            parser.add_argument(*flags, type=item, nargs="+", **options)
+        else:
+            types = [t for t in typing.get_args(kind) if t is not type(None)] or [kind]
+            parser.add_argument(*flags, type=types[0], **options)
 
 
 def _positive_int(text: str) -> int:
@@ -122,28 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
     train = commands.add_parser(
         "train", help="train a PPO or SAC agent, shielded or not (TensorBoard logs, checkpoints)"
     )
-    train.add_argument("--env", default="geocbf/SphericalPendulum-v0", help="env id (default: %(default)s)")
-    train.add_argument("--scenario", default="random", help="scenario (default: %(default)s)")
-    train.add_argument("--algorithm", choices=("ppo", "sac"), default="ppo", help="SB3 algorithm")
-    train.add_argument("--no-shield", action="store_true", help="train without the CBF shield")
-    train.add_argument("--steps", type=int, default=100_000, help="total env steps (default: %(default)s)")
-    train.add_argument("--n-envs", type=int, default=8, help="parallel envs for PPO (default: %(default)s)")
-    train.add_argument(
-        "--vectorization",
-        choices=("auto", "native", "dummy"),
-        default="auto",
-        help="native: one vector env with the batched shield; dummy: SB3 DummyVecEnv of single envs; "
-        "auto: native from 16 envs on (default: %(default)s)",
+    from geocbf_gym.train.rl import TrainConfig
+
+    # The options are TrainConfig's fields; the short names of earlier versions stay as aliases.
+    add_config_options(
+        train, TrainConfig, {"env_id": ("--env",), "total_timesteps": ("--steps",), "shielded": ("--shield",)}
     )
-    train.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
-    train.add_argument(
-        "--intervention-penalty",
-        type=float,
-        default=0.0,
-        help="reward penalty c |u_safe - u_proposed|^2 / u_max^2 per step (default: 0)",
-    )
-    train.add_argument("--output", default="runs", help="folder for the run folder (default: %(default)s)")
-    train.add_argument("--name", default=None, help="run folder name (default: env, algorithm, shield, seed, time)")
     train.set_defaults(run=_train)
 
     evaluate = commands.add_parser("evaluate", help="evaluate committed agents against the baselines; a report")

@@ -74,11 +74,12 @@ class TrainConfig:
     """Parallel envs; SAC uses 1."""
     vectorization: str = "auto"
     """"native": one native vector env with the batched shield; "dummy": SB3's DummyVecEnv of
-    single envs; "auto": native from ``NATIVE_FROM_ENVS`` envs on (module docstring)."""
+    single envs; "auto": native from ``NATIVE_FROM_ENVS`` = 16 envs on."""
     seed: int = 0
     """Seed of the learner and of the envs (env i gets seed + i)."""
     intervention_penalty: float = 0.0
-    """c of the reward term −c·|u_safe − u_proposed|²/ū² (module docstring)."""
+    """c ≥ 0 of the reward term −c·|u_safe − u_proposed|²/ū², which teaches the learner to
+    propose safe actions itself."""
     net_arch: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of the policy (and value / Q) networks."""
     learning_rate: float = 3e-4
