@@ -185,10 +185,9 @@ def _train_config_from(argv):
 def test_the_train_command_line_is_the_train_config():
     # Every field is an option with the field's default, so the two cannot drift apart.
     assert _train_config_from([]) == TrainConfig()
-    config = _train_config_from(
-        ["--env", "geocbf/Pendulum3D-v0", "--no-shield", "--steps", "2_000", "--net-arch", "32", "16"]
-        + ["--learning-rate", "1e-3", "--name", "run", "--intervention-penalty", "0.5", "--vectorization", "native"]
-    )
+    argv = ["--env", "geocbf/Pendulum3D-v0", "--no-shield", "--steps", "2_000", "--net-arch", "32", "16"]
+    argv += ["--learning-rate", "1e-3", "--name", "run", "--intervention-penalty", "0.5", "--vectorization", "native"]
+    config = _train_config_from(argv)
     expected = TrainConfig(
         env_id="geocbf/Pendulum3D-v0",
         shielded=False,
