@@ -50,6 +50,8 @@ class MovingPoint(Protocol):
 
     def sample(self, t: float) -> PointSample: ...
 
+    def values(self, times) -> np.ndarray: ...
+
 
 class _Curve:
     """Shared ``sample``; subclasses build ``_row()`` and implement ``_is_constant()``."""
@@ -68,6 +70,13 @@ class _Curve:
         if fixed is not None:
             return PointSample(*(np.copy(part) for part in fixed))
         return self._evaluate(float(t))
+
+    def values(self, times) -> np.ndarray:
+        """The value at every time of ``times`` (T,), shape (T, *value shape), in one call."""
+        times = np.ascontiguousarray(times, dtype=float)
+        values = np.empty((len(times), self.value_size))
+        kernels.sample_values(self.row, times, values)
+        return values.reshape((len(times), *self.value_shape))
 
     def _evaluate(self, t: float) -> PointSample:
         value, rate, accel = np.empty(self.value_size), np.empty(self.rate_size), np.empty(self.rate_size)

@@ -91,8 +91,8 @@ __all__ = [
 #: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
 jit = numba.njit(cache=True, fastmath=False)
 #: The decorator of a system's six kernels (and of small helpers on hot paths): ``jit``, inlined
-#: into the kernels that call them, which saves the tens of nanoseconds a call with array
-#: arguments costs (measured: 45 ns against 2 ns for the point mass's derivative).
+#: into the kernels that call them: a call with array arguments costs more than the point
+#: mass's whole derivative.
 inline = numba.njit(cache=True, fastmath=False, inline="always")
 
 #: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
@@ -315,6 +315,16 @@ def sample_curve(row, t, value, rate, accel):
         for k in range(3):
             rate[k] = th_d * row[33 + k]
             accel[k] = th_dd * row[33 + k]
+
+
+@jit
+def sample_values(row, times, values):
+    """The value of the curve ``row`` at every time: ``values[j]`` (flat) at ``times[j]``."""
+    value, rate, accel = sample_buffers()
+    for j in range(times.shape[0]):
+        sample_curve(row, times[j], value, rate, accel)
+        for k in range(values.shape[1]):
+            values[j, k] = value[k]
 
 
 # ----------------------------------------------------------------------------- integrator

@@ -182,8 +182,8 @@ class _RegionTrack:
     """A region's centre and radius (a distance) on a time grid over the horizon, for the checks."""
 
     def __init__(self, system: ManifoldSystem, region: SafetyRegion, times: np.ndarray) -> None:
-        self.centres = np.array([region.centre.sample(t).value for t in times])
-        self.radii = system.psi_to_distance(np.array([region.radius.sample(t).value for t in times]))
+        self.centres = region.centre.values(times)
+        self.radii = system.psi_to_distance(region.radius.values(times))
         # Largest move of the centre between grid points: the checks' allowance for the gaps.
         steps = system.psi_to_distance(system.psi(self.centres[1:], self.centres[:-1]))
         self.step = float(np.max(steps, initial=0.0))
