@@ -236,3 +236,36 @@ def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
         compiled = solve(problem)
         assert feasible == compiled.feasible, (seed, family)
         np.testing.assert_allclose(u, compiled.u, rtol=0, atol=1e-9 * max(1.0, problem.limit), err_msg=family)
+
+
+def test_the_kernels_pseudo_inverse_solves_agree_with_numpy_pinv():
+    # The least-violation rule's small solves (Jacobi eigenvectors, no LAPACK) against
+    # np.linalg.pinv, on full-rank, rank-deficient and badly scaled matrices.
+    from geocbf_gym.control.qp.exact import _least_squares_min_norm, _symmetric_pinv_solve
+
+    rng = np.random.default_rng(0)
+    deficient = 0
+    for trial in range(600):
+        n = int(rng.integers(1, 11))
+        B = rng.normal(size=(n, n))
+        S = B + B.T
+        if trial % 3 == 0 and n > 1:
+            U = rng.normal(size=(n, int(rng.integers(1, n))))
+            S = U @ np.diag(rng.normal(size=U.shape[1])) @ U.T
+            deficient += 1
+        S *= 10.0 ** rng.uniform(-6, 6)
+        rhs = rng.normal(size=n)
+        out = np.empty(n)
+        _symmetric_pinv_solve(S.copy(), rhs, n, out)
+        reference = np.linalg.pinv(S, hermitian=True) @ rhs
+        assert np.linalg.norm(out - reference) <= 1e-9 * max(1.0, np.linalg.norm(reference))
+        rows, cols = int(rng.integers(1, 6)), int(rng.integers(1, 5))
+        A = rng.normal(size=(rows, cols))
+        if trial % 4 == 0:
+            A[:, 0] = 0.0  # an input no row depends on: the minimum-norm solution leaves it 0
+        b = rng.normal(size=rows)
+        fit = np.empty(cols)
+        _least_squares_min_norm(A, b, rows, cols, fit)
+        reference = np.linalg.pinv(A) @ b
+        assert np.linalg.norm(fit - reference) <= 1e-9 * max(1.0, np.linalg.norm(reference))
+    assert deficient > 150

@@ -74,6 +74,9 @@ _MAX_ITERATIONS = 60
 _DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
 _REFINE_ABOVE = 1e-13  # relative KKT residual above which the final active set is refined
 _CANDIDATE_TOL = 1e-9  # feasibility of a least-violation candidate, relative to max(1, ū)
+PINV_RCOND = 1e-15  # eigenvalues below this times the largest are dropped (np.linalg.pinv's rcond)
+_JACOBI_SWEEPS = 30  # cyclic Jacobi converges quadratically; a dozen sweeps reach rounding
+_JACOBI_TOL = 1e-17  # stop when the off-diagonal part is this small relative to the whole
 
 #: Status codes of :func:`solve_instance` beyond feasible/infeasible.
 STATUS_NONFINITE = -1
@@ -86,6 +89,83 @@ _jit = numba.njit(cache=True, fastmath=False)
 
 
 # ----------------------------------------------------------------------------- small dense algebra
+@_jit
+def _symmetric_pinv_solve(S, rhs, n, out):
+    """out = S⁺ rhs for the symmetric n×n matrix S (overwritten), the minimum-norm least-squares
+    solution: the pseudo-inverse of S = V diag(λ) Vᵀ inverts the eigenvalues with
+    |λ| > PINV_RCOND·max|λ| and drops the rest, as ``np.linalg.pinv`` drops singular values.
+
+    The eigenvectors come from the cyclic Jacobi method, accurate to rounding for symmetric
+    matrices and small enough here (n ≤ 2m + k) to need no LAPACK; so the kernels need neither
+    scipy nor numba's linear-algebra code, which dominated their compile time."""
+    V = np.zeros((n, n))
+    for i in range(n):
+        V[i, i] = 1.0
+    for _sweep in range(_JACOBI_SWEEPS):
+        off = 0.0
+        scale = 0.0
+        for i in range(n):
+            scale += S[i, i] * S[i, i]
+            for j in range(i + 1, n):
+                off += S[i, j] * S[i, j]
+        if off <= _JACOBI_TOL * _JACOBI_TOL * (scale + 2.0 * off):
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = S[p, q]
+                if apq == 0.0:
+                    continue
+                # The rotation that zeroes S[p, q] (Golub & Van Loan, Algorithm 8.4.1).
+                tau = (S[q, q] - S[p, p]) / (2.0 * apq)
+                t = (1.0 if tau >= 0.0 else -1.0) / (abs(tau) + math.sqrt(1.0 + tau * tau))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(n):
+                    skp, skq = S[k, p], S[k, q]
+                    S[k, p] = c * skp - s * skq
+                    S[k, q] = s * skp + c * skq
+                for k in range(n):
+                    spk, sqk = S[p, k], S[q, k]
+                    S[p, k] = c * spk - s * sqk
+                    S[q, k] = s * spk + c * sqk
+                for k in range(n):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+    largest = 0.0
+    for i in range(n):
+        largest = max(largest, abs(S[i, i]))
+    for i in range(n):
+        out[i] = 0.0
+    for e in range(n):
+        if abs(S[e, e]) <= PINV_RCOND * largest or largest == 0.0:
+            continue
+        projection = 0.0
+        for i in range(n):
+            projection += V[i, e] * rhs[i]
+        projection /= S[e, e]
+        for i in range(n):
+            out[i] += projection * V[i, e]
+
+
+@_jit
+def _least_squares_min_norm(A, b, rows, cols, out):
+    """out = A⁺ b for the rows × cols matrix A: the lower block of M⁺ [b; 0] with the symmetric
+    M = [[0, A], [Aᵀ, 0]], whose pseudo-inverse is [[0, (Aᵀ)⁺], [A⁺, 0]]."""
+    size = rows + cols
+    M = np.zeros((size, size))
+    rhs = np.zeros(size)
+    for i in range(rows):
+        rhs[i] = b[i]
+        for j in range(cols):
+            M[i, rows + j] = A[i, j]
+            M[rows + j, i] = A[i, j]
+    solution = np.empty(size)
+    _symmetric_pinv_solve(M, rhs, size, solution)
+    for j in range(cols):
+        out[j] = solution[rows + j]
+
+
 @_jit
 def _solve_small(G, rhs, n, x):
     """x[:n] = G[:n, :n]⁻¹ rhs[:n] by Gaussian elimination with partial pivoting (G is copied)."""
@@ -289,6 +369,7 @@ def _least_violation_input(N, c, limit, m):
     best_score = math.inf
     matrix = np.zeros((L, m))
     target = np.zeros(L)
+    fit = np.zeros(m)
     u = np.zeros(m)
     for subset in range(2**L):
         for pi in range(patterns.shape[0]):
@@ -301,7 +382,7 @@ def _least_violation_input(N, c, limit, m):
                     if not free:
                         t -= N[i, j] * patterns[pi, j] * limit
                 target[i] = t if on else 0.0
-            fit = np.linalg.pinv(matrix) @ target
+            _least_squares_min_norm(matrix, target, L, m, fit)
             for j in range(m):
                 value = patterns[pi, j] * limit if patterns[pi, j] != 0.0 else fit[j]
                 u[j] = min(max(value, -limit), limit)
@@ -334,6 +415,7 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
     size = m + L + m
     kkt = np.zeros((size, size))
     rhs = np.zeros(size)
+    solution = np.zeros(size)
     on = np.zeros(L, dtype=np.bool_)
     targets = np.empty(L)
     for i in range(L):
@@ -379,7 +461,7 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
                         rhs[row] = patterns[pi, j] * limit
                     else:
                         kkt[row, row] = 1.0
-                solution = np.linalg.pinv(kkt) @ rhs
+                _symmetric_pinv_solve(kkt, rhs, size, solution)
                 for j in range(m):
                     u[j] = solution[j]
                 # Feasibility in the set of step 1, relative to the row and bound scales.
