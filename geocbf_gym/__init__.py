@@ -8,7 +8,7 @@ Importing the package registers the environments::
     env = gym.make("geocbf/Pendulum3D-v0", scenario="paper-moving")
     envs = gym.make_vec("geocbf/Pendulum3D-v0", num_envs=64, vectorization_mode="vector_entry_point")
 
-Layout (DESIGN.md): ``geometry`` ← ``systems`` ← ``control`` ← ``shields``; ``systems`` ←
+Layout (docs/api.md): ``geometry`` ← ``systems`` ← ``control`` ← ``shields``; ``systems`` ←
 ``envs``; ``train`` on top.
 """
 

@@ -1,4 +1,4 @@
-"""The generic CBF and CLF against the closed forms of SPEC.md §2–4 and finite differences."""
+"""The generic CBF and CLF against the closed forms of docs/theory/errors.md and finite differences."""
 
 import numpy as np
 import pytest
@@ -62,7 +62,7 @@ def test_v_dot_is_affine_in_the_input_as_finite_differences_show(system, index):
         assert _rel_err(v_dot, row.psi0 @ u + row.psi1) < 1e-6
 
 
-# ----------------------------------------------------------------------------- SPEC.md closed forms
+# ----------------------------------------------------------------------------- closed forms (docs/theory/errors.md)
 def _state_and_point(manifold, seed=3):
     system = SYSTEMS[manifold]
     rng = np.random.default_rng(seed)
@@ -101,7 +101,9 @@ def test_spherical_pendulum_closed_forms(keep_out):
     _b, b_dot, b_ddot = BREATHING.sample(1.9)
     g_dot = s * (b_dot + v @ c + q @ c_dot)
     np.testing.assert_allclose(rows.g_dot[0], g_dot, rtol=1e-12)
-    np.testing.assert_allclose(rows.phi0[0], s * (c - (q @ c) * q), atol=1e-15)  # projected (SPEC §7.3)
+    np.testing.assert_allclose(
+        rows.phi0[0], s * (c - (q @ c) * q), atol=1e-15
+    )  # projected (docs/theory/paper.md, item 3)
     phi1 = GAMMA * g_dot + s * (b_ddot - (v @ v) * (q @ c) + 2 * v @ c_dot + q @ c_ddot)
     np.testing.assert_allclose(rows.phi1[0], phi1, rtol=1e-12)
     row = lyapunov_rows(system, q, v, 1.9, moving_points("S2")[2], ALPHA, EPSILON)

@@ -1,4 +1,4 @@
-"""Baseline policies (SPEC.md §5) and the reproduction of the paper's scenarios (SPEC.md §6)."""
+"""Baseline policies and the reproduction of the paper's scenarios (docs/theory/scenarios.md)."""
 
 import gymnasium as gym
 import numpy as np
@@ -16,7 +16,7 @@ CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in PAP
 
 @pytest.mark.parametrize(("env_id", "scenario"), CASES)
 def test_baselines_violate_where_the_cbf_clf_qp_stays_safe(env_id, scenario):
-    # SPEC.md §6: both baselines violate wherever the reference is unsafe; the CBF-CLF-QP never
+    # docs/theory/scenarios.md: both baselines violate wherever the reference is unsafe; the CBF-CLF-QP never
     # does and is never infeasible, at the envs' 20 ms zero-order hold.
     min_norm, pd, qp = (simulate(env_id, scenario, name) for name in ("CLF min-norm", "geometric PD", "CBF-CLF-QP"))
     assert np.any(min_norm.g_reference < 0)  # the reference is unsafe somewhere

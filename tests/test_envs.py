@@ -1,4 +1,4 @@
-"""The Gymnasium contract of every env id × scenario (DESIGN.md, public contract)."""
+"""The Gymnasium contract of every env id × scenario (its documented observation, info and reward)."""
 
 import warnings
 
@@ -191,7 +191,7 @@ def test_reset_from_a_given_state_is_validated():
     np.testing.assert_allclose(env.state[0], q)  # the rejected resets changed nothing
 
 
-# ----------------------------------------------------------------------------- scenario data (SPEC.md §6)
+# ----------------------------------------------------------------------------- scenario data (docs/theory/scenarios.md)
 def _at(env_id, scenario, t):
     env = make(env_id, scenario).unwrapped
     env.reset(seed=0)

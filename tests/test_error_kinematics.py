@@ -122,7 +122,7 @@ def test_batched_error_kinematics_match_single_calls(system):
             np.testing.assert_allclose(getattr(batch, field)[i], getattr(single, field), atol=1e-14)
 
 
-# ----------------------------------------------------------------------------- SPEC.md closed forms
+# ----------------------------------------------------------------------------- closed forms (docs/theory/errors.md)
 def test_point_mass_closed_forms():
     system = SYSTEMS["R3"]
     rng = np.random.default_rng(8)
@@ -131,7 +131,7 @@ def test_point_mass_closed_forms():
     kin = system.error_kinematics(q, v, c)
     e, e_dot = q - c.value, v - c.rate
     np.testing.assert_allclose(kin.psi, e @ e)
-    np.testing.assert_allclose(kin.e_q, 2 * e)  # SPEC §7.1: d₁Ψ = 2(q − q_d)
+    np.testing.assert_allclose(kin.e_q, 2 * e)  # docs/theory/paper.md, item 1: d₁Ψ = 2(q − q_d)
     np.testing.assert_allclose(kin.e_v, e_dot)
     np.testing.assert_allclose(kin.feedforward, system.mass * c.accel)
 

@@ -1,4 +1,4 @@
-"""Dependency direction of DESIGN.md, read from the import statements of every module."""
+"""Dependency direction of the layers (docs/api.md), read from the import statements of every module."""
 
 import ast
 from pathlib import Path

@@ -1,9 +1,9 @@
-"""Baseline policies of SPEC.md §5, and a hostile one, for the envs' model.
+"""Baseline policies (docs/theory/scenarios.md), and a hostile one, for the envs' model.
 
 A policy is called as ``policy(env) -> action``: ``env`` is any object with the model that
 ``env.unwrapped`` of a geocbf env exposes (``system``, ``scenario``, ``state``, ``time``,
 ``action_limit``), and the action lies in [-1, 1]³ (the physical input divided by the limit).
-Gains default to the scenario's (SPEC.md §6).
+Gains default to the scenario's (docs/theory/scenarios.md).
 
 * :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller).
 * :class:`CLFMinNorm` — the QP without CBF rows: the input nearest u_ff with V̇ + ηV ≤ δ.

@@ -49,7 +49,7 @@ class Pendulum3DEnv(ManifoldSafetyEnv):
     ## Description
 
     A rigid body with inertia J = diag(0.1, 0.2, 0.5) turns under a body torque:
-    Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (SPEC.md §4).  It should track a reference attitude R_d(t)
+    Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (docs/theory/systems.md).  It should track a reference attitude R_d(t)
     while keeping (moving) attitude constraints g_i = s_i (b_i(t) − ½ tr(I − R_c(t)ᵀ R)) ≥ 0.
 
     ## Action Space

@@ -46,7 +46,7 @@ class PointMass3DEnv(ManifoldSafetyEnv):
     """
     ## Description
 
-    A point mass (m = 2.5 kg) moves in R³ under a force, q̈ = u/m (SPEC.md §2).  It should
+    A point mass (m = 2.5 kg) moves in R³ under a force, q̈ = u/m (docs/theory/systems.md).  It should
     track a moving reference q_d(t) while staying inside a ball and outside (moving) spherical
     obstacles: g_i = s_i (b_i(t) − |q − c_i(t)|²) ≥ 0.
 
@@ -75,7 +75,7 @@ class PointMass3DEnv(ManifoldSafetyEnv):
 
     ## Starting State
 
-    `paper-static`: q = [1.5, 0, 1.6], `paper-moving`: q = [0, 0.5, 0.3], at rest (SPEC.md §6).
+    `paper-static`: q = [1.5, 0, 1.6], `paper-moving`: q = [0, 0.5, 0.3], at rest (docs/theory/scenarios.md).
     `random`: drawn at rest with every g_i and h_i = γ g_i + ġ_i strictly positive.
 
     ## Episode End

@@ -35,7 +35,7 @@ class SphericalPendulumEnv(ManifoldSafetyEnv):
     ## Description
 
     A unit spherical pendulum q ∈ S² driven by a normalised input, q̈ = −|q̇|² q + P_q u
-    (SPEC.md §3).  It should track a reference curve q_d(t) on the sphere while staying in
+    (docs/theory/systems.md).  It should track a reference curve q_d(t) on the sphere while staying in
     the safe set of (moving) caps: g_i = s_i (b_i(t) − 1 + q·c_i(t)) ≥ 0.  In the paper
     scenarios the safe set is the band between two cones about c (15°–45° from +z).
 

@@ -1,7 +1,7 @@
 """The unit sphere S² ⊂ R³: projection, normalisation, exp/log, geodesic distance, coordinates.
 
 Symbols: ``q`` a unit vector, ``P_q = I − q qᵀ`` the projector onto the tangent plane at q
-(SPEC.md, notation), ``v`` a tangent vector (``q · v = 0``).  The spherical coordinates used by
+(docs/theory/index.md, notation), ``v`` a tangent vector (``q · v = 0``).  The spherical coordinates used by
 the scenarios are the polar angle θ from +z and the azimuth φ:
 ``q = [sin θ cos φ, sin θ sin φ, cos θ]``.
 

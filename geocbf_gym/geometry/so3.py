@@ -1,7 +1,7 @@
 """The rotation group SO(3): hat/vee, exponential and logarithm maps, projection.
 
 Symbols: ``w`` is a rotation vector (axis times angle θ = |w|), ``R`` a rotation matrix,
-``hat(x)`` the skew matrix with ``hat(x) @ y = x × y`` and ``vee`` its inverse (SPEC.md,
+``hat(x)`` the skew matrix with ``hat(x) @ y = x × y`` and ``vee`` its inverse (docs/theory/index.md,
 notation).  ``exp`` is Rodrigues' formula, ``log`` its inverse on θ ∈ [0, π].  Both are
 numerically careful where the textbook formulas lose precision: near θ = 0 (series for
 sin θ / θ and (1 − cos θ) / θ²) and near θ = π (the axis is read off the symmetric part of

@@ -3,8 +3,8 @@
 At every step the shield reads the model from ``env.unwrapped`` (system, scenario, state,
 time, action limit), builds the CBF rows of every safety region (and, with ``use_clf=True``, the
 CLF row of the reference) and returns the input closest to the proposed one in the H-metric
-that satisfies ḣ_i + μ h_i³ ≥ 0 for every region within the input bounds (SPEC.md §1,
-``control/qp.py``).  The env then applies it for one control period.
+that satisfies ḣ_i + μ h_i³ ≥ 0 for every region within the input bounds (docs/theory/qp.md,
+``control/qp/``).  The env then applies it for one control period.
 
 **Sampled-data safety.**  The QP certifies the CBF condition at the sampling instant only; the
 input is then held for the control period Δ while the state and the regions move.  Three
@@ -81,7 +81,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Args:
         env: a geocbf env, possibly wrapped.
         use_clf: add the soft CLF row (with the proposal u_ff this is the paper's CBF-CLF-QP).
-        gamma, mu: CBF gains (default: the scenario's, SPEC.md §6).
+        gamma, mu: CBF gains (default: the scenario's, docs/theory/scenarios.md).
         alpha, epsilon, eta, slack_weight: CLF gains and λ (default: the scenario's).
         H: m×m symmetric positive definite cost metric (default identity).
         margin: region tightening m ≥ 0 for sampled-data safety (default: the system's

@@ -7,7 +7,7 @@ paper scenarios):
 * **shielded RL, penalty** — the same, trained with the intervention penalty (where committed);
 * **shielded SAC** — a SAC agent trained under the shield (where committed);
 * **unshielded RL** — the agent trained without the shield, acting without it;
-* **CLF min-norm** — the geometric CLF-tracking controller alone (SPEC.md §5);
+* **CLF min-norm** — the geometric CLF-tracking controller alone (docs/theory/scenarios.md);
 * **CLF min-norm + shield** — the same controller's action projected by ``CBFShield``.
 
 Per approach: violating steps (any g_i < 0 at any substep; total and per episode), episode

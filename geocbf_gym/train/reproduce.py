@@ -1,4 +1,4 @@
-"""Reproduction of the paper's six scenarios (SPEC.md §6) with the three controllers of §5.
+"""Reproduction of the paper's six scenarios with its three controllers (docs/theory/scenarios.md).
 
 For every env × paper scenario, the geometric CLF min-norm controller, the geometric PD
 controller and the CBF-CLF-QP (eq. 20) run in the env itself (control period 20 ms, the env's
@@ -9,7 +9,8 @@ RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
 * ``<system>-<scenario>-trajectory.png`` — the paths (R³: in space with the spheres; S²: on the
   sphere with the cones; SO(3): the body axes on the unit sphere, one panel per controller);
 * ``README.md`` — the table: min g_i over all substeps, final tracking error Ψ(T), max |u|,
-  infeasible QPs and the median QP solve time, next to SPEC.md's numbers.
+  infeasible QPs and the median QP solve time, next to the min g an independent implementation
+  found (docs/theory/paper.md).
 """
 
 from __future__ import annotations
@@ -200,18 +201,18 @@ def main(output: Path, progress=None) -> str:
     table = "\n".join(rows)
     summary = "\n".join(
         [
-            "| scenario | SPEC: baselines' min g | here: min-norm / PD | here: CBF-CLF-QP | as SPEC §6 expects "
-            "| seconds |",
+            "| scenario | independent implementation: baselines' min g | here: min-norm / PD "
+            "| here: CBF-CLF-QP | as expected | seconds |",
             "|---|---|---|---|---|---|",
             *checks,
         ]
     )
     text = f"""# The paper's six scenarios
 
-`geocbf reproduce` — Wu & Sreenath's scenarios (SPEC.md §6) in the geocbf envs: control period
-20 ms (zero-order hold), RK4 substeps, the scenario's input limit, gains of SPEC.md §6.
+`geocbf reproduce` — Wu & Sreenath's scenarios (docs/theory/scenarios.md) in the geocbf envs: control period
+20 ms (zero-order hold), RK4 substeps, the scenario's input limit and gains.
 Controllers: geometric CLF min-norm, geometric PD, and the CBF-CLF-QP of eq. 20 (u_ff proposed,
-CLF row soft, CBF rows hard, input bounds).  Expected (SPEC.md §6): both baselines violate
+CLF row soft, CBF rows hard, input bounds).  Expected: both baselines violate
 wherever the reference is unsafe; the CBF-CLF-QP never does, is never infeasible, and tracks
 when the reference is safe.
 

@@ -10,7 +10,7 @@ the shield's report as :class:`~geocbf_gym.shields.CBFShield` gives it.
 
 :class:`VecSafetyStatistics` adds the per-episode safety columns for ``VecMonitor`` and the
 optional intervention penalty, over any SB3 ``VecEnv`` of geocbf envs: this adapter or SB3's
-``DummyVecEnv`` of single envs (``train/rl.py::make_vec_env`` builds both).
+``DummyVecEnv`` of single envs (``train/rl.py::make_vec_env`` builds both)::
 
     envs = gym.make_vec(env_id, num_envs=8, vectorization_mode="vector_entry_point",
                         autoreset_mode=AutoresetMode.SAME_STEP)

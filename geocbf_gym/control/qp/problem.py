@@ -1,7 +1,7 @@
 """The CBF-CLF-QP with input bounds: one instance (:class:`QPProblem`), N of them
 (:class:`QPBatch`), and their answers.
 
-Problem, over the input u ∈ Rᵐ and the CLF slack δ:
+Problem, over the input u ∈ Rᵐ and the CLF slack δ::
 
     minimise   ½ (u − u_p)ᵀ H (u − u_p) + ½ λ δ²
     subject to ψ0·u + ψ1 + η V ≤ δ                  (CLF row, soft; optional)

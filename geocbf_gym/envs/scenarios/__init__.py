@@ -2,7 +2,7 @@
 
 Each env's scenarios are one :class:`ScenarioFamily`, defined in this package's file for its
 system (``point_mass_3d.py``, ``spherical_pendulum.py``, ``pendulum_3d.py``): the paper's two
-scenarios (SPEC.md §6 verbatim: constraints, reference, initial state, horizon, and the gains
+scenarios (docs/theory/scenarios.md: constraints, reference, initial state, horizon, and the gains
 that reproduce the paper, kept there so that controllers and reports read them from one place),
 the parts a random scenario is drawn from, the action limit and the clearance.  This module holds
 what every family shares: :class:`Gains`, :class:`Scenario`, and the random draw
@@ -62,7 +62,7 @@ _MAX_DRAWS = 1000
 
 @dataclass(frozen=True)
 class Gains:
-    """Controller gains of SPEC.md §6 (CLF α, ε, η; CBF γ, μ; QP λ; PD k_p, k_d)."""
+    """Controller gains of a scenario (docs/theory/scenarios.md; CLF α, ε, η; CBF γ, μ; QP λ; PD k_p, k_d)."""
 
     alpha: float
     epsilon: float

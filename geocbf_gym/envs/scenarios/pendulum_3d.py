@@ -2,7 +2,7 @@
 
 Regions are attitude balls g = s (b − Ψ(R, R_c)) ≥ 0 with Ψ = ½ tr(I − R_cᵀ R) ∈ [0, 2] (so a
 ball of b holds the attitudes within angle arccos(1 − b) of R_c).  The paper's two scenarios are
-SPEC.md §6 verbatim; a random one (``scenarios/__init__.py``) has a keep-in ball about a random
+those of docs/theory/scenarios.md; a random one (``scenarios/__init__.py``) has a keep-in ball about a random
 attitude, breathing slightly, up to two small keep-out balls turning at up to 0.4 rad/s (the
 4 N·m limit), 0.2 rad of clearance, and a reference swinging about a random axis near the
 keep-in centre.

@@ -1,7 +1,7 @@
 """The scenarios of ``geocbf/PointMass3D-v0``: a point mass in R³ among spherical regions.
 
 Regions are balls g = s (b − |q − c|²) ≥ 0 with b the squared radius.  The paper's two
-scenarios are SPEC.md §6 verbatim; a random one (``scenarios/__init__.py``) has a keep-in ball
+scenarios are those of docs/theory/scenarios.md; a random one (``scenarios/__init__.py``) has a keep-in ball
 of radius 2.5–3.5 m that breathes slightly, up to two obstacles of radius 0.15–0.5 m moving
 harmonically at up to 1.4 m/s (the 30 N limit accelerates the 2.5 kg mass at 12 m/s²), 0.5 m of
 clearance, and a harmonic reference reaching up to 0.9 of the keep-in radius on every axis.

@@ -1,7 +1,7 @@
 """The scenarios of ``geocbf/SphericalPendulum-v0``: a spherical pendulum on S² among caps.
 
 Regions are caps g = s (b − 1 + q·c) ≥ 0, i.e. the points within angle arccos(1 − b) of the
-centre c.  The paper's two scenarios are SPEC.md §6 verbatim (the safe set is the band between
+centre c.  The paper's two scenarios are those of docs/theory/scenarios.md (the safe set is the band between
 two cones about c); a random one (``scenarios/__init__.py``) has a keep-in cap of angular radius
 45°–90° in a random frame, breathing slightly, up to two obstacles of radius 5°–15° circling at
 up to 0.3 rad/s (the unit input limit is 20 rad/s²), 0.15 rad of clearance, and a reference
@@ -24,12 +24,12 @@ ACTION_LIMIT = 20.0
 
 
 def _paper_reference() -> SphericalCurve:
-    # Polar angle from +z θ = 0.52 + 0.34 sin 0.6t, azimuth 0.8t (SPEC.md §6).
+    # Polar angle from +z θ = 0.52 + 0.34 sin 0.6t, azimuth 0.8t (docs/theory/scenarios.md).
     return SphericalCurve(polar=ScalarCurve(offset=0.52, amplitude=0.34, frequency=0.6), azimuth=ScalarCurve(slope=0.8))
 
 
 def _cones(centre: MovingPoint) -> tuple[SafetyRegion, ...]:
-    # Read literally (SPEC.md §7.4): safe band 15°–45° from +z, i.e. 135°–165° from c = −z.
+    # Read literally (docs/theory/paper.md, item 4): safe band 15°–45° from +z, i.e. 135°–165° from c = −z.
     return (
         SafetyRegion(centre, ScalarCurve.constant(np.cos(np.pi / 12) + 1.0)),
         SafetyRegion(centre, ScalarCurve.constant(np.cos(np.pi / 4) + 1.0), keep_out=True),
