@@ -32,3 +32,20 @@ def test_no_file_cites_the_planning_documents():
         if path.endswith((".py", ".md", ".toml", ".txt", ".cfg")) and any(n in (ROOT / path).read_text() for n in names)
     ]
     assert citing == []
+
+
+def test_the_env_pages_are_written_from_the_current_envs():
+    # docs/envs/*.md come from the env docstrings, systems and scenario files
+    # (docs/_scripts/env_pages.py); a change to any of them must regenerate the pages.
+    import importlib.util
+
+    import geocbf_gym
+
+    spec = importlib.util.spec_from_file_location("env_pages", ROOT / "docs" / "_scripts" / "env_pages.py")
+    env_pages = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(env_pages)
+    for env_id in geocbf_gym.ENV_IDS:
+        name = env_id.split("/")[1].removesuffix("-v0")
+        committed = (ROOT / "docs" / "envs" / f"{name}.md").read_text()
+        assert committed == env_pages.page(env_id), f"docs/envs/{name}.md is stale: run docs/_scripts/env_pages.py"
+        assert (ROOT / "docs" / "_static" / "envs" / f"{name}.gif").stat().st_size > 10_000

@@ -316,7 +316,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         point_low, point_high = [-q_bound] * q_size + [-big] * v, [q_bound] * q_size + [big] * v
         region_low = [*point_low, -big, -big, -1.0, 0.0, -big]  # c, ċ, b, ḃ, s, active, g
         region_high = [*point_high, big, big, 1.0, 1.0, big]
-        tracking_low, tracking_high = [0.0] + [-big] * 6, [big] * 7  # Ψ ≥ 0, e_q, e_v
+        tracking_low, tracking_high = [0.0] + [-big] * (2 * v), [big] * (1 + 2 * v)  # Ψ ≥ 0, e_q, e_v
         low = point_low * 2 + tracking_low + region_low * self.max_regions + [0.0]
         high = point_high * 2 + tracking_high + region_high * self.max_regions + [big]
         return spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
