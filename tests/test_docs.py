@@ -49,3 +49,14 @@ def test_the_env_pages_are_written_from_the_current_envs():
         committed = (ROOT / "docs" / "envs" / f"{name}.md").read_text()
         assert committed == env_pages.page(env_id), f"docs/envs/{name}.md is stale: run docs/_scripts/env_pages.py"
         assert (ROOT / "docs" / "_static" / "envs" / f"{name}.gif").stat().st_size > 10_000
+
+
+def test_the_public_docstrings_follow_the_convention():
+    # The package's lint configuration (pyproject.toml, [tool.ruff.lint]) includes the docstring
+    # rules: Google's convention with the project's two differences, and every public module,
+    # class, function and method documented.  (--select on the command line would drop the
+    # configured ignores, so the configuration is used as it is.)
+    result = subprocess.run(
+        [sys.executable, "-m", "ruff", "check", "geocbf_gym"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stdout + result.stderr

@@ -55,6 +55,7 @@ class GeometricPD:
         self.kp, self.kd = kp, kd
 
     def __call__(self, env) -> np.ndarray:
+        """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
         model = _model(env)
         gains = model.scenario.gains
         kp = gains.kp if self.kp is None else self.kp
@@ -103,6 +104,7 @@ class Adversarial:
         self._rng = np.random.default_rng(seed)
 
     def __call__(self, env) -> np.ndarray:
+        """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
         model = _model(env)
         q, v = model.state
         scenario = model.scenario

@@ -440,6 +440,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return q, v
 
     def step(self, action):
+        """Hold ``action`` for one control period (module docstring).
+
+        Returns ``(obs, reward, terminated, truncated, info)`` with the ``info`` keys of the
+        module docstring.  Raises ValueError for a bad action, ``ResetNeeded`` before a reset or
+        after the episode ended, and ``IntegrationError`` for a period that cannot be integrated;
+        the env is then unchanged."""
         self._require_reset()
         if self._episode_over:
             raise ResetNeeded(f"the episode ended (terminated or truncated) at t = {self.time:g} s; call reset()")
@@ -485,6 +491,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return core.obs[0].copy(), float(core.reward[0]), terminated, truncated, info
 
     def render(self):
+        """The current picture: a ``(height, width, 3)`` uint8 frame with ``render_mode="rgb_array"``,
+        a window update with ``"human"``."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None
@@ -497,6 +505,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return frame if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
+        """Close the rendering window, if one is open."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -12,6 +12,7 @@ keep-in regions green, keep-out red, the reference orange (or starred).
 from __future__ import annotations
 
 import numpy as np
+from typing_extensions import override
 
 FRAME_SIZE = (480, 480)  # height, width in pixels
 _DPI = 80
@@ -31,6 +32,7 @@ def circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarra
 
 
 def sphere_mesh(n: int = 24):
+    """The unit sphere as ``(x, y, z)`` grids of ``n`` × ``n // 2`` points, for surface plots."""
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n), np.linspace(0, np.pi, n // 2))
     return np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
 
@@ -87,6 +89,7 @@ class PointView(SceneView):
 
     unit_sphere: bool = False
 
+    @override
     def scene(self, ax, regions, t, history=None):
         if self.unit_sphere:
             draw_unit_sphere(ax)
@@ -94,13 +97,16 @@ class PointView(SceneView):
             self.region(ax, region, t, history)
 
     def region(self, ax, region, t, history) -> None:
+        """Draw one region at time ``t`` (and, given ``history``, how it moves)."""
         raise NotImplementedError
 
+    @override
     def path(self, ax, configurations, colour, label=None, current=False):
         ax.plot(*np.asarray(configurations).T, color=colour, linewidth=1.5, label=label)
         if current:
             ax.scatter(*configurations[-1], color=colour, s=30)
 
+    @override
     def reference(self, ax, reference, times):
         points = np.array([reference.sample(t).value for t in times])
         if len(points) == 1:
@@ -164,5 +170,6 @@ class Renderer:
         return frame
 
     def close(self) -> None:
+        """Close the window of a human-mode renderer."""
         if self.human:
             self._plt.close(self.figure)

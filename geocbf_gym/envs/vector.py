@@ -217,6 +217,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return obs, self._reset_info(g, mask)
 
     def step(self, actions):
+        """Step every sub-env with its row of ``actions`` (N, m) (module docstring: autoreset, info)."""
         self._require_reset()
         a = self._validated_actions(actions)
         resetting = self._ended.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros_like(self._ended)
@@ -275,6 +276,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, info
 
     def close_extras(self, **kwargs: Any) -> None:
+        """Close the template env the sub-envs share."""
         self._template.close()
 
     # ------------------------------------------------------------------ internals

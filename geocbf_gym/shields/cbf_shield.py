@@ -159,6 +159,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     )
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset the env, load the new scenario's regions into the shield and restart its episode counts."""
         obs, info = self.env.reset(seed=seed, options=options)
         scenario = self.env.unwrapped.scenario
         core = self._core
@@ -189,6 +190,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return safe_actions[0], self._core.live_report()
 
     def step(self, action):
+        """Shield ``action`` and step the env with the safe one; ``info["shield"]`` holds the report."""
         safe_action, live = self._shield(action)
         report = report_row(live, 0)
         obs, reward, terminated, truncated, info = self.env.step(safe_action)

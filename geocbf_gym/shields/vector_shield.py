@@ -106,6 +106,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
     episode_infeasible = property(lambda self: self._core.episode_infeasible.copy(), doc="Per sub-env (N,).")
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
+        """Reset the vector env (or the sub-envs of ``options["reset_mask"]``) and their episode counts."""
         obs, info = self.env.reset(seed=seed, options=options)
         scenarios = self.env.unwrapped.scenarios
         gains = scenarios[0].gains
@@ -135,6 +136,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         return safe_actions, self._core.report()
 
     def step(self, actions):
+        """Shield ``actions`` (N, m) and step the vector env with the safe ones (module docstring)."""
         safe_actions, report = self.shield(actions)
         shielded = ~self.env.unwrapped.autoreset_pending if _next_step(self.env) else np.ones(self.num_envs, dtype=bool)
         obs, reward, terminated, truncated, info = self.env.step(safe_actions)

@@ -48,9 +48,11 @@ class MovingPoint(Protocol):
 
     row: np.ndarray
 
-    def sample(self, t: float) -> PointSample: ...
+    def sample(self, t: float) -> PointSample:
+        """``(value, rate, accel)`` at time ``t``."""
 
-    def values(self, times) -> np.ndarray: ...
+    def values(self, times) -> np.ndarray:
+        """The value at every time of ``times``, shape ``(T, *value_shape)``."""
 
 
 class _Curve:
@@ -72,7 +74,7 @@ class _Curve:
         return self._evaluate(float(t))
 
     def values(self, times) -> np.ndarray:
-        """The value at every time of ``times`` (T,), shape (T, *value shape), in one call."""
+        """The value at every time of ``times`` (T,), shape ``(T, *value_shape)``, in one call."""
         times = np.ascontiguousarray(times, dtype=float)
         values = np.empty((len(times), self.value_size))
         kernels.sample_values(self.row, times, values)
@@ -135,6 +137,7 @@ class ScalarCurve(_Curve):
 
     @classmethod
     def constant(cls, value: float) -> ScalarCurve:
+        """The curve that stays at ``value``."""
         return cls(offset=value)
 
     def _is_constant(self) -> bool:
@@ -172,6 +175,7 @@ class HarmonicPoint(_Curve):
 
     @classmethod
     def constant(cls, point) -> HarmonicPoint:
+        """The point that stays at ``point``."""
         return cls(offset=point)
 
     def _components(self) -> list[ScalarCurve]:
@@ -256,6 +260,7 @@ class RotationCurve(_Curve):
 
     @classmethod
     def constant(cls, rotation) -> RotationCurve:
+        """The rotation that stays at ``rotation``."""
         return cls(angle=ScalarCurve(), initial=rotation)
 
     def _is_constant(self) -> bool:

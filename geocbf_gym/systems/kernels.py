@@ -365,8 +365,8 @@ def substep_count(system, x, u, p, period, minimum):
 
 @jit
 def _constraint(system, x, region, t, p, value, rate, accel):
-    """g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot); the centre's sample
-    at t is left in ``value``, ``rate``, ``accel``."""
+    """The constraint g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot);
+    the centre's sample at t is left in ``value``, ``rate``, ``accel``."""
     if region[_ACTIVE] == 0.0:
         return np.inf
     sample_curve(region[:CURVE_ROW], t, value, rate, accel)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from typing_extensions import override
 
 from geocbf_gym.geometry import so3
 from geocbf_gym.systems.base import ManifoldSystem, SystemKernels
@@ -145,6 +146,8 @@ KERNELS = SystemKernels(_derivative, _project, _rate_bound, _psi, _errors, _inpu
 
 
 class RigidBodyPendulum(ManifoldSystem):
+    """The rigid-body pendulum on SO(3) of the module docstring (J = diag(0.1, 0.2, 0.5))."""
+
     manifold = "SO3"
     configuration_shape = (3, 3)
     kernels = KERNELS
@@ -160,25 +163,31 @@ class RigidBodyPendulum(ManifoldSystem):
         self.parameters = inertia.copy()
         self._metric = np.diag(inertia)
 
+    @override
     def manifold_drift(self, q, v):
         return so3.orthogonality_error(q)
 
+    @override
     def clf_weights(self, alpha, epsilon):
         # The paper's CLF, eq. 28: V = ½e_ΩᵀJe_Ω + αΨ + ε e_R·e_Ω.
         return (alpha, epsilon)
 
     @property
+    @override
     def metric(self):
         return self._metric
 
+    @override
     def psi_to_distance(self, psi):
         return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(rotation angle of R_cᵀR)
 
+    @override
     def region_measure(self, b: float) -> float:
         # Ψ = 1 − cos θ (θ the angle of R̃); the Haar measure of {angle ≤ θ} is (θ − sin θ)/π.
         theta = np.arccos(np.clip(1.0 - b, -1.0, 1.0))
         return float((theta - np.sin(theta)) / np.pi)
 
+    @override
     def random_configuration(self, rng, scale: float = 1.0):
         # A uniform unit quaternion gives a Haar-uniform rotation.
         x = rng.normal(size=4)

@@ -10,6 +10,7 @@ The kernels (``systems/kernels.py``) take the parameter array ``p = [m]``.
 from __future__ import annotations
 
 import numpy as np
+from typing_extensions import override
 
 from geocbf_gym.systems.base import ManifoldSystem, SystemKernels
 from geocbf_gym.systems.kernels import inline
@@ -68,6 +69,8 @@ KERNELS = SystemKernels(_derivative, _project, _rate_bound, _psi, _errors, _inpu
 
 
 class PointMass(ManifoldSystem):
+    """The point mass on R³ of the module docstring (m = 2.5 kg)."""
+
     manifold = "R3"
     configuration_shape = (3,)
     kernels = KERNELS
@@ -81,23 +84,29 @@ class PointMass(ManifoldSystem):
         self.parameters = np.array([self.mass])
         self._metric = self.mass * np.eye(3)
 
+    @override
     def manifold_drift(self, q, v):
         return np.zeros(np.shape(q)[:-1])
 
+    @override
     def clf_weights(self, alpha, epsilon):
         # The paper's CLF, eq. 21: V = ½m|ė|² + ½α|e|² + ε e·ė with Ψ = |e|², d₁Ψ = 2e.
         return (0.5 * alpha, 0.5 * epsilon)
 
     @property
+    @override
     def metric(self):
         return self._metric
 
+    @override
     def psi_to_distance(self, psi):
         return np.sqrt(np.maximum(psi, 0.0))  # Ψ = |q − c|²
 
+    @override
     def region_measure(self, b: float) -> float:
         return 4.0 / 3.0 * np.pi * b**1.5
 
+    @override
     def random_configuration(self, rng, scale: float = 1.0):
         # Uniform in the ball of radius `scale`.
         x = rng.normal(size=3)

@@ -20,17 +20,19 @@ __all__ = ["SafetyRegion", "region_rows"]
 
 @dataclass(frozen=True)
 class SafetyRegion:
+    """A safety region: a moving centre, a moving radius bound b and a side (module docstring)."""
+
     centre: MovingPoint
     radius: ScalarCurve
     keep_out: bool = False
 
     @property
     def sign(self) -> float:
-        """s = (−1)^δ with δ = 1 for a keep-out region."""
+        """The side s = (−1)^δ, with δ = 1 for a keep-out region."""
         return -1.0 if self.keep_out else 1.0
 
     def g(self, system, q: np.ndarray, t: float) -> np.ndarray:
-        """Constraint value g(t, q); negative means the state is unsafe."""
+        """The constraint value at time ``t`` and configuration ``q``; negative means unsafe."""
         return self.sign * (self.radius.sample(t).value - system.psi(q, self.centre.sample(t).value))
 
     @property

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from typing_extensions import override
 
 from geocbf_gym.geometry import s2
 from geocbf_gym.systems.base import ManifoldSystem, SystemKernels
@@ -91,6 +92,8 @@ KERNELS = SystemKernels(_derivative, _project, _rate_bound, _psi, _errors, _inpu
 
 
 class SphericalPendulum(ManifoldSystem):
+    """The unit spherical pendulum on S² of the module docstring."""
+
     manifold = "S2"
     configuration_shape = (3,)
     kernels = KERNELS
@@ -101,23 +104,29 @@ class SphericalPendulum(ManifoldSystem):
     def __init__(self) -> None:
         self.parameters = np.zeros(0)
 
+    @override
     def manifold_drift(self, q, v):
         return np.abs(np.sqrt(np.vecdot(q, q)) - 1.0) + np.abs(np.vecdot(q, v))
 
+    @override
     def clf_weights(self, alpha, epsilon):
         # The paper's CLF, eq. 25: V = ½|e_v|² + ½αΨ + ε e_q·e_v.
         return (0.5 * alpha, epsilon)
 
     @property
+    @override
     def metric(self):
         return np.eye(3)
 
+    @override
     def psi_to_distance(self, psi):
         return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(angle between q and c)
 
+    @override
     def region_measure(self, b: float) -> float:
         # A cap {1 − q·c ≤ b} has area 2π(1 − cos θ) = 2π b (b ≤ 2).
         return 2.0 * np.pi * min(b, 2.0)
 
+    @override
     def random_configuration(self, rng, scale: float = 1.0):
         return s2.normalize(rng.normal(size=3))

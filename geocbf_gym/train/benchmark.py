@@ -69,6 +69,7 @@ class Sizes:
 
     @classmethod
     def quick(cls) -> Sizes:
+        """Small sizes for a smoke run (not the budget's numbers)."""
         return cls(20, 300, 64, 5, (1, 64), 1024, 2_000)
 
 

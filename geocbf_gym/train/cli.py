@@ -96,7 +96,7 @@ def add_config_options(parser: argparse.ArgumentParser, config_class, aliases: d
 
 
 def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
+    """An integer >= 1 (an argparse type)."""
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
@@ -131,6 +131,7 @@ def _benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``geocbf`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
         prog="geocbf", description="Safe RL on manifolds: envs, shield, training, reports."
     )

@@ -109,6 +109,7 @@ def _interval(values) -> str:
 
 
 def results_table(results: dict) -> str:
+    """The Markdown table of the results per approach and scenario set, with 95% intervals."""
     rows = [
         "| approach | scenarios | episodes | violating steps (total) | violations per episode | return "
         "| tracking error Ψ | intervention rate | infeasible QPs |",

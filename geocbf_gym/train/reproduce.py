@@ -107,6 +107,7 @@ def _shade_unsafe(ax, t, unsafe):
 
 
 def constraints_figure(traces: list[Trace], title: str, path: Path) -> None:
+    """g_i(t) of every controller, with the intervals where the reference is unsafe shaded, and V(t)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -167,6 +168,7 @@ def trajectory_figure(env_id: str, scenario: str, traces: list[Trace], title: st
 
 # ----------------------------------------------------------------------------- report
 def main(output: Path, progress=None) -> str:
+    """Run the six scenarios, write ``output/README.md`` and the figures; return the summary table."""
     output.mkdir(parents=True, exist_ok=True)
     rows = [
         "| scenario | controller | min g_i over all substeps | final Ψ | max \\|u\\| | infeasible QPs "

@@ -115,11 +115,13 @@ class TrainConfig:
 
     @property
     def uses_native_vector_env(self) -> bool:
+        """Whether the run trains through one native vector env (``vectorization``, module docstring)."""
         n_envs = self.n_envs if self.algorithm == "ppo" else 1
         return self.vectorization == "native" or (self.vectorization == "auto" and n_envs >= NATIVE_FROM_ENVS)
 
     @property
     def run_name(self) -> str:
+        """The run folder's name: ``name``, or one built from env, scenario, algorithm, shield, seed and time."""
         if self.name:
             return self.name
         system = self.env_id.split("/")[1].removesuffix("-v0")

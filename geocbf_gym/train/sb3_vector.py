@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from typing_extensions import override
 
 from geocbf_gym.shields.core import report_row
 
@@ -75,6 +76,7 @@ class GymnasiumVecEnv(VecEnv):
         super().__init__(envs.num_envs, envs.single_observation_space, envs.single_action_space)
         self._actions: np.ndarray | None = None
 
+    @override
     def reset(self):
         seeds = self._seeds if any(seed is not None for seed in self._seeds) else None
         obs, info = self.envs.reset(seed=seeds)
@@ -82,9 +84,11 @@ class GymnasiumVecEnv(VecEnv):
         self.reset_infos = [_split_info(info, i, self.num_envs) for i in range(self.num_envs)]
         return obs
 
+    @override
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
 
+    @override
     def step_wait(self):
         obs, reward, terminated, truncated, info = self.envs.step(self._actions)
         n = self.num_envs
@@ -96,6 +100,7 @@ class GymnasiumVecEnv(VecEnv):
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         return obs, reward.astype(np.float32), terminated | truncated, infos
 
+    @override
     def close(self) -> None:
         self.envs.close()
 
@@ -109,16 +114,20 @@ class GymnasiumVecEnv(VecEnv):
         array with one entry per sub-env (e.g. ``action_limit``)."""
         return self._per_env(getattr(self.envs.unwrapped, attr_name), list(self._get_indices(indices)))
 
+    @override
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
         raise AttributeError("the sub-envs of a native vector env share their attributes; set them on envs.unwrapped")
 
+    @override
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
         result = getattr(self.envs.unwrapped, method_name)(*method_args, **method_kwargs)
         return self._per_env(result, list(self._get_indices(indices)))
 
+    @override
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]  # sub-envs are rows, not wrapped envs
 
+    @override
     def get_images(self):
         raise NotImplementedError("native vector envs do not render")
 
@@ -142,12 +151,14 @@ class VecSafetyStatistics(VecEnvWrapper):
             counts[mask] = 0
         self._g_min[mask] = np.inf
 
+    @override
     def reset(self):
         obs = self.venv.reset()
         self._clear(np.ones(self.num_envs, dtype=bool))
         self._limits = np.array(self.venv.get_attr("action_limit"), dtype=float)
         return obs
 
+    @override
     def step_wait(self):
         obs, reward, dones, infos = self.venv.step_wait()
         reward = reward.copy()

@@ -91,13 +91,13 @@ _jit = numba.njit(cache=True, fastmath=False)
 # ----------------------------------------------------------------------------- small dense algebra
 @_jit
 def _symmetric_pinv_solve(S, rhs, n, out):
-    """out = S⁺ rhs for the symmetric n×n matrix S (overwritten), the minimum-norm least-squares
-    solution: the pseudo-inverse of S = V diag(λ) Vᵀ inverts the eigenvalues with
+    """Write S⁺ rhs into ``out`` for the symmetric n×n matrix S (overwritten): the minimum-norm
+    least-squares solution.  The pseudo-inverse of S = V diag(λ) Vᵀ inverts the eigenvalues with
     |λ| > PINV_RCOND·max|λ| and drops the rest, as ``np.linalg.pinv`` drops singular values.
 
     The eigenvectors come from the cyclic Jacobi method, accurate to rounding for symmetric
-    matrices and small enough here (n ≤ 2m + k) to need no LAPACK; so the kernels need neither
-    scipy nor numba's linear-algebra code, which dominated their compile time."""
+    matrices and cheap at these sizes (n ≤ 2m + k), so the kernels need neither LAPACK (scipy)
+    nor numba's linear-algebra code."""
     V = np.zeros((n, n))
     for i in range(n):
         V[i, i] = 1.0
@@ -150,8 +150,8 @@ def _symmetric_pinv_solve(S, rhs, n, out):
 
 @_jit
 def _least_squares_min_norm(A, b, rows, cols, out):
-    """out = A⁺ b for the rows × cols matrix A: the lower block of M⁺ [b; 0] with the symmetric
-    M = [[0, A], [Aᵀ, 0]], whose pseudo-inverse is [[0, (Aᵀ)⁺], [A⁺, 0]]."""
+    """Write A⁺ b into ``out`` for the rows × cols matrix A: the lower block of M⁺ [b; 0] with
+    the symmetric M = [[0, A], [Aᵀ, 0]], whose pseudo-inverse is [[0, (Aᵀ)⁺], [A⁺, 0]]."""
     size = rows + cols
     M = np.zeros((size, size))
     rhs = np.zeros(size)

@@ -79,7 +79,7 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
 
 # ----------------------------------------------------------------------------- quadprog reference
 def _without_parallel_duplicates(columns, rhs, meq):
-    """quadprog can cycle on positively parallel rows: keep the tightest of each such group."""
+    """Rows for quadprog, which can cycle on positively parallel rows: the tightest of each group."""
     kept_c, kept_r = list(columns[:meq]), list(rhs[:meq])
     for c, r in zip(columns[meq:], rhs[meq:]):
         c = np.asarray(c, dtype=float)
@@ -98,7 +98,6 @@ def _without_parallel_duplicates(columns, rhs, meq):
 def quadprog_arrays(problem: QPProblem):
     """``(G, a, C, b, meq)`` of the problem in quadprog's form (min ½xᵀGx − aᵀx, Cᵀx ≥ b, the
     first meq rows equalities; x = (u, δ)), or None when a zero row is inconsistent."""
-
     m = len(problem.u_proposed)
     H = np.eye(m) if problem.H is None else problem.H
     n = m + 1
