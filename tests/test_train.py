@@ -138,7 +138,7 @@ def test_invalid_training_configuration_is_rejected(tmp_path):
         train(TrainConfig(env_id="CartPole-v1", output=str(tmp_path)), progress_bar=False)
 
 
-@pytest.mark.parametrize("command", ["demo", "reproduce", "safety", "train", "evaluate", "report"])
+@pytest.mark.parametrize("command", ["demo", "reproduce", "safety", "train", "sweep", "evaluate", "report"])
 def test_every_subcommand_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args([command, "--help"])

@@ -14,6 +14,8 @@ import textwrap
 import typing
 from pathlib import Path
 
+import geocbf_gym
+
 
 def _progress(items, desc: str = "episodes"):
     try:
@@ -72,14 +74,19 @@ def _field_docs(config_class) -> dict[str, str]:
     return docs
 
 
-def add_config_options(parser: argparse.ArgumentParser, config_class, aliases: dict[str, tuple[str, ...]]) -> None:
+def add_config_options(
+    parser: argparse.ArgumentParser, config_class, aliases: dict[str, tuple[str, ...]], exclude: tuple[str, ...] = ()
+) -> None:
     """One option per field of the dataclass ``config_class``, so the command line cannot drift
     from it: ``--field-name`` (and the field's ``aliases``), typed from the annotation (a bool is
     ``--x``/``--no-x``, a list takes several values, ``T | None`` takes a T), the field's default,
-    and its docstring as the help.  Values are checked by the config's own ``validate``."""
+    and its docstring as the help; the fields in ``exclude`` are left out.  Values are checked by
+    the config's own ``validate``."""
     hints = typing.get_type_hints(config_class)
     docs = _field_docs(config_class)
     for field in dataclasses.fields(config_class):
+        if field.name in exclude:
+            continue
         kind = hints[field.name]
         default = field.default_factory() if field.default is dataclasses.MISSING else field.default
         flags = [f"--{field.name.replace('_', '-')}", *aliases.get(field.name, ())]
@@ -93,6 +100,30 @@ def add_config_options(parser: argparse.ArgumentParser, config_class, aliases: d
         else:
             types = [t for t in typing.get_args(kind) if t is not type(None)] or [kind]
             parser.add_argument(*flags, type=types[0], **options)
+
+
+# The fields a sweep's grid sets per trial; the others come from the command line.
+_SWEPT = ("env_id", "algorithm", "shielded", "seed", "name", "output")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    try:
+        from geocbf_gym.train import sweep
+    except ImportError as exc:  # ray is an optional extra
+        raise ValueError(f"geocbf sweep needs Ray Tune: pip install -e '.[scale]' ({exc})") from None
+    from geocbf_gym.train.rl import TrainConfig
+
+    base = TrainConfig(
+        **{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in _SWEPT}
+    )
+    configs = sweep.grid(base, args.envs, args.algorithms, args.shield, args.seeds)
+    result = sweep.run_sweep(configs, Path(args.output), address=args.address, cpus_per_trial=args.cpus_per_trial)
+    print(sweep.report(result))
+    print(f"wrote {Path(args.output) / 'sweep.md'}")
+    if not result.ok:
+        print(f"geocbf sweep: {len(result.failures)} of {len(configs)} trials failed", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _positive_int(text: str) -> int:
@@ -162,6 +193,23 @@ def build_parser() -> argparse.ArgumentParser:
         train, TrainConfig, {"env_id": ("--env",), "total_timesteps": ("--steps",), "shielded": ("--shield",)}
     )
     train.set_defaults(run=_train)
+
+    sweep = commands.add_parser(
+        "sweep", help="a grid of env x algorithm x shield x seed on Ray Tune, each trial a training run (resumable)"
+    )
+    sweep.add_argument("--envs", nargs="+", default=list(geocbf_gym.ENV_IDS), help="env ids (default: all)")
+    sweep.add_argument("--algorithms", nargs="+", default=["ppo"], help="ppo and/or sac (default: ppo)")
+    sweep.add_argument("--shield", default="both", help="on, off or both (default: %(default)s)")
+    sweep.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (default: 0)")
+    sweep.add_argument(
+        "--output", default="sweeps/sweep", help="the sweep's folder; run again on it to resume (default: %(default)s)"
+    )
+    sweep.add_argument(
+        "--address", default=None, help="an existing Ray cluster ('auto', 'ray://host:port'); default: local"
+    )
+    sweep.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs each trial reserves (default: 1)")
+    add_config_options(sweep, TrainConfig, {"total_timesteps": ("--steps",)}, exclude=_SWEPT)
+    sweep.set_defaults(run=_sweep)
 
     evaluate = commands.add_parser("evaluate", help="evaluate committed agents against the baselines; a report")
     evaluate.add_argument("--agents", default="results/agents", help="folder with <System>-ppo-<shielded|unshielded>/")
