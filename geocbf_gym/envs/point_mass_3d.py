@@ -88,6 +88,7 @@ class PointMass3DEnv(ManifoldSafetyEnv):
     ```python
     import gymnasium as gym
     import geocbf_gym
+
     env = gym.make("geocbf/PointMass3D-v0", scenario="paper-moving", render_mode="rgb_array")
     ```
 

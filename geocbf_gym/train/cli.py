@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep", help="a grid of env x algorithm x shield x seed on Ray Tune, each trial a training run (resumable)"
     )
     sweep.add_argument("--envs", nargs="+", default=list(geocbf_gym.ENV_IDS), help="env ids (default: all)")
-    sweep.add_argument("--algorithms", nargs="+", default=["ppo"], help="ppo and/or sac (default: ppo)")
+    sweep.add_argument("--algorithms", nargs="+", default=["ppo"], help="ppo, sac and/or ppo-lagrangian (default: ppo)")
     sweep.add_argument("--shield", default="both", help="on, off or both (default: %(default)s)")
     sweep.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (default: 0)")
     sweep.add_argument(

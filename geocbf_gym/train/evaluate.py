@@ -7,6 +7,8 @@ paper scenarios):
 * **shielded RL, penalty** — the same, trained with the intervention penalty (where committed);
 * **shielded SAC** — a SAC agent trained under the shield (where committed);
 * **unshielded RL** — the agent trained without the shield, acting without it;
+* **PPO-Lagrangian** — the constrained-RL baseline: PPO without the shield, with a learned
+  multiplier on the episode cost (``train/lagrangian.py``), acting without the shield;
 * **CLF min-norm** — the geometric CLF-tracking controller alone (docs/theory/scenarios.md);
 * **CLF min-norm + shield** — the same controller's action projected by ``CBFShield``.
 
@@ -35,6 +37,7 @@ APPROACHES = (
     "shielded RL, penalty",
     "shielded SAC",
     "unshielded RL",
+    "PPO-Lagrangian",
     "CLF min-norm",
     "CLF min-norm + shield",
 )
@@ -44,6 +47,7 @@ AGENT_RUNS = {
     "ppo-shielded-penalty": "shielded RL, penalty",
     "sac-shielded": "shielded SAC",
     "ppo-unshielded": "unshielded RL",
+    "ppo-lagrangian": "PPO-Lagrangian",
 }
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
 
@@ -139,7 +143,7 @@ def training_table(agents_dir: Path, system: str) -> str:
             continue
         summary = json.loads((run / "summary.json").read_text())
         config = TrainConfig(**json.loads((run / "config.json").read_text()))
-        n_envs = config.n_envs if config.algorithm == "ppo" else 1
+        n_envs = config.env_count
         vector = "native vector env" if config.uses_native_vector_env else "DummyVecEnv"
         rows.append(
             f"| {run.name} | {config.algorithm.upper()} | {'yes' if config.shielded else 'no'} "
@@ -158,7 +162,7 @@ def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red")):
+    for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red"), ("lagrangian", "tab:purple")):
         run = agents_dir / f"{system}-ppo-{tag}"
         episodes = []
         for monitor in sorted(run.glob("monitor*.monitor.csv")):

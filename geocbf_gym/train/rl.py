@@ -47,7 +47,8 @@ import numpy as np
 import geocbf_gym
 from geocbf_gym.shields import CBFShield
 
-ALGORITHMS = ("ppo", "sac")
+ALGORITHMS = ("ppo", "sac", "ppo-lagrangian")
+ON_POLICY = ("ppo", "ppo-lagrangian")  # these train on n_envs envs; SAC on one
 VECTORIZATIONS = ("auto", "native", "dummy")
 NATIVE_FROM_ENVS = 16  # "auto": the native vector env from this many envs on (module docstring)
 NORMALIZATION_FILE = "normalization.json"  # observation statistics the policy was trained with (plain data)
@@ -65,7 +66,8 @@ class TrainConfig:
     scenario: str = "random"
     """Scenario name: "random" (a new draw every episode), "paper-static" or "paper-moving"."""
     algorithm: str = "ppo"
-    """"ppo" or "sac" (stable-baselines3)."""
+    """"ppo" or "sac" (stable-baselines3), or "ppo-lagrangian" (PPO with a learned multiplier on
+    the episode cost, the constrained-RL baseline; ``train/lagrangian.py``)."""
     shielded: bool = True
     """Wrap every training env in :class:`~geocbf_gym.shields.CBFShield`."""
     total_timesteps: int = 100_000
@@ -84,6 +86,10 @@ class TrainConfig:
     """Hidden layers of the policy (and value / Q) networks."""
     learning_rate: float = 3e-4
     """Adam step size."""
+    cost_limit: float = 0.0
+    """ppo-lagrangian: the budget d of violating steps per episode."""
+    lagrangian_lr: float = 0.01
+    """ppo-lagrangian: the multiplier's step size per rollout."""
     checkpoint_every: int = 50_000
     """Save a checkpoint every this many env steps (0: none)."""
     output: str = "runs"
@@ -112,11 +118,20 @@ class TrainConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate}")
+        if not (math.isfinite(self.cost_limit) and self.cost_limit >= 0):
+            raise ValueError(f"cost_limit must be a finite number >= 0, got {self.cost_limit}")
+        if not (math.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0):
+            raise ValueError(f"lagrangian_lr must be a positive finite number, got {self.lagrangian_lr}")
+
+    @property
+    def env_count(self) -> int:
+        """How many envs the run trains on: ``n_envs`` for PPO, one for SAC."""
+        return self.n_envs if self.algorithm in ON_POLICY else 1
 
     @property
     def uses_native_vector_env(self) -> bool:
         """Whether the run trains through one native vector env (``vectorization``, module docstring)."""
-        n_envs = self.n_envs if self.algorithm == "ppo" else 1
+        n_envs = self.env_count
         return self.vectorization == "native" or (self.vectorization == "auto" and n_envs >= NATIVE_FROM_ENVS)
 
     @property
@@ -222,7 +237,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     run_dir = Path(config.output) / config.run_name
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
-    n_envs = config.n_envs if config.algorithm == "ppo" else 1
+    n_envs = config.env_count
 
     venv = make_vec_env(
         config.env_id,
@@ -234,6 +249,12 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         monitor_file=str(run_dir / MONITOR_FILE),
     )
     venv.seed(config.seed)
+    multiplier = None
+    if config.algorithm == "ppo-lagrangian":
+        from geocbf_gym.train.lagrangian import LagrangeMultiplier, VecCostPenalty
+
+        multiplier = LagrangeMultiplier(config.cost_limit, config.lagrangian_lr)
+        venv = VecCostPenalty(venv, multiplier)  # the learner's reward; the monitor keeps the task's
     # Running normalisation of observations and returns (standard for SB3 on continuous control;
     # the tracking cost on R³ spans orders of magnitude).  Monitor, inside, records raw rewards.
     venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
@@ -246,12 +267,16 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         "policy_kwargs": policy_kwargs,
         "device": "cpu",
     }
-    if config.algorithm == "ppo":
+    if config.algorithm in ON_POLICY:
         model = PPO("MlpPolicy", venv, n_steps=max(16, 2048 // n_envs), batch_size=256, **common)
     else:
         model = SAC("MlpPolicy", venv, learning_starts=1000, **common)
     logger = _shield_logger_class()()
     callbacks = [logger]
+    if multiplier is not None:
+        from geocbf_gym.train.lagrangian import LagrangianCallback
+
+        callbacks.append(LagrangianCallback(multiplier))
     if config.checkpoint_every:
         callbacks.append(CheckpointCallback(max(1, config.checkpoint_every // n_envs), str(run_dir / "checkpoints")))
     start = time.perf_counter()
@@ -270,6 +295,8 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         "interventions": logger.interventions,
         "infeasible": logger.infeasible,
     }
+    if multiplier is not None:
+        summary["lagrange_multiplier"] = multiplier.value
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     venv.close()
     return summary | {"run_dir": str(run_dir)}
@@ -332,6 +359,6 @@ def load_agent(run_dir: Path):
     if algorithm not in ALGORITHMS:
         raise ValueError(f"{run_dir / 'config.json'} names algorithm {algorithm!r}, expected one of {ALGORITHMS}")
     # SB3 appends ".zip" to a path it cannot find; the path is checked above, so pass it as is.
-    model = {"ppo": PPO, "sac": SAC}[algorithm].load(run_dir / "model.zip", device="cpu")
+    model = (SAC if algorithm == "sac" else PPO).load(run_dir / "model.zip", device="cpu")
     normalise = load_normalization(run_dir / NORMALIZATION_FILE, model.observation_space.shape[0])
     return model, normalise
