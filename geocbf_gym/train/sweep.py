@@ -130,19 +130,22 @@ def run_sweep(
     from ray import tune
 
     output = Path(output).resolve()
-    output.mkdir(parents=True, exist_ok=True)
     runs = output / "runs"
     experiment = output / "tune"
+    if not (cpus_per_trial > 0):
+        raise ValueError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
+    trials = [{"config": dataclasses.asdict(config), "output": str(runs)} for config in configs]
+    grid_file = output / "grid.json"
+    # Checked before anything is written or started: a folder holds one sweep.
+    if grid_file.exists() and json.loads(grid_file.read_text()) != trials:
+        raise ValueError(f"{output} holds a different sweep; resume it with the same grid, or use another output")
+    output.mkdir(parents=True, exist_ok=True)
+    grid_file.write_text(json.dumps(trials, indent=2))
     if not ray.is_initialized():  # else the caller's Ray instance is used
         if address is None:
             ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=verbose > 1)
         else:
             ray.init(address=address, log_to_driver=verbose > 1)
-    trials = [{"config": dataclasses.asdict(config), "output": str(runs)} for config in configs]
-    grid_file = output / "grid.json"
-    if grid_file.exists() and json.loads(grid_file.read_text()) != trials:
-        raise ValueError(f"{output} holds a different sweep; resume it with the same grid, or use another output")
-    grid_file.write_text(json.dumps(trials, indent=2))
     trainable = tune.with_resources(trainable, {"cpu": cpus_per_trial})
     if tune.Tuner.can_restore(experiment):
         tuner = tune.Tuner.restore(str(experiment), trainable=trainable, restart_errored=True)
