@@ -277,7 +277,9 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         """Close the template env the sub-envs share."""
-        self._template.close()
+        template = getattr(self, "_template", None)  # absent if the constructor raised
+        if template is not None:
+            template.close()
 
     # ------------------------------------------------------------------ internals
     def _require_reset(self) -> None:
