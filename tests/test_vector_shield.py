@@ -58,7 +58,8 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
             limit = env.unwrapped.action_limit
             np.testing.assert_allclose(report["u_safe"][i], single["u_safe"], rtol=0, atol=1e-9 * limit)
             assert report["intervened"][i] == single["intervened"] and report["feasible"][i] == single["feasible"]
-            assert set(label for label, on in zip(report["labels"], report["active"][i]) if on) == set(single["active"])
+            active = {label for label, on in zip(report["labels"][i], report["active"][i]) if on}
+            assert active == set(single["active"])
             k = len(single["h"])
             np.testing.assert_allclose(report["h"][i, :k], single["h"], rtol=1e-9, atol=1e-9)
         interventions += int(report["intervened"].sum())
@@ -103,10 +104,29 @@ def test_shield_info_is_batched_and_masks_the_sub_envs_being_reset():
         report = info["shield"]
         assert set(report) >= SHIELD_KEYS | {"labels", "kkt_residual"} and "solve_time" not in report
         assert report["u_safe"].shape == (3, 3) and report["h"].shape == (3, 3)  # 3 region slots
-        assert report["active"].shape == (3, len(report["labels"]))
+        # rows: 3 CBF rows, the energy row, the bounds u_max:j and u_min:j
+        assert report["active"].shape == report["labels"].shape == (3, 3 + 1 + 2 * 3)
         expected = np.zeros(3, dtype=bool) if step == 500 else np.ones(3, dtype=bool)
         np.testing.assert_array_equal(info["_shield"], expected)  # step 500 resets every sub-env
     assert envs.total_steps == 3 * 500 and envs.total_solve_seconds > 0
+
+
+def test_gymnasiums_dict_info_to_list_splits_the_shield_info_per_sub_env():
+    # Every entry of the info is batched by sub-env (gymnasium's vector info contract), so
+    # gymnasium's own DictInfoToList, which RLlib wraps every vector env in, can split it.
+    envs = gym.wrappers.vector.DictInfoToList(make_vec("geocbf/PointMass3D-v0", 4, scenario="paper-static"))
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    active_seen = 0
+    for _ in range(300):
+        *_, infos = envs.step(rng.uniform(-1, 1, size=(4, 3)))
+        assert len(infos) == 4
+        for info in infos:
+            shield = info["shield"]
+            assert shield["u_safe"].shape == (3,) and shield["labels"].shape == shield["active"].shape
+            assert "cbf:0" in shield["labels"].tolist() and isinstance(info["violation"], np.bool_)
+            active_seen += int(shield["active"].sum())
+    assert active_seen > 0  # the split covered steps with active rows
 
 
 def test_same_step_autoreset_and_counters():

@@ -10,7 +10,9 @@ what the single shield reports and what the SB3 adapter splits a vector step int
 
 Report keys (``shields/cbf_shield.py``): ``u_proposed``, ``u_safe`` (physical inputs),
 ``intervened``, ``correction`` = |u_safe − u_proposed|, ``slack``, ``feasible``, ``active``,
-``h``, ``kkt_residual``; batched, ``active`` is an (N, rows) bool array over ``labels``.
+``h``, ``kkt_residual``; batched, ``active`` is an (N, rows) bool array over ``labels``, the
+row names as an (N, rows) string array (the same row in every env: every entry of a vector
+env's info is batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib require).
 """
 
 from __future__ import annotations
@@ -167,6 +169,8 @@ class ShieldCore:
             return False
         self.filter = SafetyFilter(self.system, use_clf=self.use_clf, **(gain_options(gains) | self.overrides))
         self.batch = self.filter.batch(self.n, self.slots)
+        # The report's labels: a read-only (N, rows) view of one row of names (module docstring).
+        self.labels = np.broadcast_to(np.array(self.batch.labels), (self.n, len(self.batch.labels)))
         self.gains = gains
         return True
 
@@ -193,16 +197,14 @@ class ShieldCore:
             "slack": batch.slack,
             "feasible": batch.status == 1,
             "active": batch.active,
-            "labels": batch.labels,
+            "labels": self.labels,
             "h": batch.h,
             "kkt_residual": batch.residual,
         }
 
     def report(self) -> dict[str, Any]:
-        """:meth:`live_report` on arrays of its own."""
-        return {
-            key: value.copy() if isinstance(value, np.ndarray) else value for key, value in self.live_report().items()
-        }
+        """:meth:`live_report` on arrays of its own (the labels, read-only and never changed, are shared)."""
+        return {key: value if key == "labels" else value.copy() for key, value in self.live_report().items()}
 
     def count(self, report: dict[str, Any], shielded: np.ndarray | None = None) -> None:
         """Add a step's report to the counters, for the envs ``shielded`` (N,) bool whose action
@@ -240,7 +242,7 @@ def report_row(report: dict[str, Any], i: int) -> dict[str, Any]:
         "slack": float(report["slack"][i]),
         "feasible": bool(report["feasible"][i]),
         # Most steps have no active row: skip building the tuple then.
-        "active": tuple(label for label, on in zip(report["labels"], flags) if on) if True in flags else (),
+        "active": tuple(str(label) for label, on in zip(report["labels"][i], flags) if on) if True in flags else (),
         "h": report["h"][i].copy(),
         "kkt_residual": float(report["kkt_residual"][i]),
     }

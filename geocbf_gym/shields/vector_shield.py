@@ -12,7 +12,9 @@ solver: ``qp.solve_batch`` runs the single shield's compiled QP kernel for every
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
 ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, 3), ``intervened``,
 ``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; +inf in unused
-region slots) and ``active`` (N, rows) bool over the row names in ``info["shield"]["labels"]``.
+region slots), ``active`` (N, rows) bool over the row names ``labels`` (N, rows), the same in
+every row: like every entry of the info, batched by sub-env, so gymnasium's ``DictInfoToList``
+(and RLlib, which uses it) splits the info into one dict per sub-env.
 Wall-clock time is kept on the wrapper (``total_solve_seconds``), not in the report.  Like the
 single shield, it refuses control periods above ``MAX_CONTROL_PERIOD`` and checks after every
 step that each sub-env applied its ``u_safe`` (``ShieldBypassError`` otherwise).
