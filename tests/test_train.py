@@ -1,5 +1,5 @@
-"""Training, evaluation and the command line (tiny runs; the committed agents come from
-``geocbf train`` with the defaults of results/agents/*/config.json)."""
+"""Training, evaluation and the command line (tiny runs; the committed agents come from the
+sweeps of results/agents/make_agents.sh, each run's configuration in its config.json)."""
 
 import json
 import subprocess
@@ -122,10 +122,10 @@ def test_intervention_penalty_lowers_the_reward_by_the_documented_term(native):
 
 
 def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):
-    from geocbf_gym.train.rl import load_agent
+    from geocbf_gym.train.rl import agent_policy
 
     _tiny(tmp_path)
-    act = evaluate._model_actor(load_agent(tmp_path / "tiny"))
+    act = agent_policy(tmp_path / "tiny")
     first = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
     again = evaluate.run_episode("geocbf/PointMass3D-v0", "random", 10_001, act, shielded=True)
     assert first == again and first.violations == 0
@@ -151,28 +151,71 @@ def test_module_entry_point_runs():
     assert "reproduce" in result.stdout
 
 
-def test_learning_curves_are_drawn_from_the_monitor_files(tmp_path):
+def test_runs_of_one_variant_are_one_approach_with_curves_and_a_training_row_over_seeds(tmp_path):
     import matplotlib.image
 
-    config = TrainConfig(
-        env_id="geocbf/PointMass3D-v0",
-        total_timesteps=2048,
-        n_envs=2,
-        vectorization="native",
-        net_arch=[8],
-        checkpoint_every=0,
-        output=str(tmp_path),
-        name="PointMass3D-ppo-shielded",
-    )
-    train(config, progress_bar=False)
+    for seed in (0, 1):
+        config = TrainConfig(
+            env_id="geocbf/PointMass3D-v0",
+            total_timesteps=2048,
+            n_envs=2,
+            vectorization="native",
+            net_arch=[8],
+            checkpoint_every=0,
+            seed=seed,
+            output=str(tmp_path / "sweep" / "runs"),  # found at any depth
+            name=f"PointMass3D-ppo-shielded-s{seed}",
+        )
+        train(config, progress_bar=False)
+    (approach,) = evaluate.find_approaches(tmp_path, "PointMass3D")
+    assert approach.label == "PPO + shield" and approach.shielded and sorted(approach.runs) == [0, 1]
+    assert evaluate.find_approaches(tmp_path, "Pendulum3D") == []
     figure = tmp_path / "curves.png"
-    evaluate.learning_curves(tmp_path, "PointMass3D", figure)
+    evaluate.learning_curves([approach], "PointMass3D", figure)
     image = matplotlib.image.imread(figure)
     assert image.shape[0] > 200 and image.shape[1] > 600
-    assert "| 2 (native vector env) | 2,048 |" in evaluate.training_table(tmp_path, "PointMass3D")
+    assert "| PPO + shield | 0, 1 | 2 (native vector env) | 2,048 |" in evaluate.training_table([approach])
     # One monitor file for both envs: an episode of each.
-    (monitor,) = tmp_path.glob("PointMass3D-ppo-shielded/monitor*.monitor.csv")
+    (monitor,) = tmp_path.glob("sweep/runs/PointMass3D-ppo-shielded-s0/monitor*.monitor.csv")
     assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes
+
+    # Runs that would be averaged wrongly are refused by name: a seed twice, a config that differs.
+    import shutil
+
+    runs = tmp_path / "sweep" / "runs"
+    shutil.copytree(runs / "PointMass3D-ppo-shielded-s1", tmp_path / "PointMass3D-ppo-shielded-s1")
+    with pytest.raises(ValueError, match="two runs of PointMass3D-ppo-shielded with seed 1"):
+        evaluate.find_approaches(tmp_path, "PointMass3D")
+    shutil.rmtree(tmp_path / "PointMass3D-ppo-shielded-s1")
+    config_file = tmp_path / "sweep" / "runs" / "PointMass3D-ppo-shielded-s1" / "config.json"
+    config_file.write_text(json.dumps(json.loads(config_file.read_text()) | {"learning_rate": 1e-3}))
+    with pytest.raises(ValueError, match="learning_rate"):
+        evaluate.find_approaches(tmp_path, "PointMass3D")
+
+
+def _episode(episode_return):
+    return evaluate.Episode(1000, episode_return, 0, 0.1, 0.1, 0.5, 0, 0)
+
+
+def test_intervals_are_student_t_over_seeds_and_the_comparison_is_paired():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for n in (2, 3, 5, 10, 31):
+        assert evaluate._t975(n) == pytest.approx(scipy_stats.t.ppf(0.975, min(n - 1, 30)), abs=1e-3)
+    assert evaluate.interval([1.0, 2.0, 3.0]) == f"2 ± {4.303 * 1.0 / np.sqrt(3):.2g}"
+    baseline = [-2.0, -4.0, -6.0]  # three random episodes
+    gaps = {0: 0.5, 1: 1.0, 2: 1.5, 3: 0.0, 4: 2.0}  # each seed's mean gap to the baseline
+    results = {
+        "PPO residual + shield": {
+            seed: {"random": [_episode(b + gap + noise) for b, noise in zip(baseline, (-0.3, 0.0, 0.3))]}
+            for seed, gap in gaps.items()
+        },
+        evaluate.BASELINE: {0: {"random": [_episode(b) for b in baseline]}},
+    }
+    ((label, gap, half, n),) = evaluate.comparison(results)
+    values = np.array(list(gaps.values()))
+    assert label == "PPO residual + shield" and n == 5
+    assert gap == pytest.approx(values.mean()) and half == pytest.approx(2.776 * values.std(ddof=1) / np.sqrt(5))
+    assert "better, beyond the interval" in evaluate._comparison_text(results)
 
 
 def _train_config_from(argv):
@@ -212,3 +255,38 @@ def test_every_train_config_field_is_documented_in_the_help(capsys):
         option = "--" + field.name.replace("_", "-")
         assert option in text, option
     assert "Adam step size" in text and "``" not in text and ":class:" not in text
+
+
+def test_the_report_evaluates_every_seed_against_the_baselines(tmp_path):
+    agents = tmp_path / "agents"
+    for seed in (0, 1):
+        for shielded in (True, False):
+            name = f"PointMass3D-ppo-residual-{'shielded' if shielded else 'unshielded'}-s{seed}"
+            train(
+                TrainConfig(
+                    env_id="geocbf/PointMass3D-v0",
+                    shielded=shielded,
+                    residual_scale=0.5,
+                    total_timesteps=512,
+                    n_envs=2,
+                    net_arch=[8],
+                    checkpoint_every=0,
+                    seed=seed,
+                    output=str(agents),
+                    name=name,
+                ),
+                progress_bar=False,
+            )
+    text = evaluate.main(agents, tmp_path / "report", episodes=2)
+    rows = {tuple(cell.strip() for cell in line.split("|")[1:3]): line for line in text.splitlines()}
+    for label in ("PPO residual + shield", "PPO residual", "CLF min-norm", "CLF min-norm + shield"):
+        for scenarios in ("random", "paper-static", "paper-moving"):
+            assert (label, scenarios) in rows
+    # seeds, episodes per seed, violating steps
+    assert rows[("PPO residual + shield", "random")].split("|")[3:6] == [" 2 ", " 2 ", " 0 "]
+    assert rows[("CLF min-norm + shield", "random")].split("|")[3:6] == [" 1 ", " 2 ", " 0 "]
+    assert int(rows[("PPO residual", "paper-static")].split("|")[5].replace(",", "")) > 0  # unshielded violates
+    assert "* PPO residual + shield: " in text and "over 2 seeds" in text
+    for name in ("README.md", "PointMass3D-learning-curves.png", "PointMass3D-agent.png"):
+        assert (tmp_path / "report" / name).exists()
+    assert "No agent runs" in text  # the other two systems

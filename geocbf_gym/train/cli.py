@@ -212,9 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(run=_sweep)
 
     evaluate = commands.add_parser("evaluate", help="evaluate committed agents against the baselines; a report")
-    evaluate.add_argument("--agents", default="results/agents", help="folder with <System>-ppo-<shielded|unshielded>/")
+    evaluate.add_argument(
+        "--agents", default="results/agents", help="folder with run folders <System>-<variant>-s<seed>/ (any depth)"
+    )
     evaluate.add_argument("--output", default="results/agents", help="folder for README.md and figures")
-    evaluate.add_argument("--episodes", type=_positive_int, default=100, help="held-out random scenarios per approach")
+    evaluate.add_argument(
+        "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
+    )
     evaluate.set_defaults(run=_evaluate)
 
     bench = commands.add_parser(
@@ -227,7 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(run=_benchmark)
 
     report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
-    report.add_argument("--episodes", type=_positive_int, default=100, help="held-out random scenarios per approach")
+    report.add_argument(
+        "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
+    )
     report.set_defaults(run=_report)
     return parser
 

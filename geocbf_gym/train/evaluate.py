@@ -1,26 +1,33 @@
-"""Evaluation of trained agents next to the model-based baselines, and the agents' report.
+"""Evaluation of trained agents over their training seeds, next to the model-based baselines.
 
-Approaches compared on the same episodes (held-out seeds of the random scenario, and the two
-paper scenarios):
+An *approach* is one training configuration run with several seeds: the run folders
+``<System>-<variant>-s<seed>`` under the agents folder (any depth), as ``geocbf sweep`` names
+them, grouped by ``<variant>``.  Its label says what the agent is and how it acts:
 
-* **shielded RL** — the agent trained under the shield, acting through it;
-* **shielded RL, penalty** — the same, trained with the intervention penalty (where committed);
-* **shielded SAC** — a SAC agent trained under the shield (where committed);
-* **unshielded RL** — the agent trained without the shield, acting without it;
-* **PPO-Lagrangian** — the constrained-RL baseline: PPO without the shield, with a learned
-  multiplier on the episode cost (``train/lagrangian.py``), acting without the shield;
-* **CLF min-norm** — the geometric CLF-tracking controller alone (docs/theory/scenarios.md);
-* **CLF min-norm + shield** — the same controller's action projected by ``CBFShield``.
+* the algorithm (``PPO``, ``SAC``, ``PPO-Lagrangian``: PPO with a learned multiplier on the
+  episode cost, the constrained-RL baseline, ``train/lagrangian.py``);
+* ``residual`` — it learned a correction to the CLF controller (``train/residual.py``);
+* ``+ shield`` — it was trained, and acts, through ``CBFShield``; without it, it acts alone.
 
-Per approach: violating steps (any g_i < 0 at any substep; total and per episode), episode
-return, mean tracking error Ψ(q, q_d), intervention rate and infeasible QPs, with 95%
-confidence intervals (mean ± 1.96 s/√n) over the episodes.
+The baselines are the geometric CLF-tracking controller alone (**CLF min-norm**) and with its
+action projected by the shield (**CLF min-norm + shield**).
+
+Every approach runs the same episodes: held-out seeds of the random scenario (from
+``EVAL_SEED_OFFSET`` on; training never draws them) and the two paper scenarios.  Per approach:
+violating steps (any g_i < 0 at any substep), episode return, mean tracking error Ψ(q, q_d),
+intervention rate and infeasible QPs.  The spread that matters for a learner is the one over
+training seeds, so an agent's figure is the mean over its seeds of each seed's mean over the
+episodes, with a 95% Student-t interval over the seeds; a baseline (one deterministic
+controller) gets the interval over the episodes.  Against **CLF min-norm + shield** each agent's
+return is also compared pairwise, episode by episode, with the interval over seeds.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -30,29 +37,33 @@ import geocbf_gym
 from geocbf_gym.control import CLFMinNorm
 from geocbf_gym.shields import CBFShield
 from geocbf_gym.train.rl import TrainConfig
-from geocbf_gym.train.rollout import Episode, rollout
+from geocbf_gym.train.rollout import Episode, Policy, rollout
 
-APPROACHES = (
-    "shielded RL",
-    "shielded RL, penalty",
-    "shielded SAC",
-    "unshielded RL",
-    "PPO-Lagrangian",
-    "CLF min-norm",
-    "CLF min-norm + shield",
-)
-# Committed run folders <System>-<suffix> and the approach each one is.
-AGENT_RUNS = {
-    "ppo-shielded": "shielded RL",
-    "ppo-shielded-penalty": "shielded RL, penalty",
-    "sac-shielded": "shielded SAC",
-    "ppo-unshielded": "unshielded RL",
-    "ppo-lagrangian": "PPO-Lagrangian",
-}
+__all__ = ["EVAL_SEED_OFFSET", "Approach", "evaluate_system", "find_approaches", "main", "run_episode"]
+
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
+BASELINE = "CLF min-norm + shield"  # what the agents' returns are compared with, pairwise
+_ALGORITHM_LABELS = {"ppo": "PPO", "sac": "SAC", "ppo-lagrangian": "PPO-Lagrangian"}
+_RUN_NAME = re.compile(r"^(?P<system>[A-Za-z0-9]+)-(?P<variant>.+)-s(?P<seed>\d+)$")
+# Two-sided 95% Student-t quantiles t(0.975, ν) for ν = 1..30 degrees of freedom; beyond 30 the
+# ν = 30 value is used (4% above the normal's 1.96: slightly conservative, never optimistic).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+_T975 += (2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086)
+_T975 += (2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
 
-def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, frame_at: float | None = None) -> Episode:
+@dataclass(frozen=True)
+class Approach:
+    """One approach (module docstring): its label, whether it acts through the shield, and its
+    runs' folders by seed (none for a baseline)."""
+
+    label: str
+    shielded: bool
+    runs: dict[int, Path]
+    config: TrainConfig | None = None  # the seed-independent part, from the first run
+
+
+def run_episode(env_id: str, scenario: str, seed: int, act: Policy, shielded: bool, frame_at: float | None = None):
     """One episode of ``act(env, obs) -> action`` (``rollout.py``), with a frame at ``frame_at``
     seconds if asked."""
     env = gym.make(env_id, scenario=scenario, render_mode="rgb_array" if frame_at is not None else None)
@@ -64,182 +75,271 @@ def run_episode(env_id: str, scenario: str, seed: int, act, shielded: bool, fram
         env.close()
 
 
-def _model_actor(agent):
-    model, normalise = agent
-    return lambda env, obs: model.predict(normalise(obs), deterministic=True)[0]
-
-
-def _clf_actor():
+def _clf_actor() -> Policy:
     policy = CLFMinNorm()
     return lambda env, obs: policy(env)
 
 
-def load_agents(agents_dir: Path, system: str):
-    """The committed agents of one system by approach (``AGENT_RUNS``), each
-    ``(model, observation normaliser)``."""
-    from geocbf_gym.train.rl import load_agent
-
-    agents = {}
-    for suffix, approach in AGENT_RUNS.items():
-        run = agents_dir / f"{system}-{suffix}"
-        if (run / "model.zip").exists():
-            agents[approach] = load_agent(run)
-    return agents
+def _label(config: TrainConfig) -> str:
+    label = _ALGORITHM_LABELS[config.algorithm] + (" residual" if config.residual_scale else "")
+    return label + (" + shield" if config.shielded else "")
 
 
-def evaluate_system(env_id: str, agents: dict, episodes: int, progress=None) -> dict:
-    """Results per approach and scenario set ("random" over ``episodes`` seeds, and each paper
-    scenario)."""
-    actors = {name: (_model_actor(agent), name.startswith("shielded")) for name, agent in agents.items()}
-    actors["CLF min-norm"] = (_clf_actor(), False)
-    actors["CLF min-norm + shield"] = (_clf_actor(), True)
-    runs = [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [("paper-static", 0), ("paper-moving", 0)]
+def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
+    """The approaches of ``system`` under ``agents_dir``: its run folders (``config.json`` and
+    ``model.zip``, at any depth) grouped by variant, shielded ones first and residual learners
+    before plain ones.  Two runs of one
+    variant and seed, or runs of one variant whose configurations differ in more than the seed,
+    are a ValueError naming them (they would be averaged as if they were one approach)."""
+    groups: dict[str, dict[int, Path]] = {}
+    for config_file in sorted(Path(agents_dir).glob("**/config.json")):
+        run = config_file.parent
+        match = _RUN_NAME.match(run.name)
+        if not match or match["system"] != system or not (run / "model.zip").exists():
+            continue
+        seeds = groups.setdefault(match["variant"], {})
+        seed = int(match["seed"])
+        if seed in seeds:
+            raise ValueError(f"two runs of {system}-{match['variant']} with seed {seed}: {seeds[seed]} and {run}")
+        seeds[seed] = run
+    approaches = []
+    for runs in groups.values():
+        configs = {seed: TrainConfig(**json.loads((run / "config.json").read_text())) for seed, run in runs.items()}
+        first = configs[min(configs)]
+        for seed, config in configs.items():
+            differing = [
+                key
+                for key, value in vars(config).items()
+                if key not in ("seed", "name", "output") and value != getattr(first, key)
+            ]
+            if differing:
+                raise ValueError(f"{runs[seed]} differs from {runs[min(runs)]} in {differing}, not only in the seed")
+        approaches.append(Approach(_label(first), first.shielded, dict(sorted(runs.items())), first))
+    # Shielded first, then by algorithm, residual before plain: the report's frame shows the first.
+    approaches.sort(
+        key=lambda a: (not a.shielded, list(_ALGORITHM_LABELS).index(a.config.algorithm), not a.config.residual_scale)
+    )
+    return approaches
+
+
+def _episode_runs(episodes: int) -> list[tuple[str, int]]:
+    return [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [("paper-static", 0), ("paper-moving", 0)]
+
+
+def evaluate_system(env_id: str, approaches: list[Approach], episodes: int, progress=None) -> dict:
+    """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
+    (seed 0), over ``episodes`` held-out random scenarios and each paper scenario."""
+    from geocbf_gym.train.rl import agent_policy
+
+    actors = [
+        (approach.label, seed, agent_policy(run), approach.shielded)
+        for approach in approaches
+        for seed, run in approach.runs.items()
+    ]
+    actors += [("CLF min-norm", 0, _clf_actor(), False), (BASELINE, 0, _clf_actor(), True)]
     results: dict = {}
-    for name, (act, shielded) in actors.items():
-        items = progress(runs, desc=f"{env_id.split('/')[1]} {name}") if progress else runs
-        for scenario, seed in items:
-            key = "random" if scenario == "random" else scenario
-            result = run_episode(env_id, scenario, seed, act, shielded)
-            results.setdefault(name, {}).setdefault(key, []).append(result)
+    for label, seed, act, shielded in actors:
+        runs = _episode_runs(episodes)
+        name = f"{env_id.split('/')[1]} {label} s{seed}"
+        for scenario, episode_seed in progress(runs, desc=name) if progress else runs:
+            result = run_episode(env_id, scenario, episode_seed, act, shielded)
+            results.setdefault(label, {}).setdefault(seed, {}).setdefault(scenario, []).append(result)
     return results
 
 
-def _interval(values) -> str:
+def _t975(n: int) -> float:
+    """The t quantile for the mean of ``n`` ≥ 2 samples (ν = n − 1)."""
+    return _T975[min(n - 1, len(_T975)) - 1]
+
+
+def interval(values) -> str:
+    """``mean ± half-width`` of the 95% Student-t interval of ``values`` (the value alone for one)."""
     values = np.asarray(values, dtype=float)
     if len(values) == 1:
         return f"{values[0]:.3g}"
-    half = 1.96 * values.std(ddof=1) / np.sqrt(len(values))
+    half = _t975(len(values)) * values.std(ddof=1) / np.sqrt(len(values))
     return f"{values.mean():.3g} ± {half:.2g}"
 
 
+def _spread(per_seed: dict[int, list[Episode]], metric) -> str:
+    """The interval over the seeds of each seed's mean; for one seed, over its episodes."""
+    if len(per_seed) == 1:
+        (episodes,) = per_seed.values()
+        return interval([metric(e) for e in episodes])
+    return interval([np.mean([metric(e) for e in episodes]) for episodes in per_seed.values()])
+
+
 def results_table(results: dict) -> str:
-    """The Markdown table of the results per approach and scenario set, with 95% intervals."""
+    """The Markdown table of the results per approach and scenario set (module docstring)."""
     rows = [
-        "| approach | scenarios | episodes | violating steps (total) | violations per episode | return "
+        "| approach | scenarios | seeds | episodes per seed | violating steps (all seeds) | return "
         "| tracking error Ψ | intervention rate | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in APPROACHES:
-        for key, episodes in results.get(name, {}).items():
-            steps = sum(e.steps for e in episodes)
+    for label, seeds in results.items():
+        for scenario in next(iter(seeds.values())):
+            per_seed = {seed: sets[scenario] for seed, sets in seeds.items()}
+            every = [e for episodes in per_seed.values() for e in episodes]
+            steps = sum(e.steps for e in every)
             rows.append(
-                f"| {name} | {key} | {len(episodes)} | {sum(e.violations for e in episodes)} "
-                f"| {_interval([e.violations for e in episodes])} | {_interval([e.episode_return for e in episodes])} "
-                f"| {_interval([e.tracking_error for e in episodes])} "
-                f"| {sum(e.interventions for e in episodes) / steps:.2f} | {sum(e.infeasible for e in episodes)} |"
+                f"| {label} | {scenario} | {len(per_seed)} | {len(every) // len(per_seed)} "
+                f"| {sum(e.violations for e in every):,} | {_spread(per_seed, lambda e: e.episode_return)} "
+                f"| {_spread(per_seed, lambda e: e.tracking_error)} "
+                f"| {sum(e.interventions for e in every) / steps:.2f} | {sum(e.infeasible for e in every)} |"
             )
     return "\n".join(rows)
 
 
-def training_table(agents_dir: Path, system: str) -> str:
-    """One row per run folder of ``system``: algorithm, shield, envs, steps, speed, training violations."""
-    rows = [
-        "| run | algorithm | shield | penalty c | envs | steps | wall (s) | steps/s "
-        "| violating steps during training | infeasible QPs |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for run in sorted(agents_dir.glob(f"{system}-*")):
-        if not (run / "summary.json").exists():
+def comparison(results: dict) -> list[tuple[str, float, float, int]]:
+    """Per agent: (label, mean over seeds of the return minus ``BASELINE``'s on the same random
+    episodes, the 95% half-width over seeds (nan for one seed), seeds)."""
+    baseline = np.array([e.episode_return for e in results[BASELINE][0]["random"]])
+    out = []
+    for label, seeds in results.items():
+        if label in ("CLF min-norm", BASELINE):
             continue
-        summary = json.loads((run / "summary.json").read_text())
-        config = TrainConfig(**json.loads((run / "config.json").read_text()))
-        n_envs = config.env_count
+        gaps = [np.mean([e.episode_return for e in sets["random"]] - baseline) for sets in seeds.values()]
+        n = len(gaps)
+        half = _t975(n) * np.std(gaps, ddof=1) / np.sqrt(n) if n > 1 else float("nan")
+        out.append((label, float(np.mean(gaps)), float(half), n))
+    return out
+
+
+def _comparison_text(results: dict) -> str:
+    lines = [
+        f"Return against **{BASELINE}** on the same held-out random episodes (agent − baseline; mean over "
+        "seeds of each seed's mean gap, 95% Student-t interval over seeds):",
+        "",
+    ]
+    for label, gap, half, n in comparison(results):
+        if n > 1 and gap - half > 0:
+            verdict = "better, beyond the interval"
+        elif gap >= 0:
+            verdict = "not worse (the mean is at or above the baseline's)"
+        else:
+            verdict = f"worse by {-gap:.3g}"
+        spread = f" ± {half:.2g}" if n > 1 else ""
+        lines.append(f"* {label}: {gap:+.3g}{spread} over {n} seed{'s' * (n > 1)} — {verdict}.")
+    return "\n".join(lines)
+
+
+def _summaries(approach: Approach) -> list[dict]:
+    return [json.loads((run / "summary.json").read_text()) for run in approach.runs.values()]
+
+
+def training_table(approaches: list[Approach]) -> str:
+    """One row per approach: its training configuration and, summed over its seeds, steps,
+    violating steps and infeasible QPs (with the violating steps of each seed)."""
+    rows = [
+        "| approach | seeds | envs | steps per seed | wall per seed (s) | steps/s | violating steps "
+        "(all seeds) | per seed | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for approach in approaches:
+        summaries = _summaries(approach)
+        config = approach.config
         vector = "native vector env" if config.uses_native_vector_env else "DummyVecEnv"
+        per_seed = ", ".join(f"{s['violations']:,}" for s in summaries)
+        mean = {key: np.mean([s[key] for s in summaries]) for key in ("steps", "wall_seconds", "steps_per_second")}
         rows.append(
-            f"| {run.name} | {config.algorithm.upper()} | {'yes' if config.shielded else 'no'} "
-            f"| {config.intervention_penalty:g} | {n_envs} ({vector}) | {summary['steps']:,} "
-            f"| {summary['wall_seconds']:.0f} | {summary['steps_per_second']:,.0f} | {summary['violations']:,} "
-            f"| {summary['infeasible']} |"
+            f"| {approach.label} | {', '.join(map(str, approach.runs))} | {config.env_count} ({vector}) "
+            f"| {round(mean['steps']):,} | {mean['wall_seconds']:.0f} | {mean['steps_per_second']:,.0f} "
+            f"| {sum(s['violations'] for s in summaries):,} | {per_seed} | {sum(s['infeasible'] for s in summaries)} |"
         )
     return "\n".join(rows)
 
 
-def learning_curves(agents_dir: Path, system: str, path: Path) -> None:
-    """Episode return and episode cost (violating steps) against training steps, from Monitor CSVs."""
+def _monitor_episodes(run: Path) -> np.ndarray:
+    """(steps at the episode's end, return, violating steps) per training episode, in order."""
+    episodes = []
+    for monitor in sorted(run.glob("monitor*.monitor.csv")):
+        with monitor.open() as f:
+            next(f)  # Monitor's first line is a JSON comment
+            episodes += [
+                (float(row["t"]), float(row["l"]), float(row["r"]), float(row["episode_cost"]))
+                for row in csv.DictReader(f)
+            ]
+    if not episodes:
+        return np.empty((0, 3))
+    _, lengths, returns, costs = np.array(sorted(episodes)).T  # in wall-clock order
+    return np.column_stack([np.cumsum(lengths), returns, costs])
+
+
+def learning_curves(approaches: list[Approach], system: str, path: Path) -> None:
+    """Episode return (rolling mean) and cumulative violating steps against training steps, per
+    approach: the mean over seeds with a band from the lowest to the highest seed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    for tag, colour in (("shielded", "tab:green"), ("unshielded", "tab:red"), ("lagrangian", "tab:purple")):
-        run = agents_dir / f"{system}-ppo-{tag}"
-        episodes = []
-        for monitor in sorted(run.glob("monitor*.monitor.csv")):
-            with monitor.open() as f:
-                next(f)  # Monitor's first line is a JSON comment
-                episodes += [
-                    (float(row["t"]), float(row["l"]), float(row["r"]), float(row["episode_cost"]))
-                    for row in csv.DictReader(f)
-                ]
-        if not episodes:
+    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    for approach, colour in zip(approaches, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3):
+        curves = [_monitor_episodes(run) for run in approach.runs.values()]
+        curves = [c for c in curves if len(c) > 1]
+        if not curves:
             continue
-        _, lengths, returns, costs = np.array(sorted(episodes)).T  # in wall-clock order
-        steps = np.cumsum(lengths)
-        window = max(1, len(returns) // 30)
-        smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
-        ax_r.plot(steps[window - 1 :], smooth, color=colour, label=f"PPO {tag}")
-        ax_c.plot(steps, np.cumsum(costs), color=colour, label=f"PPO {tag}")
+        grid = np.linspace(max(c[0, 0] for c in curves), min(c[-1, 0] for c in curves), 200)
+        returns, costs = [], []
+        for steps, episode_returns, episode_costs in (c.T for c in curves):
+            window = max(1, len(episode_returns) // 30)
+            smooth = np.convolve(episode_returns, np.ones(window) / window, mode="valid")
+            returns.append(np.interp(grid, steps[window - 1 :], smooth))
+            costs.append(np.interp(grid, steps, np.cumsum(episode_costs)))
+        for ax, values in ((ax_r, np.array(returns)), (ax_c, np.array(costs))):
+            ax.plot(grid, values.mean(axis=0), color=colour, label=f"{approach.label} ({len(curves)} seeds)")
+            ax.fill_between(grid, values.min(axis=0), values.max(axis=0), color=colour, alpha=0.2, linewidth=0)
     ax_r.set_xlabel("training steps")
     ax_r.set_ylabel("episode return (rolling mean)")
     ax_c.set_xlabel("training steps")
     ax_c.set_ylabel("violating steps, cumulative")
-    ax_r.legend()
-    ax_c.legend()
-    fig.suptitle(f"{system}: learning curves")
+    ax_c.set_yscale("symlog", linthresh=10)
+    ax_r.legend(fontsize=7)
+    ax_c.legend(fontsize=7)
+    fig.suptitle(f"{system}: learning curves (mean over seeds; band: lowest to highest seed)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def main(agents_dir: Path, output: Path, episodes: int = 100, progress=None) -> str:
-    """Evaluate the committed agents of every system; write ``output/README.md`` and figures.
+def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> str:
+    """Evaluate the agents of every system; write ``output/README.md`` and figures.
 
-    Raises (before writing anything) if ``agents_dir`` is not a folder, holds no agent run, or a
-    run cannot be loaded, or if ``episodes`` < 1."""
+    Raises (before writing anything) if ``agents_dir`` is not a folder or holds no agent run, if
+    a system's runs are inconsistent (:func:`find_approaches`), or if ``episodes`` < 1."""
+    from geocbf_gym.train.rl import agent_policy
+
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if not agents_dir.is_dir():
         raise FileNotFoundError(f"agents folder {agents_dir} does not exist")
     systems = [env_id.split("/")[1].removesuffix("-v0") for env_id in geocbf_gym.ENV_IDS]
-    loaded = {system: load_agents(agents_dir, system) for system in systems}
-    if not any(loaded.values()):
-        runs = ", ".join(f"<System>-{suffix}" for suffix in AGENT_RUNS)
-        raise ValueError(f"no agent runs under {agents_dir} (expected folders {runs} with model.zip)")
+    found = {system: find_approaches(agents_dir, system) for system in systems}
+    if not any(found.values()):
+        expected = "folders <System>-<variant>-s<seed> with model.zip"
+        raise ValueError(f"no agent runs under {agents_dir} (expected {expected})")
     output.mkdir(parents=True, exist_ok=True)
     sections = []
-    for env_id in geocbf_gym.ENV_IDS:
-        system = env_id.split("/")[1].removesuffix("-v0")
-        agents = loaded[system]
-        if not agents:
-            sections.append(f"## {system}\n\nNo committed agents under `{agents_dir}`.\n")
+    for env_id, system in zip(geocbf_gym.ENV_IDS, systems):
+        approaches = found[system]
+        if not approaches:
+            sections.append(f"## {system}\n\nNo agent runs under `{agents_dir}`.\n")
             continue
-        results = evaluate_system(env_id, agents, episodes, progress)
-        learning_curves(agents_dir, system, output / f"{system}-learning-curves.png")
-        if "shielded RL" in agents:
-            import matplotlib.image
+        results = evaluate_system(env_id, approaches, episodes, progress)
+        learning_curves(approaches, system, output / f"{system}-learning-curves.png")
+        shown = next((a for a in approaches if a.shielded), approaches[0])
+        run = next(iter(shown.runs.values()))
+        frame = run_episode(env_id, "paper-moving", 0, agent_policy(run), shown.shielded, frame_at=10.0).frame
+        import matplotlib.image
 
-            frame = run_episode(
-                env_id, "paper-moving", 0, _model_actor(agents["shielded RL"]), True, frame_at=10.0
-            ).frame
-            matplotlib.image.imsave(output / f"{system}-shielded-agent.png", frame)
-        training = training_table(agents_dir, system)
-        comparison = ""
-        if "shielded RL" in results:
-            rl = np.mean([e.tracking_error for e in results["shielded RL"]["random"]])
-            baseline = np.mean([e.tracking_error for e in results["CLF min-norm + shield"]["random"]])
-            comparison = (
-                f"Tracking, honestly: on the held-out random scenarios the shielded PPO agent's mean Ψ is "
-                f"{rl:.3g} against {baseline:.3g} for the model-based CLF min-norm + shield "
-                f"({rl / baseline:.2g}x); both are free of violations.\n\n"
-            )
+        matplotlib.image.imsave(output / f"{system}-agent.png", frame)
         sections.append(
-            f"## {system}\n\nTraining (scenario `random`):\n\n{training}\n\n"
-            f"Evaluation ({episodes} held-out random scenarios, seeds {EVAL_SEED_OFFSET}–"
+            f"## {system}\n\nTraining (scenario `random`):\n\n{training_table(approaches)}\n\n"
+            f"Evaluation ({episodes} held-out random scenarios per seed, seeds {EVAL_SEED_OFFSET}–"
             f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
-            f"{comparison}"
+            f"{_comparison_text(results)}\n\n"
             f"![learning curves]({system}-learning-curves.png)\n\n"
-            f"![shielded agent]({system}-shielded-agent.png)\n"
+            f"![{shown.label}, seed {next(iter(shown.runs))}, paper-moving at t = 10 s]({system}-agent.png)\n"
         )
-    text = "# Shielded RL agents\n\n" + __doc__.split("\n\n", 1)[1] + "\n" + "\n".join(sections)
+    text = "# RL agents\n\n" + __doc__.split("\n\n", 1)[1] + "\n" + "\n".join(sections)
     (output / "README.md").write_text(text)
     return text

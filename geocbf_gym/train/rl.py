@@ -5,7 +5,10 @@ the shield is part of the environment it acts in (its transition maps the propos
 input).  This keeps on-policy PPO exact (its log-probabilities are those of the actions it
 sampled) and needs no change to SB3.  The learner does not see the correction directly, so an
 optional *intervention penalty* −c·|u_safe − u_proposed|²/ū² per step (``intervention_penalty``
-c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.
+c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.  With
+``residual_scale`` s > 0 the learner's action is a correction to the CLF min-norm controller
+(the proposal is clip(a_CLF + s·a, −1, 1); ``train/residual.py``), and :func:`agent_policy`
+applies the same map when a saved agent is evaluated.
 
 Observations and returns are normalised by SB3's ``VecNormalize`` during training; its
 observation statistics are saved beside the model as plain data (``normalization.json``: a
@@ -46,6 +49,7 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.shields import CBFShield
+from geocbf_gym.train.residual import ResidualAction, ResidualPolicy
 
 ALGORITHMS = ("ppo", "sac", "ppo-lagrangian")
 ON_POLICY = ("ppo", "ppo-lagrangian")  # these train on n_envs envs; SAC on one
@@ -86,6 +90,9 @@ class TrainConfig:
     """Hidden layers of the policy (and value / Q) networks."""
     learning_rate: float = 3e-4
     """Adam step size."""
+    residual_scale: float = 0.0
+    """s ≥ 0: 0 learns the action itself; s > 0 learns a residual on the CLF min-norm controller,
+    proposing clip(a_CLF + s·a, −1, 1) (``train/residual.py``; single envs only, not ``native``)."""
     cost_limit: float = 0.0
     """ppo-lagrangian: the budget d of violating steps per episode."""
     lagrangian_lr: float = 0.01
@@ -118,6 +125,13 @@ class TrainConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate}")
+        if not (math.isfinite(self.residual_scale) and 0 <= self.residual_scale <= 2):
+            raise ValueError(f"residual_scale must be a number in [0, 2], got {self.residual_scale}")
+        if self.residual_scale and self.uses_native_vector_env:
+            raise ValueError(
+                "residual_scale > 0 needs single envs (the CLF controller runs per env): set vectorization='dummy' "
+                f"or n_envs < {NATIVE_FROM_ENVS}"
+            )
         if not (math.isfinite(self.cost_limit) and self.cost_limit >= 0):
             raise ValueError(f"cost_limit must be a finite number >= 0, got {self.cost_limit}")
         if not (math.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0):
@@ -152,13 +166,15 @@ def make_vec_env(
     *,
     native: bool,
     intervention_penalty: float = 0.0,
+    residual_scale: float = 0.0,
     monitor_file: str | None = None,
     **env_kwargs,
 ):
     """The SB3 ``VecEnv`` a run trains in (module docstring): ``n_envs`` envs, either the
     sub-envs of one native vector env (SAME_STEP autoreset) under the batched shield, seen
     through :class:`~geocbf_gym.train.sb3_vector.GymnasiumVecEnv`, or SB3's ``DummyVecEnv`` of
-    single envs each under :class:`~geocbf_gym.shields.CBFShield`; then, for both, the safety
+    single envs each under :class:`~geocbf_gym.shields.CBFShield` (and, with ``residual_scale``
+    > 0, :class:`~geocbf_gym.train.residual.ResidualAction` over it); then, for both, the safety
     statistics (:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics`, with the optional
     intervention penalty) and ``VecMonitor`` with the safety columns (one monitor file)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
@@ -166,6 +182,8 @@ def make_vec_env(
     from geocbf_gym.train.sb3_vector import GymnasiumVecEnv, VecSafetyStatistics
 
     if native:
+        if residual_scale:
+            raise ValueError("residual_scale > 0 needs single envs (native=False)")
         from gymnasium.vector import AutoresetMode
 
         from geocbf_gym.shields import VectorCBFShield
@@ -183,7 +201,8 @@ def make_vec_env(
 
         def single_env() -> gym.Env:
             env = gym.make(env_id, scenario=scenario, **env_kwargs)
-            return CBFShield(env) if shielded else env
+            env = CBFShield(env) if shielded else env
+            return ResidualAction(env, residual_scale) if residual_scale else env
 
         venv = DummyVecEnv([single_env] * n_envs)
     return VecMonitor(VecSafetyStatistics(venv, intervention_penalty), monitor_file, info_keywords=EPISODE_KEYS)
@@ -246,6 +265,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         n_envs,
         native=config.uses_native_vector_env,
         intervention_penalty=config.intervention_penalty,
+        residual_scale=config.residual_scale,
         monitor_file=str(run_dir / MONITOR_FILE),
     )
     venv.seed(config.seed)
@@ -362,3 +382,16 @@ def load_agent(run_dir: Path):
     model = (SAC if algorithm == "sac" else PPO).load(run_dir / "model.zip", device="cpu")
     normalise = load_normalization(run_dir / NORMALIZATION_FILE, model.observation_space.shape[0])
     return model, normalise
+
+
+def agent_policy(run_dir: Path):
+    """The saved agent of ``run_dir`` as a rollout policy ``(env, obs) -> action``
+    (``train/rollout.py``): its deterministic action on the normalised observation, made the
+    residual proposal if the run learned a residual (``residual_scale``).  Loads with
+    :func:`load_agent` (trusted sources only)."""
+    model, normalise = load_agent(run_dir)
+    scale = json.loads((Path(run_dir) / "config.json").read_text()).get("residual_scale", 0.0)
+    if not scale:
+        return lambda env, obs: model.predict(normalise(obs), deterministic=True)[0]
+    residual = ResidualPolicy(scale)
+    return lambda env, obs: residual(env, model.predict(normalise(obs), deterministic=True)[0])
