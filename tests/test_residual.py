@@ -39,7 +39,7 @@ def test_the_proposal_is_the_clipped_sum_and_the_shield_sees_it_whole():
     assert corrected > 0  # the shield corrected residual proposals, not only passed them
 
 
-@pytest.mark.parametrize("scale", [0.0, -0.1, 2.5, float("nan"), "0.3"])
+@pytest.mark.parametrize("scale", [0.0, -0.1, 2.5, float("nan"), "0.3", True])
 def test_bad_scales_are_rejected(scale):
     with pytest.raises(ValueError, match="residual scale"):
         ResidualPolicy(scale)

@@ -37,7 +37,8 @@ class ResidualPolicy:
     """
 
     def __init__(self, scale: float) -> None:
-        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and 0 < scale <= 2):
+        number = isinstance(scale, (int, float)) and not isinstance(scale, bool)  # True is no scale
+        if not (number and math.isfinite(scale) and 0 < scale <= 2):
             raise ValueError(f"residual scale must be a number in (0, 2], got {scale!r}")
         self.scale = float(scale)
         self.controller = CLFMinNorm()
