@@ -269,3 +269,46 @@ def test_the_kernels_pseudo_inverse_solves_agree_with_numpy_pinv():
         reference = np.linalg.pinv(A) @ b
         assert np.linalg.norm(fit - reference) <= 1e-9 * max(1.0, np.linalg.norm(reference))
     assert deficient > 150
+
+
+def make_six_input_instance(seed: int) -> QPProblem:
+    """A free-flyer-sized instance: 6 inputs with one bound each (force 30, torque 4, scaled)."""
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 5))
+    limit = np.array([30.0, 30.0, 30.0, 4.0, 4.0, 4.0]) * rng.uniform(0.2, 2.0)
+    u_p = rng.normal(size=6) * limit * rng.uniform(0.2, 1.5)
+    a = rng.normal(size=(k, 6)) * rng.uniform(0.01, 10, size=(k, 1))
+    b = rng.normal(size=k) * float(np.abs(a @ limit).max())
+    use_clf = bool(rng.integers(0, 2))
+    return QPProblem(u_p, a, b, limit, rng.normal(size=6) if use_clf else None, float(rng.normal() * 10))
+
+
+@pytest.mark.parametrize("seed", range(200))
+def test_per_input_bounds_agree_with_quadprog_and_cvxpy(seed):
+    # A box with one bound per input (body-frame force and torque limits): the exact answer is
+    # quadprog's, each bound holds, and a proposal beyond only the small (torque) bounds is
+    # corrected there, where one common bound would leave it alone.
+    problem = make_six_input_instance(seed)
+    result = solve(problem)
+    assert np.all(np.abs(result.u) <= problem.limit * (1 + 1e-12))
+    reference = solve_quadprog(problem)
+    assert result.feasible == (reference is not None)
+    if reference is not None:
+        assert result.kkt_residual < 1e-9
+        np.testing.assert_allclose(result.u, reference[0], rtol=0, atol=1e-9 * max(1.0, np.linalg.norm(reference[0])))
+    if seed < 20 and reference is not None:
+        clarabel, _ = solve_cvxpy(problem)
+        if clarabel is not None:
+            np.testing.assert_allclose(result.u, clarabel.u, rtol=0, atol=1e-5 * np.max(problem.limit))
+
+
+def test_per_input_bounds_clip_each_input_to_its_own_bound():
+    limit = np.array([30.0, 30.0, 30.0, 4.0, 4.0, 4.0])
+    u_p = np.array([10.0, -20.0, 25.0, 10.0, -10.0, 3.0])
+    result = solve(QPProblem(u_p, np.zeros((0, 6)), np.zeros(0), limit))
+    np.testing.assert_array_equal(result.u, [10.0, -20.0, 25.0, 4.0, -4.0, 3.0])
+    assert set(result.active) == {"u_max:3", "u_min:4"}
+    with pytest.raises(ValueError, match=r"one per input \(6,\)"):
+        solve(QPProblem(u_p, np.zeros((0, 6)), np.zeros(0), limit[:3]))
+    with pytest.raises(ValueError, match="input bound must be positive"):
+        solve(QPProblem(u_p, np.zeros((0, 6)), np.zeros(0), np.r_[limit[:5], 0.0]))

@@ -2,7 +2,7 @@
 
 A policy is called as ``policy(env) -> action``: ``env`` is any object with the model that
 ``env.unwrapped`` of a geocbf env exposes (``system``, ``scenario``, ``state``, ``time``,
-``action_limit``), and the action lies in [-1, 1]³ (the physical input divided by the limit).
+``action_limit``), and the action lies in [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
 
 * :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller).
@@ -26,7 +26,7 @@ def _model(env):
     return getattr(env, "unwrapped", env)
 
 
-def _to_action(u: np.ndarray, limit: float) -> np.ndarray:
+def _to_action(u: np.ndarray, limit) -> np.ndarray:
     return np.clip(u / limit, -1.0, 1.0)
 
 

@@ -178,7 +178,8 @@ def shield_kernel(
 class FilterBatch:
     """The arrays of :func:`shield_kernel` for N states with K region slots: the inputs the caller
     fills (``X`` (N, state_size), ``regions`` (N, K, REGION_ROW), ``references`` (N, CURVE_ROW),
-    ``times`` (N,), ``u_proposed`` (N, m), ``proposed`` (N,) bool, ``limit`` (N,)) and the outputs
+    ``times`` (N,), ``u_proposed`` (N, m), ``proposed`` (N,) bool, ``limit`` (N, m), the input
+    bounds) and the outputs
     of the last :meth:`SafetyFilter.run`: the QP data, h, V, u_ff, the answer ``u`` with its
     ``status``, ``slack``, ``active`` rows, ``residual`` and ``iterations``, and ``correction``
     = |u − u_p| (u_p the proposal the QP projected).  A caller fills the inputs in place, or
@@ -195,7 +196,7 @@ class FilterBatch:
         self.times = np.zeros(n)
         self.u_proposed = np.zeros((n, m))
         self.proposed = np.ones(n, dtype=np.bool_)
-        self.limit = np.ones(n)
+        self.limit = np.ones((n, m))
         self.cbf_a = np.zeros((n, rows, m))
         self.cbf_b = np.zeros((n, rows))
         self.present = np.zeros((n, rows), dtype=np.bool_)
@@ -232,7 +233,7 @@ class FilterBatch:
             cbf_a=self.cbf_a[i][rows].copy(),
             cbf_b=self.cbf_b[i][rows].copy(),
             cbf_labels=tuple(label for label, on in zip(self.labels[int(use_clf) :], rows) if on),
-            limit=float(self.limit[i]),
+            limit=self.limit[i].copy(),
             clf_a=self.clf_a[i].copy() if use_clf else None,
             clf_b=float(self.clf_b[i]) if use_clf else 0.0,
             H=H,
@@ -419,7 +420,7 @@ class SafetyFilter:
             i = int(bad[0])
             where = f" (states {bad.tolist()})" if len(batch.status) > 1 else ""
             if batch.status[i] == qp.STATUS_BAD_LIMIT:
-                raise ValueError(f"the input bound must be positive{where}, got limit={batch.limit[i]!r}")
+                raise ValueError(f"the input bound must be positive{where}, got limit={batch.limit[i].tolist()!r}")
             raise ValueError(
                 f"QP data must be finite{where}: the state, its regions or the proposal are not finite "
                 "(a lost state has no safe input)"
@@ -448,12 +449,13 @@ class SafetyFilter:
         regions: tuple[SafetyRegion, ...],
         reference: MovingPoint,
         u_proposed: np.ndarray | None,
-        limit: float,
+        limit,
     ) -> FilterResult:
-        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly) for one state."""
+        """The safe input closest to ``u_proposed`` (u_ff when None: eq. 20 exactly) for one state,
+        within the input bounds ``limit`` (one number, or one per input)."""
         return self.solve_flat(self.system.flatten_state(q, v), t, regions, reference, u_proposed, limit)
 
-    def solve_flat(self, x, t: float, regions, reference: MovingPoint, u_proposed, limit: float) -> FilterResult:
+    def solve_flat(self, x, t: float, regions, reference: MovingPoint, u_proposed, limit) -> FilterResult:
         """:meth:`solve` for the flat state ``x = [q (row-major), v]`` (an env's ``state_flat``)."""
         batch = self.batch(1, len(regions))
         batch.X[0] = x
@@ -463,7 +465,7 @@ class SafetyFilter:
         batch.proposed[0] = u_proposed is not None
         if u_proposed is not None:
             batch.u_proposed[0] = u_proposed
-        batch.limit[0] = limit
+        batch.limit[0] = qp.input_bounds(limit, self.system.input_dim)
         elapsed = self.run(batch)
         needs_reference = self.use_clf or u_proposed is None
         return FilterResult(

@@ -28,7 +28,7 @@ single env.  Every rejected call (bad actions, seeds, reset options) leaves ever
 time and its RNG as they were.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
-(N,), :attr:`state` (and :attr:`state_flat`), :attr:`action_limit` (N,),
+(N,), :attr:`state` (and :attr:`state_flat`), :attr:`action_limit` (N,) or (N, m),
 :attr:`autoreset_pending`, and the kernels' rows of the regions and references
 (:attr:`region_rows`, :attr:`reference_rows`).
 Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
@@ -110,7 +110,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
         self._core = EnvKernels(self.system, n, self._slots, self.single_observation_space.shape[0])
         self._episode_steps = np.ones(n, dtype=np.int64)
-        self._limit = np.ones(n)
+        # One bound per sub-env, or per sub-env and input where the family bounds each input.
+        self._limit = np.ones((n, *np.shape(template.scenario_action_limit)))
         self._active = np.zeros((n, self._slots), dtype=bool)
         self._scenarios: list[Scenario | None] = [None] * n
         self._rngs: list[np.random.Generator | None] = [None] * n
@@ -167,7 +168,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
     @property
     def action_limit(self) -> np.ndarray:
-        """Physical input per unit action of every sub-env (N,)."""
+        """Physical input per unit action of every sub-env: (N,), or (N, m) for a family with one
+        bound per input (the free-flyer's force and torque)."""
         return self._limit.copy()
 
     # ------------------------------------------------------------------ Gymnasium API
@@ -228,7 +230,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             )
         stepping = ~resetting
         all_stepping = not resetting.any()
-        u = self._limit[:, None] * a
+        u = (self._limit[:, None] if self._limit.ndim == 1 else self._limit) * a
         g_min = self._integrate(u, a, stepping)
         violation = np.min(g_min, axis=1) < 0.0
         for i in np.flatnonzero(resetting):

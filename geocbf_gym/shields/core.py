@@ -102,19 +102,20 @@ def require_no_action_wrappers(env, shield: str) -> None:
 
 
 def check_applied_input(u_applied, u_safe, limit, shield: str, rows=None) -> None:
-    """ShieldBypassError unless the env applied ``u_safe`` (to rounding).  For a batch, ``limit``
-    is (N,) and ``rows`` (N,) bool selects the sub-envs that applied an input this step."""
+    """ShieldBypassError unless the env applied ``u_safe`` (to rounding).  ``limit`` is the input
+    bound, one number or one per input (m,); for a batch (N,) or (N, m), and ``rows`` (N,) bool
+    selects the sub-envs that applied an input this step."""
     if rows is not None and not np.any(rows):
         return  # no sub-env applied an input in this step (all were being reset)
     if u_applied is None:
         raise ShieldBypassError(f"{shield} cannot check the applied input: the step's info has no 'u'")
     if rows is None and isinstance(u_applied, np.ndarray) and u_applied.shape == np.shape(u_safe):
         # One env: compare on floats (a third of the numpy version's cost, on every step).
-        tolerance = _APPLIED_INPUT_RTOL * float(limit)
+        tolerance = _APPLIED_INPUT_RTOL * float(np.max(limit))
         if all(abs(x - y) <= tolerance for x, y in zip(u_applied.tolist(), u_safe.tolist())):
             return
     u_applied, u_safe, limit = np.asarray(u_applied, dtype=float), np.asarray(u_safe), np.asarray(limit, dtype=float)
-    tolerance = _APPLIED_INPUT_RTOL * (limit[:, None] if limit.ndim else limit)
+    tolerance = _APPLIED_INPUT_RTOL * (limit[:, None] if limit.ndim == 1 and rows is not None else limit)
     differs = np.abs(u_applied - u_safe) > tolerance if u_applied.shape == u_safe.shape else np.True_
     if rows is not None and u_applied.shape == u_safe.shape:
         differs = differs & np.asarray(rows)[:, None]
@@ -176,13 +177,14 @@ class ShieldCore:
 
     def solve(self, a: np.ndarray, limit: np.ndarray) -> np.ndarray:
         """The safe actions (N, m) for the proposed actions ``a`` (N, m) in [−1, 1] with the input
-        bounds ``limit`` (N,), at the states and times the caller filled into :attr:`batch`; the
-        rest of the answer stays in the batch for :meth:`live_report`."""
+        bounds ``limit`` (N,) or, one per input, (N, m), at the states and times the caller filled
+        into :attr:`batch`; the rest of the answer stays in the batch for :meth:`live_report`."""
         batch = self.batch
-        np.multiply(a, limit[:, None], out=batch.u_proposed)
-        batch.limit[:] = limit
+        bounds = limit[:, None] if limit.ndim == 1 else limit
+        np.multiply(a, bounds, out=batch.u_proposed)
+        batch.limit[:] = bounds
         self.total_solve_seconds += self.filter.run(batch)
-        return np.minimum(np.maximum(batch.u / limit[:, None], -1.0), 1.0)
+        return np.minimum(np.maximum(batch.u / bounds, -1.0), 1.0)
 
     def live_report(self) -> dict[str, Any]:
         """The report of the last :meth:`solve` (module docstring), batched, on the batch's own
@@ -192,7 +194,7 @@ class ShieldCore:
         return {
             "u_proposed": batch.u_proposed,
             "u_safe": batch.u,
-            "intervened": batch.correction > _INTERVENTION_TOLERANCE * batch.limit,
+            "intervened": batch.correction > _INTERVENTION_TOLERANCE * batch.limit.max(axis=1),
             "correction": batch.correction,
             "slack": batch.slack,
             "feasible": batch.status == 1,

@@ -11,7 +11,15 @@ from geocbf_gym.control.qp.exact import (
     solve,
     solve_batch,
 )
-from geocbf_gym.control.qp.problem import BatchQPResult, QPBatch, QPProblem, QPResult, box_labels
+from geocbf_gym.control.qp.problem import (
+    BatchQPResult,
+    QPBatch,
+    QPProblem,
+    QPResult,
+    batch_input_bounds,
+    box_labels,
+    input_bounds,
+)
 from geocbf_gym.control.qp.reference import quadprog_arrays, solve_cvxpy, solve_quadprog
 
 __all__ = [
@@ -22,7 +30,9 @@ __all__ = [
     "QPBatch",
     "QPProblem",
     "QPResult",
+    "batch_input_bounds",
     "box_labels",
+    "input_bounds",
     "metric_arrays",
     "problem_hooks",
     "quadprog_arrays",

@@ -53,7 +53,15 @@ from collections.abc import Callable
 import numba
 import numpy as np
 
-from geocbf_gym.control.qp.problem import BatchQPResult, QPBatch, QPProblem, QPResult, box_labels
+from geocbf_gym.control.qp.problem import (
+    BatchQPResult,
+    QPBatch,
+    QPProblem,
+    QPResult,
+    batch_input_bounds,
+    box_labels,
+    input_bounds,
+)
 
 __all__ = [
     "ROW_TOL",
@@ -73,7 +81,7 @@ ZERO_ROW = 1e-14  # rows with a smaller normal are constant
 _MAX_ITERATIONS = 60
 _DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
 _REFINE_ABOVE = 1e-13  # relative KKT residual above which the final active set is refined
-_CANDIDATE_TOL = 1e-9  # feasibility of a least-violation candidate, relative to max(1, ū)
+_CANDIDATE_TOL = 1e-9  # feasibility of a least-violation candidate, relative to max(1, max_j ū_j)
 PINV_RCOND = 1e-15  # eigenvalues below this times the largest are dropped (np.linalg.pinv's rcond)
 _JACOBI_SWEEPS = 30  # cyclic Jacobi converges quadratically; a dozen sweeps reach rounding
 _JACOBI_TOL = 1e-17  # stop when the off-diagonal part is this small relative to the whole
@@ -359,8 +367,17 @@ def _patterns(m):
 
 
 @_jit
+def _bound_scale(limit, m):
+    """max(1, max_j ū_j): the scale the least-violation rule's tolerances are relative to."""
+    scale = 1.0
+    for j in range(m):
+        scale = max(scale, limit[j])
+    return scale
+
+
+@_jit
 def _least_violation_input(N, c, limit, m):
-    """A minimiser u* over the box |u_j| ≤ limit of Σ_i max(0, −(N_i·u + c_i))² (step 1 of the
+    """A minimiser u* over the box |u_j| ≤ limit_j of Σ_i max(0, −(N_i·u + c_i))² (step 1 of the
     rule): the best of the (row subset × bound pattern) least-squares candidates, each clipped
     into the box (so each is a feasible point)."""
     L = N.shape[0]
@@ -380,12 +397,12 @@ def _least_violation_input(N, c, limit, m):
                     free = patterns[pi, j] == 0.0
                     matrix[i, j] = N[i, j] if (on and free) else 0.0
                     if not free:
-                        t -= N[i, j] * patterns[pi, j] * limit
+                        t -= N[i, j] * patterns[pi, j] * limit[j]
                 target[i] = t if on else 0.0
             _least_squares_min_norm(matrix, target, L, m, fit)
             for j in range(m):
-                value = patterns[pi, j] * limit if patterns[pi, j] != 0.0 else fit[j]
-                u[j] = min(max(value, -limit), limit)
+                value = patterns[pi, j] * limit[j] if patterns[pi, j] != 0.0 else fit[j]
+                u[j] = min(max(value, -limit[j]), limit[j])
             score = 0.0
             for i in range(L):
                 v = max(0.0, -(_dot(N[i], u, m) + c[i]))
@@ -420,7 +437,8 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
     targets = np.empty(L)
     for i in range(L):
         targets[i] = _dot(N[i], u_star, m) if violated[i] else -c[i]
-    tolerance = _CANDIDATE_TOL * max(1.0, limit)
+    scale = _bound_scale(limit, m)
+    tolerance = _CANDIDATE_TOL * scale
     best_u = np.zeros(m)
     best_on = np.zeros(L, dtype=np.bool_)
     best_objective = math.inf
@@ -458,7 +476,7 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
                     if patterns[pi, j] != 0.0:
                         kkt[row, j] = 1.0
                         kkt[j, row] = 1.0
-                        rhs[row] = patterns[pi, j] * limit
+                        rhs[row] = patterns[pi, j] * limit[j]
                     else:
                         kkt[row, row] = 1.0
                 _symmetric_pinv_solve(kkt, rhs, size, solution)
@@ -472,7 +490,7 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
                     else:
                         worst = max(worst, -(_dot(N[i], u, m) + c[i]))
                 for j in range(m):
-                    worst = max(worst, abs(u[j]) - limit)
+                    worst = max(worst, abs(u[j]) - limit[j])
                 if worst > tolerance:
                     continue
                 for j in range(m):
@@ -492,20 +510,20 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
     tight[:] = False
     if best_objective == math.inf:  # no candidate certified (not seen in tests): u* minimises step 1
         for j in range(m):
-            best_u[j] = min(max(u_star[j], -limit), limit)
+            best_u[j] = min(max(u_star[j], -limit[j]), limit[j])
         for i in range(L):
             tight[i] = violated[i]
         slack = max(0.0, _dot(best_u, clf_a, m) + clf_b) if use_clf else 0.0
         return best_u, slack, math.nan
     for j in range(m):
-        best_u[j] = min(max(best_u[j], -limit), limit)
+        best_u[j] = min(max(best_u[j], -limit[j]), limit[j])
     for i in range(L):
         tight[i] = (best_on[i] and abs(_dot(N[i], best_u, m) + c[i]) <= tolerance) or violated[i]
     for j in range(m):
-        at_bound = abs(abs(best_u[j]) - limit) <= tolerance
+        at_bound = abs(abs(best_u[j]) - limit[j]) <= tolerance
         tight[L + 2 * j] = at_bound and best_u[j] > 0.0
         tight[L + 2 * j + 1] = at_bound and best_u[j] < 0.0
-    return best_u, best_slack, max(best_worst, 0.0) / max(1.0, limit)
+    return best_u, best_slack, max(best_worst, 0.0) / scale
 
 
 @_jit
@@ -549,9 +567,9 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H
     else:
         u_star = np.empty(m)
         for j in range(m):
-            u_star[j] = min(max(u_p[j], -limit), limit)
+            u_star[j] = min(max(u_p[j], -limit[j]), limit[j])
     violated = np.zeros(L, dtype=np.bool_)
-    scale = max(1.0, limit)
+    scale = _bound_scale(limit, m)
     top_sigma = 0.0
     for i in range(L):
         sigma = max(0.0, -(_dot(N[i], u_star, m) + c[i]))
@@ -577,7 +595,7 @@ def solve_instance(
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, slack_weight, u_out, active
 ):
     """Solve one QP (module docstring) on arrays: u_p (m,), cbf_a (k, m), cbf_b (k,), present (k,)
-    bool (the rows the instance has), the bound ū, the CLF row (``use_clf``; clf_a (m,), clf_b),
+    bool (the rows the instance has), the bounds ū (m,), the CLF row (``use_clf``; clf_a (m,), clf_b),
     H (m, m) with T = L⁻ᵀ (``identity``: H = T = I), λ.
 
     Writes the safe input into ``u_out`` (m,) and the active rows into ``active``
@@ -590,9 +608,9 @@ def solve_instance(
     offset = 1 if use_clf else 0
     active[:] = False
     # One sum finds any NaN or inf in the data.
-    total = limit + (clf_b + _dot(clf_a, clf_a, m) if use_clf else 0.0)
+    total = clf_b + _dot(clf_a, clf_a, m) if use_clf else 0.0
     for j in range(m):
-        total += u_p[j]
+        total += u_p[j] + limit[j]
     for i in range(k):
         if present[i]:
             total += cbf_b[i]
@@ -600,12 +618,13 @@ def solve_instance(
                 total += cbf_a[i, j]
     if not math.isfinite(total):
         return STATUS_NONFINITE, 0.0, 0.0, 0
-    if not limit > 0.0:
-        return STATUS_BAD_LIMIT, 0.0, 0.0, 0
+    for j in range(m):
+        if not limit[j] > 0.0:
+            return STATUS_BAD_LIMIT, 0.0, 0.0, 0
     # The common case of a shield: the proposal satisfies every row, so it is the optimum.
     optimal = True
     for j in range(m):
-        if not (-limit <= u_p[j] <= limit):
+        if not (-limit[j] <= u_p[j] <= limit[j]):
             optimal = False
     if optimal and use_clf and _dot(clf_a, u_p, m) + clf_b > 0.0:
         optimal = False
@@ -641,7 +660,7 @@ def solve_instance(
             w[m] = 0.0
         R, constant_ok = _append_unit(A, b, label, R, w, nz, cbf_b[i] + _dot(cbf_a[i], u_p, m), offset + i, constant_ok)
     for j in range(m):
-        # u_j = u_p,j + (T w)_j: row j of T, normalised, for u_j ≤ ū and −u_j ≤ ū.
+        # u_j = u_p,j + (T w)_j: row j of T, normalised, for u_j ≤ ū_j and −u_j ≤ ū_j.
         norm = 0.0
         for col in range(m):
             norm += T[j, col] * T[j, col]
@@ -650,7 +669,7 @@ def solve_instance(
             s = 1.0 if sign == 0 else -1.0
             for col in range(m):
                 A[R, col] = s * T[j, col] / norm
-            b[R] = (limit - s * u_p[j]) / norm
+            b[R] = (limit[j] - s * u_p[j]) / norm
             label[R] = offset + k + 2 * j + sign
             R += 1
     z = np.zeros(nz)
@@ -673,7 +692,7 @@ def solve_instance(
     # Rows hold to ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
     for j in range(m):
         value = u_p[j] + (z[j] if identity else _dot(T[j], z, m))  # (T w)_j
-        u_out[j] = min(max(value, -limit), limit)
+        u_out[j] = min(max(value, -limit[j]), limit[j])
     for i in range(n_active):
         if y[order[i]] > 0.0:
             active[label[order[i]]] = True
@@ -803,7 +822,7 @@ def solve(problem: QPProblem) -> QPResult:
         cbf_a,
         cbf_b,
         _all_present(len(cbf_b)),
-        float(problem.limit),
+        input_bounds(problem.limit, m),
         use_clf,
         clf_a,
         float(problem.clf_b),
@@ -835,7 +854,7 @@ def batch_arrays(batch: QPBatch) -> tuple:
     cbf_b = np.ascontiguousarray(batch.cbf_b, dtype=float).reshape(n, k)
     mask = batch.cbf_mask
     present = np.ones((n, k), dtype=np.bool_) if mask is None else np.ascontiguousarray(mask, dtype=np.bool_)
-    limit = np.ascontiguousarray(np.broadcast_to(np.asarray(batch.limit, dtype=float), (n,)))
+    limit = batch_input_bounds(batch.limit, n, m)
     use_clf = batch.clf_a is not None
     clf_a = np.ascontiguousarray(batch.clf_a, dtype=float) if use_clf else np.zeros((n, m))
     clf_b = np.ascontiguousarray(batch.clf_b, dtype=float) if use_clf else np.zeros(n)

@@ -6,7 +6,7 @@ Problem, over the input u ∈ Rᵐ and the CLF slack δ::
     minimise   ½ (u − u_p)ᵀ H (u − u_p) + ½ λ δ²
     subject to ψ0·u + ψ1 + η V ≤ δ                  (CLF row, soft; optional)
                φ0_i·u + φ1_i + μ h_i³ ≥ 0           (CBF rows, hard, one per region)
-               −ū ≤ u_j ≤ ū                         (input bounds, hard)
+               −ū_j ≤ u_j ≤ ū_j                     (input bounds, hard; one per input)
 
 With u_p = u_ff this is the paper's CBF-CLF-QP exactly; a shield puts the policy's action in u_p.
 ``cbf_a``/``cbf_b`` hold the CBF rows as ``cbf_a @ u + cbf_b >= 0`` (φ1 + μh³ folded into b) and
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BatchQPResult", "QPBatch", "QPProblem", "QPResult", "box_labels"]
+__all__ = ["BatchQPResult", "QPBatch", "QPProblem", "QPResult", "batch_input_bounds", "box_labels", "input_bounds"]
 
 
 def box_labels(m: int) -> tuple[str, ...]:
@@ -29,18 +29,40 @@ def box_labels(m: int) -> tuple[str, ...]:
     return tuple(label for j in range(m) for label in (f"u_max:{j}", f"u_min:{j}"))
 
 
+def input_bounds(limit, m: int) -> np.ndarray:
+    """The bounds ū (m,) as a float array from ``limit``: one number for every input, or one per
+    input (m,).  A ValueError names a wrong shape; the solver flags non-positive bounds."""
+    bounds = np.asarray(limit, dtype=float)
+    if bounds.shape not in ((), (m,)):
+        raise ValueError(f"the input bound must be a number or one per input ({m},), got shape {bounds.shape}")
+    return np.ascontiguousarray(np.broadcast_to(bounds, (m,)))
+
+
+def batch_input_bounds(limit, n: int, m: int) -> np.ndarray:
+    """The bounds (n, m) of a batch from ``limit``: one number, one per instance (n,), or one
+    per instance and input (n, m)."""
+    bounds = np.asarray(limit, dtype=float)
+    if bounds.shape in ((), (n,)):
+        bounds = np.reshape(bounds, (-1, 1))
+    elif bounds.shape != (n, m):
+        raise ValueError(f"the input bounds must be a number, ({n},) or ({n}, {m}), got shape {bounds.shape}")
+    return np.ascontiguousarray(np.broadcast_to(bounds, (n, m)))
+
+
 @dataclass(frozen=True)
 class QPProblem:
     """One instance of the QP in the module docstring (physical units).
 
     ``u_proposed`` (m,); ``cbf_a`` (k, m) and ``cbf_b`` (k,); ``clf_a`` (m,) and ``clf_b``, or
-    ``clf_a=None`` without a CLF row; ``H`` (m, m) symmetric positive definite, None for the
-    identity; ``slack_weight`` λ; ``cbf_labels`` names the CBF rows (default ``"cbf:i"``)."""
+    ``clf_a=None`` without a CLF row; ``limit`` the bound ū, one number or one per input (m,)
+    (a box in the input's own coordinates: the body frame for a free-flyer); ``H`` (m, m)
+    symmetric positive definite, None for the identity; ``slack_weight`` λ; ``cbf_labels`` names
+    the CBF rows (default ``"cbf:i"``)."""
 
     u_proposed: np.ndarray
     cbf_a: np.ndarray
     cbf_b: np.ndarray
-    limit: float
+    limit: float | np.ndarray
     clf_a: np.ndarray | None = None
     clf_b: float = 0.0
     H: np.ndarray | None = None
@@ -63,7 +85,7 @@ class QPResult:
     least-violation rule (:mod:`~geocbf_gym.control.qp.exact`).  ``active`` names the rows active
     at the solution.  ``kkt_residual`` is the largest violation of the KKT conditions of the problem
     solved, relative to its scale (for the least-violation rule: of its second stage's
-    constraints, relative to ū; NaN if no candidate could be certified)."""
+    constraints, relative to max(1, max_j ū_j); NaN if no candidate could be certified)."""
 
     u: np.ndarray
     slack: float
@@ -79,7 +101,7 @@ class QPBatch:
 
     ``u_proposed`` (N, m); ``cbf_a`` (N, k, m) and ``cbf_b`` (N, k); ``cbf_mask`` (N, k) bool,
     the rows each instance has (None: all; a vector env's sub-envs may have fewer regions than
-    slots); ``limit`` (N,); ``clf_a`` (N, m) and ``clf_b`` (N,), or None without a CLF row;
+    slots); ``limit`` (N,) or (N, m) (per input); ``clf_a`` (N, m) and ``clf_b`` (N,), or None without a CLF row;
     ``H`` and ``slack_weight`` are shared by all instances."""
 
     u_proposed: np.ndarray
@@ -102,7 +124,7 @@ class QPBatch:
             u_proposed=self.u_proposed[i],
             cbf_a=self.cbf_a[i][rows],
             cbf_b=self.cbf_b[i][rows],
-            limit=float(self.limit[i]),
+            limit=batch_input_bounds(self.limit, len(self.u_proposed), self.u_proposed.shape[1])[i],
             clf_a=None if self.clf_a is None else self.clf_a[i],
             clf_b=0.0 if self.clf_b is None else float(self.clf_b[i]),
             H=self.H,

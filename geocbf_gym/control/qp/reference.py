@@ -13,7 +13,7 @@ import warnings
 import numpy as np
 
 from geocbf_gym.control.qp.exact import ZERO_ROW
-from geocbf_gym.control.qp.problem import QPProblem, QPResult
+from geocbf_gym.control.qp.problem import QPProblem, QPResult, input_bounds
 
 __all__ = ["quadprog_arrays", "solve_cvxpy", "solve_quadprog"]
 
@@ -35,7 +35,7 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
     key = (k, m, use_clf, H.tobytes(), problem.slack_weight)
     if key not in _CVXPY_CACHE:
         u, delta = cp.Variable(m), cp.Variable()
-        params = {"H_u_p": cp.Parameter(m), "limit": cp.Parameter(nonneg=True)}
+        params = {"H_u_p": cp.Parameter(m), "limit": cp.Parameter(m, nonneg=True)}
         # ½(u − u_p)ᵀH(u − u_p) up to a constant, written so that the problem is DPP (reusable).
         objective = 0.5 * cp.quad_form(u, H, assume_PSD=True) - params["H_u_p"] @ u
         objective += 0.5 * problem.slack_weight * cp.square(delta)
@@ -51,7 +51,7 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
         _CVXPY_CACHE[key] = (cp.Problem(cp.Minimize(objective), constraints), u, delta, params)
     prob, u, delta, params = _CVXPY_CACHE[key]
     params["H_u_p"].value = H @ problem.u_proposed
-    params["limit"].value = problem.limit
+    params["limit"].value = input_bounds(problem.limit, m)
     if k:
         norms = np.linalg.norm(problem.cbf_a, axis=1)
         norms = np.where(norms > ZERO_ROW, norms, 1.0)  # a zero row stays a constant row
@@ -120,10 +120,11 @@ def quadprog_arrays(problem: QPProblem):
             rhs.append(-b)
         elif b < 0:
             return None  # 0 ≥ −b with b < 0: inconsistent
+    bounds = input_bounds(problem.limit, m)
     for j in range(m):
         e = np.eye(n)[j]
         columns += [-e, e]
-        rhs += [-problem.limit, -problem.limit]
+        rhs += [-bounds[j], -bounds[j]]
     columns, rhs = _without_parallel_duplicates(columns, rhs, meq)
     return G, linear, np.array(columns).T, np.array(rhs), meq
 
