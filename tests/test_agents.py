@@ -20,14 +20,14 @@ SEEDS = {
 }
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_every_system_has_the_committed_approaches_and_seeds(env_id):
     system = env_id.split("/")[1].removesuffix("-v0")
     approaches = evaluate.find_approaches(AGENTS, system)
     assert {a.label: len(a.runs) for a in approaches} == SEEDS
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_committed_shielded_agents_do_not_violate_where_the_unshielded_ones_do(env_id):
     system = env_id.split("/")[1].removesuffix("-v0")
     approaches = {a.label: a for a in evaluate.find_approaches(AGENTS, system)}

@@ -11,7 +11,7 @@ from geocbf_gym.train.reproduce import simulate
 
 from .conftest import random_state
 
-CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in PAPER_SCENARIOS]
+CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in PAPER_SCENARIOS]
 
 
 @pytest.mark.parametrize(("env_id", "scenario"), CASES)

@@ -13,7 +13,7 @@ import geocbf_gym
 from geocbf_gym.envs.rendering import FRAME_SIZE
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 
-CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIO_NAMES]
+CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in SCENARIO_NAMES]
 IDS = [f"{env_id.split('/')[1]}-{scenario}" for env_id, scenario in CASES]
 
 
@@ -49,7 +49,7 @@ def test_same_seed_gives_identical_data_at_every_step(env_id, scenario):
         assert i1["t"] == i2["t"] and i1["violation"] == i2["violation"]
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_random_scenarios_differ_between_seeds(env_id):
     env = make(env_id, "random")
     observations = {env.reset(seed=seed)[0].tobytes() for seed in range(10)}
@@ -137,7 +137,7 @@ def test_out_of_range_actions_are_clipped_to_the_limit():
         (None, "numeric"),
     ],
 )
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_bad_actions_raise_and_leave_the_state_unchanged(env_id, action, message):
     env = make(env_id, "paper-moving").unwrapped
     env.reset(seed=0)
@@ -152,7 +152,7 @@ def test_bad_actions_raise_and_leave_the_state_unchanged(env_id, action, message
     assert env.time == pytest.approx(2 * env.control_period)
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_step_before_reset_raises(env_id):
     env = gym.make(env_id).unwrapped
     with pytest.raises(ResetNeeded, match="reset"):
@@ -269,7 +269,7 @@ def test_paper_so3_scenarios_match_spec():
         np.testing.assert_allclose(env.constraint_values(R, t), [expected], atol=1e-14)
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_random_scenarios_are_strictly_safe_with_nonempty_free_space(env_id):
     env = make(env_id, "random").unwrapped
     counts = set()
@@ -298,7 +298,7 @@ def _colour_counts(frame):
     return np.sum((r > 150) & (g < 110) & (b < 110)), np.sum((g > 120) & (r < 120) & (b < 120))
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_render_shows_the_regions(env_id):
     env = make(env_id, "paper-static", render_mode="rgb_array")
     env.reset(seed=0)
@@ -313,7 +313,7 @@ def test_render_shows_the_regions(env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_render_draws_moving_regions_at_the_current_time(env_id):
     env = make(env_id, "paper-moving", render_mode="rgb_array")
     env.reset(seed=0)
@@ -345,7 +345,7 @@ def test_render_without_mode_warns_and_returns_none():
 
 
 # ----------------------------------------------------------------------------- substeps
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_default_substeps_match_a_fine_step_reference(env_id):
     # One second of a random action sequence: the default substeps against 64 per period.
     rng = np.random.default_rng(0)

@@ -76,7 +76,7 @@ def _lossy(env_id: str, trigger: float):
     return lossy_env
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_non_finite_state_is_an_error_and_not_a_safe_step(env_id):
     # A lost state (NaN from the integrator) used to give violation=False, cost=0.0.
     env = _lossy(env_id, trigger=0.5 * gym.make(env_id).unwrapped.scenario_action_limit)()
@@ -296,7 +296,7 @@ def test_rejected_vector_reset_with_a_bad_seed_resets_no_sub_env():
 
 
 # ----------------------------------------------------------------------------- 8. sampled-data safety
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
     for period in (0.025, 0.05, 0.1):
         with pytest.raises(ValueError, match=f"up to {MAX_CONTROL_PERIOD * 1e3:g} ms"):
@@ -308,7 +308,7 @@ def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
     CBFShield(gym.make(env_id, control_period=MAX_CONTROL_PERIOD))  # the limit itself is accepted
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_zero_violations_at_short_periods_and_violations_past_the_limit(env_id):
     # Accepted periods: safe under the adversarial policy (5 ms and 10 ms; 20 ms is the default
     # that tests/test_shield.py covers with 52 episodes per env and policy).
@@ -328,7 +328,7 @@ def test_zero_violations_at_short_periods_and_violations_past_the_limit(env_id):
 
 # ----------------------------------------------------------------------------- 9. gymnasium's checker
 @pytest.mark.parametrize("scenario", SCENARIOS)
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_gymnasium_and_sb3_checkers_pass_on_the_shielded_env(env_id, scenario):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -508,7 +508,7 @@ def test_human_render_mode_without_a_display_is_refused(tmp_path):
 
 
 # ----------------------------------------------------------------------------- 13. one rule for info["g"]
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_every_scenario_reports_three_region_slots_so_infos_batch_across_scenarios(env_id):
     infos = []
     for scenario in SCENARIOS:

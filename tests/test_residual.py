@@ -14,7 +14,7 @@ from geocbf_gym.train.rl import TrainConfig, agent_policy, load_agent, train
 from geocbf_gym.train.rollout import rollout
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_a_zero_residual_is_the_clf_controller_through_the_shield(env_id):
     clf = CLFMinNorm()
     controller = rollout(CBFShield(gym.make(env_id, scenario="random")), lambda env, obs: clf(env), 10_003)

@@ -37,9 +37,9 @@ def test_the_creator_builds_single_and_vector_envs_shielded_or_not():
     [
         ({}, "env_id"),
         ({"env_id": "CartPole-v1"}, "env_id"),
-        ({"env_id": geocbf_gym.ENV_IDS[0], "shielded": "yes"}, "shielded"),
-        ({"env_id": geocbf_gym.ENV_IDS[0], "shield": ["use_clf"]}, "shield"),
-        ({"env_id": geocbf_gym.ENV_IDS[0], "scenario": "nowhere"}, "scenario"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shielded": "yes"}, "shielded"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": ["use_clf"]}, "shield"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "scenario": "nowhere"}, "scenario"),
     ],
 )
 def test_bad_env_configs_are_rejected_by_name(config, message):

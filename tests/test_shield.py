@@ -21,7 +21,7 @@ RUNS = scenario_runs(random_seeds=50)
 
 
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_zero_violations_under_hostile_policies_where_unshielded_runs_violate(env_id, policy):
     shielded = [run_episode(env_id, sc, seed, policy, shielded=True) for sc, seed in RUNS]
     unshielded = [run_episode(env_id, sc, seed, policy, shielded=False) for sc, seed in RUNS]

@@ -56,7 +56,7 @@ def assert_same_info(vector_info, sync_info, what):
             assert_close(vector_info[key], value, f"{what}: {key}")
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
     envs = make_vec(env_id, num_envs=7)
     single = gym.make(env_id)
@@ -74,7 +74,7 @@ def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
 
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     """Same seeds and actions: the native vector env returns what gymnasium's SyncVectorEnv of N
     single envs returns, through several autoresets (a 1 s horizon) and with terminations
@@ -105,7 +105,7 @@ def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     assert ended >= 2 * N and terminated_any > 0  # the comparison crossed autoresets and terminations
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
     """Each sub-env draws its random scenarios (1–3 regions) from its own generator, as a single
     env seeded s + i does, including the scenarios drawn at autoresets; unused region slots of
@@ -251,7 +251,7 @@ def test_bad_input_is_rejected_and_leaves_the_state_unchanged():
         np.testing.assert_array_equal(b, a)
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_random_scenarios_reproduce_sync_vector_env_info_for_info(env_id):
     """With the +inf padding of random scenarios, gymnasium's SyncVectorEnv batches the single
     envs' infos too, and the native vector env returns the same, key for key, through an autoreset."""

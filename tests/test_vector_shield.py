@@ -15,7 +15,7 @@ from geocbf_gym.shields import CBFShield, VectorCBFShield
 
 from .test_shield import SHIELD_KEYS
 
-CASES = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIO_NAMES]
+CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in SCENARIO_NAMES]
 
 
 def make_vec(env_id, num_envs, shielded=True, **kwargs):
@@ -67,7 +67,7 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
 
 
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_violates(env_id, policy):
     """32 random scenarios run to their horizon (1000 steps each) under random or adversarial
     proposals: shielded, no violating substep and no infeasible QP; unshielded, the same

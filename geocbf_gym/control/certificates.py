@@ -1,7 +1,8 @@
 """The generic CBF (eqs. 13–17), CLF (eqs. 4, 19) and energy rows, compiled once for every system.
 
 Nothing here knows which manifold it works on: every quantity comes from a system's ``errors``
-kernel (``systems/kernels.py``), which gives, for the state x and a moving point c(t), Ψ,
+kernel (``systems/kernels.py``; for a region, the error kernel of the region's error kind), which
+gives, for the state x and a moving point c(t), Ψ,
 e_q = d₁Ψ, e_v, ė_q, the drift of ė_v = B u + drift and u_ff, and from its ``input_transpose``
 kernel (Bᵀw).  With them, for a region g = s(b(t) − Ψ(q, c(t))) (eq. 9):
 
@@ -95,7 +96,7 @@ def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, 
     kernels.sample_curve(region[: kernels.CURVE_ROW], t, value, rate, accel)
     b, b_dot, b_ddot = kernels.sample_scalar(region, kernels.CURVE_ROW + 1, t)
     s = region[2 * kernels.CURVE_ROW]
-    kernels.errors_of(system, x, value, rate, accel, p, out)
+    kernels.region_errors_of(system, int(region[2 * kernels.CURVE_ROW + 2]), x, value, rate, accel, p, out)
     nv = work.shape[0]
     eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
     g = s * (b - out[0]) - margin

@@ -5,7 +5,9 @@ A policy is called as ``policy(env) -> action``: ``env`` is any object with the 
 ``action_limit``), and the action lies in [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
 
-* :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller).
+* :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller;
+  the generalised force k_p d₁Ψ + k_d e_v reaches the inputs through the system's
+  ``force_input``: the free flyer's thrust is in the body frame).
 * :class:`CLFMinNorm` — the QP without CBF rows: the input nearest u_ff with V̇ + ηV ≤ δ.
 * :class:`CBFCLFQP` — the full QP of eq. 20 (u_ff proposed, CLF row on, CBF rows hard).
 * :class:`Adversarial` — full force into the nearest unsafe region (least g): the action that
@@ -49,7 +51,9 @@ def filter_for(env, *, use_clf: bool, **overrides) -> SafetyFilter:
 
 
 class GeometricPD:
-    """u = u_ff − k_p d₁Ψ − k_d e_v (SO(3): τ = τ_ff − k_R e_R − k_Ω e_Ω), clipped to the bounds."""
+    """u = u_ff − k_p d₁Ψ − k_d e_v (SO(3): τ = τ_ff − k_R e_R − k_Ω e_Ω), clipped to the bounds.
+
+    ``kp``, ``kd``: one gain, or one per velocity coordinate; None takes the scenario's."""
 
     def __init__(self, kp: float | None = None, kd: float | None = None) -> None:
         self.kp, self.kd = kp, kd
@@ -58,11 +62,12 @@ class GeometricPD:
         """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
         model = _model(env)
         gains = model.scenario.gains
-        kp = gains.kp if self.kp is None else self.kp
-        kd = gains.kd if self.kd is None else self.kd
+        kp = np.asarray(gains.kp if self.kp is None else self.kp)
+        kd = np.asarray(gains.kd if self.kd is None else self.kd)
         q, v = model.state
         kin = model.system.error_kinematics(q, v, model.scenario.reference.sample(model.time))
-        return _to_action(kin.feedforward - kp * kin.e_q - kd * kin.e_v, model.action_limit)
+        force = model.system.force_input(q, kp * kin.e_q + kd * kin.e_v)
+        return _to_action(kin.feedforward - force, model.action_limit)
 
 
 class _QPPolicy:
@@ -112,5 +117,5 @@ class Adversarial:
         nearest = int(np.argmin(barriers.g))
         direction = -np.sign(barriers.phi0[nearest])
         if not np.any(direction):  # at a region's centre φ0 = 0: any direction is as bad
-            direction = self._rng.choice([-1.0, 1.0], size=3)
+            direction = self._rng.choice([-1.0, 1.0], size=direction.shape)
         return direction.astype(float)

@@ -12,7 +12,10 @@ vector shield a batch of N, so the two give the same bits by construction:
   rate proportional to its deficit, where h³ alone barely pushes back from small errors of the
   sampled-data hold, which then accumulate;
 * CLF row (``use_clf=True``): ψ0·u + ψ1 + η V ≤ δ (soft, cost ½λδ²);
-* energy row (``energy_limit`` E_max): Ė ≤ κ (E_max − E) with E = ½ vᵀ M v (hard);
+* energy row (``energy_limit`` E_max): Ė ≤ κ (E_max − E) with E = ½ vᵀ W v (hard), W the
+  system's energy weights (``ManifoldSystem.energy_metric_diagonal``): the kinetic metric M for
+  the paper's systems, M scaled per block for the free flyer so that one row caps its speed
+  and its spin separately (E ≤ 1 ⇔ ½m|v|²/E_p + ½ΩᵀJΩ/E_R ≤ 1);
 * bounds |u_j| ≤ ū.
 
 **Why an energy row.**  The CBF rows bound the speed *toward* each boundary but not along it,
@@ -55,6 +58,7 @@ def shield_kernel(
     X,
     p,
     metric,
+    energy_metric,
     regions,
     references,
     times,
@@ -118,7 +122,7 @@ def shield_kernel(
         present[i, k] = use_energy
         if use_energy:
             # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
-            E, free = energy_row(system, x, p, metric, out, work, cbf_a[i, k], value, rate)
+            E, free = energy_row(system, x, p, energy_metric, out, work, cbf_a[i, k], value, rate)
             for j in range(m):
                 cbf_a[i, k, j] = -cbf_a[i, k, j]
             cbf_b[i, k] = settings[_E_RATE] * (settings[_E_MAX] - E) - free
@@ -379,6 +383,7 @@ class SafetyFilter:
             batch.X,
             self.system.parameters,
             self.system.metric_diagonal,
+            self.system.energy_metric_diagonal,
             batch.regions,
             batch.references,
             batch.times,

@@ -6,6 +6,7 @@ The envs never import ``control`` or ``shields``: the shield is optional and wra
 """
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
+from geocbf_gym.envs.free_flyer import FreeFlyerEnv, FreeFlyerVectorEnv
 from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv, Pendulum3DVectorEnv
 from geocbf_gym.envs.point_mass_3d import PointMass3DEnv, PointMass3DVectorEnv
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
@@ -14,6 +15,8 @@ from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 
 __all__ = [
     "SCENARIO_NAMES",
+    "FreeFlyerEnv",
+    "FreeFlyerVectorEnv",
     "Gains",
     "ManifoldSafetyEnv",
     "ManifoldSafetyVectorEnv",

@@ -27,23 +27,26 @@ random scenarios can be evaluated on the paper's):
 ================================  ===============================================================
 slice                             content
 ================================  ===============================================================
-state                             q (R³, S²: 3; SO(3): R row-major, 9) and v (q̇ or Ω, 3)
+state                             q (R³, S²: 3; SO(3): R row-major, 9; SE(3): the 4×4 pose, 16)
+                                  and v (q̇ or Ω, 3; (v, Ω), 6)
 reference                         q_d(t) and its rate (q̇_d, or Ω_d for SO(3))
-tracking errors                   Ψ(q, q_d), e_q = d₁Ψ (3), e_v (3): the geometric errors the
+tracking errors                   Ψ(q, q_d), e_q = d₁Ψ, e_v (nv each): the geometric errors the
                                   CLF is built from, so a learner need not derive them
-per region slot (3 slots)         centre c_i(t) and its rate, b_i, ḃ_i, s_i, active flag (1/0), g_i
+per region slot (``max_regions``  centre c_i(t) and its rate (zero-padded to the sizes of q and
+slots: 3, 4 for the free flyer)   v: a free flyer's position centre has 3 and 3), b_i, ḃ_i, s_i,
+                                  active flag (1/0), g_i
 time                              t / horizon
 ================================  ===============================================================
 
 Unused region slots are zero in the observation (active flag 0, g shown as 0 so that every entry
 is finite for a learner).  Reward per step:
 ``−(Ψ(q, q_d) + 0.1 |e_v|² + 0.01 |a|²) · Δ`` at the end of the step, with a the action in
-[−1, 1]³: a tracking cost integrated over time, so episode returns are comparable across
+[−1, 1]ᵐ: a tracking cost integrated over time, so episode returns are comparable across
 control periods.  Safety is not in the reward; it is reported in ``info`` (safe-RL convention:
 ``info["cost"]``) and enforced by the shield.
 
-``info["g"]`` and ``info["g_min"]`` hold one value per region slot: always ``max_regions`` = 3
-entries in every scenario, region i in slot i and +inf in the slots the scenario does not use
+``info["g"]`` and ``info["g_min"]`` hold one value per region slot: always ``max_regions``
+entries in every scenario (3; 4 for the free flyer), region i in slot i and +inf in the slots the scenario does not use
 (a region that is not there cannot be violated; the observation's active flags say which), so
 that the infos of any scenarios batch into one array (gymnasium's SyncVectorEnv, the native
 vector envs) and their minimum is still the binding constraint.
@@ -249,7 +252,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def __init__(
         self,
-        scenario: str | Scenario = "paper-static",
+        scenario: str | Scenario | None = None,
         *,
         control_period: float = 0.02,
         substeps: int | None = None,
@@ -257,22 +260,23 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
     ) -> None:
         self.system: ManifoldSystem = self._make_system()
+        names = SCENARIO_NAMES if self.scenario_family is None else self.scenario_family.names
+        if scenario is None and self.scenario_family is not None:
+            scenario = names[0]  # the family's first named scenario: "paper-static", "inspection"
         if isinstance(scenario, Scenario):
-            if scenario.manifold != self.system.manifold:
-                raise ValueError(f"scenario is for {scenario.manifold}, this env is {self.system.manifold}")
-            self.system.validate_state(scenario.initial_configuration, scenario.initial_velocity)
+            self.validate_scenario(scenario)
             self._scenario_name = "custom"
             self._fixed_scenario: Scenario | None = scenario
-        elif isinstance(scenario, str) and scenario in SCENARIO_NAMES:
+        elif isinstance(scenario, str) and scenario in names:
             if self.scenario_family is None:
                 raise ValueError(f"{type(self).__name__} has no named scenarios; pass a Scenario")
             self._scenario_name = scenario
-            # Paper scenarios are fixed: build them once. Random ones are drawn at every reset.
+            # Named scenarios are fixed: build them once. Random ones are drawn at every reset.
             self._fixed_scenario = (
                 None if scenario == "random" else self.scenario_family.make(self.system, scenario, None)
             )
         else:
-            raise ValueError(f"unknown scenario {scenario!r}, expected one of {SCENARIO_NAMES} or a Scenario")
+            raise ValueError(f"unknown scenario {scenario!r}, expected one of {names} or a Scenario")
         control_period = validated_period("control_period", control_period)
         substeps = self.default_substeps if substeps is None else substeps
         integer = isinstance(substeps, (int, np.integer)) and not isinstance(substeps, (bool, np.bool_))
@@ -304,6 +308,25 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._episode_over = False  # terminated or truncated at the last step: only reset() may follow
         self._renderer = None
         self._trace: list[np.ndarray] = []
+
+    def validate_scenario(self, scenario: Scenario) -> None:
+        """ValueError unless this env can run ``scenario``: its system, at most ``max_regions``
+        regions, error kinds the system offers, a start on the manifold and one action bound per
+        input if it gives several."""
+        if scenario.manifold != self.system.manifold:
+            raise ValueError(f"scenario is for {scenario.manifold}, this env is {self.system.manifold}")
+        if len(scenario.regions) > self.max_regions:
+            raise ValueError(
+                f"{type(self).__name__} has {self.max_regions} region slots; the scenario has {len(scenario.regions)}"
+            )
+        for region in scenario.regions:
+            self.system.error_kind(region.error)
+        limit_shape = np.shape(scenario.action_limit)
+        if limit_shape not in ((), (self.system.input_dim,)):
+            raise ValueError(
+                f"action_limit must be one number or one per input ({self.system.input_dim},), got shape {limit_shape}"
+            )
+        self.system.validate_state(scenario.initial_configuration, scenario.initial_velocity)
 
     def _observation_space(self, q_size: int) -> spaces.Box:
         """Bounds per component: ±1 for points of S² and entries of rotations, [0, 1] for the
@@ -350,8 +373,9 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return float(self._core.tracking[0, 0])
 
     @property
-    def action_limit(self) -> float:
-        """Physical input per unit action (N, normalised input or N·m)."""
+    def action_limit(self) -> float | np.ndarray:
+        """Physical input per unit action (N, normalised input or N·m): one number, or one per
+        input (the free flyer's force and torque bounds)."""
         return self.scenario.action_limit
 
     @property
@@ -362,7 +386,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return (self._fixed_scenario or self.scenario_family).gains
 
     @property
-    def scenario_action_limit(self) -> float:
+    def scenario_action_limit(self) -> float | np.ndarray:
         """The action limit of this env's scenarios, known before any reset (as ``scenario_gains``)."""
         return (self._fixed_scenario or self.scenario_family).action_limit
 
@@ -432,7 +456,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(
                 f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
             )
-        largest_input = np.full(self.system.input_dim, self.scenario_action_limit)
+        largest_input = np.broadcast_to(self.scenario_action_limit, (self.system.input_dim,))
         try:
             self.system.substeps_for(self.system.flatten_state(q, v), largest_input, self.control_period, 1)
         except IntegrationError as exc:

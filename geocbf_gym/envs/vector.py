@@ -69,7 +69,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
     def __init__(
         self,
         num_envs: int,
-        scenario: str | Scenario = "paper-static",
+        scenario: str | Scenario | None = None,
         *,
         control_period: float = 0.02,
         substeps: int | None = None,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cross", "dot", "exp", "hat", "log", "orthogonality_error", "project", "vee"]
+__all__ = ["cross", "dot", "exp", "from_unit_quaternion", "hat", "log", "orthogonality_error", "project", "vee"]
 
 # Below this angle the trigonometric ratios are replaced by their Taylor series; at 1e-4 the
 # first omitted term (θ⁴/120) is below 1e-18, so the series is exact to rounding.
@@ -117,3 +117,16 @@ def orthogonality_error(R: np.ndarray) -> np.ndarray:
     """Drift from SO(3): the Frobenius norm ``‖RᵀR − I‖``; shape ``(..., 3, 3) -> (...)``."""
     E = np.swapaxes(R, -1, -2) @ R - np.eye(3)
     return np.sqrt(np.einsum("...ij,...ij->...", E, E))
+
+
+def from_unit_quaternion(quaternion) -> np.ndarray:
+    """The rotation of the unit quaternion (w, a, b, c) (w the scalar part); a uniformly
+    distributed unit quaternion gives a Haar-uniform rotation."""
+    w, a, b, c = quaternion
+    return np.array(
+        [
+            [1 - 2 * (b * b + c * c), 2 * (a * b - c * w), 2 * (a * c + b * w)],
+            [2 * (a * b + c * w), 1 - 2 * (a * a + c * c), 2 * (b * c - a * w)],
+            [2 * (a * c - b * w), 2 * (b * c + a * w), 1 - 2 * (a * a + b * b)],
+        ]
+    )

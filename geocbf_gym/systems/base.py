@@ -36,6 +36,7 @@ from __future__ import annotations
 import abc
 import hashlib
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, NamedTuple
@@ -62,6 +63,7 @@ _KERNEL_SOURCES = tuple(
 __all__ = [
     "MAX_SUBSTEPS",
     "MAX_TURN_PER_SUBSTEP",
+    "ErrorKind",
     "ErrorKinematics",
     "IntegrationError",
     "ManifoldSystem",
@@ -71,7 +73,9 @@ __all__ = [
 
 class SystemKernels(NamedTuple):
     """A system's six compiled kernels, in the order and with the signatures of
-    ``systems/kernels.py``'s module docstring."""
+    ``systems/kernels.py``'s module docstring, and the ``(psi, errors)`` pairs of its further
+    configuration errors for regions (error kinds 1, 2, ...; none for a system whose regions are
+    measured like its reference)."""
 
     derivative: object
     project: object
@@ -79,6 +83,11 @@ class SystemKernels(NamedTuple):
     psi: object
     errors: object
     input_transpose: object
+    region_errors: tuple = ()
+
+    def compiled(self) -> tuple:
+        """Every kernel, the region error pairs' included."""
+        return (*self[:6], *(kernel for pair in self.region_errors for kernel in pair))
 
 
 class IntegrationError(RuntimeError):
@@ -99,6 +108,24 @@ def too_fast_message(turn: float, period: float) -> str:
         f"each, more than MAX_SUBSTEPS={MAX_SUBSTEPS} (the body turns faster than "
         f"{MAX_SUBSTEPS * MAX_TURN_PER_SUBSTEP / period:.4g} rad/s within the period); the state is left unchanged"
     )
+
+
+class ErrorKind(NamedTuple):
+    """A configuration error regions can be measured with: its name, the shape of a region
+    centre (a point, a rotation, a whole configuration), Ψ as a distance (``distance(psi)``,
+    applied to b a region's radius) and the measure of ``{q : Ψ(q, c) ≤ b}`` (``measure(b)``),
+    for the random draws' checks; ``whole`` the b beyond which that set is the whole factor
+    space (2 for an attitude ball: Ψ ≤ 2 everywhere), None if it never is; ``embed(centres)``
+    configurations (..., *configuration_shape) whose part of this kind is the given centres
+    (..., *centre_shape), the rest arbitrary (Ψ of this kind ignores it), so that Ψ between two
+    centres is ``psi(embed(a), b, kind)``; None for kind 0, whose centres are configurations."""
+
+    name: str
+    centre_shape: tuple[int, ...]
+    distance: Callable
+    measure: Callable
+    whole: float | None = None
+    embed: Callable | None = None
 
 
 @dataclass(frozen=True)
@@ -142,15 +169,15 @@ def _step_rows(system, X, U, p, dt):
 
 
 @jit
-def _psi_rows(system, X, C, p, out):
+def _psi_rows(system, kind, X, C, p, out):
     for i in range(X.shape[0]):
-        out[i] = kernels.psi_of(system, X[i], C[i], p)
+        out[i] = kernels.region_psi_of(system, kind, X[i], C[i], p)
 
 
 @jit
-def _errors_rows(system, X, C, C_rate, C_accel, p, out):
+def _errors_rows(system, kind, X, C, C_rate, C_accel, p, out):
     for i in range(X.shape[0]):
-        kernels.errors_of(system, X[i], C[i], C_rate[i], C_accel[i], p, out[i])
+        kernels.region_errors_of(system, kind, X[i], C[i], C_rate[i], C_accel[i], p, out[i])
 
 
 @jit
@@ -186,6 +213,9 @@ class ManifoldSystem(abc.ABC):
     input_dim: ClassVar[int] = 3
     #: The compiled kernels (``systems/kernels.py``).
     kernels: ClassVar[SystemKernels]
+    #: The further configuration errors its regions may use (error kinds 1, 2, ...), one per
+    #: pair of ``kernels.region_errors``, in that order (:meth:`error_kind`).
+    region_error_kinds: ClassVar[tuple[ErrorKind, ...]] = ()
     #: The parameter array the kernels read (set by each instance).
     parameters: np.ndarray
     #: Largest |entry| of a configuration (1 on S² and SO(3)), None if unbounded: the
@@ -233,6 +263,13 @@ class ManifoldSystem(abc.ABC):
             self.__dict__["_metric_diagonal"] = diagonal
         return diagonal
 
+    @property
+    def energy_metric_diagonal(self) -> np.ndarray:
+        """The diagonal weights W of the energy ½vᵀWv the shield's energy row caps
+        (``control/safety_filter.py``): the kinetic metric M unless a system weighs its velocity
+        blocks apart (the free flyer: speed and spin), read-only."""
+        return self.metric_diagonal
+
     @classmethod
     def token(cls) -> kernels.SystemToken:
         """The :class:`~geocbf_gym.systems.kernels.SystemToken` through which generic kernels call
@@ -242,7 +279,8 @@ class ManifoldSystem(abc.ABC):
         stale cache entry."""
         token = cls.__dict__.get("_token")
         if token is None:
-            files = {inspect.getsourcefile(getattr(k, "py_func", k)) for k in cls.kernels} | set(_KERNEL_SOURCES)
+            sources = cls.kernels.compiled()
+            files = {inspect.getsourcefile(getattr(k, "py_func", k)) for k in sources} | set(_KERNEL_SOURCES)
             digest = hashlib.sha256()
             for name in sorted(files):
                 digest.update(Path(name).read_bytes())
@@ -291,40 +329,46 @@ class ManifoldSystem(abc.ABC):
         self.bound(_step_rows, X, U, self.parameters, steps)(X, U, self.parameters, steps)
         return self.unflatten_state(X.reshape((*batch, -1)))
 
-    def psi(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """Configuration error Ψ(q, c) ≥ 0, zero iff q = c (broadcast over leading axes)."""
-        shape = self.configuration_shape
-        q, c = np.broadcast_arrays(np.asarray(q, dtype=float), np.asarray(c, dtype=float))
-        batch = q.shape[: q.ndim - len(shape)]
+    def psi(self, q: np.ndarray, c: np.ndarray, kind: int = 0) -> np.ndarray:
+        """Configuration error Ψ(q, c) ≥ 0 of error kind ``kind`` (:meth:`error_kind`; c of that
+        kind's centre shape), zero iff q is at c (broadcast over leading axes)."""
+        centre_shape = self.error_kind(kind).centre_shape
+        q, c = np.asarray(q, dtype=float), np.asarray(c, dtype=float)
+        batch = np.broadcast_shapes(
+            q.shape[: q.ndim - len(self.configuration_shape)], c.shape[: c.ndim - len(centre_shape)]
+        )
         n = self.configuration_size
         X = np.zeros((int(np.prod(batch)), self.state_size))
-        X[:, :n] = q.reshape(-1, n)
-        C = _rows(c, n)
+        X[:, :n] = np.broadcast_to(q, (*batch, *self.configuration_shape)).reshape(-1, n)
+        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), int(np.prod(centre_shape)))
         out = np.empty(len(X))
-        self.bound(_psi_rows, X, C, self.parameters, out)(X, C, self.parameters, out)
+        self.bound(_psi_rows, kind, X, C, self.parameters, out)(kind, X, C, self.parameters, out)
         return out.reshape(batch)
 
-    def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample) -> ErrorKinematics:
+    def error_kinematics(self, q: np.ndarray, v: np.ndarray, point: PointSample, kind: int = 0) -> ErrorKinematics:
         """Errors of the state ``(q, v)`` with respect to the moving point ``point`` (module
-        docstring); state and point broadcast over their leading axes."""
+        docstring), measured with error kind ``kind``; state and point broadcast over their
+        leading axes."""
+        centre_shape = self.error_kind(kind).centre_shape
         c, c_rate, c_accel = (np.asarray(part, dtype=float) for part in point)
-        nq, nv, m = self.configuration_size, self.velocity_dim, self.input_dim
+        nv, m = self.velocity_dim, self.input_dim
         q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
         batch = np.broadcast_shapes(
             q.shape[: q.ndim - len(self.configuration_shape)],
             v.shape[:-1],
-            c.shape[: c.ndim - len(self.configuration_shape)],
+            c.shape[: c.ndim - len(centre_shape)],
             c_rate.shape[:-1],
             c_accel.shape[:-1],
         )
         q = np.broadcast_to(q, (*batch, *self.configuration_shape))
         X = _rows(self.flatten_state(q, np.broadcast_to(v, (*batch, nv))), self.state_size)
-        C = _rows(np.broadcast_to(c, (*batch, *self.configuration_shape)), nq)
+        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), int(np.prod(centre_shape)))
         C_rate = _rows(np.broadcast_to(c_rate, (*batch, c_rate.shape[-1])), c_rate.shape[-1])
         C_accel = _rows(np.broadcast_to(c_accel, (*batch, c_accel.shape[-1])), c_accel.shape[-1])
         out = np.empty((len(X), kernels.errors_size(nv, m)))
         p = self.parameters
-        self.bound(_errors_rows, X, C, C_rate, C_accel, p, out)(X, C, C_rate, C_accel, p, out)
+        args = (kind, X, C, C_rate, C_accel, p, out)
+        self.bound(_errors_rows, *args)(*args)
         parts = np.split(out, [1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv], axis=1)
         psi, e_q, e_v, e_q_dot, drift, feedforward = (part.reshape((*batch, -1)) for part in parts)
         return ErrorKinematics(
@@ -353,8 +397,9 @@ class ManifoldSystem(abc.ABC):
         q = np.asarray(q, dtype=float)
         eye = np.eye(self.velocity_dim)
         batch = q.shape[: q.ndim - len(self.configuration_shape)]
-        columns = self.input_transpose(np.expand_dims(q, len(batch)), eye)  # row j: Bᵀe_j
-        return np.swapaxes(columns.reshape((*batch, self.velocity_dim, self.input_dim)), -1, -2)
+        # Bᵀe_j is column j of Bᵀ, that is row j of B: stacked over j they are B itself.
+        rows = self.input_transpose(np.expand_dims(q, len(batch)), eye)
+        return rows.reshape((*batch, self.velocity_dim, self.input_dim))
 
     def substeps_for(self, x, u, period: float, minimum: int):
         """The substep count of one control period from the flat state ``x`` under the held
@@ -371,6 +416,20 @@ class ManifoldSystem(abc.ABC):
             message = too_fast_message(float(turn[bad[0]]), period)
             raise IntegrationError(message, None if x.ndim == 1 else bad.tolist())
         return int(out[0]) if x.ndim == 1 else out
+
+    # ------------------------------------------------------------------ error kinds
+    def error_kind(self, kind: int) -> ErrorKind:
+        """The configuration error a region of error kind ``kind`` is measured with (kernels:
+        ``systems/kernels.py``): kind 0 is the system's own (:meth:`psi_to_distance`,
+        :meth:`region_measure`), kinds 1, 2, ... those of :attr:`region_error_kinds`.  A
+        ValueError names a kind the system does not offer."""
+        if kind == 0 and not isinstance(kind, bool):
+            return ErrorKind(self.manifold, self.configuration_shape, self.psi_to_distance, self.region_measure)
+        kinds = self.region_error_kinds
+        if not (isinstance(kind, (int, np.integer)) and not isinstance(kind, bool) and 1 <= kind <= len(kinds)):
+            names = ", ".join(f"{i} ({k.name})" for i, k in enumerate((self.error_kind(0), *kinds)))
+            raise ValueError(f"{self.manifold} offers the region error kinds {names}, got {kind!r}")
+        return kinds[kind - 1]
 
     # ------------------------------------------------------------------ numpy metadata
     @abc.abstractmethod
@@ -401,6 +460,13 @@ class ManifoldSystem(abc.ABC):
         """A configuration drawn from ``rng`` (uniform on S² and SO(3); a ball of radius ``scale`` in R³)."""
 
     # ------------------------------------------------------------------ helpers
+    def force_input(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The input that applies the generalised force ``w`` (velocity coordinates) at q: the
+        map of the geometric PD baseline (``control/policies.py``).  The input itself for the
+        paper's systems, whose inputs act in those coordinates; a system with another input
+        frame (the free flyer's body-frame thrust) overrides it."""
+        return np.asarray(w, dtype=float)
+
     def kinetic_energy(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """½ vᵀ M v."""
         return 0.5 * np.einsum("...i,ij,...j->...", v, self.metric, v)

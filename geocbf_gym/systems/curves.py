@@ -1,8 +1,10 @@
-"""Moving data with analytic derivatives: scalar radii, points in R³, curves on S², on SO(3).
+"""Moving data with analytic derivatives: scalar radii, points in R³, curves on S², SO(3), SE(3).
 
 Every curve gives, at a time ``t``, ``sample(t)``: a :class:`PointSample` ``(value, rate,
 accel)`` of numpy arrays.  Scalars and R³ points give x, ẋ, ẍ; points on S² give c ∈ S² with the
-ambient derivatives ċ, c̈; rotations give R_c with its body rate Ω_c = vee(R_cᵀ Ṙ_c) and Ω̇_c.
+ambient derivatives ċ, c̈; rotations give R_c with its body rate Ω_c = vee(R_cᵀ Ṙ_c) and Ω̇_c;
+poses give the 4×4 matrix [[R, p], [0, 1]] with (ṗ, Ω) and (p̈, Ω̇) (inertial point velocity,
+body rate: the free-flyer's velocity coordinates).
 
 A curve is validated here and stored as a parameter **row** (:attr:`row`, ``CURVE_ROW`` numbers:
 the kind code of ``systems/kernels.py`` and the kind's parameters).  The compiled kernel
@@ -27,8 +29,10 @@ from geocbf_gym.systems import kernels
 
 __all__ = [
     "HarmonicPoint",
+    "ModulatedPoint",
     "MovingPoint",
     "PointSample",
+    "PoseCurve",
     "RotationCurve",
     "ScalarCurve",
     "SphericalCurve",
@@ -89,11 +93,18 @@ class _Curve:
 
     @property
     def value_size(self) -> int:
+        """Entries of the value."""
         return int(np.prod(self.value_shape))
 
     @property
     def rate_size(self) -> int:
+        """Entries of the rate (and of the acceleration)."""
         return 1 if self.value_shape == () else 3
+
+    @property
+    def part_row(self) -> np.ndarray:
+        """The row without the unused tail, as a pose embeds it (``kernels._PART_ROW``)."""
+        return self.row[: kernels._PART_ROW]
 
 
 def _new_row(kind: int) -> np.ndarray:
@@ -275,4 +286,67 @@ class RotationCurve(_Curve):
         row[15:24] = (self.initial @ K).ravel()
         row[24:33] = (self.initial @ K @ K).ravel()
         row[33:36] = self.axis
+        return row
+
+
+@dataclass(frozen=True)
+class ModulatedPoint(_Curve):
+    """A point in R³ whose components are products of two scalar curves,
+    c_k(t) = envelope_k(t) · carrier_k(t): an orbit of breathing radius
+    (ρ(t) cos ωt, ρ(t) sin ωt, ...), a Lissajous figure with a growing amplitude.  Derivatives by
+    the product rule.  ``envelope`` and ``carrier`` are three :class:`ScalarCurve` each."""
+
+    envelope: tuple[ScalarCurve, ScalarCurve, ScalarCurve]
+    carrier: tuple[ScalarCurve, ScalarCurve, ScalarCurve]
+    value_shape: ClassVar[tuple[int, ...]] = (3,)
+
+    def __post_init__(self) -> None:
+        for name in ("envelope", "carrier"):
+            parts = tuple(getattr(self, name))
+            if len(parts) != 3 or not all(isinstance(c, ScalarCurve) for c in parts):
+                raise ValueError(f"ModulatedPoint.{name} must be three ScalarCurves, got {parts!r}")
+            object.__setattr__(self, name, parts)
+        self._freeze()
+
+    def _is_constant(self) -> bool:
+        return all(c._is_constant() for c in (*self.envelope, *self.carrier))
+
+    def _row(self) -> np.ndarray:
+        row = _new_row(kernels.MODULATED)
+        for k in range(3):
+            row[1 + 10 * k : 6 + 10 * k] = self.envelope[k].parameters()
+            row[6 + 10 * k : 11 + 10 * k] = self.carrier[k].parameters()
+        return row
+
+
+@dataclass(frozen=True)
+class PoseCurve(_Curve):
+    """A pose of SE(3) moving as a point of R³ (``position``: a :class:`HarmonicPoint` or
+    :class:`ModulatedPoint`) and a rotation (``attitude``: a :class:`RotationCurve`): the value is
+    the 4×4 matrix [[R, p], [0, 1]], the rate (ṗ, Ω) and the acceleration (p̈, Ω̇)."""
+
+    position: HarmonicPoint | ModulatedPoint
+    attitude: RotationCurve
+    value_shape: ClassVar[tuple[int, ...]] = (4, 4)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.position, (HarmonicPoint, ModulatedPoint)):
+            raise ValueError(f"PoseCurve.position must be a HarmonicPoint or ModulatedPoint, got {self.position!r}")
+        if not isinstance(self.attitude, RotationCurve):
+            raise ValueError(f"PoseCurve.attitude must be a RotationCurve, got {self.attitude!r}")
+        self._freeze()
+
+    @property
+    def rate_size(self) -> int:
+        """Entries of the rate: the point's velocity and the body rate."""
+        return 6
+
+    def _is_constant(self) -> bool:
+        return self.position._is_constant() and self.attitude._is_constant()
+
+    def _row(self) -> np.ndarray:
+        row = _new_row(kernels.POSE)
+        part = kernels._PART_ROW
+        row[1 : 1 + part] = self.position.part_row
+        row[1 + part : 1 + 2 * part] = self.attitude.part_row
         return row

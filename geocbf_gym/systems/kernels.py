@@ -35,9 +35,13 @@ of the sources its code comes from (``ManifoldSystem.token``), so an edited kern
 a stale cache entry.
 
 **Curves** are parameter rows of ``CURVE_ROW`` numbers (``curves.py`` builds them): the kind
-code, then the kind's parameters.  :func:`sample_curve` evaluates any kind; a region is a row
-of ``REGION_ROW`` numbers: its centre curve, its radius curve, its sign s and an active flag
-(0 for an unused slot).
+code, then the kind's parameters.  :func:`sample_curve` evaluates any kind (a pose of SE(3)
+holds a point's row and a rotation's row, each ``_PART_ROW`` long); a region is a row of
+``REGION_ROW`` numbers: its centre curve, its radius curve, its sign s, an active flag (0 for
+an unused slot) and its **error kind**: which of the system's configuration errors measures
+the distance to the centre (0: the system's own ``psi``/``errors``, the one a reference is
+tracked with; 1, 2, ...: the ``region_errors`` pairs of its :class:`SystemKernels`, e.g. the
+position and the attitude of a rigid body, whose centres are a point and a rotation).
 
 **Calling a kernel from Python** through numba's dispatcher types every argument on every call
 (microseconds for the envs' twenty-odd arrays); :func:`bind` compiles a kernel once for a
@@ -56,8 +60,11 @@ import numpy as np
 __all__ = [
     "CURVE_ROW",
     "HARMONIC",
+    "MAX_ERROR_KINDS",
     "MAX_SUBSTEPS",
     "MAX_TURN_PER_SUBSTEP",
+    "MODULATED",
+    "POSE",
     "REGION_ROW",
     "ROTATION",
     "SCALAR",
@@ -68,6 +75,7 @@ __all__ = [
     "SystemToken",
     "advance",
     "bind",
+    "curve_sizes",
     "derivative_of",
     "errors_of",
     "errors_size",
@@ -78,6 +86,8 @@ __all__ = [
     "project_of",
     "psi_of",
     "rate_bound_of",
+    "region_errors_of",
+    "region_psi_of",
     "rewards",
     "rk4_step",
     "sample_buffers",
@@ -103,14 +113,17 @@ MAX_TURN_PER_SUBSTEP = 0.1
 #: Δ = 20 ms) is refused before integrating (``STEP_TOO_FAST``).
 MAX_SUBSTEPS = 1000
 
-# Curve kinds (the first entry of a curve row) and the row length.
-SCALAR, HARMONIC, SPHERICAL, ROTATION = 0, 1, 2, 3
-CURVE_ROW = 36
-#: A region row: centre curve, radius curve, sign s, active flag.
-REGION_ROW = 2 * CURVE_ROW + 2
+# Curve kinds (the first entry of a curve row) and the row length: a pose holds a point's row and
+# a rotation's row (``_PART_ROW`` each, the longest row of the other kinds) after its kind code.
+SCALAR, HARMONIC, SPHERICAL, ROTATION, MODULATED, POSE = 0, 1, 2, 3, 4, 5
+_PART_ROW = 36
+CURVE_ROW = 1 + 2 * _PART_ROW
+#: A region row: centre curve, radius curve, sign s, active flag, error kind.
+REGION_ROW = 2 * CURVE_ROW + 3
 _SIGN = 2 * CURVE_ROW
 _ACTIVE = 2 * CURVE_ROW + 1
-# Scratch sizes for curve samples (a rotation's value has 9 entries, its rate 3).
+_KIND = 2 * CURVE_ROW + 2
+# Scratch sizes for curve samples (a pose's value is a 4×4 matrix, its rate 6 numbers).
 _VALUE = 16
 _RATE = 8
 
@@ -248,6 +261,69 @@ def _input_transpose_of(system, x, w, p, out):
     return lambda system, x, w, p, out: kernel(x, w, p, out)
 
 
+# A region's error kind picks the Ψ and error interface it is measured with: kind 0 the system's
+# own ``psi`` and ``errors``, kind j ≥ 1 the pair ``region_errors[j - 1]`` of its kernels.  The
+# overloads unroll the choice into branches (numba calls no function from a runtime tuple).
+MAX_ERROR_KINDS = 4
+
+
+def _kind_kernels(system, index: int) -> list:
+    """The system's kernels of entry ``index`` (0: Ψ, 1: errors) for kinds 0..MAX_ERROR_KINDS − 1,
+    the last repeated where the system offers fewer kinds (never reached: a region's kind is
+    checked against the system when the scenario is built)."""
+    system_kernels = _REGISTRY[system.system_key]
+    extra = tuple(pair[index] for pair in getattr(system_kernels, "region_errors", ()))
+    if len(extra) >= MAX_ERROR_KINDS:
+        raise ValueError(f"a system offers at most {MAX_ERROR_KINDS - 1} region error kinds besides its own")
+    chosen = [system_kernels.psi if index == 0 else system_kernels.errors, *extra]
+    return chosen + [chosen[-1]] * (MAX_ERROR_KINDS - len(chosen))
+
+
+def region_psi_of(system, kind, x, c, p):
+    """``system``'s configuration error of error kind ``kind`` between q and c."""
+    kernels = (system.kernels.psi, *(pair[0] for pair in system.kernels.region_errors))
+    return kernels[kind](x, c, p)
+
+
+@numba.extending.overload(region_psi_of, **_OVERLOAD)
+def _region_psi_of(system, kind, x, c, p):
+    k0, k1, k2, k3 = _kind_kernels(system, 0)
+
+    def impl(system, kind, x, c, p):
+        if kind == 0:
+            return k0(x, c, p)
+        if kind == 1:
+            return k1(x, c, p)
+        if kind == 2:
+            return k2(x, c, p)
+        return k3(x, c, p)
+
+    return impl
+
+
+def region_errors_of(system, kind, x, c, c_rate, c_accel, p, out):
+    """``system``'s error interface of error kind ``kind`` for the moving point (c, ċ, c̈)."""
+    kernels = (system.kernels.errors, *(pair[1] for pair in system.kernels.region_errors))
+    kernels[kind](x, c, c_rate, c_accel, p, out)
+
+
+@numba.extending.overload(region_errors_of, **_OVERLOAD)
+def _region_errors_of(system, kind, x, c, c_rate, c_accel, p, out):
+    k0, k1, k2, k3 = _kind_kernels(system, 1)
+
+    def impl(system, kind, x, c, c_rate, c_accel, p, out):
+        if kind == 0:
+            k0(x, c, c_rate, c_accel, p, out)
+        elif kind == 1:
+            k1(x, c, c_rate, c_accel, p, out)
+        elif kind == 2:
+            k2(x, c, c_rate, c_accel, p, out)
+        else:
+            k3(x, c, c_rate, c_accel, p, out)
+
+    return impl
+
+
 @jit
 def sample_buffers():
     """Scratch ``(value, rate, accel)`` for :func:`sample_curve`, large enough for every kind."""
@@ -276,45 +352,87 @@ def _rotate(row, offset, x0, x1, x2, out, at):
     out[at + 2] = row[offset + 6] * x0 + row[offset + 7] * x1 + row[offset + 8] * x2
 
 
+@inline
+def _sample_part(row, at, t, value, v_at, rate, r_at, accel):
+    """Sample the curve of every kind but a pose whose row starts at ``row[at]``, writing its value
+    from ``value[v_at]`` and its rate and acceleration from ``rate[r_at]``, ``accel[r_at]``."""
+    kind = int(row[at])
+    if kind == SCALAR:
+        value[v_at], rate[r_at], accel[r_at] = sample_scalar(row, at + 1, t)
+    elif kind == HARMONIC:
+        # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
+        for k in range(3):
+            value[v_at + k], rate[r_at + k], accel[r_at + k] = sample_scalar(row, at + 1 + 5 * k, t)
+    elif kind == MODULATED:
+        # c_k(t) = A_k(t) B_k(t), two scalar rows per axis: c̈ = Ä B + 2 Ȧ Ḃ + A B̈.
+        for k in range(3):
+            a, a_d, a_dd = sample_scalar(row, at + 1 + 10 * k, t)
+            b, b_d, b_dd = sample_scalar(row, at + 6 + 10 * k, t)
+            value[v_at + k] = a * b
+            rate[r_at + k] = a_d * b + a * b_d
+            accel[r_at + k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
+    elif kind == SPHERICAL:
+        # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
+        th, th_d, th_dd = sample_scalar(row, at + 1, t)
+        ph, ph_d, ph_dd = sample_scalar(row, at + 6, t)
+        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
+        a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
+        frame = at + 11
+        _rotate(row, frame, st * cp, st * sp, ct, value, v_at)
+        _rotate(row, frame, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate, r_at)
+        _rotate(
+            row,
+            frame,
+            -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
+            -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
+            -ct * c - st * th_dd,
+            accel,
+            r_at,
+        )
+    else:
+        # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
+        th, th_d, th_dd = sample_scalar(row, at + 1, t)
+        s, c1 = math.sin(th), 1.0 - math.cos(th)
+        for k in range(9):
+            value[v_at + k] = row[at + 6 + k] + s * row[at + 15 + k] + c1 * row[at + 24 + k]
+        for k in range(3):
+            rate[r_at + k] = th_d * row[at + 33 + k]
+            accel[r_at + k] = th_dd * row[at + 33 + k]
+
+
 @jit
 def sample_curve(row, t, value, rate, accel):
     """Value, first and second derivative of the curve ``row`` at time t (module docstring).
 
     Scalars write one entry of each; points of R³ and S² three (ambient derivatives); rotations
-    R_c row-major (nine) with the body rate Ω_c and Ω̇_c (three each)."""
+    R_c row-major (nine) with the body rate Ω_c and Ω̇_c (three each); poses of SE(3) the 4×4
+    matrix [[R, p], [0, 1]] row-major (sixteen) with (ṗ, Ω) and (p̈, Ω̇) (six each)."""
+    if int(row[0]) != POSE:
+        _sample_part(row, 0, t, value, 0, rate, 0, accel)
+        return
+    # The rotation into value[0:9] and the point into value[12:15], then moved into place
+    # back to front (every entry moves to an index at least its own).
+    _sample_part(row, 1 + _PART_ROW, t, value, 0, rate, 3, accel)
+    _sample_part(row, 1, t, value, 12, rate, 0, accel)
+    p0, p1, p2 = value[12], value[13], value[14]
+    for k in range(2, -1, -1):
+        for j in range(2, -1, -1):
+            value[4 * k + j] = value[3 * k + j]
+    value[3], value[7], value[11] = p0, p1, p2
+    value[12], value[13], value[14], value[15] = 0.0, 0.0, 0.0, 1.0
+
+
+@inline
+def curve_sizes(row):
+    """``(value entries, rate entries)`` of a sample of the curve ``row``: what the kind writes."""
     kind = int(row[0])
     if kind == SCALAR:
-        value[0], rate[0], accel[0] = sample_scalar(row, 1, t)
-    elif kind == HARMONIC:
-        # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
-        for k in range(3):
-            value[k], rate[k], accel[k] = sample_scalar(row, 1 + 5 * k, t)
-    elif kind == SPHERICAL:
-        # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
-        th, th_d, th_dd = sample_scalar(row, 1, t)
-        ph, ph_d, ph_dd = sample_scalar(row, 6, t)
-        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
-        a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
-        _rotate(row, 11, st * cp, st * sp, ct, value, 0)
-        _rotate(row, 11, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate, 0)
-        _rotate(
-            row,
-            11,
-            -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
-            -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
-            -ct * c - st * th_dd,
-            accel,
-            0,
-        )
-    else:
-        # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
-        th, th_d, th_dd = sample_scalar(row, 1, t)
-        s, c1 = math.sin(th), 1.0 - math.cos(th)
-        for k in range(9):
-            value[k] = row[6 + k] + s * row[15 + k] + c1 * row[24 + k]
-        for k in range(3):
-            rate[k] = th_d * row[33 + k]
-            accel[k] = th_dd * row[33 + k]
+        return 1, 1
+    if kind == ROTATION:
+        return 9, 3
+    if kind == POSE:
+        return 16, 6
+    return 3, 3
 
 
 @jit
@@ -371,7 +489,7 @@ def _constraint(system, x, region, t, p, value, rate, accel):
         return np.inf
     sample_curve(region[:CURVE_ROW], t, value, rate, accel)
     b = sample_scalar(region, CURVE_ROW + 1, t)[0]
-    return region[_SIGN] * (b - psi_of(system, x, value, p))
+    return region[_SIGN] * (b - region_psi_of(system, int(region[_KIND]), x, value, p))
 
 
 @jit
@@ -422,12 +540,15 @@ def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, s
 
 
 @jit
-def _write_point(row, at, value, rate, nc, nv):
-    """A moving point's value (nc entries) and rate (nv) into ``row`` from ``at``; the next index."""
+def _write_point(row, at, value, rate, sizes, nc, nv):
+    """A moving point's value and rate (``sizes``: the entries its curve kind has) into ``row``
+    from ``at``, each zero-padded to the nc and nv entries of the system's own configuration and
+    velocity (a position centre of a rigid body has fewer); the next index."""
+    n_value, n_rate = sizes
     for j in range(nc):
-        row[at + j] = value[j]
+        row[at + j] = value[j] if j < n_value else 0.0
     for j in range(nv):
-        row[at + nc + j] = rate[j]
+        row[at + nc + j] = rate[j] if j < n_rate else 0.0
     return at + nc + nv
 
 
@@ -436,8 +557,9 @@ def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tr
     """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
     unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
 
-    Layout: x, the reference's value and rate, Ψ, e_q, e_v, per region slot c, ċ, b, ḃ, s, the
-    active flag and g (all zero in an unused slot), then t / horizon.  ``nv`` velocities and ``m``
+    Layout: x, the reference's value and rate, Ψ, e_q, e_v, per region slot c, ċ (zero-padded to
+    the configuration's and velocity's sizes), b, ḃ, s, the active flag and g (all zero in an
+    unused slot), then t / horizon.  ``nv`` velocities and ``m``
     inputs; the configuration has nx − nv entries, as do the curve values."""
     nx = X.shape[1]
     nc = nx - nv
@@ -453,7 +575,7 @@ def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tr
             row[at] = x[j]
             at += 1
         sample_curve(references[i], t, value, rate, accel)
-        at = _write_point(row, at, value, rate, nc, nv)
+        at = _write_point(row, at, value, rate, curve_sizes(references[i]), nc, nv)
         errors_of(system, x, value, rate, accel, p, out)
         row[at] = out[0]
         at += 1
@@ -476,7 +598,7 @@ def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tr
             g_k = _constraint(system, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
             b, b_rate, _ = sample_scalar(region, CURVE_ROW + 1, t)
             g[i, k] = g_k
-            at = _write_point(row, at, value, rate, nc, nv)
+            at = _write_point(row, at, value, rate, curve_sizes(region), nc, nv)
             row[at], row[at + 1], row[at + 2], row[at + 3], row[at + 4] = b, b_rate, region[_SIGN], 1.0, g_k
             at += 5
         row[at] = t / horizon[i]

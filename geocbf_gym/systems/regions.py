@@ -4,6 +4,11 @@
 centre c safe; ``s = −1`` (``keep_out=True``) makes the outside safe.  The centre is any
 :class:`~geocbf_gym.systems.curves.MovingPoint` on the system's manifold and the radius a
 :class:`~geocbf_gym.systems.curves.ScalarCurve`, both with exact derivatives.
+
+``error`` is the region's error kind (``ManifoldSystem.error_kind``): 0, the default, measures
+Ψ with the system's own configuration error (the centre is a configuration); a system with
+several configuration errors offers more (a rigid body's position, centre a point of R³, and
+its attitude, centre a rotation).
 """
 
 from __future__ import annotations
@@ -25,6 +30,12 @@ class SafetyRegion:
     centre: MovingPoint
     radius: ScalarCurve
     keep_out: bool = False
+    error: int = 0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.error, (int, np.integer)) and not isinstance(self.error, bool) and self.error >= 0):
+            raise ValueError(f"SafetyRegion.error must be a non-negative integer error kind, got {self.error!r}")
+        object.__setattr__(self, "error", int(self.error))
 
     @property
     def sign(self) -> float:
@@ -33,13 +44,13 @@ class SafetyRegion:
 
     def g(self, system, q: np.ndarray, t: float) -> np.ndarray:
         """The constraint value at time ``t`` and configuration ``q``; negative means unsafe."""
-        return self.sign * (self.radius.sample(t).value - system.psi(q, self.centre.sample(t).value))
+        return self.sign * (self.radius.sample(t).value - system.psi(q, self.centre.sample(t).value, self.error))
 
     @property
     def row(self) -> np.ndarray:
         """The region as the kernels read it (``systems/kernels.py``): centre row, radius row,
-        sign, active flag 1."""
-        return np.concatenate((self.centre.row, self.radius.row, [self.sign, 1.0]))
+        sign, active flag 1, error kind."""
+        return np.concatenate((self.centre.row, self.radius.row, [self.sign, 1.0, float(self.error)]))
 
 
 def region_rows(regions, slots: int) -> np.ndarray:

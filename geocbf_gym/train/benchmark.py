@@ -46,7 +46,6 @@ import geocbf_gym
 from geocbf_gym.control import qp
 from geocbf_gym.control.qp import QPBatch, solve_batch
 from geocbf_gym.control.qp.exact import batch_arrays, solve_many
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import RigidBodyPendulum, SphericalPendulum
 from geocbf_gym.train.rollout import rollout
@@ -100,7 +99,7 @@ def record_instances(steps: int) -> list[qp.QPProblem]:
     qp.problem_hooks.append(recording)
     try:
         for env_id in geocbf_gym.ENV_IDS:
-            for scenario in SCENARIO_NAMES:
+            for scenario in geocbf_gym.scenario_names(env_id):
                 for policy in POLICIES:
                     env = CBFShield(gym.make(env_id, scenario=scenario))
                     rollout(env, hostile_policy(policy, 1), 1, max_steps=steps)
@@ -305,7 +304,7 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
     ]
     worst_env, worst_vector = 0.0, 0.0
     for env_id in geocbf_gym.ENV_IDS:
-        for scenario in SCENARIO_NAMES:
+        for scenario in geocbf_gym.scenario_names(env_id):
             t = time_env(env_id, sizes.env_steps, scenario=scenario)
             worst_env = max(worst_env, t / pendulum)
             env_lines.append(f"| {env_id} | {scenario} | {t * 1e6:.1f} | {t / pendulum:.2f} |")
@@ -317,7 +316,7 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
                 f"| {t0 * 1e6:.2f} | {t0 / pendulum:.3f} |"
             )
     shield_lines = [
-        "Seeded random proposals, paper-moving and random scenarios.",
+        "Seeded random proposals, paper-moving (the free flyer: inspection) and random scenarios.",
         "",
         "| env | scenario | single env: unshielded µs | shielded µs | ratio "
         f"| vector env (N = {sizes.vector_envs}): unshielded µs/sub-env | shielded | ratio |",
@@ -325,7 +324,7 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
     ]
     worst_shield = worst_vector_shield = 0.0
     for env_id in geocbf_gym.ENV_IDS:
-        for scenario in ("paper-moving", "random"):
+        for scenario in geocbf_gym.scenario_names(env_id)[-2:]:  # the moving named one, random
             plain = time_env(env_id, sizes.env_steps // 4, scenario=scenario)
             shielded = time_env(env_id, sizes.env_steps // 4, shielded=True, scenario=scenario)
             vplain = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)

@@ -1,8 +1,9 @@
-"""A short tour of the environments: one episode per env × paper scenario, a table and frames.
+"""A short tour of the environments: one episode per env × scenario, a table and frames.
 
 Each episode runs a fixed, seeded random policy (no controller: the shield and baselines come
 with ``control/``), records min g over all substeps, violations and the episode return, and
-saves a rendered frame of each env's paper-moving episode at t = 4 s to ``<output>/frames/``
+saves a rendered frame of each env's moving named episode (paper-moving; the free flyer's
+inspection) at t = 4 s to ``<output>/frames/``
 (later the random walk of the policy fills the picture).
 """
 
@@ -14,9 +15,6 @@ import gymnasium as gym
 
 import geocbf_gym
 from geocbf_gym.train.rollout import Episode, rollout
-
-SCENARIOS = ("paper-static", "paper-moving", "random")
-
 
 FRAME_TIME = 4.0  # seconds into the episode at which the frame is taken
 
@@ -41,9 +39,9 @@ def main(output: Path, seed: int = 0, progress=None) -> str:
         "| env | scenario | steps | min g (all substeps) | violating steps | return |",
         "|---|---|---|---|---|---|",
     ]
-    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in SCENARIOS]
+    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in geocbf_gym.scenario_names(env_id)]
     for env_id, scenario in progress(cases) if progress else cases:
-        render = scenario == "paper-moving"
+        render = scenario == geocbf_gym.scenario_names(env_id)[-2]
         episode = run_episode(env_id, scenario, seed, render=render)
         rows.append(
             f"| {env_id} | {scenario} | {episode.steps} | {episode.g_min:+.3f} | {episode.violations} "
@@ -58,7 +56,7 @@ def main(output: Path, seed: int = 0, progress=None) -> str:
     intro = (
         "# Environment tour\n\nOne episode per env and scenario under a seeded random policy "
         f"(uniform actions scaled by 0.3, seed {seed}); no safety filter, so violations are expected.\n"
-        f"Frames: each paper-moving episode at t = {FRAME_TIME:g} s, in `frames/`.\n\n"
+        f"Frames: each paper-moving (inspection) episode at t = {FRAME_TIME:g} s, in `frames/`.\n\n"
     )
     (output / "demo.md").write_text(intro + table + "\n")
     return table

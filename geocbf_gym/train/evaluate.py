@@ -13,7 +13,8 @@ The baselines are the geometric CLF-tracking controller alone (**CLF min-norm**)
 action projected by the shield (**CLF min-norm + shield**).
 
 Every approach runs the same episodes: held-out seeds of the random scenario (from
-``EVAL_SEED_OFFSET`` on; training never draws them) and the two paper scenarios.  Per approach:
+``EVAL_SEED_OFFSET`` on; training never draws them) and the named scenarios (the paper's two;
+the free flyer's inspection).  Per approach:
 violating steps (any g_i < 0 at any substep), episode return, mean tracking error Ψ(q, q_d),
 intervention rate and infeasible QPs.  The spread that matters for a learner is the one over
 training seeds, so an agent's figure is the mean over its seeds of each seed's mean over the
@@ -122,13 +123,14 @@ def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
     return approaches
 
 
-def _episode_runs(episodes: int) -> list[tuple[str, int]]:
-    return [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [("paper-static", 0), ("paper-moving", 0)]
+def _episode_runs(env_id: str, episodes: int) -> list[tuple[str, int]]:
+    named = geocbf_gym.scenario_names(env_id)[:-1]  # the paper's two; the free flyer's inspection
+    return [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [(name, 0) for name in named]
 
 
 def evaluate_system(env_id: str, approaches: list[Approach], episodes: int, progress=None) -> dict:
     """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
-    (seed 0), over ``episodes`` held-out random scenarios and each paper scenario."""
+    (seed 0), over ``episodes`` held-out random scenarios and each named scenario."""
     from geocbf_gym.train.rl import agent_policy
 
     actors = [
@@ -139,7 +141,7 @@ def evaluate_system(env_id: str, approaches: list[Approach], episodes: int, prog
     actors += [("CLF min-norm", 0, _clf_actor(), False), (BASELINE, 0, _clf_actor(), True)]
     results: dict = {}
     for label, seed, act, shielded in actors:
-        runs = _episode_runs(episodes)
+        runs = _episode_runs(env_id, episodes)
         name = f"{env_id.split('/')[1]} {label} s{seed}"
         for scenario, episode_seed in progress(runs, desc=name) if progress else runs:
             result = run_episode(env_id, scenario, episode_seed, act, shielded)
@@ -328,17 +330,18 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> s
         learning_curves(approaches, system, output / f"{system}-learning-curves.png")
         shown = next((a for a in approaches if a.shielded), approaches[0])
         run = next(iter(shown.runs.values()))
-        frame = run_episode(env_id, "paper-moving", 0, agent_policy(run), shown.shielded, frame_at=10.0).frame
+        shown_scenario = geocbf_gym.scenario_names(env_id)[-2]  # paper-moving; inspection
+        frame = run_episode(env_id, shown_scenario, 0, agent_policy(run), shown.shielded, frame_at=10.0).frame
         import matplotlib.image
 
         matplotlib.image.imsave(output / f"{system}-agent.png", frame)
         sections.append(
             f"## {system}\n\nTraining (scenario `random`):\n\n{training_table(approaches)}\n\n"
             f"Evaluation ({episodes} held-out random scenarios per seed, seeds {EVAL_SEED_OFFSET}–"
-            f"{EVAL_SEED_OFFSET + episodes - 1}, and the paper scenarios):\n\n{results_table(results)}\n\n"
+            f"{EVAL_SEED_OFFSET + episodes - 1}, and the named scenarios):\n\n{results_table(results)}\n\n"
             f"{_comparison_text(results)}\n\n"
             f"![learning curves]({system}-learning-curves.png)\n\n"
-            f"![{shown.label}, seed {next(iter(shown.runs))}, paper-moving at t = 10 s]({system}-agent.png)\n"
+            f"![{shown.label}, seed {next(iter(shown.runs))}, {shown_scenario} at t = 10 s]({system}-agent.png)\n"
         )
     text = "# RL agents\n\n" + __doc__.split("\n\n", 1)[1] + "\n" + "\n".join(sections)
     (output / "README.md").write_text(text)

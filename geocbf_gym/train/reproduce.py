@@ -1,13 +1,15 @@
-"""Reproduction of the paper's six scenarios with its three controllers (docs/theory/scenarios.md).
+"""Reproduction of the paper's six scenarios with its three controllers (docs/theory/scenarios.md),
+and of the free flyer's inspection scenario (docs/envs/free-flyer.md).
 
-For every env × paper scenario, the geometric CLF min-norm controller, the geometric PD
+For every env × named scenario, the geometric CLF min-norm controller, the geometric PD
 controller and the CBF-CLF-QP (eq. 20) run in the env itself (control period 20 ms, the env's
 RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
 
 * ``<system>-<scenario>-constraints.png`` — g_i(t) of each controller, with the intervals where
   the reference itself is unsafe (g_i(t, q_d(t)) < 0) shaded, and V(t);
 * ``<system>-<scenario>-trajectory.png`` — the paths (R³: in space with the spheres; S²: on the
-  sphere with the cones; SO(3): the body axes on the unit sphere, one panel per controller);
+  sphere with the cones; SO(3): the body axes on the unit sphere, one panel per controller;
+  SE(3): in space with the balls, the body axes along the path and the sun cone);
 * ``README.md`` — the table: min g_i over all substeps, final tracking error Ψ(T), max |u|,
   infeasible QPs and the median QP solve time, next to the min g an independent implementation
   found (docs/theory/paper.md).
@@ -24,7 +26,6 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_rows
-from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 from geocbf_gym.train.rollout import rollout
 
 CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
@@ -42,14 +43,14 @@ class Trace:
     g_reference: np.ndarray  # (n+1, k) the constraints evaluated on the reference q_d(t)
     V: np.ndarray  # (n+1,) the CLF of eq. 4 with the scenario's gains
     psi: np.ndarray  # (n+1,) tracking error Ψ(q, q_d)
-    u: np.ndarray  # (n, 3) applied input
+    u: np.ndarray  # (n, m) applied input
     configurations: np.ndarray  # (n+1, ...) q or R
     infeasible: int = 0
     solve_seconds: list[float] = field(default_factory=list)
 
 
 def simulate(env_id: str, scenario: str, controller: str) -> Trace:
-    """One closed-loop episode of ``controller`` in the paper scenario (seed 0), traced."""
+    """One closed-loop episode of ``controller`` in the named scenario (seed 0), traced."""
     env = gym.make(env_id, scenario=scenario)
     model = env.unwrapped
     policy = CONTROLLERS[controller]()
@@ -168,7 +169,7 @@ def trajectory_figure(env_id: str, scenario: str, traces: list[Trace], title: st
 
 # ----------------------------------------------------------------------------- report
 def main(output: Path, progress=None) -> str:
-    """Run the six scenarios, write ``output/README.md`` and the figures; return the summary table."""
+    """Run the named scenarios, write ``output/README.md`` and the figures; return the summary table."""
     output.mkdir(parents=True, exist_ok=True)
     rows = [
         "| scenario | controller | min g_i over all substeps | final Ψ | max \\|u\\| | infeasible QPs "
@@ -176,7 +177,7 @@ def main(output: Path, progress=None) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     checks = []
-    cases = [(env_id, scenario) for env_id in geocbf_gym.ENV_IDS for scenario in PAPER_SCENARIOS]
+    cases = [(env_id, name) for env_id in geocbf_gym.ENV_IDS for name in geocbf_gym.scenario_names(env_id)[:-1]]
     for env_id, scenario in progress(cases) if progress else cases:
         start = time.perf_counter()
         traces = [simulate(env_id, scenario, name) for name in CONTROLLERS]
@@ -209,10 +210,11 @@ def main(output: Path, progress=None) -> str:
             *checks,
         ]
     )
-    text = f"""# The paper's six scenarios
+    text = f"""# The paper's six scenarios, and the free flyer's inspection
 
-`geocbf reproduce` — Wu & Sreenath's scenarios (docs/theory/scenarios.md) in the geocbf envs: control period
-20 ms (zero-order hold), RK4 substeps, the scenario's input limit and gains.
+`geocbf reproduce` — Wu & Sreenath's scenarios (docs/theory/scenarios.md) in the geocbf envs, and the
+free flyer's inspection scenario on SE(3) (docs/envs/free-flyer.md): control period 20 ms
+(zero-order hold), RK4 substeps, the scenario's input limit and gains.
 Controllers: geometric CLF min-norm, geometric PD, and the CBF-CLF-QP of eq. 20 (u_ff proposed,
 CLF row soft, CBF rows hard, input bounds).  Expected: both baselines violate
 wherever the reference is unsafe; the CBF-CLF-QP never does, is never infeasible, and tracks

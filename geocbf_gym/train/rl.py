@@ -68,7 +68,8 @@ class TrainConfig:
     env_id: str = "geocbf/SphericalPendulum-v0"
     """Gymnasium id of the env (one of ``geocbf_gym.ENV_IDS``)."""
     scenario: str = "random"
-    """Scenario name: "random" (a new draw every episode), "paper-static" or "paper-moving"."""
+    """Scenario name: "random" (a new draw every episode), or a named one ("paper-static",
+    "paper-moving"; the free flyer's "inspection")."""
     algorithm: str = "ppo"
     """"ppo" or "sac" (stable-baselines3), or "ppo-lagrangian" (PPO with a learned multiplier on
     the episode cost, the constrained-RL baseline; ``train/lagrangian.py``)."""
@@ -106,12 +107,11 @@ class TrainConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad field; called before anything is written."""
-        from geocbf_gym.envs.scenarios import SCENARIO_NAMES
-
         if self.env_id not in geocbf_gym.ENV_IDS:
             raise ValueError(f"env_id must be one of {geocbf_gym.ENV_IDS}, got {self.env_id!r}")
-        if self.scenario not in SCENARIO_NAMES:
-            raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {self.scenario!r}")
+        names = geocbf_gym.scenario_names(self.env_id)
+        if self.scenario not in names:
+            raise ValueError(f"scenario must be one of {names}, got {self.scenario!r}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
         if self.vectorization not in VECTORIZATIONS:

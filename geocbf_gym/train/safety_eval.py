@@ -54,9 +54,10 @@ def run_episode(
         env.close()
 
 
-def scenario_runs(random_seeds: int) -> list[tuple[str, int]]:
-    """The paper's two scenarios and ``random_seeds`` random ones: (scenario, seed) pairs."""
-    return [("paper-static", 0), ("paper-moving", 0)] + [("random", seed) for seed in range(random_seeds)]
+def scenario_runs(random_seeds: int, env_id: str = geocbf_gym.PAPER_ENV_IDS[0]) -> list[tuple[str, int]]:
+    """The env's named scenarios and ``random_seeds`` random ones: (scenario, seed) pairs."""
+    named = geocbf_gym.scenario_names(env_id)[:-1]
+    return [(name, 0) for name in named] + [("random", seed) for seed in range(random_seeds)]
 
 
 # ----------------------------------------------------------------------------- report
@@ -77,7 +78,6 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
     """Write ``output/README.md``: hostile policies with and without the shield, and min g
     against the control period."""
     output.mkdir(parents=True, exist_ok=True)
-    runs = scenario_runs(random_seeds)
     rows = [
         "| env | policy | episodes | shielded: violating steps | shielded: min g | intervention rate "
         "| infeasible QPs | unshielded: violating episodes | unshielded: min g |",
@@ -85,6 +85,7 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
     ]
     cases = [(env_id, policy) for env_id in geocbf_gym.ENV_IDS for policy in POLICIES]
     for env_id, policy in progress(cases) if progress else cases:
+        runs = scenario_runs(random_seeds, env_id)
         shielded = _aggregate([run_episode(env_id, sc, seed, policy, True) for sc, seed in runs])
         unshielded = _aggregate([run_episode(env_id, sc, seed, policy, False) for sc, seed in runs])
         rows.append(
@@ -96,10 +97,10 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
         "| env | control period (ms) | accepted | policy | episodes | violating steps | min g | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    period_runs = scenario_runs(period_seeds)
     cases = [(env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES]
     for env_id, period, policy in progress(cases) if progress else cases:
         accepted = period <= MAX_CONTROL_PERIOD
+        period_runs = scenario_runs(period_seeds, env_id)
         agg = _aggregate(
             [
                 run_episode(env_id, sc, seed, policy, True, beyond_limit=not accepted, control_period=period)
@@ -118,11 +119,12 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
 
     text = f"""# The shield against hostile policies
 
-`geocbf safety` — every env, its two paper scenarios and {random_seeds} random scenarios
-(seeds 0–{random_seeds - 1}), full episodes, control period 20 ms.  Policies: `random` (seeded
-uniform actions) and `adversarial` (full force toward the region of least g, a = −sign(φ0)).
-A violation is g_i < 0 at any physics substep.  Shield defaults: margin {margins},
-kinetic-energy cap {energy_limits}, linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
+`geocbf safety` — every env, its named scenarios (the paper's two; the free flyer's
+inspection) and {random_seeds} random scenarios (seeds 0–{random_seeds - 1}), full episodes,
+control period 20 ms.  Policies: `random` (seeded uniform actions) and `adversarial` (full force
+toward the region of least g, a = −sign(φ0)).  A violation is g_i < 0 at any physics substep.
+Shield defaults: margin {margins}, energy cap {energy_limits} (on ½vᵀMv; the free flyer's on
+½vᵀWv, which caps speed and spin apart), linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
 (how they achieve sampled-data safety: `geocbf_gym/shields/cbf_shield.py`).
 
 {chr(10).join(rows)}
@@ -130,7 +132,7 @@ kinetic-energy cap {energy_limits}, linear class-K rate κ = {DEFAULT_LINEAR_RAT
 ## Violations and min g against the control period
 
 The shield accepts control periods up to `MAX_CONTROL_PERIOD` = {MAX_CONTROL_PERIOD * 1e3:g} ms and
-refuses longer ones at construction.  Both policies, shielded with the same defaults, on the paper
+refuses longer ones at construction.  Both policies, shielded with the same defaults, on the named
 scenarios and {period_seeds} random ones (seeds 0–{period_seeds - 1}); the rows marked *refused*
 were measured with the limit lifted, to show why it is there:
 

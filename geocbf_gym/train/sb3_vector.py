@@ -170,7 +170,9 @@ class VecSafetyStatistics(VecEnvWrapper):
                 self._interventions[i] += shield["intervened"]
                 self._infeasible[i] += not shield["feasible"]
                 if self.intervention_penalty:
-                    reward[i] -= self.intervention_penalty * (shield["correction"] / self._limits[i]) ** 2
+                    # |(u_safe − u_proposed)/ū|², input by input (ū one number, or one per input).
+                    relative = (shield["u_safe"] - shield["u_proposed"]) / self._limits[i]
+                    reward[i] -= self.intervention_penalty * float(np.dot(relative, relative))
             if dones[i]:
                 info.update(
                     episode_cost=int(self._cost[i]),
