@@ -1,6 +1,6 @@
 """The free flyer on SE(3) (geocbf/FreeFlyer-v0): the fourth system, built from the generic core.
 
-Independent numpy statements of its formulas (docs: the free flyer) are the oracle: the pose,
+Independent numpy statements of its formulas (docs/theory/systems.md: the free flyer) are the oracle: the pose,
 position and attitude errors, the CBF rows ġ, φ0, φ1 of a position and an attitude region and
 the CLF V = V_p + V_R with separate position and attitude gains, all compared with the
 library's kernels and with finite differences along trajectories driven by random inputs.
@@ -75,7 +75,7 @@ def _attitude_terms(R, W, R_c, W_c, W_c_dot):
 
 
 def oracle_barrier(q, v, region: SafetyRegion, t, gamma):
-    """(g, ġ, φ0, φ1) of a position or attitude region, the closed forms of docs: the free flyer."""
+    """(g, ġ, φ0, φ1) of a position or attitude region, the closed forms of docs/theory/systems.md, the free flyer."""
     R, p, vel, W = _split(q, v)
     s = region.sign
     b, b_d, b_dd = scalar_curve(region.radius, t)
@@ -345,7 +345,7 @@ def test_vector_env_and_vector_shield_equal_single_envs_bit_for_bit():
 
 
 def test_the_inspection_scenario_reproduces_the_expected_outcome():
-    # docs: the free flyer.  Both baselines violate the target, debris and sun regions (min g
+    # docs/theory/systems.md, the free flyer.  Both baselines violate the target, debris and sun regions (min g
     # about −0.38 / −0.07 / −0.05); the CBF-CLF-QP never does and never has an infeasible QP.
     outcome = {}
     for name, policy in (("min-norm", CLFMinNorm()), ("PD", GeometricPD()), ("QP", CBFCLFQP())):

@@ -40,17 +40,45 @@ def observation_rows(env) -> list[tuple[str, str, str]]:
         at += size
 
     q_bounds = "±∞" if system.configuration_bound is None else f"±{system.configuration_bound:g}"
-    matrix = len(system.configuration_shape) == 2  # a rotation, written row-major
-    add(nq, "configuration R, row-major" if matrix else "configuration q", q_bounds)
-    add(nv, "velocity v (the body rate Ω)" if matrix else "velocity v = q̇", "±∞")
-    add(nq, "reference R_d(t), row-major" if matrix else "reference q_d(t)", q_bounds)
-    add(nv, "reference body rate Ω_d" if matrix else "reference rate q̇_d", "±∞")
+    # How each slot is written: for a point, a rotation or a pose of SE(3).
+    kind = {(3,): "point", (3, 3): "rotation", (4, 4): "pose"}[system.configuration_shape]
+    texts = {
+        "point": (
+            "configuration q",
+            "velocity v = q̇",
+            "reference q_d(t)",
+            "reference rate q̇_d",
+            "centre c(t)",
+            "centre rate ċ",
+        ),
+        "rotation": (
+            "configuration R, row-major",
+            "velocity v (the body rate Ω)",
+            "reference R_d(t), row-major",
+            "reference body rate Ω_d",
+            "centre R_c(t), row-major",
+            "centre body rate Ω_c",
+        ),
+        "pose": (
+            "configuration: the pose [[R, p], [0, 1]], row-major",
+            "velocity (v, Ω): v inertial, Ω body",
+            "reference pose at t, row-major",
+            "reference rate (ṗ_d, Ω_d)",
+            "centre: a point (3 entries) or a rotation (9), zero-padded",
+            "centre rate (3 entries), zero-padded",
+        ),
+    }[kind]
+    q_text, v_text, reference_text, reference_rate_text, centre_text, centre_rate_text = texts
+    add(nq, q_text, q_bounds)
+    add(nv, v_text, "±∞")
+    add(nq, reference_text, q_bounds)
+    add(nv, reference_rate_text, "±∞")
     add(1, "tracking error Ψ(q, q_d)", "[0, ∞)")
     add(nv, "position error e_q", "±∞")
     add(nv, "velocity error e_v", "±∞")
     for slot in range(env.max_regions):
-        add(nq, f"region {slot}: centre R_c(t), row-major" if matrix else f"region {slot}: centre c(t)", q_bounds)
-        add(nv, f"region {slot}: centre body rate Ω_c" if matrix else f"region {slot}: centre rate ċ", "±∞")
+        add(nq, f"region {slot}: {centre_text}", q_bounds)
+        add(nv, f"region {slot}: {centre_rate_text}", "±∞")
         add(1, f"region {slot}: b(t)", "±∞")
         add(1, f"region {slot}: ḃ(t)", "±∞")
         add(1, f"region {slot}: side s (+1 keep-in, −1 keep-out)", "[−1, 1]")
@@ -77,8 +105,14 @@ def page(env_id: str) -> str:
     )
     family = importlib.import_module(env.scenario_family.random_parts.__module__)
     scenarios = _links(inspect.cleandoc(family.__doc__).split("\n", 1)[1].strip())
+    named = env.scenario_family.names[:-1]
+    origin = (
+        "`paper-static` and `paper-moving` are the paper's"
+        if named == ("paper-static", "paper-moving")
+        else " and ".join(f"`{name}`" for name in named) + " is this env's own"
+    )
     scenarios = (
-        "## Scenarios\n\n`paper-static` and `paper-moving` are the paper's "
+        f"## Scenarios\n\n{origin} "
         "([theory: scenarios](../theory/scenarios.md)); `random` draws a new scenario at every reset.  "
         + scenarios
         + "\n\nEvery random draw is strictly safe at the start and safely controllable within the input "
@@ -93,7 +127,7 @@ def page(env_id: str) -> str:
         out.append("## " + section.lstrip("# ") + (slots if heading == "Observation Space" else ""))
     picture = (
         f"![A shielded and an unshielded episode](../_static/envs/{name}.gif)\n\n"
-        "*The paper-moving scenario under the adversarial policy (full force toward the nearest boundary), "
+        f"*The {named[-1]} scenario under the adversarial policy (full force toward the nearest boundary), "
         "through `CBFShield` (left) and without it (right), from the same seed; "
         "written by `docs/_scripts/episode_gifs.py`.*\n\n"
     )

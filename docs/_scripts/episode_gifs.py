@@ -1,6 +1,6 @@
 """Animated pictures for the env pages: a shielded episode next to the same episode unshielded.
 
-For every env, the paper-moving scenario is run twice from the same seed under the adversarial
+For every env, its moving named scenario (paper-moving; the free flyer's inspection) is run twice from the same seed under the adversarial
 policy (full force toward the region of least g): once through ``CBFShield``, once without it.
 Every ``STRIDE``-th control step of both runs is drawn side by side, and the frames are written
 as ``docs/_static/envs/<Env>.gif``::
@@ -30,7 +30,7 @@ SIZE = 320  # pixels per panel
 
 def frames(env_id: str, shielded: bool) -> list[Image.Image]:
     """The frames of one run, each labelled with the run's kind and its violations so far."""
-    env = gym.make(env_id, scenario="paper-moving", render_mode="rgb_array")
+    env = gym.make(env_id, scenario=geocbf_gym.scenario_names(env_id)[-2], render_mode="rgb_array")
     if shielded:
         env = CBFShield(env)
     env.reset(seed=0)

@@ -456,7 +456,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(
                 f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
             )
-        largest_input = np.broadcast_to(self.scenario_action_limit, (self.system.input_dim,))
+        largest_input = np.full(self.system.input_dim, 1.0) * self.scenario_action_limit
         try:
             self.system.substeps_for(self.system.flatten_state(q, v), largest_input, self.control_period, 1)
         except IntegrationError as exc:

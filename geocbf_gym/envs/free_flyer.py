@@ -13,7 +13,7 @@ from geocbf_gym.systems.free_flyer import ATTITUDE, POSITION, FreeFlyer
 __all__ = ["FreeFlyerEnv", "FreeFlyerVectorEnv"]
 
 _AXES_ALONG_PATH = 8  # body frames drawn along a path
-_AXIS_LENGTH = 0.35  # m
+_AXIS_LENGTH = 0.6  # m
 
 
 class PoseView(SceneView):
@@ -83,7 +83,7 @@ class PoseView(SceneView):
     def _cone(self, ax, apex, region) -> None:
         direction = region.centre.sample(self._time).value[:, 0]  # R_c e_x
         angle = cap_angle(region.radius.sample(self._time).value)
-        length = 0.8
+        length = 1.5
         helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         e1 = np.cross(direction, helper)
         e1 /= np.linalg.norm(e1)
@@ -104,7 +104,7 @@ class FreeFlyerEnv(ManifoldSafetyEnv):
     ## Description
 
     A rigid body (m = 2.5 kg, J = diag(0.1, 0.2, 0.5)) flies freely under a body-frame force
-    and a body torque: ṗ = v, m v̇ = R f, Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (docs/envs/free-flyer.md).
+    and a body torque: ṗ = v, m v̇ = R f, Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (docs/envs/FreeFlyer.md).
     It should track a reference pose (p_d(t), R_d(t)) while keeping position constraints
     g = s (b − |p − c(t)|²) ≥ 0 (a target to stay clear of, a keep-in ball, moving debris) and
     attitude constraints g = s (b − ½ tr(I − R_c(t)ᵀR)) ≥ 0 (a sensor that must not face the sun).

@@ -1,4 +1,4 @@
-"""Free-flying rigid body on SE(3) (docs: the free flyer).
+"""Free-flying rigid body on SE(3) (docs/theory/systems.md: the free flyer).
 
 Configuration the pose ``q = [[R, p], [0, 1]]`` (a 4×4 matrix: attitude R ∈ SO(3), position
 p ∈ R³), velocity ``(v, Ω)`` with v = ṗ inertial and Ω the body rate, input ``u = (f, τ)`` with
@@ -17,7 +17,7 @@ interface of ``systems/kernels.py`` in these coordinates:
   rate (ċ, Ω_c)): Ψ = |p − c|² + κ·½ tr(I − R_cᵀR), e_q = (2(p − c), κ e_R), e_v = (v − ċ, e_Ω).
   The attitude weight κ = 0.4 makes the one CLF of the generic construction, with the point
   mass's weights (½α, ½ε), exactly the sum of the R³ CLF with (α, ε) and the SO(3) CLF with
-  (½κα, ½κε) = (2, 0.2) at α = 10, ε = 1 (docs: the free flyer);
+  (½κα, ½κε) = (2, 0.2) at α = 10, ε = 1 (docs/theory/systems.md: the free flyer);
 * **kind 1, position** (centre a point c of R³): Ψ = |p − c|², e_q = (2(p − c), 0);
 * **kind 2, attitude** (centre a rotation R_c): Ψ = ½ tr(I − R_cᵀR), e_q = (0, e_R).
 

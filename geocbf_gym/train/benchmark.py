@@ -47,7 +47,7 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.qp import QPBatch, solve_batch
 from geocbf_gym.control.qp.exact import batch_arrays, solve_many
 from geocbf_gym.shields import CBFShield, VectorCBFShield
-from geocbf_gym.systems import RigidBodyPendulum, SphericalPendulum
+from geocbf_gym.systems import FreeFlyer, RigidBodyPendulum, SphericalPendulum
 from geocbf_gym.train.rollout import rollout
 from geocbf_gym.train.safety_eval import POLICIES, hostile_policy
 
@@ -210,7 +210,7 @@ def _stacked(problems: list[qp.QPProblem], H=None, slack_weight: float = 100.0, 
         u_proposed=np.array([p.u_proposed for p in problems]),
         cbf_a=cbf_a,
         cbf_b=cbf_b,
-        limit=np.array([p.limit for p in problems]),
+        limit=np.array([np.broadcast_to(p.limit, (m,)) for p in problems]),
         cbf_mask=mask,
         clf_a=np.array([p.clf_a for p in problems]) if use_clf else None,
         clf_b=np.array([p.clf_b for p in problems]) if use_clf else None,
@@ -273,7 +273,8 @@ def time_vector_env(
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
     scale = 0.0 if zero_actions else 1.0
-    actions = [scale * rng.uniform(-1, 1, size=(n, 3)).astype(np.float32) for _ in range(min(steps, 10))]
+    shape = envs.action_space.shape
+    actions = [scale * rng.uniform(-1, 1, size=shape).astype(np.float32) for _ in range(min(steps, 10))]
     for a in actions[:2]:
         envs.step(a)
     results = []
@@ -391,7 +392,7 @@ def drift(system, steps: int, dt: float = 0.01) -> tuple[float, float, float]:
     q, v = system.project(q, 3.0 * rng.normal(size=system.velocity_dim) / np.sqrt(3))  # v tangent at q
     worst = 0.0
     start = time.perf_counter()
-    u = np.array([0.5, -0.3, 0.2])
+    u = np.resize([0.5, -0.3, 0.2], system.input_dim)  # the free flyer: a force and that torque
     for i in range(steps):
         sign = 1.0 if (i // 100) % 2 == 0 else -1.0
         q, v = system.step(q, v, sign * u, dt)
@@ -404,7 +405,7 @@ def drift(system, steps: int, dt: float = 0.01) -> tuple[float, float, float]:
 def drift_section(steps: int) -> tuple[list[str], dict[str, float]]:
     lines = ["| system | steps | final drift | worst drift (every 1000 steps) | seconds |", "|---|---|---|---|---|"]
     worst = 0.0
-    for system in (SphericalPendulum(), RigidBodyPendulum()):
+    for system in (SphericalPendulum(), RigidBodyPendulum(), FreeFlyer()):
         final, worst_i, elapsed = drift(system, steps)
         worst = max(worst, worst_i)
         lines.append(f"| {system.manifold} | {steps:,} | {final:.1e} | {worst_i:.1e} | {elapsed:.0f} |")
@@ -522,12 +523,20 @@ def run(sizes: Sizes, progress=print) -> str:
     numbers: dict[str, float] = {}
     progress("recording QP instances from shielded episodes ...")
     problems = record_instances(sizes.record_steps)
+    # The targets are stated for the paper's 3-input QPs; the free flyer's 6-input ones (one
+    # bound per input) are timed apart, in the same sections.
+    paper = [p for p in problems if len(p.u_proposed) == 3]
+    six = [p for p in problems if len(p.u_proposed) == 6]
     progress("timing one QP: ours, cvxpy + Clarabel, quadprog ...")
-    qp_lines, n = qp_section(problems)
+    qp_lines, n = qp_section(paper)
     numbers |= n
+    qp_six_lines, n = qp_section(six)
+    numbers |= {f"{key}_six_inputs": value for key, value in n.items()}
     progress("timing batched QPs ...")
-    batch_lines, n = batch_section(problems, sizes.batch_sizes)
+    batch_lines, n = batch_section(paper, sizes.batch_sizes)
     numbers |= n
+    batch_six_lines, n = batch_section(six, sizes.batch_sizes)
+    numbers |= {f"{key}_six_inputs": value for key, value in n.items()}
     progress("timing env steps, the shield and the vector envs ...")
     env_lines, shield_lines, vector_lines, n = env_sections(sizes)
     numbers |= n
@@ -553,11 +562,23 @@ def run(sizes: Sizes, progress=print) -> str:
         "",
         "## 1. One QP",
         "",
+        "The paper's three systems (3 inputs):",
+        "",
         *qp_lines,
+        "",
+        "The free flyer (6 inputs, one bound per input: 30 N, 4 N·m):",
+        "",
+        *qp_six_lines,
         "",
         "## 2. Batched QP (qp.solve_batch: the same kernel per instance)",
         "",
+        "The paper's three systems:",
+        "",
         *batch_lines,
+        "",
+        "The free flyer:",
+        "",
+        *batch_six_lines,
         "",
         "## 3. Env step against Pendulum-v1",
         "",

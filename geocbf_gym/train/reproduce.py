@@ -1,5 +1,5 @@
 """Reproduction of the paper's six scenarios with its three controllers (docs/theory/scenarios.md),
-and of the free flyer's inspection scenario (docs/envs/free-flyer.md).
+and of the free flyer's inspection scenario (docs/envs/FreeFlyer.md).
 
 For every env × named scenario, the geometric CLF min-norm controller, the geometric PD
 controller and the CBF-CLF-QP (eq. 20) run in the env itself (control period 20 ms, the env's
@@ -213,7 +213,7 @@ def main(output: Path, progress=None) -> str:
     text = f"""# The paper's six scenarios, and the free flyer's inspection
 
 `geocbf reproduce` — Wu & Sreenath's scenarios (docs/theory/scenarios.md) in the geocbf envs, and the
-free flyer's inspection scenario on SE(3) (docs/envs/free-flyer.md): control period 20 ms
+free flyer's inspection scenario on SE(3) (docs/envs/FreeFlyer.md): control period 20 ms
 (zero-order hold), RK4 substeps, the scenario's input limit and gains.
 Controllers: geometric CLF min-norm, geometric PD, and the CBF-CLF-QP of eq. 20 (u_ff proposed,
 CLF row soft, CBF rows hard, input bounds).  Expected: both baselines violate
