@@ -37,3 +37,15 @@ def test_committed_shielded_agents_do_not_violate_where_the_unshielded_ones_do(e
             assert evaluate.run_episode(env_id, scenario, seed, policy, shielded=True).violations == 0, label
     unshielded = agent_policy(approaches["PPO residual"].runs[0])
     assert evaluate.run_episode(env_id, "paper-static", 0, unshielded, shielded=False).violations > 0
+
+
+def test_the_free_flyers_agents_are_safe_shielded_and_violate_without():
+    # Residual PPO on SE(3), 3 seeds each with and without the shield (make_agents.sh).
+    approaches = {a.label: a for a in evaluate.find_approaches(AGENTS, "FreeFlyer")}
+    assert {label: len(a.runs) for label, a in approaches.items()} == {"PPO residual + shield": 3, "PPO residual": 3}
+    env_id = "geocbf/FreeFlyer-v0"
+    shielded = agent_policy(approaches["PPO residual + shield"].runs[0])
+    for scenario, seed in [("random", evaluate.EVAL_SEED_OFFSET + 50), ("inspection", 0)]:
+        assert evaluate.run_episode(env_id, scenario, seed, shielded, shielded=True).violations == 0
+    unshielded = agent_policy(approaches["PPO residual"].runs[0])
+    assert evaluate.run_episode(env_id, "inspection", 0, unshielded, shielded=False).violations > 0

@@ -56,14 +56,16 @@ def test_every_layer_is_checked():
 
 # One place per system: a system's manifold name is written in its systems file and its
 # scenario file only, and no module branches on a system's name (issue: one compiled core).
-MANIFOLD_NAMES = {"R3", "S2", "SO3"}
+MANIFOLD_NAMES = {"R3", "S2", "SO3", "SE3"}
 SYSTEM_FILES = {
     "systems/point_mass.py",
     "systems/spherical_pendulum.py",
     "systems/pendulum3d.py",
+    "systems/free_flyer.py",
     "envs/scenarios/point_mass_3d.py",
     "envs/scenarios/spherical_pendulum.py",
     "envs/scenarios/pendulum_3d.py",
+    "envs/scenarios/free_flyer.py",
 }
 
 

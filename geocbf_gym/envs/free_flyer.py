@@ -104,7 +104,7 @@ class FreeFlyerEnv(ManifoldSafetyEnv):
     ## Description
 
     A rigid body (m = 2.5 kg, J = diag(0.1, 0.2, 0.5)) flies freely under a body-frame force
-    and a body torque: ṗ = v, m v̇ = R f, Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (docs/envs/FreeFlyer.md).
+    and a body torque: ṗ = v, m v̇ = R f, Ṙ = R hat(Ω), J Ω̇ = JΩ × Ω + τ (docs/theory/systems.md).
     It should track a reference pose (p_d(t), R_d(t)) while keeping position constraints
     g = s (b − |p − c(t)|²) ≥ 0 (a target to stay clear of, a keep-in ball, moving debris) and
     attitude constraints g = s (b − ½ tr(I − R_c(t)ᵀR)) ≥ 0 (a sensor that must not face the sun).
@@ -126,7 +126,7 @@ class FreeFlyerEnv(ManifoldSafetyEnv):
 
     ## Observation Space
 
-    `Box(-inf, inf, (200,), float32)`: the pose (16, the 4×4 matrix row-major), (v, Ω) (6), the
+    `Box(-inf, inf, (166,), float32)`: the pose (16, the 4×4 matrix row-major), (v, Ω) (6), the
     reference pose (16) and its rate (ṗ_d, Ω_d) (6), Ψ, e_q, e_v (13), then for each of 4 region
     slots the centre (16: a position centre's 3 or an attitude centre's 9 entries, zero-padded),
     its rate (6, padded likewise), b_i, ḃ_i, s_i, active, g_i, and t/T (see `envs/base.py`;

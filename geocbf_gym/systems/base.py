@@ -116,9 +116,10 @@ class ErrorKind(NamedTuple):
     applied to b a region's radius) and the measure of ``{q : Ψ(q, c) ≤ b}`` (``measure(b)``),
     for the random draws' checks; ``whole`` the b beyond which that set is the whole factor
     space (2 for an attitude ball: Ψ ≤ 2 everywhere), None if it never is; ``embed(centres)``
-    configurations (..., *configuration_shape) whose part of this kind is the given centres
-    (..., *centre_shape), the rest arbitrary (Ψ of this kind ignores it), so that Ψ between two
-    centres is ``psi(embed(a), b, kind)``; None for kind 0, whose centres are configurations."""
+    configurations (batch axes, then the configuration's shape) whose part of this kind is the
+    given centres (batch axes, then ``centre_shape``), the rest arbitrary (Ψ of this kind ignores
+    it), so that Ψ between two centres is ``psi(embed(a), b, kind)``; None for kind 0, whose
+    centres are configurations."""
 
     name: str
     centre_shape: tuple[int, ...]

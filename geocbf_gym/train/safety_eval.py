@@ -60,6 +60,16 @@ def scenario_runs(random_seeds: int, env_id: str = geocbf_gym.PAPER_ENV_IDS[0]) 
     return [(name, 0) for name in named] + [("random", seed) for seed in range(random_seeds)]
 
 
+def _periods(env_id: str) -> tuple[float, ...]:
+    """The control periods of the period table for ``env_id``: all of :data:`PERIODS` for the
+    paper's 3-input systems; the accepted ones for the 6-input free flyer, whose infeasible QPs
+    (at most steps of a refused period under a hostile policy) each cost the least-violation
+    rule's exact enumeration about a second (3⁶ bound patterns), hours for the table."""
+    if gym.make(env_id).unwrapped.system.input_dim > 3:
+        return tuple(period for period in PERIODS if period <= MAX_CONTROL_PERIOD)
+    return PERIODS
+
+
 # ----------------------------------------------------------------------------- report
 def _aggregate(results: list[Episode]) -> dict:
     steps = sum(r.steps for r in results)
@@ -97,7 +107,9 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
         "| env | control period (ms) | accepted | policy | episodes | violating steps | min g | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    cases = [(env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES]
+    cases = [
+        (env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in _periods(env_id) for policy in POLICIES
+    ]
     for env_id, period, policy in progress(cases) if progress else cases:
         accepted = period <= MAX_CONTROL_PERIOD
         period_runs = scenario_runs(period_seeds, env_id)
@@ -134,7 +146,9 @@ Shield defaults: margin {margins}, energy cap {energy_limits} (on ½vᵀMv; the 
 The shield accepts control periods up to `MAX_CONTROL_PERIOD` = {MAX_CONTROL_PERIOD * 1e3:g} ms and
 refuses longer ones at construction.  Both policies, shielded with the same defaults, on the named
 scenarios and {period_seeds} random ones (seeds 0–{period_seeds - 1}); the rows marked *refused*
-were measured with the limit lifted, to show why it is there:
+were measured with the limit lifted, to show why it is there (not for the free flyer: there an
+infeasible 6-input QP costs the exact least-violation rule about a second, and the refused
+periods would make most steps infeasible):
 
 {chr(10).join(period_rows)}
 """

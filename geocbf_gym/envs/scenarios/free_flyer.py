@@ -3,7 +3,7 @@
 Position regions are balls g = s (b − |p − c|²) ≥ 0 (error kind ``POSITION``, b the squared
 radius); attitude regions are balls g = s (b − ½ tr(I − R_cᵀR)) ≥ 0 (kind ``ATTITUDE``; b = 1 −
 cos of the angle: a keep-out ball about R_c keeps the body from pointing a sensor within that
-angle of a direction).  Two scenarios (docs/envs/FreeFlyer.md):
+angle of a direction).  Two scenarios (docs/theory/scenarios.md):
 
 * ``"inspection"`` (20 s): a body orbits a target at the origin on a breathing, tilted orbit
   with its x axis toward the target; it must stay 1 m clear of the target, inside 4 m, 0.4 m
