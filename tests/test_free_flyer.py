@@ -393,7 +393,7 @@ def test_zero_violations_shielded_where_the_raw_env_violates(policy):
 def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():
     kinds = set()
     env = make("random")
-    for seed in range(60):
+    for seed in range(500):  # every draw succeeds (the orbit may start outside the keep-in ball)
         _, info = env.reset(seed=seed)
         scenario = env.unwrapped.scenario
         kinds |= {(region.error, region.keep_out) for region in scenario.regions}

@@ -15,7 +15,8 @@ angle of a direction).  Two scenarios (docs/theory/scenarios.md):
   0.35 m/s) or an attitude keep-out ball of 14°–26° (static, or turning at up to 0.3 rad/s);
   0.2 of clearance (m between position balls, rad between attitude balls); a reference orbit
   of radius 1.5–2.5 m breathing by up to 1.5 m (so it leaves the keep-in ball at times) with
-  an attitude turning about a random axis.  The 30 N limit accelerates the 2.5 kg body at
+  an attitude turning about a random axis; the start is at rest near the orbit's first point,
+  pulled inside the keep-in ball.  The 30 N limit accelerates the 2.5 kg body at
   12 m/s² per axis and the 4 N·m limit turns it at 8 rad/s² or more, far above what the
   obstacles' motion asks.
 
@@ -96,11 +97,15 @@ def _inspection() -> Scenario:
 
 def _random_parts(rng: np.random.Generator) -> RandomParts:
     keep_in_radius = rng.uniform(3.0, 4.0)
+    breathing = rng.uniform(0, 0.5)
     keep_in = SafetyRegion(
         HarmonicPoint.constant([0.0, 0.0, 0.0]),
-        ScalarCurve(offset=keep_in_radius**2, amplitude=rng.uniform(0, 0.5), frequency=rng.uniform(0.1, 0.5)),
+        ScalarCurve(offset=keep_in_radius**2, amplitude=breathing, frequency=rng.uniform(0.1, 0.5)),
         error=POSITION,
     )
+    # The orbit may start outside the keep-in ball (at ρ(0) up to 4 m): the start is drawn near
+    # its first point pulled in to 0.8 of the ball's smallest radius.
+    start_radius = 0.8 * np.sqrt(keep_in_radius**2 - breathing)
     position = _orbit(
         rng.uniform(1.5, 2.5),
         rng.uniform(0.5, 1.5),
@@ -141,9 +146,11 @@ def _random_parts(rng: np.random.Generator) -> RandomParts:
 
     def initial() -> np.ndarray:
         start = reference.sample(0.0).value
-        # Near the reference's start, widely enough that an obstacle there leaves room.
+        # Near the reference's start (pulled inside the keep-in ball), widely enough that an
+        # obstacle there leaves room.
         R0 = start[:3, :3] @ so3.exp(random_direction(rng) * rng.uniform(0, 1.0))
-        return FreeFlyer.pose(R0, start[:3, 3] + random_direction(rng) * rng.uniform(0, 1.0))
+        p = start[:3, 3] * min(1.0, start_radius / np.linalg.norm(start[:3, 3]))
+        return FreeFlyer.pose(R0, p + random_direction(rng) * rng.uniform(0, 1.0))
 
     return RandomParts(keep_in, obstacle, reference, initial)
 
