@@ -1,6 +1,7 @@
 """Animated pictures for the env pages: a shielded episode next to the same episode unshielded.
 
-For every env, its moving named scenario (paper-moving; the free flyer's inspection) is run twice from the same seed under the adversarial
+For every env, its moving named scenario (paper-moving; the free flyer's inspection) is run
+twice from the same seed under the adversarial
 policy (full force toward the region of least g): once through ``CBFShield``, once without it.
 Every ``STRIDE``-th control step of both runs is drawn side by side, and the frames are written
 as ``docs/_static/envs/<Env>.gif``::
