@@ -1,19 +1,227 @@
-"""numba's on-disk cache serves the generic kernels in a new process (and stops growing).
+"""The kernel cache (``geocbf_gym/systems/compilation.py``): keyed by the code, never failing,
+and saying when it compiles.
 
-A generic kernel is compiled once per system (``systems/kernels.py``).  If its cache entry were
-keyed by something that changes between processes — as a function passed as an argument is —
-every new process would recompile it (seconds of start-up) and add a cache file.  This runs a
-shielded step in two fresh processes sharing an empty cache directory and checks that the second
-compiles nothing and writes nothing.
+* A second process loads every generic kernel from the cache and writes nothing (the suite's
+  one cold compile of a system: marked slow).
+* The cache key follows the code: in a copy of the package, an edit to a helper in another file
+  than the system's (the attitude kernels the pendulum calls) is compiled, not loaded stale; a
+  docstring edit recompiles nothing; closure constants of a factory-made kernel are in the key.
+* No writable cache folder: the kernels compile in memory with one warning.  A package folder
+  that cannot be written: the user's cache folder is used.  A damaged entry: recompiled, with a
+  warning naming the file.
 """
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-SNIPPET = """
+import numba
+import numpy as np
+import pytest
+
+import geocbf_gym
+from geocbf_gym.systems import compilation, kernels
+
+PACKAGE = Path(geocbf_gym.__file__).resolve().parent
+
+
+def _python(code: str, env: dict, cwd: Path) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter with ``env`` added to this one's environment."""
+    environment = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "PYTHONPATH")}
+    environment.update(env)
+    return subprocess.run([sys.executable, "-c", code], env=environment, cwd=cwd, capture_output=True, text=True)
+
+
+def _copy_package(tmp_path: Path, block_in_tree_cache: bool = False) -> Path:
+    """A copy of the package under ``tmp_path/site``; with ``block_in_tree_cache`` a file named
+    ``__pycache__`` in every folder, so no cache can be written beside the sources (as in a
+    read-only install: the tests run as root, whom file modes do not stop)."""
+    site = tmp_path / "site"
+    shutil.copytree(PACKAGE, site / "geocbf_gym", ignore=shutil.ignore_patterns("__pycache__", "*.nbi", "*.nbc"))
+    if block_in_tree_cache:
+        for folder in [site / "geocbf_gym", *(site / "geocbf_gym").rglob("*")]:
+            if folder.is_dir():
+                (folder / "__pycache__").write_text("not a folder")
+    return site
+
+
+# ----------------------------------------------------------------------------- the key
+PSI = """
+import json, numpy as np
+from geocbf_gym.geometry import so3
+from geocbf_gym.systems import RigidBodyPendulum
+from geocbf_gym.systems.kernels import SystemToken
+import geocbf_gym.systems.base as base
+system = RigidBodyPendulum()
+value = system.psi(so3.exp(np.array([0.3, -0.2, 0.4])), np.eye(3))
+kernel = base._psi_rows
+print(json.dumps({"psi": float(value), "misses": sum(kernel.stats.cache_misses.values()),
+                  "hits": sum(kernel.stats.cache_hits.values()), "key": system.token().key}))
+"""
+
+
+def test_an_edit_to_a_helper_in_another_file_is_compiled_and_a_docstring_edit_is_not(tmp_path):
+    site = _copy_package(tmp_path)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(site)}
+
+    def run() -> dict:
+        result = _python(PSI, env, site)
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["misses"] == 1 and first["hits"] == 0
+    again = run()
+    assert again == {**first, "misses": 0, "hits": 1}  # loaded, same answer
+
+    # The pendulum's Ψ is in rigid_body.py (attitude_psi), not in pendulum3d.py: doubling it
+    # there must reach the compiled generic kernel of the pendulum.
+    helpers = site / "geocbf_gym" / "systems" / "rigid_body.py"
+    source = helpers.read_text()
+    start = source.index("def attitude_psi(")
+    end = source.index("\n\n\n", start)
+    body = source[start:end]
+    assert body.count("return ") == 1
+    edited = body.replace("return ", "return 2.0 * (", 1) + ")"
+    helpers.write_text(source[:start] + edited + source[end:])
+    second = run()
+    assert second["psi"] == pytest.approx(2.0 * first["psi"], rel=1e-15)
+    assert second["misses"] == 1 and second["key"] != first["key"]
+
+    # A docstring (and a comment) edit changes no code: everything loads from the cache.
+    source = helpers.read_text()
+    edited = source.replace('"""The attitude of a rigid body', '"""Edited.\n\nThe attitude of a rigid body', 1)
+    helpers.write_text(edited.replace("# Newton–Schulz projection", "# An added line.\n# Newton–Schulz projection", 1))
+    third = run()
+    assert third == {**second, "misses": 0, "hits": 1}
+
+
+def _factory(scale: float):
+    @numba.njit
+    def psi(x, c, p):
+        return scale * x[0]
+
+    return psi
+
+
+@numba.njit
+def _add_one(x):
+    return x + 1.0
+
+
+@numba.njit
+def _add_two(x):
+    return x + 2.0
+
+
+def _caller(inner):
+    @numba.njit
+    def outer(x):
+        return inner(x)
+
+    return outer
+
+
+def test_closure_constants_and_called_kernels_are_in_the_digest():
+    digest = compilation.code_digest
+    assert digest([_factory(1.0)]) == digest([_factory(1.0)])
+    assert digest([_factory(1.0)]) != digest([_factory(2.0)])
+    assert digest([_caller(_add_one)]) == digest([_caller(_add_one)])
+    assert digest([_caller(_add_one)]) != digest([_caller(_add_two)])
+
+
+def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():
+    from geocbf_gym.systems import PointMass, RigidBodyPendulum
+
+    class HeavyPointMass(PointMass):
+        pass
+
+    assert HeavyPointMass.token().key == PointMass.token().key
+    assert HeavyPointMass.token().key != RigidBodyPendulum.token().key
+
+
+# ----------------------------------------------------------------------------- no cache, damaged cache
+SMALL = """
+import json, warnings
+warnings.simplefilter("always")
+with warnings.catch_warnings(record=True) as caught:
+    import geocbf_gym.shields
+    from geocbf_gym.systems import compilation, kernels
+    size = kernels.errors_size(3, 3)
+print(json.dumps({"size": size, "folder": compilation.cache_directory(),
+                  "warnings": [str(w.message) for w in caught if issubclass(w.category, compilation.CacheWarning)],
+                  "hits": sum(kernels.errors_size.stats.cache_hits.values())}))
+"""
+
+
+def test_no_writable_cache_folder_compiles_in_memory_with_one_warning(tmp_path):
+    site = _copy_package(tmp_path, block_in_tree_cache=True)
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    env = {
+        "PYTHONPATH": str(site),
+        "NUMBA_CACHE_DIR": str(blocked / "numba"),
+        "XDG_CACHE_HOME": str(blocked / "cache"),
+        "HOME": str(blocked),
+    }
+    result = _python(SMALL, env, tmp_path)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["size"] == 16 and report["folder"] is None
+    assert len(report["warnings"]) == 1 and "no writable folder for the numba cache" in report["warnings"][0]
+
+
+def test_a_package_folder_that_cannot_be_written_uses_the_user_cache_folder(tmp_path):
+    site = _copy_package(tmp_path, block_in_tree_cache=True)
+    env = {"PYTHONPATH": str(site), "XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    result = _python(SMALL, env, tmp_path)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["warnings"] == [] and report["folder"].startswith(str(tmp_path / "xdg"))
+    assert list((tmp_path / "xdg").rglob("*errors_size*.nbi"))
+    # The first compile says so, once, naming the cache folder.
+    lines = [line for line in result.stderr.splitlines() if line.startswith("geocbf_gym: compiling")]
+    assert len(lines) == 1 and str(tmp_path / "xdg") in lines[0]
+    second = json.loads(_python(SMALL, env, tmp_path).stdout.strip().splitlines()[-1])
+    assert second["hits"] == 1
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+
+
+DAMAGE = {
+    "truncated index": ("nbi", _truncate),
+    "empty index": ("nbi", lambda path: path.write_bytes(b"")),
+    "truncated data": ("nbc", _truncate),
+    "garbage data": ("nbc", lambda path: path.write_bytes(b"\x80\x05garbage" * 10)),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGE))
+def test_a_damaged_cache_entry_is_compiled_again_with_a_warning_naming_it(tmp_path, damage):
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = _python(SMALL, env, tmp_path)
+    assert first.returncode == 0, first.stderr
+    suffix, spoil = DAMAGE[damage]
+    (entry,) = (tmp_path / "cache").rglob(f"*errors_size*.{suffix}")
+    spoil(entry)
+    second = _python(SMALL, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    report = json.loads(second.stdout.strip().splitlines()[-1])
+    assert report["size"] == 16 and report["hits"] == 0
+    assert len(report["warnings"]) == 1 and "damaged" in report["warnings"][0]
+    assert "errors_size" in report["warnings"][0]
+    # The entry was written again: the next process loads it without a word.
+    third = json.loads(_python(SMALL, env, tmp_path).stdout.strip().splitlines()[-1])
+    assert third["hits"] == 1 and third["warnings"] == []
+
+
+# ----------------------------------------------------------------------------- a new process
+SHIELDED_STEPS = """
 import json
 import gymnasium as gym
 import numpy as np
@@ -22,30 +230,41 @@ from geocbf_gym.control import safety_filter
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import kernels
 
-env = CBFShield(gym.make("geocbf/Pendulum3D-v0"))
+env = CBFShield(gym.make("geocbf/PointMass3D-v0"))
 env.reset(seed=0)
 env.step(np.full(3, 0.5))
-envs = VectorCBFShield(gym.make_vec("geocbf/Pendulum3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
+envs = VectorCBFShield(gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
 envs.reset(seed=0)
 envs.step(np.full((2, 3), 0.5))
 stats = {}
-for name, kernel in (("step", kernels.step), ("advance", kernels.advance), ("observe", kernels.observe),
-                     ("shield", safety_filter.shield_kernel)):
+for name, kernel in (("step", kernels.step), ("observe", kernels.observe), ("shield", safety_filter.shield_kernel)):
     stats[name] = [sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.values())]
 print(json.dumps(stats))
 """
 
 
-def _run(cache: Path) -> dict:
-    environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-    out = subprocess.run([sys.executable, "-c", SNIPPET], env=environment, capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
+@pytest.mark.slow
 def test_a_second_process_loads_every_generic_kernel_from_the_cache(tmp_path):
-    first = _run(tmp_path)
-    assert all(misses >= 1 for _, misses in first.values()), first  # compiled (and cached) once
+    env = {"NUMBA_CACHE_DIR": str(tmp_path)}
+    first = _python(SHIELDED_STEPS, env, tmp_path)
+    assert first.returncode == 0, first.stderr
+    compiled = json.loads(first.stdout.strip().splitlines()[-1])
+    assert all(misses >= 1 for _, misses in compiled.values()), compiled  # compiled (and cached) once
     files = sorted(p.name for p in tmp_path.rglob("*.nbc"))
-    second = _run(tmp_path)
-    assert all(hits >= 1 and misses == 0 for hits, misses in second.values()), second
+    second = _python(SHIELDED_STEPS, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    loaded = json.loads(second.stdout.strip().splitlines()[-1])
+    assert all(hits >= 1 and misses == 0 for hits, misses in loaded.values()), loaded
     assert sorted(p.name for p in tmp_path.rglob("*.nbc")) == files  # nothing new written
+    assert "geocbf_gym: compiling" in first.stderr and "geocbf_gym: compiling" not in second.stderr
+
+
+def test_a_token_runs_its_systems_kernels_from_python_as_well():
+    # What generic kernels call as methods in compiled code, plain Python calls on the token
+    # (the path NUMBA_DISABLE_JIT=1 takes).
+    from geocbf_gym.systems import PointMass
+
+    x, p = np.array([1.0, 2.0, 3.0, 0.5, 0.0, 0.0]), PointMass().parameters
+    token = PointMass.token()
+    assert token.psi(x, np.zeros(3), p) == token.region_psi(0, x, np.zeros(3), p) == 14.0
+    assert set(kernels.SYSTEM_KERNELS) <= set(vars(token))

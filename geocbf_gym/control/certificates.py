@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.compilation import jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
@@ -96,14 +96,14 @@ def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, 
     kernels.sample_curve(region[: kernels.CURVE_ROW], t, value, rate, accel)
     b, b_dot, b_ddot = kernels.sample_scalar(region, kernels.CURVE_ROW + 1, t)
     s = region[2 * kernels.CURVE_ROW]
-    kernels.region_errors_of(system, int(region[2 * kernels.CURVE_ROW + 2]), x, value, rate, accel, p, out)
+    system.region_errors(int(region[2 * kernels.CURVE_ROW + 2]), x, value, rate, accel, p, out)
     nv = work.shape[0]
     eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
     g = s * (b - out[0]) - margin
     g_dot = s * (b_dot - _dot(out, eq, out, ev, nv))
     for j in range(nv):
         work[j] = out[eq + j]
-    kernels.input_transpose_of(system, x, work, p, phi0)
+    system.input_transpose(x, work, p, phi0)
     for j in range(phi0.shape[0]):
         phi0[j] = -s * phi0[j]
     phi1 = gamma * g_dot + s * (b_ddot - _dot(out, eqd, out, ev, nv) - _dot(out, eq, out, drift, nv))
@@ -115,7 +115,7 @@ def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0
     """``(V, ψ1)`` of the CLF for the reference curve row at time t, with ψ0 and the
     reference's u_ff written into ``psi0`` and ``feedforward`` (m,); scratch as :func:`barrier_row`."""
     kernels.sample_curve(reference, t, value, rate, accel)
-    kernels.errors_of(system, x, value, rate, accel, p, out)
+    system.errors(x, value, rate, accel, p, out)
     nv = work.shape[0]
     m = psi0.shape[0]
     eq, ev, eqd, drift, uff = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv
@@ -126,7 +126,7 @@ def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0
         energy += metric[j] * out[ev + j] * out[ev + j]
     V = a_psi * out[0] + 0.5 * energy + a_c * psi_dot
     psi1 = a_psi * psi_dot + _dot(work, 0, out, drift, nv) + a_c * _dot(out, eqd, out, ev, nv)
-    kernels.input_transpose_of(system, x, work, p, psi0)
+    system.input_transpose(x, work, p, psi0)
     for j in range(m):
         feedforward[j] = out[uff + j]
     return V, psi1
@@ -142,14 +142,14 @@ def energy_row(system, x, p, metric, out, work, gradient, value, still):
     still[:] = 0.0
     for j in range(nc):
         value[j] = x[j]
-    kernels.errors_of(system, x, value, still, still, p, out)
+    system.errors(x, value, still, still, p, out)
     energy = 0.0
     free = 0.0
     for j in range(nv):
         work[j] = metric[j] * x[nc + j]
         energy += work[j] * x[nc + j]
         free += work[j] * out[1 + 3 * nv + j]
-    kernels.input_transpose_of(system, x, work, p, gradient)
+    system.input_transpose(x, work, p, gradient)
     return 0.5 * energy, free
 
 

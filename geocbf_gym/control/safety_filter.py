@@ -41,7 +41,7 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
 from geocbf_gym.control.qp.exact import solve_instance
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.kernels import jit
+from geocbf_gym.systems.compilation import jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = ["BACKENDS", "FilterBatch", "FilterResult", "SafetyFilter", "shield_kernel"]
@@ -154,9 +154,9 @@ def shield_kernel(
             clf_a[i] = 0.0
             clf_b[i] = 0.0
         if proposed[i]:
-            u_p[i] = u_proposed[i]
+            kernels.copy_into(u_proposed[i], u_p[i])
         else:
-            u_p[i] = feedforward[i]
+            kernels.copy_into(feedforward[i], u_p[i])
         status[i], slack[i], residual[i], iterations[i] = solve_instance(
             u_p[i],
             cbf_a[i],
@@ -222,6 +222,9 @@ class FilterBatch:
         self.correction = np.zeros(n)
         self.call = None  # the compiled shield kernel bound to these arrays (SafetyFilter.run)
         self.call_filter = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "call": None, "call_filter": None}  # native entry points do not pickle
 
     def replace(self, **inputs: np.ndarray) -> None:
         """Replace input arrays by others of the same type and shape (e.g. ``X=``, ``regions=``)."""

@@ -151,9 +151,18 @@ class EnvKernels:
         self.tracking = np.zeros((n, 2))
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
-        self._step = system.bound(kernels.step, *self._step_arguments(0.02, 1))
-        self._advance = system.bound(kernels.advance, *self._advance_arguments(0.02, 1))
-        self._observe = system.bound(kernels.observe, *self._observe_arguments())
+        # The kernels bound to this system, each at its first use (a kernel an env never runs
+        # is never compiled), dropped when pickled and bound again after (``__getstate__``).
+        self._calls: dict = {}
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_calls": {}}  # native entry points do not pickle
+
+    def _run(self, kernel, arguments: tuple) -> None:
+        call = self._calls.get(kernel)
+        if call is None:
+            call = self._calls[kernel] = self.system.bound(kernel, *arguments)
+        call(*arguments)
 
     def _step_arguments(self, period: float, minimum: int) -> tuple:
         system = self.system
@@ -212,16 +221,16 @@ class EnvKernels:
     def step(self, period: float, minimum: int) -> None:
         """``kernels.step`` on the arrays: advance the stepping envs in place (only those whose
         ``status`` is ``STEP_OK``), observe every env and compute the rewards."""
-        self._step(*self._step_arguments(period, minimum))
+        self._run(kernels.step, self._step_arguments(period, minimum))
 
     def advance(self, period: float, minimum: int) -> None:
         """``kernels.advance`` on the arrays (no observation)."""
-        self._advance(*self._advance_arguments(period, minimum))
+        self._run(kernels.advance, self._advance_arguments(period, minimum))
 
     def observe(self, period: float) -> None:
         """``kernels.observe`` of every env at its time ``steps · period``."""
         np.multiply(self.steps, period, out=self.times)
-        self._observe(*self._observe_arguments())
+        self._run(kernels.observe, self._observe_arguments())
 
     def load(self, i: int, scenario: Scenario, q: np.ndarray, v: np.ndarray) -> None:
         """Env i starts an episode of ``scenario`` at (q, v)."""

@@ -34,31 +34,16 @@ array (N, state_size).  Closed-form numpy statements of the same formulas live i
 from __future__ import annotations
 
 import abc
-import hashlib
-import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from geocbf_gym.systems import kernels
+from geocbf_gym.systems.compilation import jit
 from geocbf_gym.systems.curves import PointSample
-from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP, jit
-
-# The library's files whose kernels a generic kernel compiled for a system may contain.
-_PACKAGE = Path(__file__).resolve().parents[1]
-_KERNEL_SOURCES = tuple(
-    str(_PACKAGE / name)
-    for name in (
-        "systems/kernels.py",
-        "systems/base.py",
-        "control/certificates.py",
-        "control/safety_filter.py",
-        "control/qp/exact.py",
-    )
-)
+from geocbf_gym.systems.kernels import MAX_SUBSTEPS, MAX_TURN_PER_SUBSTEP
 
 __all__ = [
     "MAX_SUBSTEPS",
@@ -152,13 +137,13 @@ class ErrorKinematics:
 @jit
 def _derivative_rows(system, X, U, p, out):
     for i in range(X.shape[0]):
-        kernels.derivative_of(system, X[i], U[i], p, out[i])
+        system.derivative(X[i], U[i], p, out[i])
 
 
 @jit
 def _project_rows(system, X, p):
     for i in range(X.shape[0]):
-        kernels.project_of(system, X[i], p)
+        system.project(X[i], p)
 
 
 @jit
@@ -172,25 +157,25 @@ def _step_rows(system, X, U, p, dt):
 @jit
 def _psi_rows(system, kind, X, C, p, out):
     for i in range(X.shape[0]):
-        out[i] = kernels.region_psi_of(system, kind, X[i], C[i], p)
+        out[i] = system.region_psi(kind, X[i], C[i], p)
 
 
 @jit
 def _errors_rows(system, kind, X, C, C_rate, C_accel, p, out):
     for i in range(X.shape[0]):
-        kernels.region_errors_of(system, kind, X[i], C[i], C_rate[i], C_accel[i], p, out[i])
+        system.region_errors(kind, X[i], C[i], C_rate[i], C_accel[i], p, out[i])
 
 
 @jit
 def _input_transpose_rows(system, X, W, p, out):
     for i in range(X.shape[0]):
-        kernels.input_transpose_of(system, X[i], W[i], p, out[i])
+        system.input_transpose(X[i], W[i], p, out[i])
 
 
 @jit
 def _substeps_rows(system, X, U, p, period, minimum, turn, out):
     for i in range(X.shape[0]):
-        turn[i] = kernels.rate_bound_of(system, X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)
+        turn[i] = system.rate_bound(X[i], U[i], period, p) * (period / MAX_TURN_PER_SUBSTEP)
         out[i] = kernels.substep_count(system, X[i], U[i], p, period, minimum)
 
 
@@ -274,18 +259,12 @@ class ManifoldSystem(abc.ABC):
     @classmethod
     def token(cls) -> kernels.SystemToken:
         """The :class:`~geocbf_gym.systems.kernels.SystemToken` through which generic kernels call
-        this class's kernels (one per class).  Its key is the class's name and a digest of the
-        sources its compiled code comes from: the files of its six kernels and the library's
-        kernel modules, so that an edit to any of them compiles afresh instead of loading a
-        stale cache entry."""
+        this class's kernels (one per class).  Its key digests the code of the kernels and of
+        everything they call, so an edit to any of it compiles afresh instead of loading a stale
+        cache entry, and classes with the same kernels share their compiled generic kernels."""
         token = cls.__dict__.get("_token")
         if token is None:
-            sources = cls.kernels.compiled()
-            files = {inspect.getsourcefile(getattr(k, "py_func", k)) for k in sources} | set(_KERNEL_SOURCES)
-            digest = hashlib.sha256()
-            for name in sorted(files):
-                digest.update(Path(name).read_bytes())
-            token = kernels.SystemToken(f"{cls.__module__}.{cls.__qualname__}:{digest.hexdigest()[:16]}", cls.kernels)
+            token = kernels.SystemToken(cls.kernels)
             type.__setattr__(cls, "_token", token)
         return token
 

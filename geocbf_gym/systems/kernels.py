@@ -1,7 +1,7 @@
 """The compiled core: curves, the integrator and the env's step, written once as numba kernels.
 
 Every formula of the simulation exists here once, as a scalar kernel compiled by numba
-(``cache=True``: compiled on first use, then loaded from the on-disk cache).  A single env and a
+(``compilation.jit``: compiled on first use, then loaded from the on-disk cache).  A single env and a
 native vector env call the same kernels, the single env with a batch of one, so sub-env i of a
 vector env and a single env with the same seed follow the same bits by construction.
 
@@ -25,14 +25,15 @@ Nothing assumes 3 inputs or 3 velocity components: the sizes come from the array
 velocities, ``m`` inputs).
 
 **Generic kernels reach a system through a token.**  They take a first argument ``system``, a
-:class:`SystemToken`, and call ``derivative_of(system, ...)`` and the other five stubs; numba
-resolves each stub to that system's kernel when it compiles the generic kernel for the token's
-type (an ``overload``), so the call is direct and inlined, and one specialisation per system is
-compiled and cached on disk.  (Passing the kernels themselves as arguments would compile too,
-but numba keys a function argument by the function object's address: the cache would miss in
-every new process and gain a file each time.)  The token's key names the system and a digest
-of the sources its code comes from (``ManifoldSystem.token``), so an edited kernel never loads
-a stale cache entry.
+:class:`SystemToken`, and call its kernels as methods: ``system.derivative(x, u, p, out)``,
+``system.errors(...)``, and ``system.region_psi(kind, ...)``/``system.region_errors(kind, ...)``
+for a region's error kind.  numba resolves each method to that system's kernel when it
+compiles the generic kernel for the token's type (``overload_method``), so the call is direct
+(LLVM inlines the small ones), and one specialisation per system is compiled and cached on
+disk.  (Passing the kernels themselves as arguments would compile too, but numba keys a
+function argument by the function object's address: the cache would miss in every new process
+and gain a file each time.)  The token's key is a digest of the system's kernels and of all the
+code they call (``SystemToken``), so an edited kernel never loads a stale cache entry.
 
 **Curves** are parameter rows of ``CURVE_ROW`` numbers (``curves.py`` builds them): the kind
 code, then the kind's parameters.  :func:`sample_curve` evaluates any kind (a pose of SE(3)
@@ -57,6 +58,8 @@ import math
 import numba
 import numpy as np
 
+from geocbf_gym.systems.compilation import code_digest, jit
+
 __all__ = [
     "CURVE_ROW",
     "HARMONIC",
@@ -72,22 +75,15 @@ __all__ = [
     "STEP_NONFINITE",
     "STEP_OK",
     "STEP_TOO_FAST",
+    "SYSTEM_KERNELS",
     "SystemToken",
     "advance",
     "bind",
+    "copy_into",
     "curve_sizes",
-    "derivative_of",
-    "errors_of",
     "errors_size",
-    "inline",
-    "input_transpose_of",
     "jit",
     "observe",
-    "project_of",
-    "psi_of",
-    "rate_bound_of",
-    "region_errors_of",
-    "region_psi_of",
     "rewards",
     "rk4_step",
     "sample_buffers",
@@ -96,14 +92,6 @@ __all__ = [
     "step",
     "substep_count",
 ]
-
-#: The decorator of every kernel of the library: compiled without fast-math (IEEE semantics, so
-#: NaN checks work and results do not depend on the machine's vector width) and cached on disk.
-jit = numba.njit(cache=True, fastmath=False)
-#: The decorator of a system's six kernels (and of small helpers on hot paths): ``jit``, inlined
-#: into the kernels that call them: a call with array arguments costs more than the point
-#: mass's whole derivative.
-inline = numba.njit(cache=True, fastmath=False, inline="always")
 
 #: Largest rotation (rad) one RK4 substep may make: RK4's local error is then about
 #: (0.1)⁵/120 ≈ 1e-7 relative, and the SO(3) projection converges in one or two steps.
@@ -129,6 +117,15 @@ _RATE = 8
 
 
 @jit
+def copy_into(source, target):
+    """``target[:] = source`` for vectors, written as a loop: numba compiles a slice assignment
+    between arrays with its shape-error formatting, seconds of compile time per process for a
+    check these kernels never need (their sizes agree by construction)."""
+    for j in range(source.shape[0]):
+        target[j] = source[j]
+
+
+@jit
 def errors_size(nv, m):
     """Length of an ``errors`` output: Ψ, then e_q, e_v, ė_q, drift (nv each), then u_ff (m)."""
     return 1 + 4 * nv + m
@@ -139,13 +136,20 @@ STEP_OK, STEP_TOO_FAST, STEP_NONFINITE = 0, 1, 2
 
 
 # ----------------------------------------------------------------------------- systems
+#: The names of a system's kernels (``SystemKernels``' fields), each a method of a token.
+SYSTEM_KERNELS = ("derivative", "project", "rate_bound", "psi", "errors", "input_transpose")
+#: Error kinds a system may offer: its own (kind 0) and at most three more.
+MAX_ERROR_KINDS = 4
+
+
 class SystemType(numba.types.Type):
-    """The numba type of a :class:`SystemToken`: it names one system's kernels (by ``key``), so a
-    generic kernel compiled for it calls them directly (inlined) and numba's disk cache finds the
+    """The numba type of a :class:`SystemToken`: it names one system's kernels (by ``system_key``),
+    so a generic kernel compiled for it calls them directly and numba's disk cache finds the
     compiled kernel again in a new process (a type equal by name, not by object identity)."""
 
-    def __init__(self, key: str) -> None:
+    def __init__(self, key: str, label: str) -> None:
         self.system_key = key
+        self.label = label
         super().__init__(name=f"System({key})")
 
 
@@ -161,22 +165,36 @@ _REGISTRY: dict[str, object] = {}
 
 
 class SystemToken:
-    """The argument through which a generic kernel reaches one system's six kernels.
+    """The argument through which a generic kernel reaches one system's kernels, as methods:
+    ``system.derivative(x, u, p, out)``, ``system.errors(...)``, ... (the six of the module
+    docstring) and ``system.region_psi(kind, x, c, p)``, ``system.region_errors(kind, ...)``
+    for a region's error kind.  In compiled code each method is the system's kernel, chosen
+    when the generic kernel is compiled for the token's type; in plain Python
+    (``NUMBA_DISABLE_JIT=1``) the same calls run the kernels directly.
 
-    ``key`` must change whenever compiled code could: the system's name plus a digest of the
-    sources of its kernels and of the library's kernel modules (``systems/base.py`` makes it), so
-    a stale cache entry is never found.  A key already registered for other kernels in this
-    process gets a counter appended."""
+    ``key`` is :func:`~geocbf_gym.systems.compilation.code_digest` of the system's kernels: it
+    changes whenever their compiled code could (an edit to them or to anything they call, in
+    any file, or a constant they read from a closure or a global), and two systems with the
+    same kernels share one key, so their generic kernels are compiled once."""
 
-    def __init__(self, key: str, system_kernels) -> None:
-        base, n = key, 1
-        while key in _REGISTRY and _REGISTRY[key] is not system_kernels:
-            n += 1
-            key = f"{base}#{n}"
-        _REGISTRY[key] = system_kernels
+    def __init__(self, system_kernels) -> None:
+        functions = system_kernels.compiled()
+        module = getattr(functions[0], "py_func", functions[0]).__module__.rsplit(".", 1)[-1]
+        key = f"{module}:{code_digest(functions)}"
+        # The same key is the same machine code: the kernels first registered under it serve.
+        self.kernels = _REGISTRY.setdefault(key, system_kernels)
         self.key = key
-        self.kernels = system_kernels
-        self.numba_type = SystemType(key)
+        self.numba_type = SystemType(key, label=module)
+        for name in SYSTEM_KERNELS:
+            setattr(self, name, getattr(self.kernels, name))
+
+    def region_psi(self, kind, x, c, p):
+        """Ψ of error kind ``kind`` between q and c (``kernels.psi`` for kind 0)."""
+        return _kind_kernels(self.kernels, 0)[kind](x, c, p)
+
+    def region_errors(self, kind, x, c, c_rate, c_accel, p, out):
+        """The error interface of error kind ``kind`` for the moving point (c, ċ, c̈)."""
+        _kind_kernels(self.kernels, 1)[kind](x, c, c_rate, c_accel, p, out)
 
 
 @numba.extending.typeof_impl.register(SystemToken)
@@ -184,144 +202,56 @@ def _typeof_token(token, context):
     return token.numba_type
 
 
-# The six stubs ``<kernel>_of(system, ...)``: in plain Python they call the token's kernel; in
-# compiled code numba replaces each by its overload, which picks the system's kernel at compile
-# time and is inlined (``inline="always"``; the arguments are spelled out because numba inlines no
-# call with ``*args``).
-_OVERLOAD = {"inline": "always", "jit_options": {"cache": True}}
-
-
-def _kernel(system, name: str):
-    return getattr(_REGISTRY[system.system_key], name)
-
-
-def derivative_of(system, x, u, p, out):
-    """ẋ = f(x, u) of ``system`` into ``out``."""
-    system.kernels.derivative(x, u, p, out)
-
-
-@numba.extending.overload(derivative_of, **_OVERLOAD)
-def _derivative_of(system, x, u, p, out):
-    kernel = _kernel(system, "derivative")
-    return lambda system, x, u, p, out: kernel(x, u, p, out)
-
-
-def project_of(system, x, p):
-    """``system``'s projection of x onto its manifold, in place."""
-    system.kernels.project(x, p)
-
-
-@numba.extending.overload(project_of, **_OVERLOAD)
-def _project_of(system, x, p):
-    kernel = _kernel(system, "project")
-    return lambda system, x, p: kernel(x, p)
-
-
-def rate_bound_of(system, x, u, duration, p):
-    """``system``'s bound on the angular speed within ``duration``."""
-    return system.kernels.rate_bound(x, u, duration, p)
-
-
-@numba.extending.overload(rate_bound_of, **_OVERLOAD)
-def _rate_bound_of(system, x, u, duration, p):
-    kernel = _kernel(system, "rate_bound")
-    return lambda system, x, u, duration, p: kernel(x, u, duration, p)
-
-
-def psi_of(system, x, c, p):
-    """``system``'s configuration error Ψ(q, c)."""
-    return system.kernels.psi(x, c, p)
-
-
-@numba.extending.overload(psi_of, **_OVERLOAD)
-def _psi_of(system, x, c, p):
-    kernel = _kernel(system, "psi")
-    return lambda system, x, c, p: kernel(x, c, p)
-
-
-def errors_of(system, x, c, c_rate, c_accel, p, out):
-    """``system``'s error interface for the moving point (c, ċ, c̈) into ``out``."""
-    system.kernels.errors(x, c, c_rate, c_accel, p, out)
-
-
-@numba.extending.overload(errors_of, **_OVERLOAD)
-def _errors_of(system, x, c, c_rate, c_accel, p, out):
-    kernel = _kernel(system, "errors")
-    return lambda system, x, c, c_rate, c_accel, p, out: kernel(x, c, c_rate, c_accel, p, out)
-
-
-def input_transpose_of(system, x, w, p, out):
-    """Bᵀw of ``system`` into ``out``."""
-    system.kernels.input_transpose(x, w, p, out)
-
-
-@numba.extending.overload(input_transpose_of, **_OVERLOAD)
-def _input_transpose_of(system, x, w, p, out):
-    kernel = _kernel(system, "input_transpose")
-    return lambda system, x, w, p, out: kernel(x, w, p, out)
-
-
-# A region's error kind picks the Ψ and error interface it is measured with: kind 0 the system's
-# own ``psi`` and ``errors``, kind j ≥ 1 the pair ``region_errors[j - 1]`` of its kernels.  The
-# overloads unroll the choice into branches (numba calls no function from a runtime tuple).
-MAX_ERROR_KINDS = 4
-
-
-def _kind_kernels(system, index: int) -> list:
-    """The system's kernels of entry ``index`` (0: Ψ, 1: errors) for kinds 0..MAX_ERROR_KINDS − 1,
-    the last repeated where the system offers fewer kinds (never reached: a region's kind is
-    checked against the system when the scenario is built)."""
-    system_kernels = _REGISTRY[system.system_key]
-    extra = tuple(pair[index] for pair in getattr(system_kernels, "region_errors", ()))
+def _kind_kernels(system_kernels, index: int) -> tuple:
+    """The system's kernels of entry ``index`` (0: Ψ, 1: errors) for each error kind it offers."""
+    extra = tuple(pair[index] for pair in system_kernels.region_errors)
     if len(extra) >= MAX_ERROR_KINDS:
         raise ValueError(f"a system offers at most {MAX_ERROR_KINDS - 1} region error kinds besides its own")
-    chosen = [system_kernels.psi if index == 0 else system_kernels.errors, *extra]
-    return chosen + [chosen[-1]] * (MAX_ERROR_KINDS - len(chosen))
+    return ((system_kernels.psi, system_kernels.errors)[index], *extra)
 
 
-def region_psi_of(system, kind, x, c, p):
-    """``system``'s configuration error of error kind ``kind`` between q and c."""
-    kernels = (system.kernels.psi, *(pair[0] for pair in system.kernels.region_errors))
-    return kernels[kind](x, c, p)
+def _kind_choice(choices: tuple):
+    """A compiled ``choices[kind](*args)`` whose branches are the given kernels only (numba calls
+    no function taken from a runtime tuple).  A kind past the last calls the last; a region's
+    kind is checked against the system when its scenario is built."""
+    head = choices[0]
+    if len(choices) == 1:
+        return numba.njit(lambda kind, *args: head(*args))
+    tail = _kind_choice(choices[1:])
 
-
-@numba.extending.overload(region_psi_of, **_OVERLOAD)
-def _region_psi_of(system, kind, x, c, p):
-    k0, k1, k2, k3 = _kind_kernels(system, 0)
-
-    def impl(system, kind, x, c, p):
+    def choose(kind, *args):
         if kind == 0:
-            return k0(x, c, p)
-        if kind == 1:
-            return k1(x, c, p)
-        if kind == 2:
-            return k2(x, c, p)
-        return k3(x, c, p)
+            return head(*args)
+        return tail(kind - 1, *args)
 
-    return impl
+    return numba.njit(choose)
 
 
-def region_errors_of(system, kind, x, c, c_rate, c_accel, p, out):
-    """``system``'s error interface of error kind ``kind`` for the moving point (c, ċ, c̈)."""
-    kernels = (system.kernels.errors, *(pair[1] for pair in system.kernels.region_errors))
-    kernels[kind](x, c, c_rate, c_accel, p, out)
+def _system_method(name: str):
+    """The overload of method ``name`` of a :class:`SystemType`: the system's kernel ``name``."""
+
+    def method(system, *args):
+        system_kernels = _REGISTRY[system.system_key]
+        kernel = getattr(system_kernels, name)
+        return lambda system, *args: kernel(*args)
+
+    return method
 
 
-@numba.extending.overload(region_errors_of, **_OVERLOAD)
-def _region_errors_of(system, kind, x, c, c_rate, c_accel, p, out):
-    k0, k1, k2, k3 = _kind_kernels(system, 1)
+def _region_method(index: int):
+    """The overload of ``region_psi`` (index 0) or ``region_errors`` (1): the kernel of the kind."""
 
-    def impl(system, kind, x, c, c_rate, c_accel, p, out):
-        if kind == 0:
-            k0(x, c, c_rate, c_accel, p, out)
-        elif kind == 1:
-            k1(x, c, c_rate, c_accel, p, out)
-        elif kind == 2:
-            k2(x, c, c_rate, c_accel, p, out)
-        else:
-            k3(x, c, c_rate, c_accel, p, out)
+    def method(system, kind, *args):
+        choose = _kind_choice(_kind_kernels(_REGISTRY[system.system_key], index))
+        return lambda system, kind, *args: choose(kind, *args)
 
-    return impl
+    return method
+
+
+for _name in SYSTEM_KERNELS:
+    numba.extending.overload_method(SystemType, _name)(_system_method(_name))
+numba.extending.overload_method(SystemType, "region_psi")(_region_method(0))
+numba.extending.overload_method(SystemType, "region_errors")(_region_method(1))
 
 
 @jit
@@ -331,7 +261,7 @@ def sample_buffers():
 
 
 # ----------------------------------------------------------------------------- curves
-@inline
+@jit
 def sample_scalar(row, offset, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
     parameters at ``row[offset:offset + 5]``."""
@@ -344,7 +274,7 @@ def sample_scalar(row, offset, t):
     return value, rate, -row[offset + 3] * row[offset + 3] * s
 
 
-@inline
+@jit
 def _rotate(row, offset, x0, x1, x2, out, at):
     """out[at:at+3] = F x for the 3×3 matrix F stored row-major at ``row[offset:]``."""
     out[at] = row[offset] * x0 + row[offset + 1] * x1 + row[offset + 2] * x2
@@ -352,7 +282,7 @@ def _rotate(row, offset, x0, x1, x2, out, at):
     out[at + 2] = row[offset + 6] * x0 + row[offset + 7] * x1 + row[offset + 8] * x2
 
 
-@inline
+@jit
 def _sample_part(row, at, t, value, v_at, rate, r_at, accel):
     """Sample the curve of every kind but a pose whose row starts at ``row[at]``, writing its value
     from ``value[v_at]`` and its rate and acceleration from ``rate[r_at]``, ``accel[r_at]``."""
@@ -422,7 +352,7 @@ def sample_curve(row, t, value, rate, accel):
     value[12], value[13], value[14], value[15] = 0.0, 0.0, 0.0, 1.0
 
 
-@inline
+@jit
 def curve_sizes(row):
     """``(value entries, rate entries)`` of a sample of the curve ``row``: what the kind writes."""
     kind = int(row[0])
@@ -454,20 +384,20 @@ def rk4_step(system, x, u, p, dt, k1, k2, k3, k4, stage):
     at rounding level however many steps are taken."""
     n = x.shape[0]
     half = 0.5 * dt
-    derivative_of(system, x, u, p, k1)
+    system.derivative(x, u, p, k1)
     for j in range(n):
         stage[j] = x[j] + half * k1[j]
-    derivative_of(system, stage, u, p, k2)
+    system.derivative(stage, u, p, k2)
     for j in range(n):
         stage[j] = x[j] + half * k2[j]
-    derivative_of(system, stage, u, p, k3)
+    system.derivative(stage, u, p, k3)
     for j in range(n):
         stage[j] = x[j] + dt * k3[j]
-    derivative_of(system, stage, u, p, k4)
+    system.derivative(stage, u, p, k4)
     sixth = dt / 6.0
     for j in range(n):
         x[j] = x[j] + sixth * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
-    project_of(system, x, p)
+    system.project(x, p)
 
 
 @jit
@@ -475,7 +405,7 @@ def substep_count(system, x, u, p, period, minimum):
     """``max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ the system's rate bound over the
     period, so that no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP``; −1 where
     that would take more than ``MAX_SUBSTEPS`` (or the bound is not finite)."""
-    turn = rate_bound_of(system, x, u, period, p) * (period / MAX_TURN_PER_SUBSTEP)
+    turn = system.rate_bound(x, u, period, p) * (period / MAX_TURN_PER_SUBSTEP)
     if not turn <= MAX_SUBSTEPS:  # also catches NaN
         return -1
     return max(minimum, math.ceil(turn))
@@ -489,7 +419,7 @@ def _constraint(system, x, region, t, p, value, rate, accel):
         return np.inf
     sample_curve(region[:CURVE_ROW], t, value, rate, accel)
     b = sample_scalar(region, CURVE_ROW + 1, t)[0]
-    return region[_SIGN] * (b - region_psi_of(system, int(region[_KIND]), x, value, p))
+    return region[_SIGN] * (b - system.region_psi(int(region[_KIND]), x, value, p))
 
 
 @jit
@@ -514,7 +444,7 @@ def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, s
         if n < 0:
             status[i] = STEP_TOO_FAST
             continue
-        x[:] = X[i]
+        copy_into(X[i], x)
         dt = period / n
         t0 = steps[i] * period
         t_next = (steps[i] + 1) * period
@@ -536,7 +466,7 @@ def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, s
         if not math.isfinite(total):
             status[i] = STEP_NONFINITE
             continue
-        X[i] = x
+        copy_into(x, X[i])
 
 
 @jit
@@ -576,7 +506,7 @@ def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tr
             at += 1
         sample_curve(references[i], t, value, rate, accel)
         at = _write_point(row, at, value, rate, curve_sizes(references[i]), nc, nv)
-        errors_of(system, x, value, rate, accel, p, out)
+        system.errors(x, value, rate, accel, p, out)
         row[at] = out[0]
         at += 1
         ev_sq = 0.0

@@ -161,6 +161,13 @@ def _benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compile(args: argparse.Namespace) -> int:
+    from geocbf_gym.train import precompile
+
+    precompile.compile_envs(args.env or geocbf_gym.ENV_IDS)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``geocbf`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -229,6 +236,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--output", default="results/benchmarks.md", help="Markdown report (default: %(default)s)")
     bench.add_argument("--quick", action="store_true", help="small sizes: a smoke run, not the budget's numbers")
     bench.set_defaults(run=_benchmark)
+
+    compile_ = commands.add_parser(
+        "compile",
+        help="compile every kernel the envs, shields and baselines use into the on-disk cache, ahead of time "
+        "(for CI images, clusters and Ray workers)",
+    )
+    compile_.add_argument(
+        "--env", action="append", choices=geocbf_gym.ENV_IDS, help="an env id (repeatable; default: all four)"
+    )
+    compile_.set_defaults(run=_compile)
 
     report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
     report.add_argument(

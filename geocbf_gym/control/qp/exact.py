@@ -50,7 +50,6 @@ import functools
 import math
 from collections.abc import Callable
 
-import numba
 import numpy as np
 
 from geocbf_gym.control.qp.problem import (
@@ -62,6 +61,8 @@ from geocbf_gym.control.qp.problem import (
     box_labels,
     input_bounds,
 )
+from geocbf_gym.systems.compilation import jit
+from geocbf_gym.systems.kernels import copy_into
 
 __all__ = [
     "ROW_TOL",
@@ -93,11 +94,10 @@ STATUS_BAD_LIMIT = -2
 #: Called as ``hook(problem, result)`` after every :func:`solve` (e.g. to record instances).
 problem_hooks: list[Callable[[QPProblem, QPResult], None]] = []
 
-_jit = numba.njit(cache=True, fastmath=False)
 
 
 # ----------------------------------------------------------------------------- small dense algebra
-@_jit
+@jit
 def _symmetric_pinv_solve(S, rhs, n, out):
     """Write S⁺ rhs into ``out`` for the symmetric n×n matrix S (overwritten): the minimum-norm
     least-squares solution.  The pseudo-inverse of S = V diag(λ) Vᵀ inverts the eigenvalues with
@@ -156,7 +156,7 @@ def _symmetric_pinv_solve(S, rhs, n, out):
             out[i] += projection * V[i, e]
 
 
-@_jit
+@jit
 def _least_squares_min_norm(A, b, rows, cols, out):
     """Write A⁺ b into ``out`` for the rows × cols matrix A: the lower block of M⁺ [b; 0] with
     the symmetric M = [[0, A], [Aᵀ, 0]], whose pseudo-inverse is [[0, (Aᵀ)⁺], [A⁺, 0]]."""
@@ -174,7 +174,7 @@ def _least_squares_min_norm(A, b, rows, cols, out):
         out[j] = solution[rows + j]
 
 
-@_jit
+@jit
 def _solve_small(G, rhs, n, x):
     """x[:n] = G[:n, :n]⁻¹ rhs[:n] by Gaussian elimination with partial pivoting (G is copied)."""
     M = np.empty((n, n + 1))
@@ -203,7 +203,7 @@ def _solve_small(G, rhs, n, x):
         x[i] = s / M[i, i]
 
 
-@_jit
+@jit
 def _dot(a, b, n):
     s = 0.0
     for i in range(n):
@@ -212,7 +212,7 @@ def _dot(a, b, n):
 
 
 # ----------------------------------------------------------------------------- dual active set
-@_jit
+@jit
 def _min_norm_point(A, b, R, nz, z, y, in_set, active):
     """Goldfarb–Idnani for min ½|z|² s.t. A[:R] z ≤ b[:R] (unit rows), in place on z, y (the
     multipliers), in_set and active (the active rows in the order they were added).
@@ -298,7 +298,7 @@ def _min_norm_point(A, b, R, nz, z, y, in_set, active):
             violations[i] = _dot(A[i], z, nz) - b[i]
 
 
-@_jit
+@jit
 def _refine(A, b, nz, active, n_active, z, y):
     """Two steps of iterative refinement on the final active set: the active rows hold with
     equality and z stays in their span (z = −Nᵀy); recovers what nearly parallel rows cost the
@@ -319,7 +319,7 @@ def _refine(A, b, nz, active, n_active, z, y):
             y[active[i]] -= correction[i]
 
 
-@_jit
+@jit
 def _kkt_residual(A, b, R, nz, z, y, active, n_active, max_violation):
     """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, each relative to its own scale:
     primal feasibility (``max_violation``), complementarity (an active row with a positive
@@ -352,7 +352,7 @@ def _kkt_residual(A, b, R, nz, z, y, active, n_active, max_violation):
 
 
 # ----------------------------------------------------------------------------- least violation
-@_jit
+@jit
 def _patterns(m):
     """Every bound pattern of m inputs (−1, +1: input j at its bound; 0: free), as rows (3ᵐ, m),
     in lexicographic order of (−1, 0, +1)."""
@@ -366,7 +366,7 @@ def _patterns(m):
     return out
 
 
-@_jit
+@jit
 def _bound_scale(limit, m):
     """max(1, max_j ū_j): the scale the least-violation rule's tolerances are relative to."""
     scale = 1.0
@@ -375,7 +375,7 @@ def _bound_scale(limit, m):
     return scale
 
 
-@_jit
+@jit
 def _least_violation_input(N, c, limit, m):
     """A minimiser u* over the box |u_j| ≤ limit_j of Σ_i max(0, −(N_i·u + c_i))² (step 1 of the
     rule): the best of the (row subset × bound pattern) least-squares candidates, each clipped
@@ -409,11 +409,11 @@ def _least_violation_input(N, c, limit, m):
                 score += v * v
             if score < best_score:
                 best_score = score
-                best[:] = u
+                copy_into(u, best)
     return best
 
 
-@_jit
+@jit
 def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c, violated, u_star, m, tight):
     """Step 2 of the rule: the minimiser of ½(u − u_p)ᵀH(u − u_p) + ½λδ² over the minimisers of
     step 1 (the box, N_i·u = N_i·u* for the rows violated at u*, N_j·u + c_j ≥ 0 for the others),
@@ -503,8 +503,8 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
                 objective += 0.5 * slack_weight * slack * slack
                 if objective < best_objective:
                     best_objective = objective
-                    best_u[:] = u
-                    best_on[:] = on
+                    copy_into(u, best_u)
+                    copy_into(on, best_on)
                     best_slack = slack
                     best_worst = worst
     tight[:] = False
@@ -526,7 +526,7 @@ def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c,
     return best_u, best_slack, max(best_worst, 0.0) / scale
 
 
-@_jit
+@jit
 def _least_violation(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, slack_weight, u_out, active):
     """The least-violation rule (module docstring); writes u and the active labels (layout of
     :func:`solve_instance`), returns ``(slack, feasible, residual)``."""
@@ -581,7 +581,7 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H
     u, slack, residual = _closest_minimiser(
         u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c, violated, u_star, m, tight
     )
-    u_out[:] = u
+    copy_into(u, u_out)
     for i in range(L):
         active[offset + rows[i]] = tight[i]
     for j in range(2 * m):
@@ -590,7 +590,7 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H
 
 
 # ----------------------------------------------------------------------------- one instance
-@_jit
+@jit
 def solve_instance(
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, slack_weight, u_out, active
 ):
@@ -634,7 +634,7 @@ def solve_instance(
                 optimal = False
                 break
     if optimal:
-        u_out[:] = u_p
+        copy_into(u_p, u_out)
         return 1, 0.0, 0.0, 0
     # Unit rows in the scaled variables z = (w, δ'): min ½|z|² s.t. A z ≤ b.
     nz = m + offset
@@ -700,7 +700,7 @@ def solve_instance(
     return 1, slack, residual, iterations
 
 
-@_jit
+@jit
 def _column_dot(T, a, col, m):
     """(Tᵀa)_col."""
     s = 0.0
@@ -709,7 +709,7 @@ def _column_dot(T, a, col, m):
     return s
 
 
-@_jit
+@jit
 def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
     """Append ``row · z ≤ rhs`` normalised (a constant row is only checked); returns the new row
     count and whether every constant row holds."""
@@ -723,7 +723,7 @@ def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
     return R + 1, constant_ok
 
 
-@_jit
+@jit
 def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, slack_weight, u, active):
     """:func:`solve_instance` for every instance of a batch (leading axis N on every array but H,
     T); returns status, slack, residual and iterations per instance."""

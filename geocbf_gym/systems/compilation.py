@@ -1,0 +1,242 @@
+"""How the library's kernels are compiled and cached (docs: the start-up guide).
+
+Every kernel of the library is made with :func:`jit`: numba's ``njit`` without fast-math (IEEE
+semantics, so NaN checks work and results do not depend on the machine's vector width), with
+an on-disk cache that differs from numba's ``cache=True`` in four ways:
+
+* **Its entries are valid for the code, not for a file's time.**  numba stamps a cache entry
+  with the modification time of the one file that defines the kernel, so an edit to a helper
+  in another file (the attitude kernels that the pendulum's and the free flyer's kernels call)
+  would load stale machine code, and a touched file recompiles.  Here every entry is stamped
+  with :func:`code_digest` of its kernel: the kernel's code and that of every kernel it calls,
+  in any file, recursively, with the constants they read.  An edit to any code a kernel
+  contains recompiles it; a docstring, a comment or a moved line recompiles nothing.  A generic
+  kernel compiled for a system is further keyed by the system's token, whose key is the
+  digest of the system's own kernels (``kernels.SystemToken``).
+* **It never fails.**  Where no cache folder can be written (numba tries ``NUMBA_CACHE_DIR``,
+  then ``__pycache__`` beside the sources, then the user's cache folder, e.g.
+  ``~/.cache/numba``), the kernels are compiled in memory for the process, with one
+  :class:`CacheWarning`.  A damaged cache entry (a truncated, empty or garbage file) is
+  removed and compiled again, with a warning naming the file.
+* **It says when it compiles.**  The first compile of a system's kernels, and of the
+  system-independent ones, writes one line (to the ``geocbf_gym`` logger where logging is
+  configured, else to standard error): what is compiled, that it happens once, and where the
+  cache lives.  ``geocbf compile`` fills the cache ahead of time.
+* **Its file names do not hold a line number** (numba's do), so a moved kernel keeps its entry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import sys
+import types
+import warnings
+import weakref
+
+import numba
+import numpy as np
+from numba.core.caching import FunctionCache, IndexDataCacheFile, NullCache
+from numba.core.registry import CPUDispatcher
+
+__all__ = ["CacheWarning", "cache_directory", "code_digest", "jit"]
+
+_log = logging.getLogger("geocbf_gym.compile")
+
+
+class CacheWarning(UserWarning):
+    """The kernel cache cannot be used as it is (no writable folder, or a damaged entry)."""
+
+
+# The digest of each function (a kernel's covers its callees', module docstring), dropped with
+# the function: a function made later may reuse the address of one collected.
+_digests: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _external(module: str) -> bool:
+    """Whether ``module`` belongs to numpy, numba or the standard maths (their versions are in
+    the digest instead of their code)."""
+    return module.split(".")[0] in ("numpy", "numba", "math", "cmath", "builtins")
+
+
+def _hash_value(value, digest, names: tuple) -> None:
+    """Feed what compiled code can depend on in ``value`` (a global or closure constant of a
+    kernel) into ``digest``: the code of kernels (recursively), the value of numbers,
+    strings, tuples and arrays (numba freezes those into the machine code), and for a module
+    those of its attributes that the kernel names (``kernels.copy_into``, ``kernels.CURVE_ROW``)."""
+    function = getattr(value, "py_func", value)  # a kernel's Python function, or a plain one
+    if isinstance(function, types.FunctionType) and not _external(function.__module__ or ""):
+        digest.update(_function_digest(function))
+    elif isinstance(value, np.ndarray):
+        digest.update(f"{value.dtype.str}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
+    elif isinstance(value, (tuple, list)):
+        digest.update(b"(")
+        for item in value:
+            _hash_value(item, digest, names)
+        digest.update(b")")
+    elif isinstance(value, (bool, int, float, complex, str, bytes, np.generic, type(None))):
+        digest.update(repr(value).encode())
+    elif isinstance(value, types.ModuleType):
+        digest.update(value.__name__.encode())
+        if not _external(value.__name__):
+            for name in names:
+                if name in value.__dict__:
+                    digest.update(name.encode())
+                    _hash_value(value.__dict__[name], digest, ())
+    else:  # numba and numpy functions, overload stubs: their versions are in the digest
+        digest.update(f"{type(value).__qualname__}:{getattr(value, '__qualname__', '')}".encode())
+
+
+def _hash_code(code: types.CodeType, digest, skip_first_constant: bool) -> None:
+    digest.update(code.co_code)
+    digest.update(repr(code.co_names).encode())
+    for i, constant in enumerate(code.co_consts):
+        if isinstance(constant, types.CodeType):
+            _hash_code(constant, digest, False)
+        elif isinstance(constant, frozenset):  # `x in {...}`: its repr's order varies between processes
+            digest.update(repr(sorted(map(repr, constant))).encode())
+        elif not (i == 0 and skip_first_constant):  # the docstring
+            digest.update(repr(constant).encode())
+
+
+def _function_digest(function: types.FunctionType) -> bytes:
+    known = _digests.get(function)
+    if known is not None:
+        return known
+    digest = hashlib.sha256()
+    code = function.__code__
+    _hash_code(code, digest, skip_first_constant=function.__doc__ is not None)
+    for cell in function.__closure__ or ():
+        _hash_value(cell.cell_contents, digest, code.co_names)
+    for name in code.co_names:
+        if name in function.__globals__:
+            _hash_value(function.__globals__[name], digest, code.co_names)
+    _digests[function] = result = digest.digest()
+    return result
+
+
+def code_digest(functions) -> str:
+    """A digest of the code of ``functions`` (kernels) and of everything their compiled code
+    contains: the kernels they call (found through their globals and closures, recursively,
+    into any file), and the numbers, strings and arrays they read from globals or closures,
+    with numba's and numpy's versions.  Docstrings, comments and line numbers do not enter.
+    Two kernels with the same digest compile to the same machine code."""
+    digest = hashlib.sha256(f"numba {numba.__version__} numpy {np.__version__}".encode())
+    for function in functions:
+        _hash_value(function, digest, ())
+    return digest.hexdigest()[:20]
+
+
+# ----------------------------------------------------------------------------- the cache
+_announced: set[str] = set()
+_warned: set[str] = set()
+
+
+def _say(message: str) -> None:
+    """One line to the ``geocbf_gym`` logger where logging is configured, else to stderr."""
+    if _log.hasHandlers():
+        _log.info(message)
+    else:
+        print(message, file=sys.stderr, flush=True)
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        warnings.warn(message, CacheWarning, stacklevel=4)
+
+
+class _CodeStampedFile(IndexDataCacheFile):
+    """numba's index and data files of one kernel, stamped with the kernel's code digest (taken
+    when first needed: at the first load, every global the kernel names is defined)."""
+
+    def __init__(self, cache_path: str, filename_base: str, py_func) -> None:
+        super().__init__(cache_path, filename_base, source_stamp=None)
+        self._py_func = py_func
+
+    @property
+    def _source_stamp(self) -> str:
+        return code_digest([self._py_func])
+
+    @_source_stamp.setter
+    def _source_stamp(self, value) -> None:
+        pass  # numba's stamp (the file's time) is replaced by the code's digest
+
+
+class _KernelCache(FunctionCache):
+    """numba's per-kernel disk cache with the changes of the module docstring."""
+
+    def __init__(self, py_func) -> None:
+        super().__init__(py_func)
+        name = f"{py_func.__module__}.{py_func.__qualname__}".replace(".", "_").replace("<", "").replace(">", "")
+        self._cache_file = _CodeStampedFile(
+            self._cache_path, f"{name}.py{sys.version_info.major}{sys.version_info.minor}", py_func
+        )
+
+    def load_overload(self, sig, target_context):
+        try:
+            result = super().load_overload(sig, target_context)
+        except Exception as error:  # a damaged entry of any kind: unpickling, truncation, rebuild
+            index = self._cache_file._index_path
+            _warn_once(
+                index,
+                f"the numba cache entry {index} (or a data file beside it) is damaged "
+                f"({type(error).__name__}: {error}); it is removed and the kernel compiled again",
+            )
+            try:
+                os.remove(index)
+            except OSError:
+                pass
+            result = None
+        if result is None:
+            self._announce(sig)
+        return result
+
+    def save_overload(self, sig, data) -> None:
+        try:
+            super().save_overload(sig, data)
+        except OSError as error:  # a folder that became unwritable: the compiled kernel still runs
+            _warn_once("save", f"could not write the numba cache in {self._cache_path} ({error}); compiled in memory")
+
+    def _announce(self, sig) -> None:
+        system = next((t for t in sig if hasattr(t, "system_key")), None)
+        key = "" if system is None else system.system_key
+        if key in _announced:
+            return
+        _announced.add(key)
+        what = "the system-independent kernels" if system is None else f"the kernels of {system.label}"
+        _say(
+            f"geocbf_gym: compiling {what} (once: later processes load them from the cache in "
+            f"{self._cache_path}; `geocbf compile` does this ahead of time)"
+        )
+
+
+def _cache_for(py_func):
+    try:
+        return _KernelCache(py_func)
+    except RuntimeError as error:  # numba: "cannot cache function ...: no locator available"
+        _warn_once(
+            "locator",
+            "no writable folder for the numba cache (NUMBA_CACHE_DIR, the package's __pycache__ and the "
+            f"user cache folder were tried: {error}); the kernels are compiled in memory in every process. "
+            "Set NUMBA_CACHE_DIR to a writable folder to keep them.",
+        )
+        return NullCache()
+
+
+def jit(function):
+    """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
+    IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``."""
+    dispatcher = numba.njit(fastmath=False)(function)
+    if isinstance(dispatcher, CPUDispatcher):
+        dispatcher._cache = _cache_for(dispatcher.py_func)
+    return dispatcher
+
+
+def cache_directory() -> str | None:
+    """The folder where the library's compiled kernels are cached (None: compiled in memory)."""
+    from geocbf_gym.systems import kernels
+
+    cache = getattr(kernels.step, "_cache", None)
+    return None if cache is None or isinstance(cache, NullCache) else cache.cache_path
