@@ -27,6 +27,7 @@ def test_every_system_has_the_committed_approaches_and_seeds(env_id):
     assert {a.label: len(a.runs) for a in approaches} == SEEDS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
 def test_committed_shielded_agents_do_not_violate_where_the_unshielded_ones_do(env_id):
     system = env_id.split("/")[1].removesuffix("-v0")
@@ -39,6 +40,7 @@ def test_committed_shielded_agents_do_not_violate_where_the_unshielded_ones_do(e
     assert evaluate.run_episode(env_id, "paper-static", 0, unshielded, shielded=False).violations > 0
 
 
+@pytest.mark.slow
 def test_the_free_flyers_agents_are_safe_shielded_and_violate_without():
     # Residual PPO on SE(3), 3 seeds each with and without the shield (make_agents.sh).
     approaches = {a.label: a for a in evaluate.find_approaches(AGENTS, "FreeFlyer")}

@@ -9,7 +9,7 @@ import pytest
 
 from geocbf_gym.control.qp import QPBatch, solve, solve_batch
 
-from .test_qp import FAMILIES, make_instance
+from .helpers import FAMILIES, make_instance
 
 
 def batch_of(problems, H=None, slack_weight=100.0):
@@ -37,17 +37,17 @@ def grouped_instances(count):
     return groups
 
 
-@pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
-def test_batch_gives_the_single_solver_bits_on_random_and_degenerate_families(metric):
+def _check_batch_equals_single(metric: str, count: int) -> None:
     """Six families (random, several active rows, zero rows, duplicate rows, infeasible, far
-    outside the bounds), 1–3 CBF rows, with and without the CLF row: the batch kernel runs the
-    single solver's kernel per instance, so u, δ, the verdict and the active rows are identical."""
+    outside the bounds), ``count`` instances each, 1–3 CBF rows, with and without the CLF row:
+    the batch kernel runs the single solver's kernel per instance, so u, δ, the verdict and the
+    active rows are identical."""
     H, slack_weight = None, 100.0
     if metric != "identity":
         M = np.random.default_rng(1).normal(size=(3, 3))
         H, slack_weight = M @ M.T + 0.1 * np.eye(3), 1e4
     infeasible = 0
-    for key, problems in grouped_instances(400).items():
+    for key, problems in grouped_instances(count).items():
         problems = [dataclasses.replace(p, H=H, slack_weight=slack_weight) for p in problems]
         result = solve_batch(batch_of(problems, H, slack_weight))
         for i, p in enumerate(problems):
@@ -58,7 +58,18 @@ def test_batch_gives_the_single_solver_bits_on_random_and_degenerate_families(me
             assert result.active_labels(i) == single.active, (key, i)
             assert result.kkt_residual[i] == single.kkt_residual or np.isnan(single.kkt_residual)
             infeasible += not single.feasible
-    assert infeasible > 100  # the least-violation rule is exercised through the batch too
+    assert infeasible > count // 4  # the least-violation rule is exercised through the batch too
+
+
+@pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
+def test_batch_gives_the_single_solver_bits_on_random_and_degenerate_families(metric):
+    _check_batch_equals_single(metric, count=60)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
+def test_batch_gives_the_single_solver_bits_on_400_instances_per_family(metric):
+    _check_batch_equals_single(metric, count=400)
 
 
 def test_several_active_rows_are_solved_with_their_labels():

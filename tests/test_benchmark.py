@@ -5,10 +5,13 @@ full run (results/benchmarks.md).  Speed is never asserted here."""
 
 import re
 
+import pytest
+
 from geocbf_gym.train import benchmark
 from geocbf_gym.train.cli import main
 
 
+@pytest.mark.slow  # a cold-compile subprocess (the start-up section) and a PPO run
 def test_quick_benchmark_writes_every_section_with_the_targets(tmp_path, capsys):
     output = tmp_path / "benchmarks.md"
     assert main(["benchmark", "--quick", "--output", str(output)]) == 0

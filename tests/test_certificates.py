@@ -8,8 +8,7 @@ from geocbf_gym.control.certificates import energy_rows
 from geocbf_gym.systems import SafetyRegion, ScalarCurve
 
 from . import oracles
-from .conftest import SYSTEMS, moving_points, random_state
-from .test_error_kinematics import _derivatives, _rel_err
+from .helpers import SYSTEMS, derivatives, moving_points, random_state, rel_err
 
 GAMMA, ALPHA, EPSILON = 2.5, 3.0, 0.7
 BREATHING = ScalarCurve(offset=0.6, amplitude=0.2, frequency=1.3, phase=0.4)
@@ -39,9 +38,9 @@ def test_h_dot_is_affine_in_the_input_as_finite_differences_show(manifold, index
             return [rows.h[0], rows.g[0]]
 
         rows = barrier_rows(system, q, v, t, [region], GAMMA)
-        h_dot, g_dot = _derivatives(h_along)
-        assert _rel_err(g_dot, rows.g_dot[0]) < 1e-6
-        assert _rel_err(h_dot, rows.phi0[0] @ u + rows.phi1[0]) < 1e-6
+        h_dot, g_dot = derivatives(h_along)
+        assert rel_err(g_dot, rows.g_dot[0]) < 1e-6
+        assert rel_err(h_dot, rows.phi0[0] @ u + rows.phi1[0]) < 1e-6
 
 
 @pytest.mark.parametrize("index", [0, 1, 2], ids=["static", "moving", "moving-frame"])
@@ -58,8 +57,8 @@ def test_v_dot_is_affine_in_the_input_as_finite_differences_show(system, index):
             return [lyapunov_rows(system, q1, v1, t + dt, reference, ALPHA, EPSILON).V]
 
         row = lyapunov_rows(system, q, v, t, reference, ALPHA, EPSILON)
-        (v_dot,) = _derivatives(v_along)
-        assert _rel_err(v_dot, row.psi0 @ u + row.psi1) < 1e-6
+        (v_dot,) = derivatives(v_along)
+        assert rel_err(v_dot, row.psi0 @ u + row.psi1) < 1e-6
 
 
 # ----------------------------------------------------------------------------- closed forms (docs/theory/errors.md)
@@ -185,5 +184,5 @@ def test_the_compiled_rows_equal_the_numpy_oracle(system):
         def energy_along(dt, q=q, v=v, u=u):
             return [system.kinetic_energy(*system.step(q, v, u, dt))]
 
-        (E_dot,) = _derivatives(energy_along)
-        assert _rel_err(E_dot, np.dot(a, u) + b) < 1e-6
+        (E_dot,) = derivatives(energy_along)
+        assert rel_err(E_dot, np.dot(a, u) + b) < 1e-6

@@ -9,7 +9,7 @@ from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_rows
 from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 from geocbf_gym.train.reproduce import simulate
 
-from .conftest import random_state
+from .helpers import random_state
 
 CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in PAPER_SCENARIOS]
 

@@ -7,7 +7,7 @@ from geocbf_gym.geometry import so3
 from geocbf_gym.systems import HarmonicPoint, RotationCurve, ScalarCurve, SphericalCurve
 
 from . import oracles
-from .conftest import moving_points
+from .helpers import moving_points
 
 H = 1e-3
 

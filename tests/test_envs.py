@@ -11,10 +11,10 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
 from geocbf_gym.envs.rendering import FRAME_SIZE
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 
-CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in SCENARIO_NAMES]
-IDS = [f"{env_id.split('/')[1]}-{scenario}" for env_id, scenario in CASES]
+from .helpers import ENV_CASE_IDS as IDS
+from .helpers import ENV_CASES as CASES
+from .helpers import moving_scenario, static_scenario
 
 
 def make(env_id, scenario, **kwargs):
@@ -49,7 +49,7 @@ def test_same_seed_gives_identical_data_at_every_step(env_id, scenario):
         assert i1["t"] == i2["t"] and i1["violation"] == i2["violation"]
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_random_scenarios_differ_between_seeds(env_id):
     env = make(env_id, "random")
     observations = {env.reset(seed=seed)[0].tobytes() for seed in range(10)}
@@ -95,7 +95,7 @@ def test_episode_truncates_at_the_scenario_horizon(env_id, scenario):
     env.reset(seed=1)
     expected = round(env.unwrapped.scenario.horizon / env.unwrapped.control_period)
     steps, truncated = 0, False
-    zero = np.zeros(3, dtype=np.float32)
+    zero = np.zeros(env.action_space.shape, dtype=np.float32)
     while not truncated:
         *_, terminated, truncated, info = env.step(zero)
         steps += 1
@@ -126,37 +126,40 @@ def test_out_of_range_actions_are_clipped_to_the_limit():
 
 
 # ----------------------------------------------------------------------------- bad input
-@pytest.mark.parametrize(
-    ("action", "message"),
-    [
-        (np.array([np.nan, 0, 0]), "finite"),
-        (np.array([np.inf, 0, 0]), "finite"),
-        (np.zeros(2), "shape"),
-        (np.zeros((3, 1)), "shape"),
-        ("left", "numeric"),
-        (None, "numeric"),
-    ],
-)
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
-def test_bad_actions_raise_and_leave_the_state_unchanged(env_id, action, message):
-    env = make(env_id, "paper-moving").unwrapped
+# Bad actions for an env of m inputs.
+BAD_ACTIONS = {
+    "nan": (lambda m: np.r_[np.nan, np.zeros(m - 1)], "finite"),
+    "inf": (lambda m: np.r_[np.inf, np.zeros(m - 1)], "finite"),
+    "short": (lambda m: np.zeros(m - 1), "shape"),
+    "column": (lambda m: np.zeros((m, 1)), "shape"),
+    "string": (lambda m: "left", "numeric"),
+    "none": (lambda m: None, "numeric"),
+}
+
+
+@pytest.mark.parametrize("bad", list(BAD_ACTIONS))
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_bad_actions_raise_and_leave_the_state_unchanged(env_id, bad):
+    env = make(env_id, moving_scenario(env_id)).unwrapped
+    m = env.action_space.shape[0]
+    make_action, message = BAD_ACTIONS[bad]
     env.reset(seed=0)
-    env.step(np.full(3, 0.3, dtype=np.float32))
+    env.step(np.full(m, 0.3, dtype=np.float32))
     before = (*env.state, env.time)
     with pytest.raises(ValueError, match=message):
-        env.step(action)
+        env.step(make_action(m))
     after = (*env.state, env.time)
     for a, b in zip(before, after):
         np.testing.assert_array_equal(a, b)
-    env.step(np.zeros(3, dtype=np.float32))  # still usable
+    env.step(np.zeros(m, dtype=np.float32))  # still usable
     assert env.time == pytest.approx(2 * env.control_period)
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_step_before_reset_raises(env_id):
     env = gym.make(env_id).unwrapped
     with pytest.raises(ResetNeeded, match="reset"):
-        env.step(np.zeros(3, dtype=np.float32))
+        env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     with pytest.raises(ResetNeeded):
         _ = env.state
 
@@ -298,9 +301,9 @@ def _colour_counts(frame):
     return np.sum((r > 150) & (g < 110) & (b < 110)), np.sum((g > 120) & (r < 120) & (b < 120))
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_render_shows_the_regions(env_id):
-    env = make(env_id, "paper-static", render_mode="rgb_array")
+    env = make(env_id, static_scenario(env_id), render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
     assert frame.shape == (*FRAME_SIZE, 3) and frame.dtype == np.uint8
@@ -313,13 +316,13 @@ def test_render_shows_the_regions(env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_render_draws_moving_regions_at_the_current_time(env_id):
-    env = make(env_id, "paper-moving", render_mode="rgb_array")
+    env = make(env_id, moving_scenario(env_id), render_mode="rgb_array")
     env.reset(seed=0)
     first = env.render()
     for _ in range(100):
-        env.step(np.zeros(3, dtype=np.float32))
+        env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     later = env.render()
     # Below the title (whose time stamp changes anyway): with zero input the state barely
     # moves, so what changes is the regions and the reference.
@@ -345,14 +348,14 @@ def test_render_without_mode_warns_and_returns_none():
 
 
 # ----------------------------------------------------------------------------- substeps
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_default_substeps_match_a_fine_step_reference(env_id):
     # One second of a random action sequence: the default substeps against 64 per period.
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, size=(50, 3)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(50, *gym.make(env_id).action_space.shape)).astype(np.float32)
     finals = []
     for substeps in (None, 64):
-        env = make(env_id, "paper-moving", substeps=substeps).unwrapped
+        env = make(env_id, moving_scenario(env_id), substeps=substeps).unwrapped
         env.reset(seed=0)
         for a in actions:
             env.step(a)

@@ -7,14 +7,7 @@ import pytest
 from geocbf_gym.geometry import s2, so3
 
 from . import oracles
-from .conftest import SYSTEMS, moving_points, random_state
-
-H = 1e-3  # Richardson-extrapolated central differences: truncation ~H⁴ ≈ 1e-12, rounding ~1e-13
-
-
-def _rel_err(approx, exact):
-    approx, exact = np.ravel(approx), np.ravel(exact)
-    return np.linalg.norm(approx - exact) / max(np.linalg.norm(exact), 1e-3)
+from .helpers import SYSTEMS, H, derivatives, moving_points, random_state, rel_err
 
 
 def _trajectory_points(system, rng, count=6):
@@ -27,17 +20,6 @@ def _trajectory_points(system, rng, count=6):
             q, v = system.step(q, v, u, 0.01)
             t += 0.01
         yield q, v, u, t
-
-
-def _derivatives(f, h=H):
-    """Time derivatives at 0 of each output of f(dt), by Richardson-extrapolated central differences."""
-
-    def central(step):
-        plus, minus = f(step), f(-step)
-        return [(np.asarray(a) - np.asarray(b)) / (2 * step) for a, b in zip(plus, minus)]
-
-    coarse, fine = central(h), central(h / 2)
-    return [(4 * b - a) / 3 for a, b in zip(coarse, fine)]
 
 
 def _errors_at(system, q, v, u, curve, t, dt):
@@ -53,10 +35,10 @@ def test_time_derivatives_match_finite_differences(system, curve_index):
     rng = np.random.default_rng(10 + curve_index)
     for q, v, u, t in _trajectory_points(system, rng):
         kin = system.error_kinematics(q, v, curve.sample(t))
-        psi_dot, eq_dot, ev_dot = _derivatives(lambda dt, q=q, v=v, u=u, t=t: _errors_at(system, q, v, u, curve, t, dt))
-        assert _rel_err(psi_dot, kin.psi_dot) < 1e-6  # Ψ̇ = ⟨d₁Ψ, e_v⟩
-        assert _rel_err(eq_dot, kin.e_q_dot) < 1e-6
-        assert _rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6  # ė_v = B u + drift
+        psi_dot, eq_dot, ev_dot = derivatives(lambda dt, q=q, v=v, u=u, t=t: _errors_at(system, q, v, u, curve, t, dt))
+        assert rel_err(psi_dot, kin.psi_dot) < 1e-6  # Ψ̇ = ⟨d₁Ψ, e_v⟩
+        assert rel_err(eq_dot, kin.e_q_dot) < 1e-6
+        assert rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6  # ė_v = B u + drift
 
 
 def test_position_error_is_the_differential_of_psi(system):
@@ -66,9 +48,9 @@ def test_position_error_is_the_differential_of_psi(system):
     c = curve.sample(0.4)
     for _ in range(10):
         q, v = random_state(system, rng)
-        (fd,) = _derivatives(lambda dt, q=q, v=v: [system.psi(system.step(q, v, np.zeros(3), dt)[0], c.value)])
+        (fd,) = derivatives(lambda dt, q=q, v=v: [system.psi(system.step(q, v, np.zeros(3), dt)[0], c.value)])
         kin = system.error_kinematics(q, v, PointSampleZero(c))
-        assert _rel_err(fd, kin.e_q @ v) < 1e-6
+        assert rel_err(fd, kin.e_q @ v) < 1e-6
 
 
 def PointSampleZero(point):
@@ -170,7 +152,7 @@ def test_rigid_body_closed_forms():
     # The body rate of the curve is vee(R_dᵀ Ṙ_d), checked by finite differences.
     curve = moving_points("SO3")[2]
     R_dot = (curve.sample(0.6 + H).value - curve.sample(0.6 - H).value) / (2 * H)
-    assert _rel_err(so3.vee(Rd.T @ R_dot), omega_d) < 1e-6
+    assert rel_err(so3.vee(Rd.T @ R_dot), omega_d) < 1e-6
 
 
 def test_the_compiled_interface_equals_the_numpy_oracle(system):

@@ -22,6 +22,7 @@ def test_every_example_is_run_here():
     assert sorted(TINY) == sorted(path.name for path in EXAMPLES.glob("*.py"))
 
 
+@pytest.mark.slow  # three trainings, each in a fresh process
 @pytest.mark.parametrize("script", sorted(TINY))
 def test_example_runs_with_zero_violations(script):
     run = subprocess.run(

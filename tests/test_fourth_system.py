@@ -22,7 +22,7 @@ from geocbf_gym.envs.scenarios import Gains, Scenario
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import HarmonicPoint, ManifoldSystem, SafetyRegion, ScalarCurve, SystemKernels
 
-from .test_error_kinematics import _derivatives, _rel_err
+from .helpers import derivatives, rel_err
 
 
 # Kinetic energy ½ vᵀ diag(p) v, q̈ = u / p: Ψ = |q − c|², e_q = 2(q − c), e_v = q̇ − ċ,
@@ -141,10 +141,10 @@ def test_the_error_interface_matches_finite_differences():
             moved = system.error_kinematics(q1, v1, curve.sample(t + dt))
             return moved.psi, moved.e_q, moved.e_v
 
-        psi_dot, eq_dot, ev_dot = _derivatives(along)
-        assert _rel_err(psi_dot, kin.psi_dot) < 1e-6
-        assert _rel_err(eq_dot, kin.e_q_dot) < 1e-6
-        assert _rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6
+        psi_dot, eq_dot, ev_dot = derivatives(along)
+        assert rel_err(psi_dot, kin.psi_dot) < 1e-6
+        assert rel_err(eq_dot, kin.e_q_dot) < 1e-6
+        assert rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6
         np.testing.assert_allclose(kin.input_matrix @ kin.feedforward + kin.drift, 0.0, atol=1e-12)
 
 

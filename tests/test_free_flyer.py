@@ -4,9 +4,11 @@ Independent numpy statements of its formulas (docs/theory/systems.md: the free f
 position and attitude errors, the CBF rows ġ, φ0, φ1 of a position and an attitude region and
 the CLF V = V_p + V_R with separate position and attitude gains, all compared with the
 library's kernels and with finite differences along trajectories driven by random inputs.
-Then the env's contract (check_env, info, bad input), the manifold drift, vector ≡ single bit
-for bit, the inspection scenario's outcome, and zero violations shielded under random and
-adversarial proposals where the raw env violates.
+Then what is particular to SE(3): its spaces, info and observation layout, the manifold drift,
+the inspection scenario's outcome, the random scenarios' region kinds and bad poses and
+scenarios.  The generic contract (checkers, bad actions, vector ≡ single, pickling, zero
+violations under hostile policies) is tested for every env id by the env, vector and shield
+tests.
 """
 
 import warnings
@@ -14,16 +16,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env as gym_check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
-from geocbf_gym.control import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD
+from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD
 from geocbf_gym.control.certificates import barrier_rows, lyapunov_rows
 from geocbf_gym.envs.base import EnvKernels
 from geocbf_gym.envs.scenarios import Scenario
 from geocbf_gym.geometry import so3
-from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import (
     FreeFlyer,
     HarmonicPoint,
@@ -36,8 +35,8 @@ from geocbf_gym.systems import (
 )
 from geocbf_gym.systems.free_flyer import ATTITUDE, POSITION
 
+from .helpers import derivatives, rel_err
 from .oracles import scalar_curve
-from .test_error_kinematics import _derivatives, _rel_err
 
 ENV_ID = "geocbf/FreeFlyer-v0"
 SYSTEM = FreeFlyer()
@@ -183,11 +182,11 @@ def test_curves_match_their_closed_forms_and_finite_differences():
         np.testing.assert_allclose(sample.value, FreeFlyer.pose(R, p), atol=1e-14)
         np.testing.assert_allclose(sample.rate, np.r_[p_d, W], atol=1e-14)
         np.testing.assert_allclose(sample.accel, np.r_[p_dd, W_dot], atol=1e-14)
-        rate, accel = _derivatives(lambda dt, t=t: (reference.sample(t + dt).value, reference.sample(t + dt).rate))
-        assert _rel_err(rate[:3, 3], sample.rate[:3]) < 1e-9
-        assert _rel_err(accel[:3], sample.accel[:3]) < 1e-9
+        rate, accel = derivatives(lambda dt, t=t: (reference.sample(t + dt).value, reference.sample(t + dt).rate))
+        assert rel_err(rate[:3, 3], sample.rate[:3]) < 1e-9
+        assert rel_err(accel[:3], sample.accel[:3]) < 1e-9
         # The body rate: Ṙ = R hat(Ω).
-        assert _rel_err(so3.vee(sample.value[:3, :3].T @ rate[:3, :3]), sample.rate[3:]) < 1e-9
+        assert rel_err(so3.vee(sample.value[:3, :3].T @ rate[:3, :3]), sample.rate[3:]) < 1e-9
 
 
 @pytest.mark.parametrize("kind", [0, POSITION, ATTITUDE], ids=["pose", "position", "attitude"])
@@ -202,12 +201,12 @@ def test_error_interface_matches_finite_differences(kind):
             later = SYSTEM.error_kinematics(q1, v1, centre.sample(t + dt), kind)
             return later.psi, later.e_q, later.e_v
 
-        psi_dot, e_q_dot, e_v_dot = _derivatives(errors)
-        assert _rel_err(psi_dot, kin.psi_dot) < 1e-6  # Ψ̇ = ⟨d₁Ψ, e_v⟩
-        assert _rel_err(e_q_dot, kin.e_q_dot) < 1e-6
+        psi_dot, e_q_dot, e_v_dot = derivatives(errors)
+        assert rel_err(psi_dot, kin.psi_dot) < 1e-6  # Ψ̇ = ⟨d₁Ψ, e_v⟩
+        assert rel_err(e_q_dot, kin.e_q_dot) < 1e-6
         # ė_v = B u + drift where e_q is non-zero (a position region leaves the attitude free).
         live = np.abs(kin.e_q) > 0 if kind else np.ones(6, dtype=bool)
-        assert _rel_err(e_v_dot[live], (kin.input_matrix @ u + kin.drift)[live]) < 1e-6
+        assert rel_err(e_v_dot[live], (kin.input_matrix @ u + kin.drift)[live]) < 1e-6
         # u_ff makes the centre an exact trajectory of the live coordinates: B u_ff + drift = 0.
         assert np.max(np.abs((kin.input_matrix @ kin.feedforward + kin.drift)[live])) < 1e-12
 
@@ -219,17 +218,17 @@ def test_barrier_rows_match_the_closed_forms_and_finite_differences():
         rows = barrier_rows(SYSTEM, q, v, t, REGIONS[::2], gamma)
         for i, region in enumerate(REGIONS[::2]):
             g, g_dot, phi0, phi1 = oracle_barrier(q, v, region, t, gamma)
-            assert _rel_err(rows.g[i], g) < 1e-12 and _rel_err(rows.g_dot[i], g_dot) < 1e-12
-            assert _rel_err(rows.phi0[i], phi0) < 1e-12 and _rel_err(rows.phi1[i], phi1) < 1e-12
+            assert rel_err(rows.g[i], g) < 1e-12 and rel_err(rows.g_dot[i], g_dot) < 1e-12
+            assert rel_err(rows.phi0[i], phi0) < 1e-12 and rel_err(rows.phi1[i], phi1) < 1e-12
 
         def h_and_g(dt, q=q, v=v, u=u, t=t):
             q1, v1 = SYSTEM.step(q, v, u, dt)
             later = barrier_rows(SYSTEM, q1, v1, t + dt, REGIONS[::2], gamma)
             return later.g, later.h
 
-        g_rate, h_rate = _derivatives(h_and_g)
-        assert _rel_err(g_rate, rows.g_dot) < 1e-6
-        assert _rel_err(h_rate, rows.phi0 @ u + rows.phi1) < 1e-6  # ḣ = φ0·u + φ1
+        g_rate, h_rate = derivatives(h_and_g)
+        assert rel_err(g_rate, rows.g_dot) < 1e-6
+        assert rel_err(h_rate, rows.phi0 @ u + rows.phi1) < 1e-6  # ḣ = φ0·u + φ1
 
 
 def test_lyapunov_row_is_the_sum_of_the_position_and_attitude_clfs():
@@ -240,15 +239,15 @@ def test_lyapunov_row_is_the_sum_of_the_position_and_attitude_clfs():
     for q, v, u, t in _trajectory_points(rng):
         row = lyapunov_rows(SYSTEM, q, v, t, reference, 10.0, 1.0)
         V, psi0, psi1, u_ff = oracle_lyapunov(q, v, reference, t, 10.0, 1.0, 2.0, 0.2)
-        assert _rel_err(row.V, V) < 1e-12 and _rel_err(row.psi0, psi0) < 1e-12
-        assert _rel_err(row.psi1, psi1) < 1e-12 and _rel_err(row.feedforward, u_ff) < 1e-12
+        assert rel_err(row.V, V) < 1e-12 and rel_err(row.psi0, psi0) < 1e-12
+        assert rel_err(row.psi1, psi1) < 1e-12 and rel_err(row.feedforward, u_ff) < 1e-12
 
         def lyapunov(dt, q=q, v=v, u=u, t=t):
             q1, v1 = SYSTEM.step(q, v, u, dt)
             return (lyapunov_rows(SYSTEM, q1, v1, t + dt, reference, 10.0, 1.0).V,)
 
-        (V_rate,) = _derivatives(lyapunov)
-        assert _rel_err(V_rate, row.psi0 @ u + row.psi1) < 1e-6  # V̇ = ψ0·u + ψ1
+        (V_rate,) = derivatives(lyapunov)
+        assert rel_err(V_rate, row.psi0 @ u + row.psi1) < 1e-6  # V̇ = ψ0·u + ψ1
 
 
 def test_the_position_rows_depend_on_the_attitude():
@@ -261,6 +260,7 @@ def test_the_position_rows_depend_on_the_attitude():
     assert rows.g[0] == rows_turned.g[0]
 
 
+@pytest.mark.slow
 def test_drift_stays_at_rounding_level_over_a_million_steps():
     # 10⁶ RK4 steps of 1 ms of a tumbling body (the env's compiled integrator: 1000 periods of
     # 1 s, each of 1000 substeps), the torque flipping sign every period so the spin stays bounded.
@@ -286,20 +286,6 @@ def make(scenario="inspection", **kwargs):
         return gym.make(ENV_ID, scenario=scenario, **kwargs)
 
 
-@pytest.mark.parametrize("scenario", ["inspection", "random"])
-def test_check_env_passes_plain_and_shielded(scenario):
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        gym_check_env(make(scenario).unwrapped, skip_render_check=True)
-        sb3_check_env(make(scenario), warn=True)
-        sb3_check_env(CBFShield(make(scenario)), warn=True)
-    gym_check_env(make(scenario, render_mode="rgb_array").unwrapped)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        warnings.filterwarnings("ignore", message=".*different from the unwrapped version")  # a wrapper, by design
-        gym_check_env(CBFShield(make(scenario)), skip_render_check=True)
-
-
 def test_spaces_info_and_scenario_names():
     assert geocbf_gym.scenario_names(ENV_ID) == ("inspection", "random")
     env = make()
@@ -318,30 +304,6 @@ def test_spaces_info_and_scenario_names():
     # The target: a position centre (3 entries, padded to 16), then its rate (3, padded to 6).
     np.testing.assert_array_equal(obs[region_at : region_at + 22], 0.0)
     np.testing.assert_array_equal(obs[region_at + 22 : region_at + 27], np.float32([1.0, 0.0, -1.0, 1.0, info["g"][0]]))
-
-
-def test_vector_env_and_vector_shield_equal_single_envs_bit_for_bit():
-    n, steps = 4, 60
-    for scenario in ("inspection", "random"):
-        for shielded in (False, True):
-            envs = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", scenario=scenario)
-            envs = VectorCBFShield(envs) if shielded else envs
-            singles = [CBFShield(make(scenario)) if shielded else make(scenario) for _ in range(n)]
-            obs, _ = envs.reset(seed=7)
-            single_obs = [env.reset(seed=7 + i)[0] for i, env in enumerate(singles)]
-            np.testing.assert_array_equal(obs, np.array(single_obs))
-            rng = np.random.default_rng(0)
-            for _ in range(steps):
-                actions = rng.uniform(-1, 1, (n, 6))
-                obs, reward, _, _, info = envs.step(actions)
-                for i, env in enumerate(singles):
-                    o, r, _, _, inf = env.step(actions[i])
-                    np.testing.assert_array_equal(obs[i], o)
-                    assert reward[i] == r
-                    np.testing.assert_array_equal(info["u"][i], inf["u"])
-                    if shielded:
-                        np.testing.assert_array_equal(info["shield"]["u_safe"][i], inf["shield"]["u_safe"])
-            envs.close()
 
 
 def test_the_inspection_scenario_reproduces_the_expected_outcome():
@@ -365,31 +327,6 @@ def test_the_inspection_scenario_reproduces_the_expected_outcome():
     assert np.all(g_min > 0.05) and g_min[1] > 10.0 and infeasible == 0, g_min
 
 
-def _hostile_episode(scenario, seed, policy, shielded):
-    env = make(scenario)
-    env = CBFShield(env) if shielded else env
-    env.reset(seed=seed)
-    rng, adversary = np.random.default_rng(seed), Adversarial(seed)
-    violations, infeasible, truncated = 0, 0, False
-    while not truncated:
-        action = rng.uniform(-1, 1, 6) if policy == "random" else adversary(env)
-        *_, truncated, info = env.step(action)
-        violations += info["violation"]
-        infeasible += shielded and not info["shield"]["feasible"]
-    return violations, infeasible
-
-
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
-def test_zero_violations_shielded_where_the_raw_env_violates(policy):
-    # The inspection scenario and 50 random scenarios, full episodes at 20 ms.
-    runs = [("inspection", 0)] + [("random", seed) for seed in range(50)]
-    shielded = [_hostile_episode(scenario, seed, policy, True) for scenario, seed in runs]
-    assert sum(v for v, _ in shielded) == 0
-    assert sum(i for _, i in shielded) == 0
-    raw = [_hostile_episode(scenario, seed, policy, False)[0] for scenario, seed in runs[:11]]
-    assert sum(v > 0 for v in raw) >= 8  # the same proposals without the shield do violate
-
-
 def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():
     kinds = set()
     env = make("random")
@@ -401,26 +338,11 @@ def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():
     assert kinds == {(POSITION, False), (POSITION, True), (ATTITUDE, True)}
 
 
-def test_rgb_array_frames():
-    env = make(render_mode="rgb_array")
-    env.reset(seed=0)
-    for _ in range(20):
-        env.step(env.action_space.sample())
-    frame = env.render()
-    assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8 and frame.std() > 5
-    env.close()
-
-
-def test_bad_input_is_refused_by_name_and_changes_nothing():
+def test_bad_poses_and_scenarios_are_refused_by_name_and_change_nothing():
+    # (Bad actions and steps before reset: tests/test_envs.py, for every env.)
     env = make()
-    with pytest.raises(gym.error.ResetNeeded):
-        env.step(np.zeros(6))
     env.reset(seed=0)
     before = env.unwrapped.state_flat
-    for action, message in ((np.zeros(3), r"shape \(6,\)"), (np.full(6, np.nan), "finite")):
-        with pytest.raises(ValueError, match=message):
-            env.step(action)
-    np.testing.assert_array_equal(env.unwrapped.state_flat, before)
     with pytest.raises(ValueError, match="unknown scenario 'paper-static'"):
         make("paper-static")
     off = np.eye(4)

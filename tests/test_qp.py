@@ -14,41 +14,7 @@ from hypothesis import strategies as st
 
 from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy, solve_quadprog
 
-FAMILIES = ("random", "several-active", "zero-row", "duplicate-rows", "infeasible", "at-bounds")
-
-
-def make_instance(seed: int, family: str) -> QPProblem:
-    """A random instance of one family; the degenerate families are built to be degenerate."""
-    rng = np.random.default_rng(seed)
-    k = int(rng.integers(1, 4))
-    limit = float(rng.uniform(0.5, 20))
-    u_p = rng.normal(size=3) * limit * rng.uniform(0.2, 1.5)
-    a = rng.normal(size=(k, 3)) * rng.uniform(0.01, 10, size=(k, 1))
-    b = rng.normal(size=k) * limit
-    use_clf = bool(rng.integers(0, 2))
-    clf_a = rng.normal(size=3) if use_clf else None
-    clf_b = float(rng.normal() * 10)
-    H = None
-    if rng.random() < 0.3:
-        M = rng.normal(size=(3, 3))
-        H = M @ M.T + 0.1 * np.eye(3)
-    if family == "several-active":
-        # Every row passes through one point inside the box, and u_p lies beyond all of them.
-        point = rng.uniform(-0.5, 0.5, 3) * limit
-        b = -a @ point
-        u_p = point - 5 * limit * a.sum(axis=0) / np.linalg.norm(a.sum(axis=0))
-    elif family == "zero-row":
-        a[0] = 0.0  # φ0 = 0 at a region's centre
-        b[0] = abs(b[0]) if rng.random() < 0.7 else -abs(b[0]) - 0.1
-    elif family == "duplicate-rows":
-        a[-1] = a[0] * rng.uniform(0.5, 2)
-        b[-1] = b[0] * (a[-1] @ a[-1]) ** 0.5 / (a[0] @ a[0]) ** 0.5
-    elif family == "infeasible":
-        a = np.vstack([a[0], -a[0]])
-        b = np.array([-1.0, -1.0]) * np.linalg.norm(a[0])  # a·u ≥ 1 and −a·u ≥ 1
-    elif family == "at-bounds":
-        u_p = np.sign(rng.normal(size=3)) * limit * 3  # far outside the box
-    return QPProblem(u_p, a, b, limit, clf_a, clf_b, H, slack_weight=float(rng.choice([1.0, 100.0, 1e4])))
+from .helpers import FAMILIES, make_instance
 
 
 @settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])

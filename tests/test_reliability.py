@@ -29,6 +29,8 @@ from geocbf_gym.train import cli
 from geocbf_gym.train.rl import NORMALIZATION_FILE, load_agent, load_normalization
 from geocbf_gym.train.safety_eval import run_episode
 
+from .helpers import ENV_CASE_IDS, ENV_CASES
+
 SCENARIOS = ("paper-static", "paper-moving", "random")
 
 
@@ -296,7 +298,7 @@ def test_rejected_vector_reset_with_a_bad_seed_resets_no_sub_env():
 
 
 # ----------------------------------------------------------------------------- 8. sampled-data safety
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
     for period in (0.025, 0.05, 0.1):
         with pytest.raises(ValueError, match=f"up to {MAX_CONTROL_PERIOD * 1e3:g} ms"):
@@ -327,8 +329,7 @@ def test_zero_violations_at_short_periods_and_violations_past_the_limit(env_id):
 
 
 # ----------------------------------------------------------------------------- 9. gymnasium's checker
-@pytest.mark.parametrize("scenario", SCENARIOS)
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize(("env_id", "scenario"), ENV_CASES, ids=ENV_CASE_IDS)
 def test_gymnasium_and_sb3_checkers_pass_on_the_shielded_env(env_id, scenario):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -508,7 +509,7 @@ def test_human_render_mode_without_a_display_is_refused(tmp_path):
 
 
 # ----------------------------------------------------------------------------- 13. one rule for info["g"]
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)  # the free flyer's 4 slots: test_free_flyer.py
 def test_every_scenario_reports_three_region_slots_so_infos_batch_across_scenarios(env_id):
     infos = []
     for scenario in SCENARIOS:

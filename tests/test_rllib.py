@@ -88,6 +88,7 @@ def _train_ppo(env_config: dict, iterations: int, vector: bool) -> dict:
     return result["env_runners"]
 
 
+@pytest.mark.slow  # RLlib on a local Ray instance
 @pytest.mark.parametrize("vector", [True, False], ids=["native-vector-env", "sync-vector-env"])
 def test_rllib_ppo_trains_through_the_shield_with_zero_violations(local_ray, vector):
     env_config = {"env_id": "geocbf/PointMass3D-v0", "scenario": "paper-static"}

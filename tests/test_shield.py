@@ -14,24 +14,35 @@ from geocbf_gym.control import CBFCLFQP, Adversarial
 from geocbf_gym.shields import CBFShield
 from geocbf_gym.train.safety_eval import run_episode, scenario_runs
 
-SHIELD_KEYS = {"u_proposed", "u_safe", "intervened", "correction", "slack", "feasible", "active", "h"}
+from .helpers import SHIELD_KEYS
 
 
-RUNS = scenario_runs(random_seeds=50)
-
-
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
-def test_zero_violations_under_hostile_policies_where_unshielded_runs_violate(env_id, policy):
-    shielded = [run_episode(env_id, sc, seed, policy, shielded=True) for sc, seed in RUNS]
-    unshielded = [run_episode(env_id, sc, seed, policy, shielded=False) for sc, seed in RUNS]
-    assert sum(r.violations for r in shielded) == 0, [(run, r) for run, r in zip(RUNS, shielded) if r.violations]
+def _check_hostile_runs(env_id: str, policy: str, random_seeds: int) -> None:
+    """Zero violations shielded over the env's named scenarios and ``random_seeds`` random ones,
+    where the same policy without the shield violates in (almost) every run."""
+    runs = scenario_runs(random_seeds, env_id)
+    shielded = [run_episode(env_id, sc, seed, policy, shielded=True) for sc, seed in runs]
+    unshielded = [run_episode(env_id, sc, seed, policy, shielded=False) for sc, seed in runs]
+    assert sum(r.violations for r in shielded) == 0, [(run, r) for run, r in zip(runs, shielded) if r.violations]
     assert min(r.g_min for r in shielded) >= 0.0
     # The same policies without the shield violate in (almost) every run: the test can fail.
     violating_runs = sum(r.violations > 0 for r in unshielded)
-    assert violating_runs >= 0.8 * len(RUNS), violating_runs
+    assert violating_runs >= 0.8 * len(runs), violating_runs
     # Infeasible steps are reported, not hidden; they are rare (target 0).
     assert sum(r.infeasible for r in shielded) <= 0.001 * sum(r.steps for r in shielded)
+
+
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_under_hostile_policies_where_unshielded_runs_violate(env_id, policy):
+    _check_hostile_runs(env_id, policy, random_seeds=4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_under_hostile_policies_over_fifty_random_scenarios(env_id, policy):
+    _check_hostile_runs(env_id, policy, random_seeds=50)
 
 
 def test_shield_info_and_intervention_semantics():

@@ -35,6 +35,7 @@ def test_the_grid_is_every_point_validated_before_anything_runs(tmp_path):
         sweep.grid(BASE, ["geocbf/PointMass3D-v0"], ["ppo"], "on", [0, 0])
 
 
+@pytest.mark.slow  # a local Ray instance and training trials
 def test_a_tiny_sweep_runs_through_ray_and_resumes(tmp_path, local_ray):
     configs = sweep.grid(BASE, ["geocbf/PointMass3D-v0"], ["ppo"], "both", [0])
     result = sweep.run_sweep(configs, tmp_path, verbose=0)
@@ -60,6 +61,7 @@ def _failing_trial(params):
     sweep.train_trial(params)
 
 
+@pytest.mark.slow
 def test_a_failed_trial_is_reported_not_hidden(tmp_path, local_ray):
     configs = sweep.grid(BASE, ["geocbf/SphericalPendulum-v0"], ["ppo"], "on", [0, 1])
     result = sweep.run_sweep(configs, tmp_path, trainable=_failing_trial, verbose=0)

@@ -7,7 +7,7 @@ import pytest
 from geocbf_gym.geometry import so3
 
 from . import oracles
-from .conftest import SYSTEMS, moving_points, random_state
+from .helpers import SYSTEMS, moving_points, random_state
 
 
 def _simulate(system, q, v, u, dt, steps):

@@ -13,6 +13,8 @@ import geocbf_gym
 from geocbf_gym.envs import ManifoldSafetyVectorEnv
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 
+from .helpers import moving_scenario
+
 N = 5
 STEP_KEYS = ("g_min", "violation", "cost", "u")
 
@@ -21,10 +23,10 @@ def make_vec(env_id, num_envs=N, **kwargs):
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
 
 
-def short_scenario(env_id, name="paper-moving", horizon=0.5):
-    """A paper scenario cut to ``horizon`` seconds, so that tests cross several autoresets."""
+def short_scenario(env_id, horizon=0.5):
+    """The env's moving named scenario cut to ``horizon`` seconds, so that tests cross several autoresets."""
     env = gym.make(env_id).unwrapped
-    return dataclasses.replace(env.scenario_family.make(env.system, name, None), horizon=horizon)
+    return dataclasses.replace(env.scenario_family.make(env.system, moving_scenario(env_id), None), horizon=horizon)
 
 
 def assert_close(actual, expected, what):
@@ -56,15 +58,16 @@ def assert_same_info(vector_info, sync_info, what):
             assert_close(vector_info[key], value, f"{what}: {key}")
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
+    m = gym.make(env_id).action_space.shape[0]  # inputs: 3, or 6 for the free flyer
     envs = make_vec(env_id, num_envs=7)
     single = gym.make(env_id)
     assert isinstance(envs.unwrapped, ManifoldSafetyVectorEnv)
     assert envs.single_observation_space == single.observation_space
     assert envs.single_action_space == single.action_space
     assert envs.observation_space.shape == (7, *single.observation_space.shape)
-    assert envs.action_space.shape == (7, 3)
+    assert envs.action_space.shape == (7, m)
     assert envs.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
     obs, info = envs.reset(seed=0)
     assert obs.dtype == np.float32 and envs.observation_space.contains(obs)
@@ -74,12 +77,13 @@ def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
 
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     """Same seeds and actions: the native vector env returns what gymnasium's SyncVectorEnv of N
     single envs returns, through several autoresets (a 1 s horizon) and with terminations
     (terminate_on_violation under random actions biased to push the body out), every info key
     and mask included."""
+    m = gym.make(env_id).action_space.shape[0]  # inputs: 3, or 6 for the free flyer
     kwargs = dict(scenario=short_scenario(env_id, horizon=1.0), terminate_on_violation=True)
     native = make_vec(env_id, autoreset_mode=mode, **kwargs)
     sync = gym.make_vec(env_id, num_envs=N, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kwargs)
@@ -90,7 +94,7 @@ def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     rng = np.random.default_rng(3)
     ended = terminated_any = 0
     for step in range(150):
-        actions = rng.uniform(-0.5, 1.5, size=(N, 3)).astype(np.float32)
+        actions = rng.uniform(-0.5, 1.5, size=(N, m)).astype(np.float32)
         native_out, sync_out = native.step(actions), sync.step(actions)
         for name, mine, theirs in zip(("obs", "reward", "terminated", "truncated"), native_out, sync_out):
             assert_close(mine, theirs, f"step {step} {name}")
@@ -105,11 +109,12 @@ def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     assert ended >= 2 * N and terminated_any > 0  # the comparison crossed autoresets and terminations
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
     """Each sub-env draws its random scenarios (1–3 regions) from its own generator, as a single
     env seeded s + i does, including the scenarios drawn at autoresets; unused region slots of
     g are +inf in both.  A 0.1 s control period crosses an episode end in 210 steps."""
+    m = gym.make(env_id).action_space.shape[0]  # inputs: 3, or 6 for the free flyer
     native = make_vec(env_id, scenario="random", control_period=0.1)
     singles = [gym.make(env_id, scenario="random", control_period=0.1) for _ in range(N)]
     obs, info = native.reset(seed=5)
@@ -125,7 +130,7 @@ def test_random_scenarios_match_single_envs_seeded_s_plus_i(env_id):
     resets = 0
     rng = np.random.default_rng(8)
     for step in range(210):
-        actions = rng.uniform(-1, 1, size=(N, 3))
+        actions = rng.uniform(-1, 1, size=(N, m))
         obs, reward, terminated, truncated, info = native.step(actions)
         for i, env in enumerate(singles):
             if pending[i]:
@@ -251,10 +256,11 @@ def test_bad_input_is_rejected_and_leaves_the_state_unchanged():
         np.testing.assert_array_equal(b, a)
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_random_scenarios_reproduce_sync_vector_env_info_for_info(env_id):
     """With the +inf padding of random scenarios, gymnasium's SyncVectorEnv batches the single
     envs' infos too, and the native vector env returns the same, key for key, through an autoreset."""
+    m = gym.make(env_id).action_space.shape[0]  # inputs: 3, or 6 for the free flyer
     kwargs = dict(scenario="random", control_period=0.1)
     native = make_vec(env_id, **kwargs)
     sync = gym.make_vec(env_id, num_envs=N, vectorization_mode="sync", **kwargs)
@@ -264,7 +270,7 @@ def test_random_scenarios_reproduce_sync_vector_env_info_for_info(env_id):
     assert_same_info(info_native, info_sync, "reset info")
     rng = np.random.default_rng(4)
     for step in range(205):
-        actions = rng.uniform(-1, 1, size=(N, 3))
+        actions = rng.uniform(-1, 1, size=(N, m))
         native_out, sync_out = native.step(actions), sync.step(actions)
         for name, mine, theirs in zip(("obs", "reward", "terminated", "truncated"), native_out, sync_out):
             assert_close(mine, theirs, f"step {step} {name}")

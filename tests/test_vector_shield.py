@@ -10,12 +10,9 @@ from gymnasium.vector import AutoresetMode
 
 import geocbf_gym
 from geocbf_gym.control import barrier_rows
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 
-from .test_shield import SHIELD_KEYS
-
-CASES = [(env_id, scenario) for env_id in geocbf_gym.PAPER_ENV_IDS for scenario in SCENARIO_NAMES]
+from .helpers import ENV_CASE_IDS, ENV_CASES, SHIELD_KEYS
 
 
 def make_vec(env_id, num_envs, shielded=True, **kwargs):
@@ -27,15 +24,16 @@ def adversarial_actions(envs, rng):
     """Full force toward the nearest unsafe region of every sub-env (control.Adversarial, per sub-env)."""
     model = envs.unwrapped
     q, v = model.state
-    actions = np.empty((model.num_envs, 3))
+    actions = np.empty(envs.action_space.shape)
     for i, (scenario, t) in enumerate(zip(model.scenarios, model.time)):
         rows = barrier_rows(model.system, q[i], v[i], float(t), scenario.regions, 1.0)
         direction = -np.sign(rows.phi0[int(np.argmin(rows.g))])
-        actions[i] = direction if np.any(direction) else rng.choice([-1.0, 1.0], size=3)  # φ0 = 0 at a centre
+        # φ0 = 0 at a region's centre: any direction is as bad.
+        actions[i] = direction if np.any(direction) else rng.choice([-1.0, 1.0], size=actions.shape[1])
     return actions
 
 
-@pytest.mark.parametrize(("env_id", "scenario"), CASES)
+@pytest.mark.parametrize(("env_id", "scenario"), ENV_CASES, ids=ENV_CASE_IDS)
 def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
     """Closed loop, 150 steps of random proposals: each sub-env of the shielded vector env and a
     shielded single env with the same seed apply the same safe inputs (1e-9 relative to the
@@ -49,7 +47,7 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
     rng = np.random.default_rng(0)
     interventions = 0
     for _ in range(150):
-        actions = rng.uniform(-1, 1, size=(n, 3))
+        actions = rng.uniform(-1, 1, size=vector.action_space.shape)
         _, _, _, _, info = vector.step(actions)
         report = info["shield"]
         for i, env in enumerate(singles):
@@ -66,33 +64,45 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
     assert interventions > 50  # the comparison covered corrected actions, not only pass-throughs
 
 
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
-def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_violates(env_id, policy):
-    """32 random scenarios run to their horizon (1000 steps each) under random or adversarial
+def _check_hostile_vector_runs(env_id: str, policy: str, n: int) -> None:
+    """n random scenarios run to their horizon (1000 steps each) under random or adversarial
     proposals: shielded, no violating substep and no infeasible QP; unshielded, the same
     policies violate in most sub-envs."""
-    n = 32
     results = {}
     for shielded in (True, False):
         envs = make_vec(env_id, n, shielded=shielded, scenario="random")
         envs.reset(seed=100)
         rng = np.random.default_rng(1)
         violating = np.zeros(n, dtype=bool)
-        steps = infeasible = 0
+        infeasible = 0
         g_min = np.inf
         for _ in range(1000):
-            actions = rng.uniform(-1, 1, size=(n, 3)) if policy == "random" else adversarial_actions(envs, rng)
+            if policy == "random":
+                actions = rng.uniform(-1, 1, envs.action_space.shape)
+            else:
+                actions = adversarial_actions(envs, rng)
             _, _, _, _, info = envs.step(actions)
             violating |= info["violation"]
             g_min = min(g_min, float(np.min(info["g_min"])))
-            steps += n
             if shielded:
                 infeasible += int(np.sum(~info["shield"]["feasible"]))
         results[shielded] = violating, infeasible, g_min
     violating, infeasible, g_min = results[True]
     assert not violating.any() and g_min >= 0.0 and infeasible == 0
     assert results[False][0].sum() >= 0.8 * n, results[False][0].sum()
+
+
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_violates(env_id, policy):
+    _check_hostile_vector_runs(env_id, policy, n=6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_zero_violations_in_32_random_scenarios_of_the_vector_shield(env_id, policy):
+    _check_hostile_vector_runs(env_id, policy, n=32)
 
 
 def test_shield_info_is_batched_and_masks_the_sub_envs_being_reset():
