@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from geocbf_gym.train import evaluate
-from geocbf_gym.train.cli import build_parser
+from geocbf_gym.train.cli import build_parser, main
 from geocbf_gym.train.rl import TrainConfig, train
 
 
@@ -138,12 +138,25 @@ def test_invalid_training_configuration_is_rejected(tmp_path):
         train(TrainConfig(env_id="CartPole-v1", output=str(tmp_path)), progress_bar=False)
 
 
-@pytest.mark.parametrize("command", ["demo", "reproduce", "safety", "train", "sweep", "evaluate", "report"])
+@pytest.mark.parametrize(
+    "command", ["demo", "reproduce", "safety", "train", "sweep", "evaluate", "report", "benchmark", "compile"]
+)
 def test_every_subcommand_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args([command, "--help"])
     assert exit_info.value.code == 0
     assert "usage: geocbf" in capsys.readouterr().out
+
+
+def test_compile_fills_the_cache_for_the_envs_named_and_says_where(capsys):
+    from geocbf_gym.systems.compilation import cache_directory
+
+    assert main(["compile", "--env", "geocbf/PointMass3D-v0"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("geocbf/PointMass3D-v0: ready in ") and lines[-1] == f"kernel cache: {cache_directory()}"
+    assert len(lines) == 2
+    with pytest.raises(SystemExit):
+        main(["compile", "--env", "geocbf/Nowhere-v0"])  # argparse names the choices
 
 
 def test_module_entry_point_runs():

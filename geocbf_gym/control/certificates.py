@@ -93,10 +93,10 @@ def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, 
 
     Scratch: ``out`` an errors buffer (``kernels.errors_size``), ``work`` a vector of nv, and
     ``value``, ``rate``, ``accel`` curve-sample buffers (``kernels.sample_buffers``)."""
-    kernels.sample_curve(region[: kernels.CURVE_ROW], t, value, rate, accel)
-    b, b_dot, b_ddot = kernels.sample_scalar(region, kernels.CURVE_ROW + 1, t)
-    s = region[2 * kernels.CURVE_ROW]
-    system.region_errors(int(region[2 * kernels.CURVE_ROW + 2]), x, value, rate, accel, p, out)
+    kernels.region_centre(region, t, value, rate, accel)
+    b, b_dot, b_ddot = kernels.region_radius(region, t)
+    s = region[kernels.REGION_SIGN]
+    system.region_errors(int(region[kernels.REGION_KIND]), x, value, rate, accel, p, out)
     nv = work.shape[0]
     eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
     g = s * (b - out[0]) - margin

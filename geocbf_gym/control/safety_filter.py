@@ -34,6 +34,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -44,7 +45,16 @@ from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernel
 from geocbf_gym.systems.compilation import jit
 from geocbf_gym.systems.regions import region_rows
 
-__all__ = ["BACKENDS", "FilterBatch", "FilterResult", "SafetyFilter", "shield_kernel"]
+__all__ = [
+    "BACKENDS",
+    "FilterBatch",
+    "FilterInputs",
+    "FilterOutputs",
+    "FilterResult",
+    "FilterSettings",
+    "SafetyFilter",
+    "shield_kernel",
+]
 
 BACKENDS = ("active-set", "cvxpy")
 
@@ -52,42 +62,55 @@ BACKENDS = ("active-set", "cvxpy")
 _GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
 
 
+class FilterSettings(NamedTuple):
+    """The filter's constants for :func:`shield_kernel`: the system's arrays and the gains."""
+
+    p: np.ndarray  #: the system's parameters
+    metric: np.ndarray  #: (nv,) diagonal of the kinetic metric M
+    energy_metric: np.ndarray  #: (nv,) the energy row's weights W
+    values: np.ndarray  #: γ, μ, κ, m, a_Ψ, a_c, η, E_max, κ_E, λ (the ``_GAMMA``, ... entries)
+    use_clf: bool
+    use_energy: bool
+    H: np.ndarray  #: (m, m) the QP's cost, its factor T = L⁻ᵀ and whether it is the identity
+    T: np.ndarray
+    identity: bool
+
+
+class FilterInputs(NamedTuple):
+    """What :func:`shield_kernel` reads per state i (``FilterBatch``)."""
+
+    X: np.ndarray  #: (N, nx) flat states
+    regions: np.ndarray  #: (N, K, REGION_ROW)
+    references: np.ndarray  #: (N, CURVE_ROW)
+    times: np.ndarray  #: (N,)
+    u_proposed: np.ndarray  #: (N, m)
+    proposed: np.ndarray  #: (N,) bool: False proposes u_ff
+    limit: np.ndarray  #: (N, m) input bounds
+
+
+class FilterOutputs(NamedTuple):
+    """What :func:`shield_kernel` writes per state i: the QP data, h, V, u_ff and the answer."""
+
+    cbf_a: np.ndarray  #: (N, K + 1, m): the region rows and the energy row
+    cbf_b: np.ndarray  #: (N, K + 1)
+    present: np.ndarray  #: (N, K + 1) bool
+    clf_a: np.ndarray  #: (N, m)
+    clf_b: np.ndarray  #: (N,)
+    h: np.ndarray  #: (N, K), +inf in unused slots
+    V: np.ndarray  #: (N,)
+    feedforward: np.ndarray  #: (N, m)
+    u_p: np.ndarray  #: (N, m): the proposal the QP projected
+    u: np.ndarray  #: (N, m): the answer
+    active: np.ndarray  #: (N, rows) bool
+    status: np.ndarray  #: (N,) int
+    slack: np.ndarray  #: (N,)
+    residual: np.ndarray  #: (N,) KKT residual
+    iterations: np.ndarray  #: (N,) int
+    correction: np.ndarray  #: (N,) |u − u_p|
+
+
 @jit
-def shield_kernel(
-    system,
-    X,
-    p,
-    metric,
-    energy_metric,
-    regions,
-    references,
-    times,
-    u_proposed,
-    proposed,
-    limit,
-    settings,
-    use_clf,
-    use_energy,
-    H,
-    T,
-    identity,
-    cbf_a,
-    cbf_b,
-    present,
-    clf_a,
-    clf_b,
-    h,
-    V,
-    feedforward,
-    u_p,
-    u,
-    active,
-    status,
-    slack,
-    residual,
-    iterations,
-    correction,
-):
+def shield_kernel(system, settings, inputs, outputs):
     """For every state i: the CBF rows of its K region slots (inactive slots are absent), the
     energy row (``use_energy``), the reference's CLF row and u_ff when needed (``use_clf``, or no
     proposal: ``proposed[i]`` False proposes u_ff), then the QP by ``qp.exact.solve_instance``.
@@ -95,6 +118,16 @@ def shield_kernel(
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
     its distance |u − u_p| from the proposal (``correction``)."""
+    X, regions, references, times = inputs.X, inputs.regions, inputs.references, inputs.times
+    u_proposed, proposed, limit = inputs.u_proposed, inputs.proposed, inputs.limit
+    p, metric, energy_metric = settings.p, settings.metric, settings.energy_metric
+    use_clf, use_energy = settings.use_clf, settings.use_energy
+    H, T, identity = settings.H, settings.T, settings.identity
+    values = settings.values
+    cbf_a, cbf_b, present = outputs.cbf_a, outputs.cbf_b, outputs.present
+    clf_a, clf_b, h, V, feedforward = outputs.clf_a, outputs.clf_b, outputs.h, outputs.V, outputs.feedforward
+    u_p, u, active, status, slack = outputs.u_p, outputs.u, outputs.active, outputs.status, outputs.slack
+    residual, iterations, correction = outputs.residual, outputs.iterations, outputs.correction
     n = X.shape[0]
     m = u.shape[1]
     nv = metric.shape[0]
@@ -102,13 +135,13 @@ def shield_kernel(
     out = np.empty(kernels.errors_size(nv, m))
     work = np.empty(nv)
     value, rate, accel = kernels.sample_buffers()
-    gamma, mu, kappa, margin = settings[_GAMMA], settings[_MU], settings[_KAPPA], settings[_MARGIN]
+    gamma, mu, kappa, margin = values[_GAMMA], values[_MU], values[_KAPPA], values[_MARGIN]
     for i in range(n):
         x = X[i]
         t = times[i]
         for slot in range(k):
             region = regions[i, slot]
-            if region[2 * kernels.CURVE_ROW + 1] == 0.0:
+            if region[kernels.REGION_ACTIVE] == 0.0:
                 present[i, slot] = False
                 h[i, slot] = np.inf
                 cbf_b[i, slot] = 0.0
@@ -125,7 +158,7 @@ def shield_kernel(
             E, free = energy_row(system, x, p, energy_metric, out, work, cbf_a[i, k], value, rate)
             for j in range(m):
                 cbf_a[i, k, j] = -cbf_a[i, k, j]
-            cbf_b[i, k] = settings[_E_RATE] * (settings[_E_MAX] - E) - free
+            cbf_b[i, k] = values[_E_RATE] * (values[_E_MAX] - E) - free
         else:
             cbf_a[i, k] = 0.0
             cbf_b[i, k] = 0.0
@@ -137,8 +170,8 @@ def shield_kernel(
                 metric,
                 references[i],
                 t,
-                settings[_A_PSI],
-                settings[_A_C],
+                values[_A_PSI],
+                values[_A_C],
                 out,
                 work,
                 clf_a[i],
@@ -147,7 +180,7 @@ def shield_kernel(
                 rate,
                 accel,
             )
-            clf_b[i] = psi1 + settings[_ETA] * V[i]
+            clf_b[i] = psi1 + values[_ETA] * V[i]
         else:
             V[i] = np.nan
             feedforward[i] = np.nan
@@ -169,7 +202,7 @@ def shield_kernel(
             H,
             T,
             identity,
-            settings[_LAMBDA],
+            values[_LAMBDA],
             u[i],
             active[i],
         )
@@ -382,40 +415,22 @@ class SafetyFilter:
         """The compiled shield kernel with every argument fixed to ``batch``'s arrays and this
         filter's settings (kept on the batch until its arrays are replaced: ``FilterBatch.replace``)."""
         H, T, identity = self._metric
-        args = (
-            batch.X,
+        settings = FilterSettings(
             self.system.parameters,
             self.system.metric_diagonal,
             self.system.energy_metric_diagonal,
-            batch.regions,
-            batch.references,
-            batch.times,
-            batch.u_proposed,
-            batch.proposed,
-            batch.limit,
             self.settings,
             self.use_clf,
             self.energy_limit is not None,
             H,
             T,
             identity,
-            batch.cbf_a,
-            batch.cbf_b,
-            batch.present,
-            batch.clf_a,
-            batch.clf_b,
-            batch.h,
-            batch.V,
-            batch.feedforward,
-            batch.u_p,
-            batch.u,
-            batch.active,
-            batch.status,
-            batch.slack,
-            batch.residual,
-            batch.iterations,
-            batch.correction,
         )
+        inputs = FilterInputs(
+            batch.X, batch.regions, batch.references, batch.times, batch.u_proposed, batch.proposed, batch.limit
+        )
+        outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
+        args = (settings, inputs, outputs)
         batch.call = functools.partial(self.system.bound(shield_kernel, *args), *args)
         batch.call_filter = self
         return batch.call

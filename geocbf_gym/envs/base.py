@@ -151,6 +151,11 @@ class EnvKernels:
         self.tracking = np.zeros((n, 2))
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
+        self.arrays = kernels.EnvArrays(
+            self.X, self.U, self.A, system.parameters, system.velocity_dim, self.regions, self.references,
+            self.steps, self.horizon, TRACKING_WEIGHTS, self.stepping, self.g_min, self.status, self.times,
+            self.obs, self.g, self.tracking, self.reward,
+        )  # fmt: skip
         # The kernels bound to this system, each at its first use (a kernel an env never runs
         # is never compiled), dropped when pickled and bound again after (``__getstate__``).
         self._calls: dict = {}
@@ -164,73 +169,19 @@ class EnvKernels:
             call = self._calls[kernel] = self.system.bound(kernel, *arguments)
         call(*arguments)
 
-    def _step_arguments(self, period: float, minimum: int) -> tuple:
-        system = self.system
-        return (
-            self.X,
-            self.U,
-            self.A,
-            system.parameters,
-            system.velocity_dim,
-            self.regions,
-            self.references,
-            self.steps,
-            period,
-            minimum,
-            self.horizon,
-            TRACKING_WEIGHTS,
-            self.stepping,
-            self.g_min,
-            self.status,
-            self.obs,
-            self.g,
-            self.tracking,
-            self.reward,
-        )
-
-    def _advance_arguments(self, period: float, minimum: int) -> tuple:
-        return (
-            self.X,
-            self.U,
-            self.system.parameters,
-            self.regions,
-            self.steps,
-            period,
-            minimum,
-            self.stepping,
-            self.g_min,
-            self.status,
-        )
-
-    def _observe_arguments(self) -> tuple:
-        system = self.system
-        return (
-            self.X,
-            system.parameters,
-            system.velocity_dim,
-            system.input_dim,
-            self.regions,
-            self.references,
-            self.times,
-            self.horizon,
-            self.obs,
-            self.g,
-            self.tracking,
-        )
-
     def step(self, period: float, minimum: int) -> None:
         """``kernels.step`` on the arrays: advance the stepping envs in place (only those whose
         ``status`` is ``STEP_OK``), observe every env and compute the rewards."""
-        self._run(kernels.step, self._step_arguments(period, minimum))
+        self._run(kernels.step, (self.arrays, float(period), int(minimum)))
 
     def advance(self, period: float, minimum: int) -> None:
         """``kernels.advance`` on the arrays (no observation)."""
-        self._run(kernels.advance, self._advance_arguments(period, minimum))
+        self._run(kernels.advance, (self.arrays, float(period), int(minimum)))
 
     def observe(self, period: float) -> None:
         """``kernels.observe`` of every env at its time ``steps · period``."""
         np.multiply(self.steps, period, out=self.times)
-        self._run(kernels.observe, self._observe_arguments())
+        self._run(kernels.observe, (self.arrays,))
 
     def load(self, i: int, scenario: Scenario, q: np.ndarray, v: np.ndarray) -> None:
         """Env i starts an episode of ``scenario`` at (q, v)."""

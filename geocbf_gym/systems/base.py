@@ -470,8 +470,10 @@ class ManifoldSystem(abc.ABC):
 def _argument_key(argument):
     """What the compiled specialisation of a bound kernel depends on (numba's type of the
     argument, without the cost of ``numba.typeof``): dtype, rank, layout and writability of
-    arrays, the Python type of scalars."""
+    arrays, the Python type of scalars, and those of every member of a tuple."""
     if isinstance(argument, np.ndarray):
         flags = argument.flags
         return (argument.dtype.str, argument.ndim, flags.c_contiguous, flags.writeable)
+    if isinstance(argument, tuple):  # a bundle of arrays (kernels.EnvArrays, safety_filter.FilterInputs, ...)
+        return (type(argument), *(_argument_key(item) for item in argument))
     return type(argument)

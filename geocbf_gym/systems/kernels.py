@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -68,7 +69,12 @@ __all__ = [
     "MAX_TURN_PER_SUBSTEP",
     "MODULATED",
     "POSE",
+    "REGION_ACTIVE",
+    "REGION_CENTRE",
+    "REGION_KIND",
+    "REGION_RADIUS",
     "REGION_ROW",
+    "REGION_SIGN",
     "ROTATION",
     "SCALAR",
     "SPHERICAL",
@@ -76,6 +82,7 @@ __all__ = [
     "STEP_OK",
     "STEP_TOO_FAST",
     "SYSTEM_KERNELS",
+    "EnvArrays",
     "SystemToken",
     "advance",
     "bind",
@@ -84,6 +91,8 @@ __all__ = [
     "errors_size",
     "jit",
     "observe",
+    "region_centre",
+    "region_radius",
     "rewards",
     "rk4_step",
     "sample_buffers",
@@ -106,11 +115,12 @@ MAX_SUBSTEPS = 1000
 SCALAR, HARMONIC, SPHERICAL, ROTATION, MODULATED, POSE = 0, 1, 2, 3, 4, 5
 _PART_ROW = 36
 CURVE_ROW = 1 + 2 * _PART_ROW
-#: A region row: centre curve, radius curve, sign s, active flag, error kind.
-REGION_ROW = 2 * CURVE_ROW + 3
-_SIGN = 2 * CURVE_ROW
-_ACTIVE = 2 * CURVE_ROW + 1
-_KIND = 2 * CURVE_ROW + 2
+#: The fields of a region row, by offset: the centre's curve row, the radius's curve row (a
+#: scalar curve), the sign s, the active flag (0 for an unused slot) and the error kind; read
+#: the curves with :func:`region_centre` and :func:`region_radius`.
+REGION_CENTRE, REGION_RADIUS = 0, CURVE_ROW
+REGION_SIGN, REGION_ACTIVE, REGION_KIND = 2 * CURVE_ROW, 2 * CURVE_ROW + 1, 2 * CURVE_ROW + 2
+REGION_ROW = REGION_KIND + 1
 # Scratch sizes for curve samples (a pose's value is a 4×4 matrix, its rate 6 numbers).
 _VALUE = 16
 _RATE = 8
@@ -375,6 +385,18 @@ def sample_values(row, times, values):
             values[j, k] = value[k]
 
 
+@jit
+def region_centre(region, t, value, rate, accel):
+    """The centre c(t), ċ, c̈ of the region row ``region`` into ``value``, ``rate``, ``accel``."""
+    sample_curve(region[REGION_CENTRE:REGION_RADIUS], t, value, rate, accel)
+
+
+@jit
+def region_radius(region, t):
+    """b(t), ḃ, b̈ of the region row ``region`` (its radius, a scalar curve)."""
+    return sample_scalar(region, REGION_RADIUS + 1, t)  # after the radius curve's kind code
+
+
 # ----------------------------------------------------------------------------- integrator
 @jit
 def rk4_step(system, x, u, p, dt, k1, k2, k3, k4, stage):
@@ -415,22 +437,48 @@ def substep_count(system, x, u, p, period, minimum):
 def _constraint(system, x, region, t, p, value, rate, accel):
     """The constraint g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot);
     the centre's sample at t is left in ``value``, ``rate``, ``accel``."""
-    if region[_ACTIVE] == 0.0:
+    if region[REGION_ACTIVE] == 0.0:
         return np.inf
-    sample_curve(region[:CURVE_ROW], t, value, rate, accel)
-    b = sample_scalar(region, CURVE_ROW + 1, t)[0]
-    return region[_SIGN] * (b - system.region_psi(int(region[_KIND]), x, value, p))
+    region_centre(region, t, value, rate, accel)
+    b = region_radius(region, t)[0]
+    return region[REGION_SIGN] * (b - system.region_psi(int(region[REGION_KIND]), x, value, p))
+
+
+class EnvArrays(NamedTuple):
+    """The arrays of N envs of one system that :func:`advance`, :func:`observe` and :func:`step`
+    read and write; row i of each is env i (``envs/base.py``'s ``EnvKernels`` holds them)."""
+
+    X: np.ndarray  #: (N, nx) flat states, advanced in place
+    U: np.ndarray  #: (N, m) the inputs held over the period
+    A: np.ndarray  #: (N, m) the actions in [−1, 1]ᵐ (for the reward)
+    p: np.ndarray  #: the system's parameters
+    nv: int  #: velocity coordinates (the configuration has nx − nv entries)
+    regions: np.ndarray  #: (N, K, REGION_ROW)
+    references: np.ndarray  #: (N, CURVE_ROW)
+    steps: np.ndarray  #: (N,) int, control periods taken
+    horizon: np.ndarray  #: (N,) episode horizons (s), for the observation's t / T
+    weights: np.ndarray  #: (3,) the reward's (w_Ψ, w_v, w_a)
+    stepping: np.ndarray  #: (N,) bool, the envs to advance
+    g_min: np.ndarray  #: (N, K) out: least g of each region over the substeps
+    status: np.ndarray  #: (N,) int out: a ``STEP_*`` code
+    times: np.ndarray  #: (N,) the times observed
+    obs: np.ndarray  #: (N, observation size) float32 out
+    g: np.ndarray  #: (N, K) out: g at the observed time (+inf in unused slots)
+    tracking: np.ndarray  #: (N, 2) out: (Ψ, |e_v|²) for the reward
+    reward: np.ndarray  #: (N,) out
 
 
 @jit
-def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, status):
-    """One control period for every env i with ``stepping[i]``: X[i] advanced in place under the
-    held input U[i], g_min[i] the least g of each region over the substeps, status[i] a
-    ``STEP_*`` code.  An env that cannot be integrated (too fast, or the state or g became
+def advance(system, env, period, minimum):
+    """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
+    advanced in place under the held input U[i], g_min[i] the least g of each region over the
+    substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, or the state or g became
     non-finite) keeps its row: X[i] is written only when the whole period succeeded.
 
     The substeps of env i are Δ/n_i with n_i from :func:`substep_count`; substep j ends at
     t0 + jΔ/n_i, the last one exactly at the next control instant (steps[i] + 1)Δ."""
+    X, U, p, regions, steps, g_min, status = env.X, env.U, env.p, env.regions, env.steps, env.g_min, env.status
+    stepping = env.stepping
     nx = X.shape[1]
     k1, k2, k3, k4 = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
     stage, x = np.empty(nx), np.empty(nx)
@@ -461,7 +509,7 @@ def advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, s
         for j in range(nx):
             total += x[j]
         for k in range(n_regions):
-            if regions[i, k, _ACTIVE] != 0.0:
+            if regions[i, k, REGION_ACTIVE] != 0.0:
                 total += g_min[i, k]
         if not math.isfinite(total):
             status[i] = STEP_NONFINITE
@@ -483,14 +531,17 @@ def _write_point(row, at, value, rate, sizes, nc, nv):
 
 
 @jit
-def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tracking):
-    """The observation of every env (``envs/base.py``) at its time ``times[i]``, its g (+inf in
-    unused slots) and its tracking errors ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
+def observe(system, env):
+    """The observation of every env (``envs/base.py``) at its time ``env.times[i]``
+    (:class:`EnvArrays`), its g (+inf in unused slots) and its tracking errors
+    ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
 
     Layout: x, the reference's value and rate, Ψ, e_q, e_v, per region slot c, ċ (zero-padded to
     the configuration's and velocity's sizes), b, ḃ, s, the active flag and g (all zero in an
-    unused slot), then t / horizon.  ``nv`` velocities and ``m``
-    inputs; the configuration has nx − nv entries, as do the curve values."""
+    unused slot), then t / horizon.  The configuration has nx − nv entries, as do the curve
+    values."""
+    X, p, nv, m, regions, references = env.X, env.p, env.nv, env.U.shape[1], env.regions, env.references
+    times, horizon, obs, g, tracking = env.times, env.horizon, env.obs, env.g, env.tracking
     nx = X.shape[1]
     nc = nx - nv
     value, rate, accel = sample_buffers()
@@ -520,16 +571,16 @@ def observe(system, X, p, nv, m, regions, references, times, horizon, obs, g, tr
         tracking[i, 1] = ev_sq
         for k in range(n_regions):
             region = regions[i, k]
-            if region[_ACTIVE] == 0.0:
+            if region[REGION_ACTIVE] == 0.0:
                 g[i, k] = np.inf
                 row[at : at + nc + nv + 5] = 0.0
                 at += nc + nv + 5
                 continue
             g_k = _constraint(system, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
-            b, b_rate, _ = sample_scalar(region, CURVE_ROW + 1, t)
+            b, b_rate, _ = region_radius(region, t)
             g[i, k] = g_k
             at = _write_point(row, at, value, rate, curve_sizes(region), nc, nv)
-            row[at], row[at + 1], row[at + 2], row[at + 3], row[at + 4] = b, b_rate, region[_SIGN], 1.0, g_k
+            row[at], row[at + 1], row[at + 2], row[at + 3], row[at + 4] = b, b_rate, region[REGION_SIGN], 1.0, g_k
             at += 5
         row[at] = t / horizon[i]
 
@@ -546,37 +597,15 @@ def rewards(tracking, A, weights, period, out):
 
 
 @jit
-def step(
-    system,
-    X,
-    U,
-    A,
-    p,
-    nv,
-    regions,
-    references,
-    steps,
-    period,
-    minimum,
-    horizon,
-    weights,
-    stepping,
-    g_min,
-    status,
-    obs,
-    g,
-    tracking,
-    reward,
-):
-    """A whole env step for every env: :func:`advance`, then :func:`observe` at the new times
-    and :func:`rewards` (an env that did not step is observed at its old time)."""
-    advance(system, X, U, p, regions, steps, period, minimum, stepping, g_min, status)
-    n = X.shape[0]
-    times = np.empty(n)
-    for i in range(n):
-        times[i] = (steps[i] + (1 if stepping[i] and status[i] == STEP_OK else 0)) * period
-    observe(system, X, p, nv, U.shape[1], regions, references, times, horizon, obs, g, tracking)
-    rewards(tracking, A, weights, period, reward)
+def step(system, env, period, minimum):
+    """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
+    :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
+    at its old time)."""
+    advance(system, env, period, minimum)
+    for i in range(env.X.shape[0]):
+        env.times[i] = (env.steps[i] + (1 if env.stepping[i] and env.status[i] == STEP_OK else 0)) * period
+    observe(system, env)
+    rewards(env.tracking, env.A, env.weights, period, env.reward)
 
 
 # ----------------------------------------------------------------------------- Python binding

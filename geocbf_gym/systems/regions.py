@@ -49,8 +49,12 @@ class SafetyRegion:
     @property
     def row(self) -> np.ndarray:
         """The region as the kernels read it (``systems/kernels.py``): centre row, radius row,
-        sign, active flag 1, error kind."""
-        return np.concatenate((self.centre.row, self.radius.row, [self.sign, 1.0, float(self.error)]))
+        sign, active flag 1, error kind, at the offsets ``kernels.REGION_*``."""
+        row = np.zeros(kernels.REGION_ROW)
+        row[kernels.REGION_CENTRE : kernels.REGION_RADIUS] = self.centre.row
+        row[kernels.REGION_RADIUS : kernels.REGION_SIGN] = self.radius.row
+        row[kernels.REGION_SIGN], row[kernels.REGION_ACTIVE], row[kernels.REGION_KIND] = self.sign, 1.0, self.error
+        return row
 
 
 def region_rows(regions, slots: int) -> np.ndarray:

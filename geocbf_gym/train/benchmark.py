@@ -20,16 +20,18 @@ machines are noisy; absolute times move with the load).  Sections:
    the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
 7. **Manifold drift** after 10⁶ integrator steps (the compiled RK4 step the envs take).
 8. **Start-up**: a fresh Python process imports the package, makes a shielded env and takes its
-   first step, once with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty folder: every
-   kernel compiles) and once with that cache filled.  An installed package caches its kernels in
-   ``__pycache__`` next to its sources (or in ``NUMBA_CACHE_DIR`` where that is set); ``.ci/run``'s
-   clean checkout therefore starts cold once and fills its own cache.
+   first step: each env alone with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty
+   folder: every kernel it needs compiles), all four envs with their vector shields on one
+   empty cache, and one env again on that filled cache; with the compile seconds of the
+   slowest kernels (``benchmarks/compile_times.py`` lists them all).
 
-``--quick`` shrinks every size (a smoke run; its numbers are not the budget's).
+``--quick`` shrinks every size and times only the filled-cache start (a smoke run; its numbers
+are not the budget's).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -65,11 +67,12 @@ class Sizes:
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 8192)
     ppo_steps: int = 32_768
     drift_steps: int = 1_000_000
+    cold_start: bool = True  # time start-up with empty numba caches (each compiles every kernel)
 
     @classmethod
     def quick(cls) -> Sizes:
-        """Small sizes for a smoke run (not the budget's numbers)."""
-        return cls(20, 300, 64, 5, (1, 64), 1024, 2_000)
+        """Small sizes for a smoke run (not the budget's numbers), and no cold start."""
+        return cls(20, 300, 64, 5, (1, 64), 1024, 2_000, cold_start=False)
 
 
 def machine() -> str:
@@ -414,29 +417,97 @@ def drift_section(steps: int) -> tuple[list[str], dict[str, float]]:
 
 
 # ----------------------------------------------------------------------------- 8: start-up
-_FIRST_SHIELDED_STEP = (
-    "import gymnasium as gym, geocbf_gym; from geocbf_gym.shields import CBFShield; "
-    "env = CBFShield(gym.make('geocbf/Pendulum3D-v0')); env.reset(seed=0); env.step(env.action_space.sample())"
-)
+# A fresh process: for each env id given, make a shielded env, reset and step (then, with
+# "--vector", a shielded native vector env too); it prints the seconds since it started at each
+# env and the compile seconds of each kernel numba compiled, its own (without the kernels it
+# called that compiled inside it), from numba's compile events.
+_FIRST_STEPS = r"""
+import json, sys, time
+start = time.perf_counter()
+from numba.core import event
+
+class Recorder(event.Listener):
+    def __init__(self):
+        self.stack, self.seconds = [], {}
+    def on_start(self, ev):
+        self.stack.append([time.perf_counter(), 0.0])
+    def on_end(self, ev):
+        t0, nested = self.stack.pop()
+        total = time.perf_counter() - t0
+        if self.stack:
+            self.stack[-1][1] += total
+        name = ev.data["dispatcher"].py_func.__qualname__
+        self.seconds[name] = self.seconds.get(name, 0.0) + total - nested
+
+recorder = Recorder()
+event.register("numba:compile", recorder)
+import gymnasium as gym
+import geocbf_gym
+from geocbf_gym.shields import CBFShield, VectorCBFShield
+vector = "--vector" in sys.argv
+marks = {}
+for env_id in (a for a in sys.argv[1:] if a != "--vector"):
+    env = CBFShield(gym.make(env_id))
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    if vector:
+        envs = VectorCBFShield(gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point"))
+        envs.reset(seed=0)
+        envs.step(envs.action_space.sample())
+    marks[env_id] = time.perf_counter() - start
+print(json.dumps({"marks": marks, "kernels": recorder.seconds}))
+"""
 
 
-def startup_section() -> tuple[list[str], dict[str, float]]:
-    """Seconds from starting a Python process to its first shielded step, cold and warm cache."""
-    seconds = {}
-    with tempfile.TemporaryDirectory() as cache:
-        environment = os.environ | {"NUMBA_CACHE_DIR": cache}
-        for name in ("empty cache", "filled cache"):
-            start = time.perf_counter()
-            subprocess.run([sys.executable, "-c", _FIRST_SHIELDED_STEP], env=environment, check=True)
-            seconds[name] = time.perf_counter() - start
+def first_steps(env_ids, cache: str | None, vector: bool = False) -> dict:
+    """A fresh process's first shielded steps of ``env_ids`` (with their vector envs if
+    ``vector``) on the numba cache folder ``cache`` (None: the default one): ``wall`` seconds
+    from start to exit, ``marks`` the seconds at each env's step, ``kernels`` each compiled
+    kernel's own compile seconds."""
+    environment = dict(os.environ)
+    if cache is not None:
+        environment["NUMBA_CACHE_DIR"] = cache
+    start = time.perf_counter()
+    command = [sys.executable, "-c", _FIRST_STEPS, *env_ids, *(["--vector"] if vector else [])]
+    out = subprocess.run(command, env=environment, capture_output=True, text=True, check=True)
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    report["wall"] = time.perf_counter() - start
+    return report
+
+
+def startup_section(cold: bool = True) -> tuple[list[str], dict[str, float]]:
+    """Seconds from starting a Python process to its first shielded step: each env alone on an
+    empty numba cache, all four with their vector shields on one empty cache, and then on that
+    filled cache.  ``cold=False`` (quick runs) measures the filled-cache start only, on the
+    default cache."""
+    ids = list(geocbf_gym.ENV_IDS)
     lines = [
-        "A fresh process: import geocbf_gym, make a shielded Pendulum3D-v0, reset, one step.",
+        "Fresh processes: import geocbf_gym, make a shielded env, reset, one step (numba cache folder "
+        "as named; its own compile seconds for the slowest kernels).",
         "",
-        "| numba cache | seconds to the first shielded step |",
-        "|---|---|",
-        *(f"| {name} | {value:.1f} |" for name, value in seconds.items()),
+        "| numba cache | env(s) | seconds to the first shielded step | slowest kernels to compile (s) |",
+        "|---|---|---|---|",
     ]
-    return lines, {"startup_cold_s": seconds["empty cache"], "startup_warm_s": seconds["filled cache"]}
+    numbers = {}
+    if cold:
+        alone = []
+        for env_id in ids:
+            with tempfile.TemporaryDirectory() as cache:
+                report = first_steps([env_id], cache)
+            alone.append(report["wall"])
+            slowest = sorted(report["kernels"].items(), key=lambda kv: -kv[1])[:4]
+            kernels = ", ".join(f"{name} {seconds:.1f}" for name, seconds in slowest)
+            lines.append(f"| empty | {env_id} | {report['wall']:.1f} | {kernels} |")
+        with tempfile.TemporaryDirectory() as cache:
+            together = first_steps(ids, cache, vector=True)
+            warm = first_steps(ids[:1], cache)
+        lines.append(f"| empty | all four, with their vector shields | {together['wall']:.1f} | |")
+        numbers |= {"startup_cold_s": max(alone), "startup_all_s": together["wall"]}
+    else:
+        first_steps(ids[:1], None)  # fills the default cache, if it was not
+        warm = first_steps(ids[:1], None)
+    lines.append(f"| filled | {ids[0]} | {warm['wall']:.2f} | |")
+    return lines, numbers | {"startup_warm_s": warm["wall"]}
 
 
 # ----------------------------------------------------------------------------- the report
@@ -495,19 +566,32 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             "shielded / unshielded PPO throughput", "≥ 0.9", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.9, "{:.2f}"
         ),
         row("manifold drift after the steps above", "≤ 1e-12", numbers["drift"], numbers["drift"] <= 1e-12, "{:.1e}"),
-        row(
-            "first shielded step of a fresh process, empty numba cache",
-            "≤ 30 s",
-            numbers["startup_cold_s"],
-            numbers["startup_cold_s"] <= 30,
-            "{:.1f} s",
+        *(
+            [
+                row(
+                    "first shielded step of a fresh process, empty numba cache (slowest env)",
+                    "≤ 20 s",
+                    numbers["startup_cold_s"],
+                    numbers["startup_cold_s"] <= 20,
+                    "{:.1f} s",
+                ),
+                row(
+                    "all four envs, shields and vector shields in a fresh process, empty cache",
+                    "≤ 60 s",
+                    numbers["startup_all_s"],
+                    numbers["startup_all_s"] <= 60,
+                    "{:.1f} s",
+                ),
+            ]
+            if "startup_cold_s" in numbers
+            else []
         ),
         row(
-            "first shielded step of a fresh process, filled cache",
-            "≤ 3 s",
+            "import + make + first shielded step of a fresh process, filled cache",
+            "≤ 1.5 s",
             numbers["startup_warm_s"],
-            numbers["startup_warm_s"] <= 3,
-            "{:.1f} s",
+            numbers["startup_warm_s"] <= 1.5,
+            "{:.2f} s",
         ),
     ]
     lines = ["| target | budget | measured | met |", "|---|---|---|---|"]
@@ -547,7 +631,7 @@ def run(sizes: Sizes, progress=print) -> str:
     drift_lines, n = drift_section(sizes.drift_steps)
     numbers |= n
     progress("timing start-up in fresh processes, empty and filled numba cache ...")
-    startup_lines, n = startup_section()
+    startup_lines, n = startup_section(cold=sizes.cold_start)
     numbers |= n
     sections = [
         "# Benchmarks",
