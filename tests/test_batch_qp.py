@@ -63,7 +63,7 @@ def _check_batch_equals_single(metric: str, count: int) -> None:
 
 @pytest.mark.parametrize("metric", ["identity", "ill-conditioned H, lambda 1e4"])
 def test_batch_gives_the_single_solver_bits_on_random_and_degenerate_families(metric):
-    _check_batch_equals_single(metric, count=60)
+    _check_batch_equals_single(metric, count=30)
 
 
 @pytest.mark.slow

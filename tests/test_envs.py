@@ -61,7 +61,7 @@ def test_info_keys_and_observation(env_id, scenario):
     env = make(env_id, scenario)
     obs, info = env.reset(seed=0)
     k = len(env.unwrapped.scenario.regions)
-    slots = 3  # one rule for every scenario: 3 slots, unused ones +inf (envs/base.py)
+    slots = env.unwrapped.max_regions  # one rule for every scenario of an env: unused slots +inf (envs/base.py)
     assert set(info) == {"g", "t"} and info["g"].shape == (slots,) and info["t"] == 0.0
     assert np.all(np.isfinite(info["g"][:k])) and np.all(info["g"][k:] == np.inf)
     assert obs in env.observation_space and obs.dtype == np.float32
@@ -301,7 +301,7 @@ def _colour_counts(frame):
     return np.sum((r > 150) & (g < 110) & (b < 110)), np.sum((g > 120) & (r < 120) & (b < 120))
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)  # the free flyer's frames: test_free_flyer.py
 def test_render_shows_the_regions(env_id):
     env = make(env_id, static_scenario(env_id), render_mode="rgb_array")
     env.reset(seed=0)

@@ -338,6 +338,16 @@ def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():
     assert kinds == {(POSITION, False), (POSITION, True), (ATTITUDE, True)}
 
 
+def test_rgb_array_frames():
+    env = make(render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(env.action_space.sample())
+    frame = env.render()
+    assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    env.close()
+
+
 def test_bad_poses_and_scenarios_are_refused_by_name_and_change_nothing():
     # (Bad actions and steps before reset: tests/test_envs.py, for every env.)
     env = make()

@@ -17,9 +17,7 @@ from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy, solve_quadprog
 from .helpers import FAMILIES, make_instance
 
 
-@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
-def test_agrees_with_quadprog_on_10000_instances(seed, family):
+def _check_against_quadprog(seed: int, family: str) -> None:
     problem = make_instance(seed, family)
     result = solve(problem)
     assert result.kkt_residual < 1e-9  # relative to the problem's scale
@@ -33,6 +31,19 @@ def test_agrees_with_quadprog_on_10000_instances(seed, family):
     u_ref, slack_ref = reference
     assert np.linalg.norm(result.u - u_ref) <= 1e-9 * max(1.0, np.linalg.norm(u_ref))
     assert abs(result.slack - slack_ref) <= 1e-9 * max(1.0, abs(slack_ref))
+
+
+@settings(max_examples=2_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
+def test_agrees_with_quadprog_on_2000_instances(seed, family):
+    _check_against_quadprog(seed, family)
+
+
+@pytest.mark.slow
+@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
+def test_agrees_with_quadprog_on_10000_instances(seed, family):
+    _check_against_quadprog(seed, family)
 
 
 def _row_norms(problem):
@@ -182,7 +193,7 @@ def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
     cases = [(seed, family) for family in FAMILIES for seed in range(6)]
     script = (
         "import json, sys; sys.path.insert(0, 'tests'); import numba; assert numba.config.DISABLE_JIT\n"
-        "from test_qp import make_instance; from geocbf_gym.control.qp import solve\n"
+        "from helpers import make_instance; from geocbf_gym.control.qp import solve\n"
         f"cases = {cases!r}\n"
         "print(json.dumps([[solve(make_instance(s, f)).u.tolist(), solve(make_instance(s, f)).feasible] "
         "for s, f in cases]))"

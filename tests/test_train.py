@@ -270,6 +270,7 @@ def test_every_train_config_field_is_documented_in_the_help(capsys):
     assert "Adam step size" in text and "``" not in text and ":class:" not in text
 
 
+@pytest.mark.slow  # four trainings and their evaluation
 def test_the_report_evaluates_every_seed_against_the_baselines(tmp_path):
     agents = tmp_path / "agents"
     for seed in (0, 1):

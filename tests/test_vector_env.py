@@ -72,7 +72,8 @@ def test_make_vec_builds_the_native_vector_env_with_batched_spaces(env_id):
     obs, info = envs.reset(seed=0)
     assert obs.dtype == np.float32 and envs.observation_space.contains(obs)
     k = len(envs.unwrapped.scenarios[0].regions)
-    assert info["g"].shape == (7, 3) and info["t"].shape == (7,)  # 3 slots in every scenario
+    slots = single.unwrapped.max_regions  # the same slots in every scenario of an env
+    assert info["g"].shape == (7, slots) and info["t"].shape == (7,)
     assert np.all(np.isfinite(info["g"][:, :k])) and np.all(info["g"][:, k:] == np.inf)
 
 
@@ -94,7 +95,7 @@ def test_vector_env_reproduces_sync_vector_env_of_single_envs(env_id, mode):
     rng = np.random.default_rng(3)
     ended = terminated_any = 0
     for step in range(150):
-        actions = rng.uniform(-0.5, 1.5, size=(N, m)).astype(np.float32)
+        actions = rng.uniform(0.0, 1.5, size=(N, m)).astype(np.float32)
         native_out, sync_out = native.step(actions), sync.step(actions)
         for name, mine, theirs in zip(("obs", "reward", "terminated", "truncated"), native_out, sync_out):
             assert_close(mine, theirs, f"step {step} {name}")

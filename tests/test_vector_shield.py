@@ -54,7 +54,8 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
             _, _, _, _, info_i = env.step(actions[i])
             single = info_i["shield"]
             limit = env.unwrapped.action_limit
-            np.testing.assert_allclose(report["u_safe"][i], single["u_safe"], rtol=0, atol=1e-9 * limit)
+            difference = np.abs(report["u_safe"][i] - single["u_safe"])
+            assert np.all(difference <= 1e-9 * np.asarray(limit)), difference  # limit: one, or one per input
             assert report["intervened"][i] == single["intervened"] and report["feasible"][i] == single["feasible"]
             active = {label for label, on in zip(report["labels"][i], report["active"][i]) if on}
             assert active == set(single["active"])

@@ -271,8 +271,14 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             reset_info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
             info["g"], info["t"] = reset_info["g"], reset_info["t"]
             for key in ("g_min", "violation", "cost", "u"):
-                info[key] = np.where(_column(ended, info[key]), np.zeros_like(info[key]), info[key])
-                info[f"_{key}"] = info[f"_{key}"] & ~ended
+                if key not in info:
+                    continue
+                reporting = info[f"_{key}"] & ~ended
+                if reporting.any():
+                    info[key] = np.where(_column(ended, info[key]), np.zeros_like(info[key]), info[key])
+                    info[f"_{key}"] = reporting
+                else:  # every sub-env that stepped was reset: as in SyncVectorEnv, no sub-env reports the key
+                    del info[key], info[f"_{key}"]
             ended = np.zeros_like(ended)
         self._ended = ended
         return obs, reward, terminated, truncated, info

@@ -227,7 +227,11 @@ def _cache_for(py_func):
 
 def jit(function):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
-    IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``."""
+    IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
+
+    Kernels are not inlined at numba's IR level (LLVM inlines the small ones): measured on the
+    point mass and the free flyer, IR-inlining even the smallest helpers saved no compile time,
+    and inlining the curve helpers into the curve sampler cost 13 s more."""
     dispatcher = numba.njit(fastmath=False)(function)
     if isinstance(dispatcher, CPUDispatcher):
         dispatcher._cache = _cache_for(dispatcher.py_func)
