@@ -14,7 +14,8 @@ machines are noisy; absolute times move with the load).  Sections:
    ``qp.solve_batch`` (the same kernel per instance); time per QP and agreement with ``qp.solve``.
 3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
    both, seeded random actions).
-4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024).
+4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024), and
+   what a Python call of the shield kernel costs above the kernel's own work.
 5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
 6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
    the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
@@ -46,10 +47,12 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import qp
+from geocbf_gym.control.policies import filter_for
 from geocbf_gym.control.qp import QPBatch, solve_batch
 from geocbf_gym.control.qp.exact import batch_arrays, solve_many
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import FreeFlyer, RigidBodyPendulum, SphericalPendulum
+from geocbf_gym.systems.regions import region_rows
 from geocbf_gym.train.rollout import rollout
 from geocbf_gym.train.safety_eval import POLICIES, hostile_policy
 
@@ -289,6 +292,34 @@ def time_vector_env(
     return float(np.median(results))
 
 
+def time_shield_call(env_id: str, repeats: int) -> tuple[float, float]:
+    """Seconds per call of the shield kernel from Python for one state of ``env_id`` (at its
+    first named scenario's start, a random proposal), and its own work per state: the same
+    call on a batch of 1000 copies, divided by 1000 (the best of three rounds each)."""
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    safety_filter = filter_for(env, use_clf=False)
+    proposal = np.random.default_rng(0).uniform(-1, 1, env.action_space.shape) * env.action_limit
+    timings = []
+    for n, calls in ((1, repeats), (1000, max(3, repeats // 1000))):
+        batch = safety_filter.batch(n, env.max_regions)
+        batch.X[:] = env.state_flat
+        batch.regions[:] = region_rows(env.scenario.regions, env.max_regions)
+        batch.references[:] = env.scenario.reference.row
+        batch.limit[:] = env.action_limit
+        batch.u_proposed[:] = proposal
+        safety_filter.run(batch)  # binds (and compiles) the kernel
+        call = batch.call
+        best = np.inf
+        for _ in range(3):
+            start = time.perf_counter()
+            for _ in range(calls):
+                call()
+            best = min(best, (time.perf_counter() - start) / calls)
+        timings.append(best / n)
+    return timings[0], timings[1]
+
+
 def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[str, float]]:
     pendulum = time_env("Pendulum-v1", sizes.env_steps)
     env_lines = [
@@ -339,6 +370,20 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
                 f"| {env_id} | {scenario} | {plain * 1e6:.1f} | {shielded * 1e6:.1f} | {shielded / plain:.2f} "
                 f"| {vplain * 1e6:.2f} | {vshielded * 1e6:.2f} | {vshielded / vplain:.2f} |"
             )
+    shield_lines += [
+        "",
+        "The shield kernel called from Python (`SafetyFilter.run`'s bound entry point) for one state, "
+        "against its own work per state (a call on 1000 copies of the state, divided by 1000): the "
+        "difference is what a call costs above the work (numba unboxing each array it is given).",
+        "",
+        "| env | one state: µs per call | own work: µs per state | call overhead µs |",
+        "|---|---|---|---|",
+    ]
+    worst_overhead = 0.0
+    for env_id in geocbf_gym.ENV_IDS:
+        one, work = time_shield_call(env_id, repeats=max(200, sizes.env_steps))
+        worst_overhead = max(worst_overhead, one - work)
+        shield_lines.append(f"| {env_id} | {one * 1e6:.2f} | {work * 1e6:.2f} | {(one - work) * 1e6:.2f} |")
     again = time_env("Pendulum-v1", sizes.env_steps)
     env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
     numbers = {
@@ -346,6 +391,7 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
         "vector_ratio": worst_vector,
         "shield_ratio": worst_shield,
         "vector_shield_ratio": worst_vector_shield,
+        "shield_call_overhead_us": worst_overhead * 1e6,
     }
     return env_lines, shield_lines, vector_lines, numbers
 
@@ -564,6 +610,13 @@ def _targets(numbers: dict[str, float]) -> list[str]:
         ),
         row(
             "shielded / unshielded PPO throughput", "≥ 0.9", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.9, "{:.2f}"
+        ),
+        row(
+            "a Python call of the shield kernel above its own work (worst env)",
+            "≤ 0.5 µs",
+            numbers["shield_call_overhead_us"],
+            numbers["shield_call_overhead_us"] <= 0.5,
+            "{:.2f} µs",
         ),
         row("manifold drift after the steps above", "≤ 1e-12", numbers["drift"], numbers["drift"] <= 1e-12, "{:.1e}"),
         *(
