@@ -79,11 +79,12 @@ class LyapunovRow:
 
 # ----------------------------------------------------------------------------- kernels
 @jit
-def _dot(a, a_at, b, b_at, n):
-    """Σ_j a[a_at + j] b[b_at + j] for j < n."""
+def _dot(a, b, n):
+    """Σ_j a[j] b[j] for j < n (the blocks of an errors output are passed as slices: a kernel
+    given constant offsets would be compiled once per constant)."""
     s = 0.0
     for j in range(n):
-        s += a[a_at + j] * b[b_at + j]
+        s += a[j] * b[j]
     return s
 
 
@@ -100,13 +101,13 @@ def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, 
     nv = work.shape[0]
     eq, ev, eqd, drift = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv
     g = s * (b - out[0]) - margin
-    g_dot = s * (b_dot - _dot(out, eq, out, ev, nv))
+    g_dot = s * (b_dot - _dot(out[eq:], out[ev:], nv))
     for j in range(nv):
         work[j] = out[eq + j]
     system.input_transpose(x, work, p, phi0)
     for j in range(phi0.shape[0]):
         phi0[j] = -s * phi0[j]
-    phi1 = gamma * g_dot + s * (b_ddot - _dot(out, eqd, out, ev, nv) - _dot(out, eq, out, drift, nv))
+    phi1 = gamma * g_dot + s * (b_ddot - _dot(out[eqd:], out[ev:], nv) - _dot(out[eq:], out[drift:], nv))
     return g, g_dot, gamma * g + g_dot, phi1
 
 
@@ -119,13 +120,13 @@ def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0
     nv = work.shape[0]
     m = psi0.shape[0]
     eq, ev, eqd, drift, uff = 1, 1 + nv, 1 + 2 * nv, 1 + 3 * nv, 1 + 4 * nv
-    psi_dot = _dot(out, eq, out, ev, nv)
+    psi_dot = _dot(out[eq:], out[ev:], nv)
     energy = 0.0
     for j in range(nv):
         work[j] = metric[j] * out[ev + j] + a_c * out[eq + j]  # the momentum M e_v + a_c e_q
         energy += metric[j] * out[ev + j] * out[ev + j]
     V = a_psi * out[0] + 0.5 * energy + a_c * psi_dot
-    psi1 = a_psi * psi_dot + _dot(work, 0, out, drift, nv) + a_c * _dot(out, eqd, out, ev, nv)
+    psi1 = a_psi * psi_dot + _dot(work, out[drift:], nv) + a_c * _dot(out[eqd:], out[ev:], nv)
     system.input_transpose(x, work, p, psi0)
     for j in range(m):
         feedforward[j] = out[uff + j]

@@ -305,12 +305,6 @@ class FilterResult:
     solve_seconds: float
 
 
-def _read_only(array: np.ndarray) -> np.ndarray:
-    view = array.view()
-    view.setflags(write=False)
-    return view
-
-
 def _positive(name: str, value) -> float:
     if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
@@ -432,10 +426,9 @@ class SafetyFilter:
             T,
             identity,
         )
-        # The kernel only reads its inputs: passed as read-only views, they have one type whether
-        # they are the batch's own arrays (the single shield) or the vector env's read-only rows,
-        # so one compiled specialisation serves both.
-        inputs = FilterInputs(*(_read_only(getattr(batch, name)) for name in FilterInputs._fields))
+        # The kernel only reads its inputs: as read-only views they have one type whether they
+        # are the batch's own arrays (the single shield) or the vector env's read-only rows.
+        inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
         args = (settings, inputs, outputs)
         batch.call = functools.partial(self.system.bound(shield_kernel, *args), *args)

@@ -151,17 +151,26 @@ class EnvKernels:
         self.tracking = np.zeros((n, 2))
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
+        self._bundle()
+
+    def _bundle(self) -> None:
+        """The kernels' view of the arrays: ``arrays`` (``kernels.EnvArrays``; the rows the
+        kernels only read as read-only views, as the shield's are) and the kernels bound to this
+        system, each at its first use (a kernel an env never runs is never compiled)."""
         self.arrays = kernels.EnvArrays(
-            self.X, self.U, self.A, system.parameters, system.velocity_dim, self.regions, self.references,
-            self.steps, self.horizon, TRACKING_WEIGHTS, self.stepping, self.g_min, self.status, self.times,
-            self.obs, self.g, self.tracking, self.reward,
+            self.X, self.U, self.A, self.system.parameters, self.system.velocity_dim, kernels.read_only(self.regions),
+            kernels.read_only(self.references), self.steps, self.horizon, TRACKING_WEIGHTS, self.stepping,
+            self.g_min, self.status, self.times, self.obs, self.g, self.tracking, self.reward,
         )  # fmt: skip
-        # The kernels bound to this system, each at its first use (a kernel an env never runs
-        # is never compiled), dropped when pickled and bound again after (``__getstate__``).
         self._calls: dict = {}
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_calls": {}}  # native entry points do not pickle
+        # Native entry points do not pickle, and views would come back as copies: both are made again.
+        return {k: v for k, v in self.__dict__.items() if k not in ("arrays", "_calls")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bundle()
 
     def _run(self, kernel, arguments: tuple) -> None:
         call = self._calls.get(kernel)

@@ -147,13 +147,13 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """Every sub-env's region slots as kernel rows (N, K, REGION_ROW) (``systems/kernels.py``;
         unused slots have active flag 0), a read-only view."""
         self._require_reset()
-        return _read_only(self._core.regions)
+        return kernels.read_only(self._core.regions)
 
     @property
     def reference_rows(self) -> np.ndarray:
         """Every sub-env's reference as a curve row (N, CURVE_ROW), a read-only view."""
         self._require_reset()
-        return _read_only(self._core.references)
+        return kernels.read_only(self._core.references)
 
     @property
     def autoreset_pending(self) -> np.ndarray:
@@ -369,12 +369,6 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""
         info = {"g": np.where(mask[:, None], self._public_g(g), 0.0), "t": np.where(mask, self.time, 0.0)}
         return {**info, "_g": mask.copy(), "_t": mask.copy()}
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    view = a.view()
-    view.setflags(write=False)
-    return view
 
 
 def _is_seed(seed) -> bool:

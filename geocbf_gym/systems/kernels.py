@@ -91,6 +91,7 @@ __all__ = [
     "errors_size",
     "jit",
     "observe",
+    "read_only",
     "region_centre",
     "region_radius",
     "rewards",
@@ -285,59 +286,61 @@ def sample_scalar(row, offset, t):
 
 
 @jit
-def _rotate(row, offset, x0, x1, x2, out, at):
-    """out[at:at+3] = F x for the 3×3 matrix F stored row-major at ``row[offset:]``."""
-    out[at] = row[offset] * x0 + row[offset + 1] * x1 + row[offset + 2] * x2
-    out[at + 1] = row[offset + 3] * x0 + row[offset + 4] * x1 + row[offset + 5] * x2
-    out[at + 2] = row[offset + 6] * x0 + row[offset + 7] * x1 + row[offset + 8] * x2
+def _rotate(frame, x0, x1, x2, out):
+    """out[0:3] = F x for the 3×3 matrix F stored row-major in ``frame[0:9]``."""
+    out[0] = frame[0] * x0 + frame[1] * x1 + frame[2] * x2
+    out[1] = frame[3] * x0 + frame[4] * x1 + frame[5] * x2
+    out[2] = frame[6] * x0 + frame[7] * x1 + frame[8] * x2
 
 
+# The curve helpers take the part of a row, and of the outputs, they work on as slices rather
+# than as a row and offsets: numba compiles a kernel once for each constant integer argument it
+# is called with (a literal type), so offsets passed as constants would compile it once per call
+# site.
 @jit
-def _sample_part(row, at, t, value, v_at, rate, r_at, accel):
-    """Sample the curve of every kind but a pose whose row starts at ``row[at]``, writing its value
-    from ``value[v_at]`` and its rate and acceleration from ``rate[r_at]``, ``accel[r_at]``."""
-    kind = int(row[at])
+def _sample_part(row, t, value, rate, accel):
+    """Sample the curve of every kind but a pose whose row is ``row`` (from its kind code), into
+    ``value``, ``rate`` and ``accel`` (from their first entries)."""
+    kind = int(row[0])
     if kind == SCALAR:
-        value[v_at], rate[r_at], accel[r_at] = sample_scalar(row, at + 1, t)
+        value[0], rate[0], accel[0] = sample_scalar(row, 1, t)
     elif kind == HARMONIC:
         # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
         for k in range(3):
-            value[v_at + k], rate[r_at + k], accel[r_at + k] = sample_scalar(row, at + 1 + 5 * k, t)
+            value[k], rate[k], accel[k] = sample_scalar(row, 1 + 5 * k, t)
     elif kind == MODULATED:
         # c_k(t) = A_k(t) B_k(t), two scalar rows per axis: c̈ = Ä B + 2 Ȧ Ḃ + A B̈.
         for k in range(3):
-            a, a_d, a_dd = sample_scalar(row, at + 1 + 10 * k, t)
-            b, b_d, b_dd = sample_scalar(row, at + 6 + 10 * k, t)
-            value[v_at + k] = a * b
-            rate[r_at + k] = a_d * b + a * b_d
-            accel[r_at + k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
+            a, a_d, a_dd = sample_scalar(row, 1 + 10 * k, t)
+            b, b_d, b_dd = sample_scalar(row, 6 + 10 * k, t)
+            value[k] = a * b
+            rate[k] = a_d * b + a * b_d
+            accel[k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
     elif kind == SPHERICAL:
         # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
-        th, th_d, th_dd = sample_scalar(row, at + 1, t)
-        ph, ph_d, ph_dd = sample_scalar(row, at + 6, t)
+        th, th_d, th_dd = sample_scalar(row, 1, t)
+        ph, ph_d, ph_dd = sample_scalar(row, 6, t)
         st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
         a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
-        frame = at + 11
-        _rotate(row, frame, st * cp, st * sp, ct, value, v_at)
-        _rotate(row, frame, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate, r_at)
+        frame = row[11:20]
+        _rotate(frame, st * cp, st * sp, ct, value)
+        _rotate(frame, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate)
         _rotate(
-            row,
             frame,
             -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
             -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
             -ct * c - st * th_dd,
             accel,
-            r_at,
         )
     else:
         # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
-        th, th_d, th_dd = sample_scalar(row, at + 1, t)
+        th, th_d, th_dd = sample_scalar(row, 1, t)
         s, c1 = math.sin(th), 1.0 - math.cos(th)
         for k in range(9):
-            value[v_at + k] = row[at + 6 + k] + s * row[at + 15 + k] + c1 * row[at + 24 + k]
+            value[k] = row[6 + k] + s * row[15 + k] + c1 * row[24 + k]
         for k in range(3):
-            rate[r_at + k] = th_d * row[at + 33 + k]
-            accel[r_at + k] = th_dd * row[at + 33 + k]
+            rate[k] = th_d * row[33 + k]
+            accel[k] = th_dd * row[33 + k]
 
 
 @jit
@@ -348,12 +351,12 @@ def sample_curve(row, t, value, rate, accel):
     R_c row-major (nine) with the body rate Ω_c and Ω̇_c (three each); poses of SE(3) the 4×4
     matrix [[R, p], [0, 1]] row-major (sixteen) with (ṗ, Ω) and (p̈, Ω̇) (six each)."""
     if int(row[0]) != POSE:
-        _sample_part(row, 0, t, value, 0, rate, 0, accel)
+        _sample_part(row, t, value, rate, accel)
         return
     # The rotation into value[0:9] and the point into value[12:15], then moved into place
     # back to front (every entry moves to an index at least its own).
-    _sample_part(row, 1 + _PART_ROW, t, value, 0, rate, 3, accel)
-    _sample_part(row, 1, t, value, 12, rate, 0, accel)
+    _sample_part(row[1 + _PART_ROW :], t, value, rate[3:], accel[3:])
+    _sample_part(row[1:], t, value[12:], rate, accel)
     p0, p1, p2 = value[12], value[13], value[14]
     for k in range(2, -1, -1):
         for j in range(2, -1, -1):
@@ -609,6 +612,16 @@ def step(system, env, period, minimum):
 
 
 # ----------------------------------------------------------------------------- Python binding
+def read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array``.  Kernels receive the arrays they only read (region and
+    reference rows, the shield's inputs) as such views, so that a kernel reading them has one
+    compiled type whether the rows come from an env's own arrays or from another's read-only
+    view (numba types writable and read-only arrays apart)."""
+    view = array.view()
+    view.setflags(write=False)
+    return view
+
+
 def bind(kernel, token: SystemToken, example: tuple):
     """``kernel`` with its leading ``system`` argument fixed to ``token``, compiled (or loaded from
     the cache) for the types of ``example`` (the remaining arguments), as a fast callable: its
