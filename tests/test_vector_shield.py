@@ -10,7 +10,7 @@ from gymnasium.vector import AutoresetMode
 
 import geocbf_gym
 from geocbf_gym.control import barrier_rows
-from geocbf_gym.shields import CBFShield, VectorCBFShield
+from geocbf_gym.shields import CBFShield, ShieldBypassError, VectorCBFShield
 
 from .helpers import ENV_CASE_IDS, ENV_CASES, SHIELD_KEYS
 
@@ -151,6 +151,33 @@ def test_same_step_autoreset_and_counters():
     assert truncated.all() and "final_obs" in info
     assert envs.total_interventions > 0 and envs.total_steps == 2000
     np.testing.assert_array_equal(envs.episode_interventions, [0, 0])  # the ended episode's counts are done
+
+
+class _LyingAtEpisodeEnds(gym.vector.VectorWrapper):
+    """Reports, for the sub-envs whose episode ended in a step, an applied input other than the
+    one they applied (what a wrapper changing actions under the shield would show)."""
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        if "final_info" in info:
+            info["final_info"]["u"] = info["final_info"]["u"] + 1.0
+        return obs, reward, terminated, truncated, info
+
+
+def test_same_step_autoreset_checks_the_input_of_the_step_that_ended_the_episode():
+    # With SAME_STEP every sub-env of this scenario ends at the same step (the horizon) and
+    # reports its applied input in final_info only: the shield checks it there.
+    envs = gym.make_vec(
+        "geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="paper-static",
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )  # fmt: skip
+    envs = VectorCBFShield(_LyingAtEpisodeEnds(envs))
+    envs.reset(seed=0)
+    for _ in range(999):
+        _, _, _, truncated, _ = envs.step(np.zeros((2, 3)))
+        assert not truncated.any()
+    with pytest.raises(ShieldBypassError, match="the env applied"):
+        envs.step(np.zeros((2, 3)))
 
 
 def test_bad_input_is_rejected_and_changes_nothing():

@@ -142,15 +142,27 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         safe_actions, report = self.shield(actions)
         shielded = ~self.env.unwrapped.autoreset_pending if _next_step(self.env) else np.ones(self.num_envs, dtype=bool)
         obs, reward, terminated, truncated, info = self.env.step(safe_actions)
-        applied = info.get("_u", shielded) & shielded
-        check_applied_input(
-            info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "VectorCBFShield", applied
-        )
+        u, applied = _applied_inputs(info, shielded)
+        check_applied_input(u, report["u_safe"], self.env.unwrapped.action_limit, "VectorCBFShield", applied)
         info["shield"], info["_shield"] = report, shielded
         self._core.count(report, shielded)
         if not _next_step(self.env):  # SAME_STEP: the counts of an ended episode are in this step's report only
             self._core.start_episodes(terminated | truncated)
         return obs, reward, terminated, truncated, info
+
+
+def _applied_inputs(info: dict, shielded: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """The inputs the shielded sub-envs applied in this step, and which of them report one:
+    ``info["u"]`` for the sub-envs that go on, and, with SAME_STEP autoreset, ``final_info["u"]``
+    for those whose episode ended in this step (they report the reset's keys only)."""
+    u = info.get("u")
+    reporting = np.asarray(info["_u"]) if u is not None else np.zeros_like(shielded)
+    final = info.get("final_info")
+    if final is not None and "u" in final:
+        ended = np.asarray(final["_u"])
+        u = final["u"] if u is None else np.where(ended[:, None], final["u"], u)
+        reporting = reporting | ended
+    return u, reporting & shielded
 
 
 def _next_step(env) -> bool:
