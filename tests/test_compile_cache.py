@@ -220,6 +220,43 @@ def test_a_damaged_cache_entry_is_compiled_again_with_a_warning_naming_it(tmp_pa
     assert third["hits"] == 1 and third["warnings"] == []
 
 
+COPIES = """
+import json
+import numpy as np
+from geocbf_gym.systems import kernels
+floats, flags = np.zeros(3), np.zeros(3, dtype=bool)
+kernels.copy_into(np.array([1.0, 2.0, 3.0]), floats)
+kernels.copy_into(np.array([True, False, True]), flags)
+print(json.dumps({"floats": floats.tolist(), "flags": flags.tolist(),
+                  "hits": sum(kernels.copy_into.stats.cache_hits.values())}))
+"""
+
+
+def test_an_index_naming_another_signatures_code_is_compiled_again_not_run(tmp_path):
+    # What two processes saving different signatures of one kernel at once can leave: the index
+    # maps the float version to the data file of the bool version.  Running that would be wrong.
+    import pickle
+
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = _python(COPIES, env, tmp_path)
+    assert first.returncode == 0, first.stderr
+    (index,) = (tmp_path / "cache").rglob("*copy_into*.nbi")
+    with open(index, "rb") as f:
+        version = pickle.load(f)
+        stamp, overloads = pickle.loads(f.read())
+    assert len(overloads) == 2
+    keys = list(overloads)
+    overloads[keys[0]], overloads[keys[1]] = overloads[keys[1]], overloads[keys[0]]
+    with open(index, "wb") as f:
+        pickle.dump(version, f, protocol=-1)
+        f.write(pickle.dumps((stamp, overloads), protocol=-1))
+    second = _python(COPIES, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    report = json.loads(second.stdout.strip().splitlines()[-1])
+    assert report["floats"] == [1.0, 2.0, 3.0] and report["flags"] == [True, False, True]
+    assert report["hits"] == 0  # both compiled again
+
+
 # ----------------------------------------------------------------------------- a new process
 SHIELDED_STEPS = """
 import json

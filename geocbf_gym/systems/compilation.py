@@ -13,11 +13,13 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   contains recompiles it; a docstring, a comment or a moved line recompiles nothing.  A generic
   kernel compiled for a system is further keyed by the system's token, whose key is the
   digest of the system's own kernels (``kernels.SystemToken``).
-* **It never fails.**  Where no cache folder can be written (numba tries ``NUMBA_CACHE_DIR``,
-  then ``__pycache__`` beside the sources, then the user's cache folder, e.g.
-  ``~/.cache/numba``), the kernels are compiled in memory for the process, with one
+* **It never fails, and never loads the wrong code.**  Where no cache folder can be written
+  (numba tries ``NUMBA_CACHE_DIR``, then ``__pycache__`` beside the sources, then the user's
+  cache folder, e.g. ``~/.cache/numba``), the kernels are compiled in memory for the process, with one
   :class:`CacheWarning`.  A damaged cache entry (a truncated, empty or garbage file) is
-  removed and compiled again, with a warning naming the file.
+  removed and compiled again, with a warning naming the file.  An entry whose code was compiled
+  for other argument types than asked (processes writing one kernel's entries at once can
+  leave such an index) is compiled again, not run.
 * **It says when it compiles.**  The first compile of a system's kernels, and of the
   system-independent ones, writes one line (to the ``geocbf_gym`` logger where logging is
   configured, else to standard error): what is compiled, that it happens once, and where the
@@ -188,6 +190,10 @@ class _KernelCache(FunctionCache):
                 os.remove(index)
             except OSError:
                 pass
+            result = None
+        if result is not None and tuple(result.signature.args) != tuple(sig):
+            # Two processes saving other signatures of one kernel at once can leave the index
+            # naming a data file the other wrote: never run code compiled for other types.
             result = None
         if result is None:
             self._announce(sig)
