@@ -237,8 +237,11 @@ def jit(function):
 
     Kernels are not inlined at numba's IR level (LLVM inlines the small ones): measured on the
     point mass and the free flyer, IR-inlining even the smallest helpers saved no compile time,
-    and inlining the curve helpers into the curve sampler cost 13 s more."""
-    dispatcher = numba.njit(fastmath=False)(function)
+    and inlining the curve helpers into the curve sampler cost 13 s more.  numba's C-callable
+    twin of every kernel (``no_cfunc_wrapper``: used only to pass a kernel as a C function
+    pointer, which the library never does) is not built: 45 → 39 s to the point mass's first
+    shielded step on an empty cache, 143 → 103 s for all four envs."""
+    dispatcher = numba.njit(fastmath=False, no_cfunc_wrapper=True)(function)
     if isinstance(dispatcher, CPUDispatcher):
         dispatcher._cache = _cache_for(dispatcher.py_func)
     return dispatcher
