@@ -16,6 +16,7 @@ settings.register_profile("ci", derandomize=True, deadline=None)
 if os.environ.get("CI"):
     settings.load_profile("ci")
 
+
 @pytest.fixture(params=list(SYSTEMS), ids=list(SYSTEMS))
 def system(request):
     return SYSTEMS[request.param]

@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -305,3 +306,29 @@ def test_a_token_runs_its_systems_kernels_from_python_as_well():
     token = PointMass.token()
     assert token.psi(x, np.zeros(3), p) == token.region_psi(0, x, np.zeros(3), p) == 14.0
     assert set(kernels.SYSTEM_KERNELS) <= set(vars(token))
+
+
+# ----------------------------------------------------------------------------- bundles
+class _Pair(NamedTuple):
+    source: np.ndarray
+    target: np.ndarray
+    scale: float
+
+
+@compilation.jit
+def _scaled_copy(pair):
+    for j in range(pair.source.shape[0]):
+        pair.target[j] = pair.scale * pair.source[j]
+
+
+def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies():
+    source, target = np.arange(4.0), np.zeros(4)
+    bundle = kernels.pack(_Pair(kernels.read_only(source), target, 2.0))
+    assert isinstance(bundle, kernels.Bundle)
+    _scaled_copy(bundle)
+    np.testing.assert_array_equal(target, 2.0 * source)
+    source[:] = -1.0  # the bundle holds references: later writes are seen by the kernel
+    _scaled_copy(bundle)
+    np.testing.assert_array_equal(target, [-2.0] * 4)
+    with pytest.raises(TypeError, match="NamedTuple"):
+        kernels.pack((source, target))

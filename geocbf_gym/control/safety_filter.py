@@ -53,6 +53,7 @@ __all__ = [
     "FilterResult",
     "FilterSettings",
     "SafetyFilter",
+    "ShieldArrays",
     "shield_kernel",
 ]
 
@@ -109,15 +110,27 @@ class FilterOutputs(NamedTuple):
     correction: np.ndarray  #: (N,) |u − u_p|
 
 
+class ShieldArrays(NamedTuple):
+    """The three bundles of :func:`shield_kernel`, passed to it as one ``kernels.pack``: a call
+    from Python then unboxes one reference, not thirty arrays."""
+
+    settings: FilterSettings
+    inputs: FilterInputs
+    outputs: FilterOutputs
+    scratch: kernels.Scratch
+
+
 @jit
-def shield_kernel(system, settings, inputs, outputs):
+def shield_kernel(system, arrays):
     """For every state i: the CBF rows of its K region slots (inactive slots are absent), the
     energy row (``use_energy``), the reference's CLF row and u_ff when needed (``use_clf``, or no
     proposal: ``proposed[i]`` False proposes u_ff), then the QP by ``qp.exact.solve_instance``.
 
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
-    its distance |u − u_p| from the proposal (``correction``)."""
+    its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
+    :class:`ShieldArrays`, packed."""
+    settings, inputs, outputs = arrays.settings, arrays.inputs, arrays.outputs
     X, regions, references, times = inputs.X, inputs.regions, inputs.references, inputs.times
     u_proposed, proposed, limit = inputs.u_proposed, inputs.proposed, inputs.limit
     p, metric, energy_metric = settings.p, settings.metric, settings.energy_metric
@@ -130,11 +143,9 @@ def shield_kernel(system, settings, inputs, outputs):
     residual, iterations, correction = outputs.residual, outputs.iterations, outputs.correction
     n = X.shape[0]
     m = u.shape[1]
-    nv = metric.shape[0]
     k = regions.shape[1]
-    out = np.empty(kernels.errors_size(nv, m))
-    work = np.empty(nv)
-    value, rate, accel = kernels.sample_buffers()
+    scratch = arrays.scratch
+    out, work, value, rate, accel = scratch.errors, scratch.work, scratch.value, scratch.rate, scratch.accel
     gamma, mu, kappa, margin = values[_GAMMA], values[_MU], values[_KAPPA], values[_MARGIN]
     for i in range(n):
         x = X[i]
@@ -253,6 +264,7 @@ class FilterBatch:
         self.residual = np.zeros(n)
         self.iterations = np.zeros(n, dtype=np.int64)
         self.correction = np.zeros(n)
+        self.scratch = kernels.scratch(system.state_size, system.velocity_dim, m)
         self.call = None  # the compiled shield kernel bound to these arrays (SafetyFilter.run)
         self.call_filter = None
 
@@ -430,8 +442,8 @@ class SafetyFilter:
         # are the batch's own arrays (the single shield) or the vector env's read-only rows.
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
-        args = (settings, inputs, outputs)
-        batch.call = functools.partial(self.system.bound(shield_kernel, *args), *args)
+        arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
+        batch.call = functools.partial(self.system.bound(shield_kernel, arrays), arrays)
         batch.call_filter = self
         return batch.call
 

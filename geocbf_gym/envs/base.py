@@ -151,17 +151,19 @@ class EnvKernels:
         self.tracking = np.zeros((n, 2))
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
+        self.scratch = kernels.scratch(nx, system.velocity_dim, m)
         self._bundle()
 
     def _bundle(self) -> None:
-        """The kernels' view of the arrays: ``arrays`` (``kernels.EnvArrays``; the rows the
-        kernels only read as read-only views, as the shield's are) and the kernels bound to this
-        system, each at its first use (a kernel an env never runs is never compiled)."""
-        self.arrays = kernels.EnvArrays(
+        """The kernels' view of the arrays: ``arrays`` (``kernels.EnvArrays``, packed into one
+        reference by ``kernels.pack``; the rows the kernels only read as read-only views, as
+        the shield's are) and the kernels bound to this system, each at its first use (a kernel
+        an env never runs is never compiled)."""
+        self.arrays = kernels.pack(kernels.EnvArrays(
             self.X, self.U, self.A, self.system.parameters, self.system.velocity_dim, kernels.read_only(self.regions),
             kernels.read_only(self.references), self.steps, self.horizon, TRACKING_WEIGHTS, self.stepping,
-            self.g_min, self.status, self.times, self.obs, self.g, self.tracking, self.reward,
-        )  # fmt: skip
+            self.g_min, self.status, self.times, self.obs, self.g, self.tracking, self.reward, self.scratch,
+        ))  # fmt: skip
         self._calls: dict = {}
 
     def __getstate__(self) -> dict:

@@ -474,6 +474,8 @@ def _argument_key(argument):
     if isinstance(argument, np.ndarray):
         flags = argument.flags
         return (argument.dtype.str, argument.ndim, flags.c_contiguous, flags.writeable)
-    if isinstance(argument, tuple):  # a bundle of arrays (kernels.EnvArrays, safety_filter.FilterInputs, ...)
+    if isinstance(argument, kernels.Bundle):  # kernels.pack: its numba type says it all
+        return argument._numba_type_
+    if isinstance(argument, tuple):  # a NamedTuple of arrays (a bundle with NUMBA_DISABLE_JIT=1)
         return (type(argument), *(_argument_key(item) for item in argument))
     return type(argument)

@@ -29,6 +29,7 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import os
@@ -231,17 +232,23 @@ def _cache_for(py_func):
         return NullCache()
 
 
-def jit(function):
+def jit(function=None, *, always_inline: bool = False):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
+    ``@jit`` or ``@jit(always_inline=True)``.
 
     Kernels are not inlined at numba's IR level (LLVM inlines the small ones): measured on the
     point mass and the free flyer, IR-inlining even the smallest helpers saved no compile time,
-    and inlining the curve helpers into the curve sampler cost 13 s more.  numba's C-callable
-    twin of every kernel (``no_cfunc_wrapper``: used only to pass a kernel as a C function
-    pointer, which the library never does) is not built: 45 → 39 s to the point mass's first
-    shielded step on an empty cache, 143 → 103 s for all four envs."""
-    dispatcher = numba.njit(fastmath=False, no_cfunc_wrapper=True)(function)
+    and inlining the curve helpers into the curve sampler cost 13 s more.  ``always_inline``
+    asks LLVM (not numba) to inline the kernel into every caller, for the few small kernels that
+    run in an env's innermost loop (the curve sampler, per region and substep): measured at
+    N = 1024, 10–15 % off a vector env's step for 1 s more compile time.  numba's C-callable twin
+    of every kernel (``no_cfunc_wrapper``: used only to pass a kernel as a C function pointer,
+    which the library never does) is not built: 45 → 39 s to the point mass's first shielded step
+    on an empty cache, 143 → 103 s for all four envs."""
+    if function is None:
+        return functools.partial(jit, always_inline=always_inline)
+    dispatcher = numba.njit(fastmath=False, no_cfunc_wrapper=True, forceinline=always_inline)(function)
     if isinstance(dispatcher, CPUDispatcher):
         dispatcher._cache = _cache_for(dispatcher.py_func)
     return dispatcher

@@ -57,6 +57,7 @@ import math
 from typing import NamedTuple
 
 import numba
+import numba.experimental.structref
 import numpy as np
 
 from geocbf_gym.systems.compilation import code_digest, jit
@@ -82,7 +83,10 @@ __all__ = [
     "STEP_OK",
     "STEP_TOO_FAST",
     "SYSTEM_KERNELS",
+    "Bundle",
+    "BundleType",
     "EnvArrays",
+    "Scratch",
     "SystemToken",
     "advance",
     "bind",
@@ -91,6 +95,7 @@ __all__ = [
     "errors_size",
     "jit",
     "observe",
+    "pack",
     "read_only",
     "region_centre",
     "region_radius",
@@ -99,6 +104,7 @@ __all__ = [
     "sample_buffers",
     "sample_curve",
     "sample_scalar",
+    "scratch",
     "step",
     "substep_count",
 ]
@@ -272,7 +278,7 @@ def sample_buffers():
 
 
 # ----------------------------------------------------------------------------- curves
-@jit
+@jit(always_inline=True)
 def sample_scalar(row, offset, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
     parameters at ``row[offset:offset + 5]``."""
@@ -285,7 +291,7 @@ def sample_scalar(row, offset, t):
     return value, rate, -row[offset + 3] * row[offset + 3] * s
 
 
-@jit
+@jit(always_inline=True)
 def _rotate(frame, x0, x1, x2, out):
     """out[0:3] = F x for the 3×3 matrix F stored row-major in ``frame[0:9]``."""
     out[0] = frame[0] * x0 + frame[1] * x1 + frame[2] * x2
@@ -297,7 +303,7 @@ def _rotate(frame, x0, x1, x2, out):
 # than as a row and offsets: numba compiles a kernel once for each constant integer argument it
 # is called with (a literal type), so offsets passed as constants would compile it once per call
 # site.
-@jit
+@jit(always_inline=True)
 def _sample_part(row, t, value, rate, accel):
     """Sample the curve of every kind but a pose whose row is ``row`` (from its kind code), into
     ``value``, ``rate`` and ``accel`` (from their first entries)."""
@@ -343,7 +349,7 @@ def _sample_part(row, t, value, rate, accel):
             accel[k] = th_dd * row[33 + k]
 
 
-@jit
+@jit(always_inline=True)
 def sample_curve(row, t, value, rate, accel):
     """Value, first and second derivative of the curve ``row`` at time t (module docstring).
 
@@ -388,13 +394,13 @@ def sample_values(row, times, values):
             values[j, k] = value[k]
 
 
-@jit
+@jit(always_inline=True)
 def region_centre(region, t, value, rate, accel):
     """The centre c(t), ċ, c̈ of the region row ``region`` into ``value``, ``rate``, ``accel``."""
     sample_curve(region[REGION_CENTRE:REGION_RADIUS], t, value, rate, accel)
 
 
-@jit
+@jit(always_inline=True)
 def region_radius(region, t):
     """b(t), ḃ, b̈ of the region row ``region`` (its radius, a scalar curve)."""
     return sample_scalar(region, REGION_RADIUS + 1, t)  # after the radius curve's kind code
@@ -436,7 +442,7 @@ def substep_count(system, x, u, p, period, minimum):
     return max(minimum, math.ceil(turn))
 
 
-@jit
+@jit(always_inline=True)
 def _constraint(system, x, region, t, p, value, rate, accel):
     """The constraint g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot);
     the centre's sample at t is left in ``value``, ``rate``, ``accel``."""
@@ -445,6 +451,24 @@ def _constraint(system, x, region, t, p, value, rate, accel):
     region_centre(region, t, value, rate, accel)
     b = region_radius(region, t)[0]
     return region[REGION_SIGN] * (b - system.region_psi(int(region[REGION_KIND]), x, value, p))
+
+
+class Scratch(NamedTuple):
+    """Work arrays of the env's and the shield's kernels, made once with the arrays they serve
+    (:func:`scratch`) rather than in every call: an allocation in a kernel costs about 150 ns,
+    and a single env's step took thirteen."""
+
+    value: np.ndarray  #: a curve sample's value, rate and second derivative (:func:`sample_buffers`)
+    rate: np.ndarray
+    accel: np.ndarray
+    errors: np.ndarray  #: a system's ``errors`` output (:func:`errors_size`)
+    work: np.ndarray  #: (nv,) velocity-sized scratch
+    stages: np.ndarray  #: (6, nx): RK4's k1, k2, k3, k4, its stage, and the state advanced
+
+
+def scratch(nx: int, nv: int, m: int) -> Scratch:
+    """The :class:`Scratch` of a system with nx state entries, nv velocities and m inputs."""
+    return Scratch(*sample_buffers(), np.empty(errors_size(nv, m)), np.empty(nv), np.empty((6, nx)))
 
 
 class EnvArrays(NamedTuple):
@@ -469,6 +493,7 @@ class EnvArrays(NamedTuple):
     g: np.ndarray  #: (N, K) out: g at the observed time (+inf in unused slots)
     tracking: np.ndarray  #: (N, 2) out: (Ψ, |e_v|²) for the reward
     reward: np.ndarray  #: (N,) out
+    scratch: Scratch  #: the kernels' work arrays
 
 
 @jit
@@ -483,9 +508,9 @@ def advance(system, env, period, minimum):
     X, U, p, regions, steps, g_min, status = env.X, env.U, env.p, env.regions, env.steps, env.g_min, env.status
     stepping = env.stepping
     nx = X.shape[1]
-    k1, k2, k3, k4 = np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx)
-    stage, x = np.empty(nx), np.empty(nx)
-    value, rate, accel = sample_buffers()
+    stages = env.scratch.stages
+    k1, k2, k3, k4, stage, x = stages[0], stages[1], stages[2], stages[3], stages[4], stages[5]
+    value, rate, accel = env.scratch.value, env.scratch.rate, env.scratch.accel
     n_regions = regions.shape[1]
     for i in range(X.shape[0]):
         status[i] = STEP_OK
@@ -543,13 +568,12 @@ def observe(system, env):
     the configuration's and velocity's sizes), b, ḃ, s, the active flag and g (all zero in an
     unused slot), then t / horizon.  The configuration has nx − nv entries, as do the curve
     values."""
-    X, p, nv, m, regions, references = env.X, env.p, env.nv, env.U.shape[1], env.regions, env.references
+    X, p, nv, regions, references = env.X, env.p, env.nv, env.regions, env.references
     times, horizon, obs, g, tracking = env.times, env.horizon, env.obs, env.g, env.tracking
     nx = X.shape[1]
     nc = nx - nv
-    value, rate, accel = sample_buffers()
+    value, rate, accel, out = env.scratch.value, env.scratch.rate, env.scratch.accel, env.scratch.errors
     n_regions = regions.shape[1]
-    out = np.empty(errors_size(nv, m))
     for i in range(X.shape[0]):
         x = X[i]
         t = times[i]
@@ -620,6 +644,64 @@ def read_only(array: np.ndarray) -> np.ndarray:
     view = array.view()
     view.setflags(write=False)
     return view
+
+
+@numba.experimental.structref.register
+class BundleType(numba.types.StructRef):
+    """numba's type of a :class:`Bundle`: the names and types of its fields (those of the
+    NamedTuple it was packed from)."""
+
+    def preprocess_fields(self, fields):
+        """The fields' types as numba holds them (literal types, e.g. of a constant, widened)."""
+        return tuple((name, numba.types.unliteral(typ)) for name, typ in fields)
+
+
+class Bundle(numba.experimental.structref.StructRefProxy):
+    """A NamedTuple of arrays and numbers packed by :func:`pack` into one numba struct (a
+    ``StructRef`` holding references to the arrays, not copies).  Python keeps the NamedTuple
+    to read; kernels take the bundle and read its fields by the same names (``env.X``)."""
+
+    __slots__ = ()
+
+
+numba.experimental.structref.define_boxing(BundleType, Bundle)
+
+
+def _struct_of(values):
+    """A :class:`Bundle` of the NamedTuple ``values``, in compiled code only (:func:`pack`)."""
+    raise TypeError("_struct_of runs in compiled code only; use kernels.pack")
+
+
+@numba.extending.overload(_struct_of)
+def _struct_of_overload(values):
+    if not isinstance(values, numba.types.BaseNamedTuple):
+        return None
+    struct_type = BundleType(list(zip(values.fields, values.types)))
+    # numba sets a struct's fields by attribute only, so the constructor of these field names
+    # is written out (as numba's own ``structref.define_constructor`` does).
+    source = "def construct(values):\n    struct = new(struct_type)\n"
+    source += "".join(f"    struct.{name} = values.{name}\n" for name in values.fields)
+    source += "    return struct\n"
+    scope = {"new": numba.experimental.structref.new, "struct_type": struct_type}
+    exec(source, scope)
+    return scope["construct"]
+
+
+@jit
+def _pack(values):
+    return _struct_of(values)
+
+
+def pack(values: tuple):
+    """The NamedTuple ``values`` as one :class:`Bundle` for the kernels.  numba unboxes every
+    array argument of a call from Python (about 100 ns each: 3 µs for the shield's thirty
+    arrays); a bundle is one reference (about 0.3 µs), so a kernel called once per env step
+    takes its arrays as one.  With ``NUMBA_DISABLE_JIT=1`` the NamedTuple itself."""
+    if not (isinstance(values, tuple) and hasattr(type(values), "_fields")):
+        raise TypeError(f"kernels.pack takes a NamedTuple of arrays and numbers, got {type(values).__name__}")
+    if numba.config.DISABLE_JIT:
+        return values
+    return _pack(values)
 
 
 def bind(kernel, token: SystemToken, example: tuple):

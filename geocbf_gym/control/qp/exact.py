@@ -95,7 +95,6 @@ STATUS_BAD_LIMIT = -2
 problem_hooks: list[Callable[[QPProblem, QPResult], None]] = []
 
 
-
 # ----------------------------------------------------------------------------- small dense algebra
 @jit
 def _symmetric_pinv_solve(S, rhs, n, out):
