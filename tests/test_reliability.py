@@ -8,6 +8,7 @@ as it was (state, time and RNG compared before and after).
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -492,20 +493,52 @@ def test_stepping_after_the_episode_ended_raises():
     env.step(np.zeros(3))  # a reset starts a new episode
 
 
-def test_human_render_mode_without_a_display_is_refused(tmp_path):
+HEADLESS = """
+import json, warnings
+import gymnasium as gym
+from gymnasium.utils.env_checker import check_env
+import geocbf_gym
+
+refusals = []
+for _ in range(2):  # the same answer every time, not only before matplotlib chose its fallback
+    try:
+        gym.make("geocbf/Pendulum3D-v0", render_mode="human")
+        refusals.append(None)
+    except RuntimeError as exc:
+        refusals.append(str(exc))
+modes = {}
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    for env_id in geocbf_gym.ENV_IDS:
+        env = gym.make(env_id)
+        check_env(env.unwrapped)  # builds the env in every mode it lists
+        modes[env_id] = env.metadata["render_modes"]
+print(json.dumps({"refusals": refusals, "modes": modes, "warnings": [str(w.message) for w in caught]}))
+"""
+
+
+def _without_display() -> dict:
+    return {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "MPLBACKEND", "WAYLAND_DISPLAY")}
+
+
+def test_a_headless_machine_refuses_human_mode_every_time_and_passes_check_env(tmp_path):
     # A fresh interpreter with no display and matplotlib left to choose its backend.
-    code = (
-        "import gymnasium as gym, geocbf_gym\n"
-        "try:\n    gym.make('geocbf/Pendulum3D-v0', render_mode='human')\n"
-        "except RuntimeError as exc:\n    print('refused:', exc)\n"
+    result = subprocess.run(
+        [sys.executable, "-c", HEADLESS], capture_output=True, text=True, env=_without_display(), cwd=tmp_path
     )
-    env = {
-        key: value
-        for key, value in __import__("os").environ.items()
-        if key not in ("DISPLAY", "MPLBACKEND", "WAYLAND_DISPLAY")
-    }
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert len(report["refusals"]) == 2
+    assert all(r is not None and "render_mode='human' needs a display" in r for r in report["refusals"])
+    assert all(modes == ["rgb_array"] for modes in report["modes"].values()), report["modes"]
+    assert report["warnings"] == []
+
+
+def test_a_backend_chosen_by_the_user_keeps_human_mode_on_a_headless_machine(tmp_path):
+    code = "import gymnasium as gym, geocbf_gym\nprint(gym.make('geocbf/PointMass3D-v0').metadata['render_modes'])"
+    env = _without_display() | {"MPLBACKEND": "Agg"}
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert "refused: render_mode='human' needs a display" in result.stdout, result.stdout + result.stderr
+    assert result.stdout.strip() == "['human', 'rgb_array']", result.stdout + result.stderr
 
 
 # ----------------------------------------------------------------------------- 13. one rule for info["g"]

@@ -62,6 +62,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
+from geocbf_gym.envs import rendering  # matplotlib itself is imported only when drawing
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem, kernels
 from geocbf_gym.systems.regions import region_rows
@@ -259,9 +260,11 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None and self.view is None:
             raise ValueError(f"{type(self).__name__} has no view to draw with; render_mode must be None")
         if render_mode == "human":
-            from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
-
             rendering.require_interactive_backend()
+        if "human" in self.metadata["render_modes"] and not rendering.human_mode_available():
+            # This machine cannot show a window: the env offers the modes it can draw in.
+            drawable = [mode for mode in self.metadata["render_modes"] if mode != "human"]
+            self.metadata = {**self.metadata, "render_modes": drawable}
         self.control_period = control_period
         self.substeps = int(substeps)
         self.dt = self.control_period / self.substeps
@@ -492,8 +495,6 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None
         self._require_reset()
-        from geocbf_gym.envs import rendering  # matplotlib is imported only when rendering
-
         if self._renderer is None:
             self._renderer = rendering.Renderer(self.view, human=self.render_mode == "human")
         frame = self._renderer.draw(self, self._trace)

@@ -11,6 +11,9 @@ keep-in regions green, keep-out red, the reference orange (or starred).
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
 from typing_extensions import override
 
@@ -37,22 +40,60 @@ def sphere_mesh(n: int = 24):
     return np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
 
 
+# The backend matplotlib fell back to when this module let it choose (None: never asked).  Once
+# resolved, matplotlib reports the fallback as if it had been chosen; remembering it keeps the
+# answer of ``require_interactive_backend`` the same on every call.
+_automatic_choice: str | None = None
+
+
+def _display_present() -> bool:
+    """Whether a window can open: on Linux and the BSDs an X or Wayland display (the variables
+    matplotlib looks at first); macOS and Windows sessions have a desktop."""
+    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def _chosen_backend() -> str | None:
+    """The matplotlib backend the user chose (``MPLBACKEND``, ``matplotlib.use``, a matplotlibrc),
+    or None where matplotlib is left to choose."""
+    import matplotlib
+
+    backend = matplotlib.rcParams._get_backend_or_none()
+    if backend is None or backend.lower() == _automatic_choice:
+        return None
+    return backend
+
+
+def human_mode_available() -> bool:
+    """Whether ``render_mode="human"`` can be offered: a display is there, or the user chose a
+    matplotlib backend (the user's decision, kept: the tests draw human-mode frames off-screen
+    with ``MPLBACKEND=Agg``).  An env lists ``"human"`` in its ``metadata["render_modes"]``
+    only then, so that checkers which build an env in every listed mode (Gymnasium's
+    ``check_env``) pass on a headless machine.  matplotlib is imported only where neither a
+    display nor ``MPLBACKEND`` answers."""
+    if _display_present() or os.environ.get("MPLBACKEND"):
+        return True
+    return _chosen_backend() is not None
+
+
 def require_interactive_backend() -> None:
-    """Raise RuntimeError if ``render_mode="human"`` would silently show nothing.
+    """Raise RuntimeError if ``render_mode="human"`` would silently show nothing, the same on
+    every call.
 
     Left to choose its backend, matplotlib falls back to a non-interactive one where there is no
     display, and a human-mode env would draw nothing and say nothing; the env refuses at
     construction instead.  A backend chosen explicitly (``MPLBACKEND=Agg``, ``matplotlib.use``)
     is the user's decision and is kept (the tests draw human-mode frames off-screen that way)."""
-    import matplotlib
-
-    if matplotlib.rcParams._get_backend_or_none() is not None:
-        return  # chosen explicitly
+    global _automatic_choice
+    if _chosen_backend() is not None:
+        return
     import matplotlib.pyplot as plt
     from matplotlib.backends import BackendFilter, backend_registry
 
     backend = plt.get_backend().lower()
     if backend in backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE):
+        _automatic_choice = backend
         raise RuntimeError(
             f"render_mode='human' needs a display, but matplotlib found none and fell back to {backend!r}; "
             "use render_mode='rgb_array' (and show or save the frames), or choose a backend explicitly"
