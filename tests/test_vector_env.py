@@ -276,3 +276,24 @@ def test_random_scenarios_reproduce_sync_vector_env_info_for_info(env_id):
         for name, mine, theirs in zip(("obs", "reward", "terminated", "truncated"), native_out, sync_out):
             assert_close(mine, theirs, f"step {step} {name}")
         assert_same_info(native_out[4], sync_out[4], f"step {step} info")
+
+
+def test_the_guides_violation_count_holds_on_the_step_where_every_sub_env_resets():
+    # NEXT_STEP: when all sub-envs end together, the next step only resets them, and its info
+    # has the reset's keys alone (docs/guides/vector.md gives the counting idiom for it).
+    envs = gym.make_vec(
+        "geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="paper-moving"
+    )
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    violations, counted, reset_steps = 0, 0, 0
+    horizon = round(envs.unwrapped.scenarios[0].horizon / envs.unwrapped.control_period)
+    for _ in range(horizon + 1):
+        *_, info = envs.step(rng.uniform(-1, 1, (2, 3)).astype(np.float32))
+        if "violation" not in info:
+            reset_steps += 1
+            assert set(info) == {"g", "_g", "t", "_t"}
+        else:
+            counted += int(np.sum(info["violation"][info["_violation"]]))
+        violations += int(np.sum(info.get("violation", False) & info.get("_violation", False)))
+    assert reset_steps == 1 and violations == counted > 0  # random forces do hit the moving obstacles
