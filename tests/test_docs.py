@@ -1,8 +1,15 @@
 """The documentation builds with every warning an error, and cites no file outside the repository."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import geocbf_gym
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,3 +67,42 @@ def test_the_public_docstrings_follow_the_convention():
         [sys.executable, "-m", "ruff", "check", "geocbf_gym"], cwd=ROOT, capture_output=True, text=True
     )
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+# ----------------------------------------------------------------------------- stated spaces
+_BOX = re.compile(r"`Box\((-?inf|-?\d+), (-?inf|-?\d+), \((\d+),\), float32\)`")
+
+
+def _section(text: str, heading: str) -> str:
+    return text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def _table_rows(text: str) -> dict[str, list[str]]:
+    """The rows of the Markdown tables in ``text`` whose first cell names an env id, by id."""
+    rows = {}
+    for line in text.splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        found = re.search(r"`(geocbf/[\w-]+)`", cells[0]) if line.lstrip().startswith("|") else None
+        if found:
+            rows[found.group(1)] = cells[1:]
+    return rows
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_every_page_states_the_spaces_slots_and_limits_the_env_has(env_id):
+    env = gym.make(env_id).unwrapped
+    m, size, slots = env.action_space.shape[0], env.observation_space.shape[0], env.max_regions
+    page = (ROOT / "docs" / "envs" / f"{env_id.split('/')[1].removesuffix('-v0')}.md").read_text()
+    action = _BOX.search(_section(page, "Action Space")).groups()
+    observation = _BOX.search(_section(page, "Observation Space")).groups()
+    assert action == (str(int(env.action_space.low[0])), str(int(env.action_space.high[0])), str(m))
+    assert observation == ("-inf", "inf", str(size))
+    assert f"a scenario has 1 to {slots} regions" in page
+
+    index = _table_rows((ROOT / "docs" / "envs" / "index.md").read_text())[env_id]
+    assert re.findall(r"\d+", index[1])[-1] == str(m) and index[2] == str(size)
+
+    guide = _table_rows((ROOT / "docs" / "guides" / "using-envs.md").read_text())[env_id]
+    stated_limits = {float(x) for x in re.findall(r"(\d+(?:\.\d+)?) (?:N|\(a normalised)", guide[1])}
+    assert guide[0] == str(m) and guide[2] == str(slots) and guide[3] == str(size)
+    assert stated_limits == {float(x) for x in np.unique(env.action_limit)}

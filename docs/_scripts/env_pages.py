@@ -105,7 +105,8 @@ def page(env_id: str) -> str:
     )
     family = importlib.import_module(env.scenario_family.random_parts.__module__)
     scenarios = _links(inspect.cleandoc(family.__doc__).split("\n", 1)[1].strip())
-    named = env.scenario_family.names[:-1]
+    names = env.scenario_family.names
+    named = names[:-1]
     origin = (
         "`paper-static` and `paper-moving` are the paper's"
         if named == ("paper-static", "paper-moving")
@@ -113,7 +114,8 @@ def page(env_id: str) -> str:
     )
     scenarios = (
         f"## Scenarios\n\n{origin} "
-        "([theory: scenarios](../theory/scenarios.md)); `random` draws a new scenario at every reset.  "
+        f"([theory: scenarios](../theory/scenarios.md)); `{names[0]}` is the default (`gym.make(\"{env_id}\")`), "
+        "and `random` draws a new scenario at every reset.  "
         + scenarios
         + "\n\nEvery random draw is strictly safe at the start and safely controllable within the input "
         "limit; [theory: scenarios](../theory/scenarios.md) states the guarantees.\n\n"

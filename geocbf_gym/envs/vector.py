@@ -22,7 +22,7 @@ caller resets ended sub-envs with ``reset(options={"reset_mask": mask})``.
 
 **info** has the single env's keys, batched, each with Gymnasium's ``_key`` mask of the sub-envs
 that report it (a sub-env that was reset in this step reports only ``g`` and ``t``):
-``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, 3), ``t`` (N,).
+``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, m), ``t`` (N,).
 K = ``max_regions`` = 3 in every scenario; the slots a sub-env does not use hold +inf, as in the
 single env.  Every rejected call (bad actions, seeds, reset options) leaves every sub-env, its
 time and its RNG as they were.
@@ -132,7 +132,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
-        """The configurations (N, ...) and velocities (N, 3), as new arrays."""
+        """The configurations (N, ...) and velocities (N, nv), as new arrays."""
         self._require_reset()
         return self.system.unflatten_state(self._core.X)
 

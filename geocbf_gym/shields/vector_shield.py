@@ -10,7 +10,7 @@ solver: ``qp.solve_batch`` runs the single shield's compiled QP kernel for every
 
 ``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
-ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, 3), ``intervened``,
+ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, m), ``intervened``,
 ``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; +inf in unused
 region slots), ``active`` (N, rows) bool over the row names ``labels`` (N, rows), the same in
 every row: like every entry of the info, batched by sub-env, so gymnasium's ``DictInfoToList``

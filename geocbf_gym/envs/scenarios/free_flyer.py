@@ -21,8 +21,10 @@ angle of a direction).  Two scenarios (docs/theory/scenarios.md):
   obstacles' motion asks.
 
 The gains are the R³ point mass's for the position and (via the pose error's attitude weight
-κ = 0.4, ``systems/free_flyer.py``) α_R = 2, ε_R = 0.2 for the attitude; the PD gains are
-k_p = 10, k_d = 8, k_R = 2 (= 5κ), k_Ω = 1.
+κ = 0.4, ``systems/free_flyer.py``) α_R = 2, ε_R = 0.2 for the attitude.  The PD gains are
+k_p = 10, k_d = 8 for the position and k_R = 2, k_Ω = 1 for the attitude; ``Gains.kp`` holds
+2/κ = 5 in its attitude entries because it multiplies the pose error's attitude part κ e_R
+(5 · κ e_R = 2 e_R), and ``Gains.kd`` holds k_Ω = 1.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from geocbf_gym.systems.free_flyer import ATTITUDE, POSITION, FreeFlyer
 
 __all__ = ["SCENARIOS"]
 
-_KAPPA = 0.4  # FreeFlyer's default attitude weight: PD's attitude gain k_R = 5κ = 2
+_KAPPA = 0.4  # FreeFlyer's default attitude weight: kp = 2/κ on κ e_R is the attitude gain k_R = 2
 GAINS = Gains(
     alpha=10.0,
     epsilon=1.0,
