@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 import geocbf_gym
-from geocbf_gym.control import CLFMinNorm, GeometricPD, lyapunov_rows
+from geocbf_gym.control import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, lyapunov_rows
 from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 from geocbf_gym.train.reproduce import simulate
+from geocbf_gym.train.rollout import rollout
 
 from .helpers import random_state
 
@@ -56,3 +57,13 @@ def test_geometric_pd_is_the_documented_law():
     gains = env.scenario.gains
     expected = kin.feedforward - gains.kp * kin.e_q - gains.kd * kin.e_v
     np.testing.assert_allclose(GeometricPD()(env) * env.action_limit, np.clip(expected, -4, 4), atol=1e-12)
+
+
+@pytest.mark.parametrize("policy", [CLFMinNorm(), GeometricPD(), CBFCLFQP(), Adversarial(0)], ids=type)
+def test_every_baseline_runs_in_the_rollout_loop_as_it_is(policy):
+    # One policy convention: policy(env, obs) for every loop; the baselines ignore obs.
+    env = gym.make("geocbf/PointMass3D-v0")
+    episode = rollout(env, policy, 3, max_steps=20)
+    env.reset(seed=3)
+    assert episode.steps == 20
+    np.testing.assert_array_equal(policy(env, env.observation_space.sample()), policy(env))

@@ -1,8 +1,10 @@
 """Baseline policies (docs/theory/scenarios.md), and a hostile one, for the envs' model.
 
-A policy is called as ``policy(env) -> action``: ``env`` is any object with the model that
-``env.unwrapped`` of a geocbf env exposes (``system``, ``scenario``, ``state``, ``time``,
-``action_limit``), and the action lies in [-1, 1]^m (the physical input divided by the limit, input by input).
+A policy is called as ``policy(env, obs=None) -> action``, the convention of every loop of the
+library (``train/rollout.py``): ``env`` is any object with the model that ``env.unwrapped`` of a
+geocbf env exposes (``system``, ``scenario``, ``state``, ``time``, ``action_limit``), the
+observation is accepted and not needed (these policies read the model), and the action lies in
+[-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
 
 * :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller;
@@ -58,7 +60,7 @@ class GeometricPD:
     def __init__(self, kp: float | None = None, kd: float | None = None) -> None:
         self.kp, self.kd = kp, kd
 
-    def __call__(self, env) -> np.ndarray:
+    def __call__(self, env, obs=None) -> np.ndarray:
         """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
         model = _model(env)
         gains = model.scenario.gains
@@ -80,7 +82,7 @@ class _QPPolicy:
         self._scenario = None
         self.last_result = None
 
-    def __call__(self, env) -> np.ndarray:
+    def __call__(self, env, obs=None) -> np.ndarray:
         model = _model(env)
         if self._filter is None or self._scenario is not model.scenario:  # gains follow the scenario
             self._filter = filter_for(model, use_clf=self.use_clf, **self.filter_options)
@@ -108,7 +110,7 @@ class Adversarial:
     def __init__(self, seed: int = 0) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def __call__(self, env) -> np.ndarray:
+    def __call__(self, env, obs=None) -> np.ndarray:
         """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
         model = _model(env)
         q, v = model.state

@@ -77,8 +77,7 @@ def run_episode(env_id: str, scenario: str, seed: int, act: Policy, shielded: bo
 
 
 def _clf_actor() -> Policy:
-    policy = CLFMinNorm()
-    return lambda env, obs: policy(env)
+    return CLFMinNorm()
 
 
 def _label(config: TrainConfig) -> str:

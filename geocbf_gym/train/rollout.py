@@ -25,7 +25,8 @@ import numpy as np
 __all__ = ["Episode", "Policy", "rollout"]
 
 #: A policy of a rollout: the action for the env (which exposes its model as ``env.unwrapped``)
-#: and its latest observation.
+#: and its latest observation, ``policy(env, obs)``; the baselines of ``control/policies.py``
+#: take that call as they are (``rollout(env, CLFMinNorm(), seed)``).
 Policy = Callable[[gym.Env, np.ndarray], Any]
 
 

@@ -36,8 +36,7 @@ def hostile_policy(policy: str, seed: int):
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy == "random":
         return lambda env, obs: env.action_space.sample()
-    adversary = Adversarial(seed)
-    return lambda env, obs: adversary(env)
+    return Adversarial(seed)
 
 
 def run_episode(
