@@ -361,3 +361,44 @@ def test_default_substeps_match_a_fine_step_reference(env_id):
             env.step(a)
         finals.append(np.concatenate([np.ravel(x) for x in env.state]))
     assert np.linalg.norm(finals[0] - finals[1]) < 1e-6 * max(1.0, np.linalg.norm(finals[1]))
+
+
+def test_the_safety_gymnasium_signature_returns_the_cost_of_every_step():
+    # Unshielded, the adversarial policy violates, and each violating step costs 1; shielded, nothing does.
+    from geocbf_gym.control import Adversarial
+    from geocbf_gym.envs import SafetyGymnasiumStep, SafetyGymnasiumVectorStep
+    from geocbf_gym.shields import CBFShield, VectorCBFShield
+
+    totals = {}
+    for name, env in (
+        ("plain", SafetyGymnasiumStep(gym.make("geocbf/PointMass3D-v0", scenario="paper-moving"))),
+        ("shielded", SafetyGymnasiumStep(CBFShield(gym.make("geocbf/PointMass3D-v0", scenario="paper-moving")))),
+    ):
+        env.reset(seed=0)
+        policy, totals[name] = Adversarial(0), 0.0
+        for _ in range(300):
+            _, _, cost, _, _, info = env.step(policy(env))
+            assert isinstance(cost, float) and cost == (1.0 if info["violation"] else 0.0)
+            totals[name] += cost
+    assert totals["plain"] > 0 and totals["shielded"] == 0
+
+    # One cost per sub-env, 0 for a sub-env that only reset, through the step where all of them reset.
+    envs = SafetyGymnasiumVectorStep(
+        gym.make_vec(
+            "geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="paper-moving"
+        )
+    )
+    envs.reset(seed=0)
+    rng, total = np.random.default_rng(0), 0.0
+    for _ in range(1001):  # the 20 s horizon, then the step that resets both
+        *_, cost, _, _, info = envs.step(rng.uniform(-1, 1, (2, 3)).astype(np.float32))
+        expected = info["violation"] & info["_violation"] if "violation" in info else np.zeros(2, dtype=bool)
+        assert cost.dtype == np.float64
+        np.testing.assert_array_equal(cost, expected.astype(float))
+        total += cost.sum()
+    assert total > 0 and "violation" not in info
+    shielded = SafetyGymnasiumVectorStep(
+        VectorCBFShield(gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
+    )
+    shielded.reset(seed=0)
+    assert shielded.step(shielded.action_space.sample())[2].shape == (2,)

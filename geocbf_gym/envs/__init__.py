@@ -1,6 +1,7 @@
 """Gymnasium environments: one env per file (with its native vector env and its view), its
 scenarios in ``scenarios/<env>.py``, the shared constructions in ``base.py`` (single env),
-``vector.py`` (vector env), ``scenarios/__init__.py`` (scenario draws) and ``rendering.py``.
+``vector.py`` (vector env), ``scenarios/__init__.py`` (scenario draws) and ``rendering.py``;
+``safe_rl.py`` gives them safety-gymnasium's step signature.
 
 The envs never import ``control`` or ``shields``: the shield is optional and wraps the env.
 """
@@ -9,6 +10,7 @@ from geocbf_gym.envs.base import ManifoldSafetyEnv
 from geocbf_gym.envs.free_flyer import FreeFlyerEnv, FreeFlyerVectorEnv
 from geocbf_gym.envs.pendulum_3d import Pendulum3DEnv, Pendulum3DVectorEnv
 from geocbf_gym.envs.point_mass_3d import PointMass3DEnv, PointMass3DVectorEnv
+from geocbf_gym.envs.safe_rl import SafetyGymnasiumStep, SafetyGymnasiumVectorStep
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
 from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv, SphericalPendulumVectorEnv
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
@@ -24,6 +26,8 @@ __all__ = [
     "Pendulum3DVectorEnv",
     "PointMass3DEnv",
     "PointMass3DVectorEnv",
+    "SafetyGymnasiumStep",
+    "SafetyGymnasiumVectorStep",
     "Scenario",
     "ScenarioFamily",
     "SphericalPendulumEnv",
