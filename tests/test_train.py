@@ -1,6 +1,7 @@
 """Training, evaluation and the command line (tiny runs; the committed agents come from the
 sweeps of results/agents/make_agents.sh, each run's configuration in its config.json)."""
 
+import argparse
 import json
 import subprocess
 import sys
@@ -145,7 +146,26 @@ def test_every_subcommand_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args([command, "--help"])
     assert exit_info.value.code == 0
-    assert "usage: geocbf" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "usage: geocbf" in text
+    # Every option that takes a value says its default, once.
+    subparser = build_parser()._subparsers._group_actions[0].choices[command]
+    with_defaults = [
+        a for a in subparser._actions if a.option_strings and a.default not in (None, True, False, argparse.SUPPRESS)
+    ]
+    flat = " ".join(text.split())  # argparse wraps long lines
+    assert flat.count("default") >= len(with_defaults)
+    assert "(default: (default" not in flat and flat.count("default: %") == 0
+
+
+def test_progress_on_a_log_is_a_periodic_line_not_a_bar(capsys):
+    from geocbf_gym.train.cli import _progress_lines
+
+    assert list(_progress_lines(range(3), "runs", every=0.0)) == [0, 1, 2]
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(",")[0] for line in lines] == ["runs: 1/3 episodes", "runs: 2/3 episodes", "runs: 3/3 episodes"]
+    assert list(_progress_lines(iter("ab"), "runs", every=3600.0)) == ["a", "b"]  # no length, no line yet
+    assert capsys.readouterr().err == ""
 
 
 def test_compile_fills_the_cache_for_the_envs_named_and_says_where(capsys):

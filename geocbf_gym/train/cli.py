@@ -11,6 +11,7 @@ import json
 import re
 import sys
 import textwrap
+import time
 import typing
 from pathlib import Path
 
@@ -18,11 +19,39 @@ import geocbf_gym
 
 
 def _progress(items, desc: str = "episodes"):
+    """A progress bar on a terminal; where standard error is a log or a file (CI, a cluster job),
+    a plain line about every 30 s instead of a bar redrawn into it."""
+    if not sys.stderr.isatty():
+        return _progress_lines(items, desc)
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm comes with the train extra; without it, no bar
         return items
     return tqdm(items, desc=desc, unit="ep")
+
+
+def _progress_lines(items, desc: str, every: float = 30.0):
+    total = f"/{len(items)}" if hasattr(items, "__len__") else ""
+    start = last = time.monotonic()
+    done = 0
+    for item in items:
+        yield item
+        done += 1
+        now = time.monotonic()
+        if now - last >= every:
+            print(f"{desc}: {done}{total} episodes, {now - start:.0f} s", file=sys.stderr, flush=True)
+            last = now
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` gives every option's default, except where its help already says it and for
+    on/off flags."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or isinstance(action.default, bool):
+            return text
+        return super()._get_help_string(action)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -252,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
     )
     report.set_defaults(run=_report)
+    for command in commands.choices.values():
+        command.formatter_class = _HelpFormatter
     return parser
 
 
