@@ -29,6 +29,10 @@ def _tiny(tmp_path, **overrides):
     return train(config, progress_bar=False)
 
 
+def summary_env_id(run) -> str:
+    return json.loads((run / "config.json").read_text())["env_id"]
+
+
 @pytest.mark.parametrize("vectorization", ["native", "dummy"])
 def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files(tmp_path, vectorization):
     summary = _tiny(tmp_path, vectorization=vectorization)
@@ -39,6 +43,8 @@ def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
     assert json.loads((run / "config.json").read_text())["shielded"] is True
+    header = json.loads((run / "monitor.monitor.csv").read_text().splitlines()[0].lstrip("#"))
+    assert header["env_id"] == summary_env_id(run)
 
 
 def test_the_same_policy_unshielded_does_violate(tmp_path):

@@ -146,6 +146,12 @@ class VecSafetyStatistics(VecEnvWrapper):
         self._cost, self._interventions, self._infeasible = (np.zeros(n, dtype=np.int64) for _ in range(3))
         self._g_min = np.full(n, np.inf)
 
+    @property
+    def spec(self):
+        """The Gymnasium spec of the envs underneath (``VecMonitor`` names its id in the
+        monitor file's header)."""
+        return self.venv.get_attr("spec", [0])[0]
+
     def _clear(self, mask: np.ndarray) -> None:
         for counts in (self._cost, self._interventions, self._infeasible):
             counts[mask] = 0
