@@ -217,6 +217,11 @@ def test_runs_of_one_variant_are_one_approach_with_curves_and_a_training_row_ove
     # One monitor file for both envs: an episode of each.
     (monitor,) = tmp_path.glob("sweep/runs/PointMass3D-ppo-shielded-s0/monitor*.monitor.csv")
     assert len(monitor.read_text().splitlines()) - 2 == 2  # a JSON comment, the header, 2 episodes
+    # The summary's returns are the monitor's episodes (raw rewards, not VecNormalize's).
+    returns = [float(row.split(",")[0]) for row in monitor.read_text().splitlines()[2:]]
+    summary = json.loads((monitor.parent / "summary.json").read_text())
+    assert summary["episodes"] == 2
+    assert summary["episode_return_mean"] == pytest.approx(np.mean(returns), rel=1e-5) and np.mean(returns) < 0
 
     # Runs that would be averaged wrongly are refused by name: a seed twice, a config that differs.
     import shutil

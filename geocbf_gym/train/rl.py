@@ -219,11 +219,14 @@ def _shield_logger_class():
             self.violations = self.steps = self.interventions = self.infeasible = 0
             self._corrections: list[float] = []
             self._slacks: list[float] = []
+            self.returns: list[float] = []  # of every finished episode (VecMonitor's, unnormalised)
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 self.steps += 1
                 self.violations += info["violation"]
+                if "episode" in info:
+                    self.returns.append(float(info["episode"]["r"]))
                 shield = info.get("shield")
                 if shield is not None:
                     self.interventions += shield["intervened"]
@@ -314,6 +317,10 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         "violations": logger.violations,
         "interventions": logger.interventions,
         "infeasible": logger.infeasible,
+        "episodes": len(logger.returns),
+        # The return of the training episodes: all of them, and the last ten (the latest policy's).
+        "episode_return_mean": float(np.mean(logger.returns)) if logger.returns else None,
+        "episode_return_last_10": float(np.mean(logger.returns[-10:])) if logger.returns else None,
     }
     if multiplier is not None:
         summary["lagrange_multiplier"] = multiplier.value
