@@ -531,7 +531,9 @@ def test_a_headless_machine_refuses_human_mode_every_time_and_passes_check_env(t
     assert len(report["refusals"]) == 2
     assert all(r is not None and "render_mode='human' needs a display" in r for r in report["refusals"])
     assert all(modes == ["rgb_array"] for modes in report["modes"].values()), report["modes"]
-    assert report["warnings"] == []
+    # None from the checker (Gymnasium's logger marks its warnings "WARN:"); a parallel test
+    # process writing the shared kernel cache may add a CacheWarning, which is not the checker's.
+    assert [w for w in report["warnings"] if "WARN:" in w] == [], report["warnings"]
 
 
 def test_a_backend_chosen_by_the_user_keeps_human_mode_on_a_headless_machine(tmp_path):

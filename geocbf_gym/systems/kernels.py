@@ -279,16 +279,16 @@ def sample_buffers():
 
 # ----------------------------------------------------------------------------- curves
 @jit(always_inline=True)
-def sample_scalar(row, offset, t):
+def sample_scalar(params, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
-    parameters at ``row[offset:offset + 5]``."""
-    if row[offset + 2] == 0.0:  # no oscillation (most centres and radii): skip the sine and cosine
-        return row[offset] + row[offset + 1] * t, row[offset + 1], 0.0
-    arg = row[offset + 3] * t + row[offset + 4]
-    s = row[offset + 2] * math.sin(arg)
-    value = row[offset] + row[offset + 1] * t + s
-    rate = row[offset + 1] + row[offset + 2] * row[offset + 3] * math.cos(arg)
-    return value, rate, -row[offset + 3] * row[offset + 3] * s
+    parameters in ``params[0:5]`` (a slice of a curve row: an offset passed as a constant would
+    compile the kernel once per constant)."""
+    offset, slope, amplitude, frequency, phase = params[0], params[1], params[2], params[3], params[4]
+    if amplitude == 0.0:  # no oscillation (most centres and radii): skip the sine and cosine
+        return offset + slope * t, slope, 0.0
+    arg = frequency * t + phase
+    s = amplitude * math.sin(arg)
+    return offset + slope * t + s, slope + amplitude * frequency * math.cos(arg), -frequency * frequency * s
 
 
 @jit(always_inline=True)
@@ -309,23 +309,23 @@ def _sample_part(row, t, value, rate, accel):
     ``value``, ``rate`` and ``accel`` (from their first entries)."""
     kind = int(row[0])
     if kind == SCALAR:
-        value[0], rate[0], accel[0] = sample_scalar(row, 1, t)
+        value[0], rate[0], accel[0] = sample_scalar(row[1:6], t)
     elif kind == HARMONIC:
         # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
         for k in range(3):
-            value[k], rate[k], accel[k] = sample_scalar(row, 1 + 5 * k, t)
+            value[k], rate[k], accel[k] = sample_scalar(row[1 + 5 * k : 6 + 5 * k], t)
     elif kind == MODULATED:
         # c_k(t) = A_k(t) B_k(t), two scalar rows per axis: c̈ = Ä B + 2 Ȧ Ḃ + A B̈.
         for k in range(3):
-            a, a_d, a_dd = sample_scalar(row, 1 + 10 * k, t)
-            b, b_d, b_dd = sample_scalar(row, 6 + 10 * k, t)
+            a, a_d, a_dd = sample_scalar(row[1 + 10 * k : 6 + 10 * k], t)
+            b, b_d, b_dd = sample_scalar(row[6 + 10 * k : 11 + 10 * k], t)
             value[k] = a * b
             rate[k] = a_d * b + a * b_d
             accel[k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
     elif kind == SPHERICAL:
         # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
-        th, th_d, th_dd = sample_scalar(row, 1, t)
-        ph, ph_d, ph_dd = sample_scalar(row, 6, t)
+        th, th_d, th_dd = sample_scalar(row[1:6], t)
+        ph, ph_d, ph_dd = sample_scalar(row[6:11], t)
         st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
         a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
         frame = row[11:20]
@@ -340,7 +340,7 @@ def _sample_part(row, t, value, rate, accel):
         )
     else:
         # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
-        th, th_d, th_dd = sample_scalar(row, 1, t)
+        th, th_d, th_dd = sample_scalar(row[1:6], t)
         s, c1 = math.sin(th), 1.0 - math.cos(th)
         for k in range(9):
             value[k] = row[6 + k] + s * row[15 + k] + c1 * row[24 + k]
@@ -403,7 +403,7 @@ def region_centre(region, t, value, rate, accel):
 @jit(always_inline=True)
 def region_radius(region, t):
     """b(t), ḃ, b̈ of the region row ``region`` (its radius, a scalar curve)."""
-    return sample_scalar(region, REGION_RADIUS + 1, t)  # after the radius curve's kind code
+    return sample_scalar(region[REGION_RADIUS + 1 : REGION_RADIUS + 6], t)  # after the radius curve's kind code
 
 
 # ----------------------------------------------------------------------------- integrator
@@ -578,12 +578,12 @@ def observe(system, env):
         x = X[i]
         t = times[i]
         row = obs[i]
-        at = 0
         for j in range(nx):
-            row[at] = x[j]
-            at += 1
+            row[j] = x[j]
         sample_curve(references[i], t, value, rate, accel)
-        at = _write_point(row, at, value, rate, curve_sizes(references[i]), nc, nv)
+        # From nx, not from a counter that starts at the constant 0: numba would compile
+        # _write_point once for that constant and once for the counter's type.
+        at = _write_point(row, nx, value, rate, curve_sizes(references[i]), nc, nv)
         system.errors(x, value, rate, accel, p, out)
         row[at] = out[0]
         at += 1
