@@ -70,11 +70,12 @@ def human_mode_available() -> bool:
     matplotlib backend (the user's decision, kept: the tests draw human-mode frames off-screen
     with ``MPLBACKEND=Agg``).  An env lists ``"human"`` in its ``metadata["render_modes"]``
     only then, so that checkers which build an env in every listed mode (Gymnasium's
-    ``check_env``) pass on a headless machine.  matplotlib is imported only where neither a
-    display nor ``MPLBACKEND`` answers."""
+    ``check_env``) pass on a headless machine.  Cheap: matplotlib is never imported for it (before
+    matplotlib is imported, only ``MPLBACKEND`` can have chosen a backend; importing it here
+    would add a quarter of a second to every env's start)."""
     if _display_present() or os.environ.get("MPLBACKEND"):
         return True
-    return _chosen_backend() is not None
+    return "matplotlib" in sys.modules and _chosen_backend() is not None
 
 
 def require_interactive_backend() -> None:
