@@ -232,6 +232,21 @@ def _cache_for(py_func):
         return NullCache()
 
 
+class _Kernel(CPUDispatcher):
+    """numba's dispatcher, with one change: a call from another kernel compiles the kernel for
+    the plain types of its arguments, never for the value of a constant one.  numba otherwise
+    compiles a kernel once per integer constant it is called with (a ``Literal[int]`` type): the
+    attitude errors three times in the free flyer, once per set of offsets.  No kernel of the
+    library depends on an argument's value at compile time.  With the region-kind dispatch
+    made once per system (``kernels._kind_dispatch``): 61–64 → 58 s to the free flyer's first
+    shielded step on an empty cache."""
+
+    def get_call_template(self, args, kws):
+        """The call template for the given argument types, made plain (the class docstring)."""
+        plain = tuple(numba.types.unliteral(arg) for arg in args)
+        return super().get_call_template(plain, {name: numba.types.unliteral(t) for name, t in kws.items()})
+
+
 def jit(function=None, *, always_inline: bool = False):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
@@ -248,9 +263,11 @@ def jit(function=None, *, always_inline: bool = False):
     on an empty cache, 143 → 103 s for all four envs."""
     if function is None:
         return functools.partial(jit, always_inline=always_inline)
-    dispatcher = numba.njit(fastmath=False, no_cfunc_wrapper=True, forceinline=always_inline)(function)
-    if isinstance(dispatcher, CPUDispatcher):
-        dispatcher._cache = _cache_for(dispatcher.py_func)
+    if numba.config.DISABLE_JIT:
+        return function
+    options = {"nopython": True, "fastmath": False, "no_cfunc_wrapper": True, "forceinline": always_inline}
+    dispatcher = _Kernel(function, locals={}, targetoptions=options)
+    dispatcher._cache = _cache_for(dispatcher.py_func)
     return dispatcher
 
 

@@ -230,10 +230,12 @@ def _kind_kernels(system_kernels, index: int) -> tuple:
 def _kind_choice(choices: tuple):
     """A compiled ``choices[kind](*args)`` whose branches are the given kernels only (numba calls
     no function taken from a runtime tuple).  A kind past the last calls the last; a region's
-    kind is checked against the system when its scenario is built."""
+    kind is checked against the system when its scenario is built.  Not cached on disk (the
+    kernels that call it are), and inlined into its callers by LLVM: it is a branch or three."""
     head = choices[0]
+    compiled = numba.njit(fastmath=False, no_cfunc_wrapper=True, forceinline=True)
     if len(choices) == 1:
-        return numba.njit(lambda kind, *args: head(*args))
+        return compiled(lambda kind, *args: head(*args))
     tail = _kind_choice(choices[1:])
 
     def choose(kind, *args):
@@ -241,7 +243,7 @@ def _kind_choice(choices: tuple):
             return head(*args)
         return tail(kind - 1, *args)
 
-    return numba.njit(choose)
+    return compiled(choose)
 
 
 def _system_method(name: str):
@@ -255,11 +257,18 @@ def _system_method(name: str):
     return method
 
 
+@functools.cache
+def _kind_dispatch(system_key: str, index: int):
+    """The kind dispatch of a system's region errors (index 1) or Ψ (0), made once: numba asks
+    for it at every call site it types."""
+    return _kind_choice(_kind_kernels(_REGISTRY[system_key], index))
+
+
 def _region_method(index: int):
     """The overload of ``region_psi`` (index 0) or ``region_errors`` (1): the kernel of the kind."""
 
     def method(system, kind, *args):
-        choose = _kind_choice(_kind_kernels(_REGISTRY[system.system_key], index))
+        choose = _kind_dispatch(system.system_key, index)
         return lambda system, kind, *args: choose(kind, *args)
 
     return method
