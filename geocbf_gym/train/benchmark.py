@@ -374,7 +374,8 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
         "",
         "The shield kernel called from Python (`SafetyFilter.run`'s bound entry point) for one state, "
         "against its own work per state (a call on 1000 copies of the state, divided by 1000): the "
-        "difference is what a call costs above the work (numba unboxing each array it is given).",
+        "difference is what a call costs above the work (numba's entry point unboxing the one packed "
+        "struct of arrays it is given, `kernels.pack`, and the kernel's per-call set-up).",
         "",
         "| env | one state: µs per call | own work: µs per state | call overhead µs |",
         "|---|---|---|---|",
