@@ -290,8 +290,7 @@ def sample_buffers():
 @jit(always_inline=True)
 def sample_scalar(params, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
-    parameters in ``params[0:5]`` (a slice of a curve row: an offset passed as a constant would
-    compile the kernel once per constant)."""
+    parameters in ``params[0:5]`` (a slice of a curve row)."""
     offset, slope, amplitude, frequency, phase = params[0], params[1], params[2], params[3], params[4]
     if amplitude == 0.0:  # no oscillation (most centres and radii): skip the sine and cosine
         return offset + slope * t, slope, 0.0
@@ -308,10 +307,8 @@ def _rotate(frame, x0, x1, x2, out):
     out[2] = frame[6] * x0 + frame[7] * x1 + frame[8] * x2
 
 
-# The curve helpers take the part of a row, and of the outputs, they work on as slices rather
-# than as a row and offsets: numba compiles a kernel once for each constant integer argument it
-# is called with (a literal type), so offsets passed as constants would compile it once per call
-# site.
+# The curve helpers take the part of a row, and of the outputs, they work on as slices: each
+# reads its own entries from 0, whichever kind or pose part it serves.
 @jit(always_inline=True)
 def _sample_part(row, t, value, rate, accel):
     """Sample the curve of every kind but a pose whose row is ``row`` (from its kind code), into
@@ -590,8 +587,6 @@ def observe(system, env):
         for j in range(nx):
             row[j] = x[j]
         sample_curve(references[i], t, value, rate, accel)
-        # From nx, not from a counter that starts at the constant 0: numba would compile
-        # _write_point once for that constant and once for the counter's type.
         at = _write_point(row, nx, value, rate, curve_sizes(references[i]), nc, nv)
         system.errors(x, value, rate, accel, p, out)
         row[at] = out[0]

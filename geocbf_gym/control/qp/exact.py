@@ -648,8 +648,7 @@ def solve_instance(
         for col in range(m):
             w[col] = clf_a[col] if identity else _column_dot(T, clf_a, col, m)
         w[m] = -1.0 / math.sqrt(slack_weight)
-        # Label 0, written offset − 1 (= 0 here): a constant argument would compile _append_unit twice.
-        R, constant_ok = _append_unit(A, b, label, R, w, nz, -clf_b - _dot(clf_a, u_p, m), offset - 1, constant_ok)
+        R, constant_ok = _append_unit(A, b, label, R, w, nz, -clf_b - _dot(clf_a, u_p, m), 0, constant_ok)
     for i in range(k):
         if not present[i]:
             continue
