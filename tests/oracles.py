@@ -9,6 +9,7 @@ compares two implementations, not a function with itself.  Nothing here imports 
 
 from __future__ import annotations
 
+import itertools
 from types import SimpleNamespace
 
 import numpy as np
@@ -144,3 +145,81 @@ def lyapunov_row(system, q, v, t: float, reference, alpha: float, epsilon: float
     V = a_psi * kin.psi + 0.5 * kin.e_v @ M @ kin.e_v + a_c * kin.e_q @ kin.e_v
     psi1 = a_psi * kin.e_q @ kin.e_v + momentum @ kin.drift + a_c * kin.e_q_dot @ kin.e_v
     return V, kin.input_matrix.T @ momentum, psi1, kin.feedforward
+
+
+# ----------------------------------------------------------------------------- the least-violation rule
+def least_violation(problem, tolerance: float = 1e-12):
+    """The QP's least-violation rule (docs: the QP) by exhaustive enumeration, for m ≤ 4 inputs:
+    ``(u, slack, sigma)``.  The library solves it by active-set methods; this is the brute force
+    it replaced, kept as their oracle (3ᵐ bound patterns × 2ᴸ row subsets).
+
+    Stage 1: a minimiser of Σσ_i² over the box lies where some inputs sit at their bounds and the
+    rest fit some rows in the least-squares sense (a vertex of the minimisers' polytope), so the
+    best clipped candidate of all (bound pattern × row subset) is one.  Stage 2: the minimisers
+    are the box points with N_i·u = N_i·u* on the rows violated at u* and the other rows held;
+    the closest to the proposal solves the equality-constrained problem of its active set (other
+    rows tight × bound pattern × CLF term on or off), so the best feasible candidate is it."""
+    u_p = np.asarray(problem.u_proposed, dtype=float)
+    m = len(u_p)
+    assert m <= 4, "the enumeration grows as 3^m 2^L"
+    limit = np.broadcast_to(np.asarray(problem.limit, dtype=float), (m,))
+    H = np.eye(m) if problem.H is None else np.asarray(problem.H, dtype=float)
+    T = np.linalg.inv(np.linalg.cholesky(H)).T
+    a, b = np.asarray(problem.cbf_a, dtype=float).reshape(-1, m), np.asarray(problem.cbf_b, dtype=float)
+    norms = np.linalg.norm(a @ T, axis=1)
+    live = norms >= 1e-14
+    N, c = a[live] / norms[live, None], b[live] / norms[live]
+    L = len(c)
+    patterns = [np.array(p, dtype=float) for p in itertools.product((-1.0, 0.0, 1.0), repeat=m)]
+
+    def total(u):
+        return float(np.sum(np.maximum(0.0, -(N @ u + c)) ** 2))
+
+    u_star, best = np.clip(u_p, -limit, limit), np.inf
+    for pattern in patterns:
+        free = pattern == 0.0
+        base = pattern * limit
+        for subset in itertools.product((False, True), repeat=L):
+            on = np.array(subset, dtype=bool)
+            u = base.copy()
+            if on.any() and free.any():
+                target = -c[on] - N[on][:, ~free] @ base[~free]
+                u[free] = np.linalg.lstsq(N[on][:, free], target, rcond=None)[0]
+            u = np.clip(u, -limit, limit)
+            if total(u) < best:
+                u_star, best = u, total(u)
+    sigma = np.maximum(0.0, -(N @ u_star + c))
+    violated = sigma > tolerance * max(1.0, limit.max(), np.abs(c).max(initial=0.0))
+
+    use_clf = problem.clf_a is not None
+    clf_a = np.asarray(problem.clf_a, dtype=float) if use_clf else np.zeros(m)
+    clf_b, weight = float(problem.clf_b), float(problem.slack_weight)
+    scale = max(1.0, limit.max())
+    others = np.flatnonzero(~violated)
+    best_u, best_objective = None, np.inf
+    for clf_on in (False, True) if use_clf else (False,):
+        Q = H + (weight * np.outer(clf_a, clf_a) if clf_on else 0.0)
+        g = H @ u_p - (weight * clf_b * clf_a if clf_on else 0.0)
+        for subset in itertools.product((False, True), repeat=len(others)):
+            tight = np.flatnonzero(violated).tolist() + [i for i, on in zip(others, subset) if on]
+            rows = [N[i] for i in tight]
+            targets = [N[i] @ u_star if violated[i] else -c[i] for i in tight]
+            for pattern in patterns:
+                C = np.array(rows + [np.eye(m)[j] for j in range(m) if pattern[j] != 0.0]).reshape(-1, m)
+                d = np.array(targets + [pattern[j] * limit[j] for j in range(m) if pattern[j] != 0.0])
+                kkt = np.block([[Q, C.T], [C, np.zeros((len(d), len(d)))]])
+                u = (np.linalg.pinv(kkt) @ np.concatenate([g, d]))[:m]
+                worst = max(
+                    np.max(np.abs(N[violated] @ u - N[violated] @ u_star), initial=0.0),
+                    np.max(-(N[~violated] @ u + c[~violated]), initial=0.0),
+                    np.max(np.abs(u) - limit),
+                )
+                if worst > tolerance * scale:
+                    continue
+                slack = max(0.0, clf_a @ u + clf_b) if use_clf else 0.0
+                objective = 0.5 * (u - u_p) @ H @ (u - u_p) + 0.5 * weight * slack**2
+                if objective < best_objective:
+                    best_u, best_objective = np.clip(u, -limit, limit), objective
+    assert best_u is not None, "stage 1's minimiser is a feasible point of stage 2"
+    slack = max(0.0, clf_a @ best_u + clf_b) if use_clf else 0.0
+    return best_u, slack, sigma

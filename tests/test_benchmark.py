@@ -32,7 +32,7 @@ def test_quick_benchmark_writes_every_section_with_the_targets(tmp_path, capsys)
     # Every target row carries a measured number and a verdict.
     targets = report.split("## Targets")[1].split("## 1.")[0]
     rows = [line for line in targets.splitlines() if line.startswith("| ") and "budget" not in line]
-    assert len(rows) == 13 and all(re.search(r"\| (yes|\*\*no\*\*) \|$", row) for row in rows)
+    assert len(rows) == 15 and all(re.search(r"\| (yes|\*\*no\*\*) \|$", row) for row in rows)
     # The shielded training runs had no violation; the unshielded ones did.
     for line in report.split("## 6.")[1].split("## 7.")[0].splitlines():
         if line.startswith("| native") or line.startswith("| dummy"):

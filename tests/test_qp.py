@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy, solve_quadprog
 
+from . import oracles
 from .helpers import FAMILIES, make_instance
 
 
@@ -48,7 +49,7 @@ def test_agrees_with_quadprog_on_10000_instances(seed, family):
 
 def _row_norms(problem):
     """|Tᵀa_i| with H = L Lᵀ, T = L⁻ᵀ: the rows' norms in the H-metric."""
-    H = np.eye(3) if problem.H is None else problem.H
+    H = np.eye(len(problem.u_proposed)) if problem.H is None else problem.H
     T = np.linalg.inv(np.linalg.cholesky(H)).T
     return np.linalg.norm(problem.cbf_a @ T, axis=1)
 
@@ -71,7 +72,7 @@ def two_stage_reference(problem):
     problem = dataclasses.replace(problem, cbf_a=problem.cbf_a[live], cbf_b=problem.cbf_b[live])
     norms = _row_norms(problem)
     N, c = problem.cbf_a / norms[:, None], problem.cbf_b / norms
-    u = cp.Variable(3)
+    u = cp.Variable(len(problem.u_proposed))
     stage1 = cp.Problem(cp.Minimize(cp.sum_squares(cp.pos(-(N @ u + c)))), [cp.abs(u) <= problem.limit])
     stage1.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=200)
     if stage1.status != "optimal":
@@ -82,28 +83,52 @@ def two_stage_reference(problem):
     return solve_quadprog(relaxed)
 
 
-@pytest.mark.parametrize("scale", [1.0, 1e-6, 1e6, 1e12])
-@pytest.mark.parametrize("seed", range(60))
-def test_least_violation_agrees_with_an_independent_two_stage_solver(seed, scale):
-    # Infeasible instances of every family (random ones made infeasible by a far-off row); the
-    # answer must not depend on how the rows are scaled (a row times s > 0 is the same condition).
+def _made_infeasible(seed: int, m: int) -> QPProblem:
+    """An instance of m inputs (the test families for m = 3) with one more row out of the box's
+    reach (a·u ≥ (1.01..3) Σ_j |a_j| ū_j), so that the least-violation rule answers."""
     rng = np.random.default_rng(seed)
-    base = make_instance(seed, FAMILIES[seed % len(FAMILIES)])
-    a = np.vstack([base.cbf_a, rng.normal(size=3)])
-    b = np.append(base.cbf_b, -base.limit * 10 * np.linalg.norm(a[-1]))  # a·u ≥ 10 ū|a|: out of reach
-    problem = dataclasses.replace(base, cbf_a=a, cbf_b=b, clf_a=None)
-    scaled = dataclasses.replace(problem, cbf_a=a * scale, cbf_b=b * scale)
+    if m == 3:
+        base = make_instance(seed, FAMILIES[seed % len(FAMILIES)])
+    else:
+        k = int(rng.integers(1, 4))
+        limit = rng.uniform(0.5, 20, size=m)
+        M = rng.normal(size=(m, m))
+        base = QPProblem(
+            rng.normal(size=m) * limit,
+            rng.normal(size=(k, m)) * rng.uniform(0.01, 10, size=(k, 1)),
+            rng.normal(size=k) * limit.max(),
+            limit,
+            rng.normal(size=m) if rng.random() < 0.5 else None,
+            float(rng.normal() * 10),
+            M @ M.T + 0.1 * np.eye(m) if rng.random() < 0.3 else None,
+            slack_weight=float(rng.choice([1.0, 100.0, 1e4])),
+        )
+    a = np.vstack([base.cbf_a, rng.normal(size=m)])
+    reach = float(np.abs(a[-1]) @ np.broadcast_to(base.limit, (m,)))
+    return dataclasses.replace(base, cbf_a=a, cbf_b=np.append(base.cbf_b, -reach * rng.uniform(1.01, 3)))
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-6, 1e6, 1e12])
+@pytest.mark.parametrize("m", [3, 6])
+@pytest.mark.parametrize("seed", range(40))
+def test_least_violation_agrees_with_an_independent_two_stage_solver(seed, m, scale):
+    # Infeasible instances (3 inputs: every family, made infeasible by a far-off row; 6 inputs:
+    # one bound per input); the answer must not depend on how the rows are scaled (a row times
+    # s > 0 is the same condition).
+    problem = dataclasses.replace(_made_infeasible(seed, m), clf_a=None)
+    scaled = dataclasses.replace(problem, cbf_a=problem.cbf_a * scale, cbf_b=problem.cbf_b * scale)
     result, reference_result = solve(scaled), solve(problem)
+    limit = float(np.max(problem.limit))
     assert not result.feasible
     assert np.all(np.abs(result.u) <= problem.limit)
-    np.testing.assert_allclose(result.u, reference_result.u, rtol=0, atol=1e-9 * problem.limit)
+    np.testing.assert_allclose(result.u, reference_result.u, rtol=0, atol=1e-9 * limit)
     reference = two_stage_reference(problem)
     assert reference is not None
     u_ref, _ = reference
     # Stage 1: no input violates less (Clarabel's answer included); stage 2: the same input.
     best = np.sum(_violations(problem, result.u) ** 2)
     assert best <= np.sum(_violations(problem, u_ref) ** 2) * (1 + 1e-9) + 1e-12
-    assert np.linalg.norm(result.u - u_ref) <= 1e-5 * max(1.0, problem.limit)
+    assert np.linalg.norm(result.u - u_ref) <= 1e-5 * max(1.0, limit)
 
 
 @pytest.mark.parametrize("seed", range(40))
@@ -188,8 +213,7 @@ def test_agrees_with_cvxpy_clarabel_where_clarabel_solves():
 
 def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
     """NUMBA_DISABLE_JIT=1 (for debugging) runs the same kernels as Python: the same answers on
-    feasible and infeasible instances (the least-violation rule's pseudo-inverse is numpy's there,
-    LAPACK's compiled, so those agree to rounding)."""
+    feasible and infeasible instances (to rounding: the compiled kernels contract some sums)."""
     cases = [(seed, family) for family in FAMILIES for seed in range(6)]
     script = (
         "import json, sys; sys.path.insert(0, 'tests'); import numba; assert numba.config.DISABLE_JIT\n"
@@ -215,37 +239,33 @@ def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
         np.testing.assert_allclose(u, compiled.u, rtol=0, atol=1e-9 * max(1.0, problem.limit), err_msg=family)
 
 
-def test_the_kernels_pseudo_inverse_solves_agree_with_numpy_pinv():
-    # The least-violation rule's small solves (Jacobi eigenvectors, no LAPACK) against
-    # np.linalg.pinv, on full-rank, rank-deficient and badly scaled matrices.
-    from geocbf_gym.control.qp.exact import _least_squares_min_norm, _symmetric_pinv_solve
+@pytest.mark.parametrize("m", [2, 3, 4])
+@pytest.mark.parametrize("seed", range(40))
+def test_least_violation_agrees_with_the_enumeration(seed, m):
+    # The active-set stages against the exhaustive enumeration they replaced (tests/oracles.py):
+    # the same input, slack and violations, with and without the CLF row and a metric H.
+    problem = _made_infeasible(seed, m)
+    result = solve(problem)
+    u, slack, sigma = oracles.least_violation(problem)
+    scale = max(1.0, float(np.max(problem.limit)))
+    assert not result.feasible and np.isfinite(result.kkt_residual) and result.kkt_residual < 1e-9
+    np.testing.assert_allclose(result.u, u, rtol=0, atol=1e-9 * scale)
+    assert abs(result.slack - slack) <= 1e-9 * max(1.0, slack)
+    np.testing.assert_allclose(_violations(problem, result.u), sigma, rtol=1e-9, atol=1e-9 * scale)
 
-    rng = np.random.default_rng(0)
-    deficient = 0
-    for trial in range(600):
-        n = int(rng.integers(1, 11))
-        B = rng.normal(size=(n, n))
-        S = B + B.T
-        if trial % 3 == 0 and n > 1:
-            U = rng.normal(size=(n, int(rng.integers(1, n))))
-            S = U @ np.diag(rng.normal(size=U.shape[1])) @ U.T
-            deficient += 1
-        S *= 10.0 ** rng.uniform(-6, 6)
-        rhs = rng.normal(size=n)
-        out = np.empty(n)
-        _symmetric_pinv_solve(S.copy(), rhs, n, out)
-        reference = np.linalg.pinv(S, hermitian=True) @ rhs
-        assert np.linalg.norm(out - reference) <= 1e-9 * max(1.0, np.linalg.norm(reference))
-        rows, cols = int(rng.integers(1, 6)), int(rng.integers(1, 5))
-        A = rng.normal(size=(rows, cols))
-        if trial % 4 == 0:
-            A[:, 0] = 0.0  # an input no row depends on: the minimum-norm solution leaves it 0
-        b = rng.normal(size=rows)
-        fit = np.empty(cols)
-        _least_squares_min_norm(A, b, rows, cols, fit)
-        reference = np.linalg.pinv(A) @ b
-        assert np.linalg.norm(fit - reference) <= 1e-9 * max(1.0, np.linalg.norm(reference))
-    assert deficient > 150
+
+def test_least_violation_takes_few_iterations_on_six_inputs():
+    # The documented bound: stage 1 stops within 3(m + L) + 10 iterations, stage 2 is the QP's own
+    # dual active set (≤ 60).  Measured over 600 infeasible 6-input instances, with the most used.
+    counts = []
+    for seed in range(600):
+        problem = _made_infeasible(seed, 6)
+        result = solve(problem)
+        assert not result.feasible and result.kkt_residual < 1e-9, seed
+        assert np.all(np.abs(result.u) <= problem.limit)
+        counts.append(result.iterations)
+    assert max(counts) <= 3 * (6 + 5) + 10 + 60
+    assert np.median(counts) <= 20, np.median(counts)
 
 
 def make_six_input_instance(seed: int) -> QPProblem:

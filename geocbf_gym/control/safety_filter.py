@@ -72,8 +72,7 @@ class FilterSettings(NamedTuple):
     values: np.ndarray  #: γ, μ, κ, m, a_Ψ, a_c, η, E_max, κ_E, λ (the ``_GAMMA``, ... entries)
     use_clf: bool
     use_energy: bool
-    H: np.ndarray  #: (m, m) the QP's cost, its factor T = L⁻ᵀ and whether it is the identity
-    T: np.ndarray
+    T: np.ndarray  #: (m, m) T = L⁻ᵀ for the QP's cost H = L Lᵀ, and whether H is the identity
     identity: bool
 
 
@@ -135,7 +134,7 @@ def shield_kernel(system, arrays):
     u_proposed, proposed, limit = inputs.u_proposed, inputs.proposed, inputs.limit
     p, metric, energy_metric = settings.p, settings.metric, settings.energy_metric
     use_clf, use_energy = settings.use_clf, settings.use_energy
-    H, T, identity = settings.H, settings.T, settings.identity
+    T, identity = settings.T, settings.identity
     values = settings.values
     cbf_a, cbf_b, present = outputs.cbf_a, outputs.cbf_b, outputs.present
     clf_a, clf_b, h, V, feedforward = outputs.clf_a, outputs.clf_b, outputs.h, outputs.V, outputs.feedforward
@@ -210,7 +209,6 @@ def shield_kernel(system, arrays):
             use_clf,
             clf_a[i],
             clf_b[i],
-            H,
             T,
             identity,
             values[_LAMBDA],
@@ -426,7 +424,7 @@ class SafetyFilter:
     def _bind(self, batch: FilterBatch):
         """The compiled shield kernel with every argument fixed to ``batch``'s arrays and this
         filter's settings (kept on the batch until its arrays are replaced: ``FilterBatch.replace``)."""
-        H, T, identity = self._metric
+        T, identity = self._metric
         settings = FilterSettings(
             self.system.parameters,
             self.system.metric_diagonal,
@@ -434,7 +432,6 @@ class SafetyFilter:
             self.settings,
             self.use_clf,
             self.energy_limit is not None,
-            H,
             T,
             identity,
         )

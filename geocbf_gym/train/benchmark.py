@@ -9,7 +9,8 @@ machines are noisy; absolute times move with the load).  Sections:
    medians, ratios and agreement.
    Our solver is timed twice: inside the compiled kernel (each instance solved 50 times in one
    kernel call, on prebuilt arrays: the fair comparison with quadprog's solve on prebuilt arrays)
-   and as a whole call from Python (``qp.solve``: arrays, kernel, result object).
+   and as a whole call from Python (``qp.solve``: arrays, kernel, result object).  The same
+   instances with one more row out of the box's reach time the least-violation rule.
 2. **Batched QP**: the same instances drawn N at a time (N = 1, 64, 1024, 8192) and solved by
    ``qp.solve_batch`` (the same kernel per instance); time per QP and agreement with ``qp.solve``.
 3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
@@ -32,6 +33,7 @@ are not the budget's).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -39,7 +41,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -59,7 +60,7 @@ from geocbf_gym.train.safety_eval import POLICIES, hostile_policy
 __all__ = ["Sizes", "run"]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Sizes:
     """How much each section measures (the defaults are the budget's; ``quick`` for smoke runs)."""
 
@@ -186,6 +187,45 @@ def qp_section(problems: list[qp.QPProblem]) -> tuple[list[str], dict[str, float
         "qp_speedup": np.median(t_cvxpy) / np.median(t_ours),
         "qp_vs_quadprog": np.median(t_quadprog) / np.median(t_ours) if t_quadprog is not None else float("nan"),
     }
+
+
+def out_of_reach(problems: list[qp.QPProblem], seed: int = 0) -> list[qp.QPProblem]:
+    """Each recorded instance with one more barrier row that no input in the box can satisfy
+    (a·u ≥ 2 Σ_j |a_j| ū_j, a random): the QPs the least-violation rule answers."""
+    rng = np.random.default_rng(seed)
+    made = []
+    for problem in problems:
+        m = len(problem.u_proposed)
+        a = rng.normal(size=m)
+        reach = float(np.abs(a) @ np.broadcast_to(problem.limit, (m,)))
+        made.append(
+            dataclasses.replace(
+                problem,
+                cbf_a=np.vstack([np.reshape(problem.cbf_a, (-1, m)), a]),
+                cbf_b=np.append(problem.cbf_b, -2.0 * reach),
+                cbf_labels=None,
+            )
+        )
+    return made
+
+
+def infeasible_section(paper: list[qp.QPProblem], six: list[qp.QPProblem]) -> tuple[list[str], dict[str, float]]:
+    """The least-violation rule inside the kernel, on recorded instances made infeasible."""
+    lines = [
+        "Recorded instances with one more row out of the box's reach (a·u ≥ 2 Σ_j |a_j| ū_j), so",
+        "that the least-violation rule answers (both of its active-set stages):",
+        "",
+        "| inputs | instances | median µs | 90th percentile µs | max µs |",
+        "|---|---|---|---|---|",
+    ]
+    numbers = {}
+    for name, problems in (("3", paper), ("6", six)):
+        chosen = out_of_reach(problems[:: max(1, len(problems) // 500)])
+        assert not any(qp.solve(p).feasible for p in chosen)
+        t = _kernel_times(chosen) * 1e6
+        lines.append(f"| {name} | {len(chosen)} | {np.median(t):.1f} | {np.percentile(t, 90):.1f} | {t.max():.1f} |")
+        numbers[f"infeasible_{name}_median_us"] = float(np.median(t))
+    return lines, numbers
 
 
 def _kernel_times(problems: list[qp.QPProblem], repeats: int = 50) -> np.ndarray:
@@ -578,6 +618,20 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             numbers["qp_call_median_us"] <= 5,
             "{:.1f} µs",
         ),
+        row(
+            "one infeasible QP inside the kernel (least violation), median, 3 inputs",
+            "≤ 5 µs",
+            numbers["infeasible_3_median_us"],
+            numbers["infeasible_3_median_us"] <= 5,
+            "{:.1f} µs",
+        ),
+        row(
+            "one infeasible QP inside the kernel (least violation), median, 6 inputs",
+            "≤ 20 µs",
+            numbers["infeasible_6_median_us"],
+            numbers["infeasible_6_median_us"] <= 20,
+            "{:.1f} µs",
+        ),
         row("one QP vs cvxpy + Clarabel", "≥ 500x", numbers["qp_speedup"], numbers["qp_speedup"] >= 500, "{:.0f}x"),
         row("one QP vs quadprog's solve on prebuilt arrays", "> 1x", quadprog, quadprog > 1, "{:.1f}x"),
         row(
@@ -670,6 +724,9 @@ def run(sizes: Sizes, progress=print) -> str:
     numbers |= n
     qp_six_lines, n = qp_section(six)
     numbers |= {f"{key}_six_inputs": value for key, value in n.items()}
+    progress("timing infeasible QPs (the least-violation rule) ...")
+    infeasible_lines, n = infeasible_section(paper, six)
+    numbers |= n
     progress("timing batched QPs ...")
     batch_lines, n = batch_section(paper, sizes.batch_sizes)
     numbers |= n
@@ -707,6 +764,8 @@ def run(sizes: Sizes, progress=print) -> str:
         "The free flyer (6 inputs, one bound per input: 30 N, 4 N·m):",
         "",
         *qp_six_lines,
+        "",
+        *infeasible_lines,
         "",
         "## 2. Batched QP (qp.solve_batch: the same kernel per instance)",
         "",

@@ -15,8 +15,8 @@ the normal equations square their condition number) two steps of iterative refin
 final active set recover the accuracy.
 
 **Tolerances are relative.**  A unit row a·z ≤ b counts as violated beyond
-``ROW_TOL · max(1, max_i |b_i|)``: rounding in a·z − b grows with the right-hand sides, so an
-absolute tolerance would call large but solvable instances infeasible.
+``ROW_TOL · max(1, max_i |b_i|, |z|)``: rounding in a·z − b grows with the right-hand sides and
+with the point, so an absolute tolerance would call large but solvable instances infeasible.
 
 **Infeasible hard rows** (the bounds cannot achieve every CBF condition): the *least-violation
 rule* keeps the input bounds hard and measures the violation of CBF row i as
@@ -24,14 +24,21 @@ rule* keeps the input bounds hard and measures the violation of CBF row i as
 lexicographically, which keeps it well conditioned at any scale:
 
 1. the least total violation: σ* = σ(u*) for a u* in the box that minimises Σ σ_i(u)² (σ* is
-   unique; the minimisers may not be).  Its minimum lies where some rows are violated and fitted
-   in the least-squares sense and some inputs sit at their bounds, so the best of all
-   (row subset × bound pattern) candidates, each a small least-squares solve, is the minimum;
+   unique; the minimisers may not be).  With x = u/ū and v ≥ 0 the rows' surplus this is a
+   bounded-variable least-squares problem, solved exactly by an active-set method (Stark &
+   Parker's BVLS, an extension of Lawson & Hanson's NNLS): :func:`_least_violation`;
 2. the closest input among those: the minimisers are the inputs of the box with a_i·u = a_i·u*
-   for the rows violated at u* and the other rows satisfied; the closest (with the CLF slack's
-   cost, if any) is found by the same exact enumeration over active sets, each candidate one
-   KKT solve by pseudo-inverse (dependent active rows cost nothing).  Only the bounded numbers
-   a_i·u* enter, never b_i.
+   for the rows violated at u* and the other rows satisfied, i.e. the QP's own rows with each
+   violated row moved through u* (relaxed by σ_i*).  The closest (with the CLF slack's cost, if
+   any) is that QP, solved by the same dual active-set method, with the violated rows and the
+   inputs pinned to a bound in every minimiser stated as equalities, because the set is often
+   thin (a vertex of the box).  Only the bounded numbers a_i·(u_p − u*) enter the moved rows,
+   never b_i, so offsets of 1e12 cost no accuracy.
+
+Both stages are active-set methods of a few iterations each (at most 3(m + L) + 10 for stage 1,
+``_MAX_ITERATIONS`` for stage 2); an infeasible QP costs a few microseconds
+(``results/benchmarks.md``), where the enumeration over (row subset × bound pattern) that the
+tests keep as an oracle (``tests/oracles.py``) costs milliseconds at 3 inputs and a second at 6.
 
 The result is flagged ``feasible=False`` (True only if step 1 finds σ* = 0 within the
 tolerance); the proposed action is never passed through silently, and :func:`solve` never
@@ -77,15 +84,12 @@ __all__ = [
     "solve_many",
 ]
 
-ROW_TOL = 1e-13  # a unit row counts as violated beyond this times max(1, max|b|) (module docstring)
+ROW_TOL = 1e-13  # a unit row counts as violated beyond this times max(1, max|b|, |z|) (module docstring)
 ZERO_ROW = 1e-14  # rows with a smaller normal are constant
 _MAX_ITERATIONS = 60
 _DEPENDENT = 1e-12  # sin² of the angle below which a row is in the span of the active rows
 _REFINE_ABOVE = 1e-13  # relative KKT residual above which the final active set is refined
-_CANDIDATE_TOL = 1e-9  # feasibility of a least-violation candidate, relative to max(1, max_j ū_j)
-PINV_RCOND = 1e-15  # eigenvalues below this times the largest are dropped (np.linalg.pinv's rcond)
-_JACOBI_SWEEPS = 30  # cyclic Jacobi converges quadratically; a dozen sweeps reach rounding
-_JACOBI_TOL = 1e-17  # stop when the off-diagonal part is this small relative to the whole
+_LV_GRADIENT_TOL = 1e-12  # stage 1 frees a variable whose gradient exceeds this, relative to its terms
 
 #: Status codes of :func:`solve_instance` beyond feasible/infeasible.
 STATUS_NONFINITE = -1
@@ -96,83 +100,6 @@ problem_hooks: list[Callable[[QPProblem, QPResult], None]] = []
 
 
 # ----------------------------------------------------------------------------- small dense algebra
-@jit
-def _symmetric_pinv_solve(S, rhs, n, out):
-    """Write S⁺ rhs into ``out`` for the symmetric n×n matrix S (overwritten): the minimum-norm
-    least-squares solution.  The pseudo-inverse of S = V diag(λ) Vᵀ inverts the eigenvalues with
-    |λ| > PINV_RCOND·max|λ| and drops the rest, as ``np.linalg.pinv`` drops singular values.
-
-    The eigenvectors come from the cyclic Jacobi method, accurate to rounding for symmetric
-    matrices and cheap at these sizes (n ≤ 2m + k), so the kernels need neither LAPACK (scipy)
-    nor numba's linear-algebra code."""
-    V = np.zeros((n, n))
-    for i in range(n):
-        V[i, i] = 1.0
-    for _sweep in range(_JACOBI_SWEEPS):
-        off = 0.0
-        scale = 0.0
-        for i in range(n):
-            scale += S[i, i] * S[i, i]
-            for j in range(i + 1, n):
-                off += S[i, j] * S[i, j]
-        if off <= _JACOBI_TOL * _JACOBI_TOL * (scale + 2.0 * off):
-            break
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                apq = S[p, q]
-                if apq == 0.0:
-                    continue
-                # The rotation that zeroes S[p, q] (Golub & Van Loan, Algorithm 8.4.1).
-                tau = (S[q, q] - S[p, p]) / (2.0 * apq)
-                t = (1.0 if tau >= 0.0 else -1.0) / (abs(tau) + math.sqrt(1.0 + tau * tau))
-                c = 1.0 / math.sqrt(1.0 + t * t)
-                s = t * c
-                for k in range(n):
-                    skp, skq = S[k, p], S[k, q]
-                    S[k, p] = c * skp - s * skq
-                    S[k, q] = s * skp + c * skq
-                for k in range(n):
-                    spk, sqk = S[p, k], S[q, k]
-                    S[p, k] = c * spk - s * sqk
-                    S[q, k] = s * spk + c * sqk
-                for k in range(n):
-                    vkp, vkq = V[k, p], V[k, q]
-                    V[k, p] = c * vkp - s * vkq
-                    V[k, q] = s * vkp + c * vkq
-    largest = 0.0
-    for i in range(n):
-        largest = max(largest, abs(S[i, i]))
-    for i in range(n):
-        out[i] = 0.0
-    for e in range(n):
-        if abs(S[e, e]) <= PINV_RCOND * largest or largest == 0.0:
-            continue
-        projection = 0.0
-        for i in range(n):
-            projection += V[i, e] * rhs[i]
-        projection /= S[e, e]
-        for i in range(n):
-            out[i] += projection * V[i, e]
-
-
-@jit
-def _least_squares_min_norm(A, b, rows, cols, out):
-    """Write A⁺ b into ``out`` for the rows × cols matrix A: the lower block of M⁺ [b; 0] with
-    the symmetric M = [[0, A], [Aᵀ, 0]], whose pseudo-inverse is [[0, (Aᵀ)⁺], [A⁺, 0]]."""
-    size = rows + cols
-    M = np.zeros((size, size))
-    rhs = np.zeros(size)
-    for i in range(rows):
-        rhs[i] = b[i]
-        for j in range(cols):
-            M[i, rows + j] = A[i, j]
-            M[rows + j, i] = A[i, j]
-    solution = np.empty(size)
-    _symmetric_pinv_solve(M, rhs, size, solution)
-    for j in range(cols):
-        out[j] = solution[rows + j]
-
-
 @jit
 def _solve_small(G, rhs, n, x):
     """x[:n] = G[:n, :n]⁻¹ rhs[:n] by Gaussian elimination with partial pivoting (G is copied)."""
@@ -212,9 +139,30 @@ def _dot(a, b, n):
 
 # ----------------------------------------------------------------------------- dual active set
 @jit
-def _min_norm_point(A, b, R, nz, z, y, in_set, active):
-    """Goldfarb–Idnani for min ½|z|² s.t. A[:R] z ≤ b[:R] (unit rows), in place on z, y (the
-    multipliers), in_set and active (the active rows in the order they were added).
+def _direction(A, p, active, n_active, nz, G, rhs, r, d):
+    """Write into d the part of row a_p orthogonal to the active rows, into r their coefficients
+    (a_p = d + Σ_j r_j a_active[j]); returns |d|², which for unit rows is sin² of the angle
+    between a_p and the active rows' span."""
+    for k in range(nz):
+        d[k] = A[p, k]
+    if n_active > 0:
+        for i in range(n_active):
+            rhs[i] = _dot(A[active[i]], A[p], nz)
+            for j in range(n_active):
+                G[i, j] = _dot(A[active[i]], A[active[j]], nz)
+        _solve_small(G, rhs, n_active, r)
+        for i in range(n_active):
+            for k in range(nz):
+                d[k] -= r[i] * A[active[i], k]
+    return _dot(d, d, nz)
+
+
+@jit
+def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
+    """Goldfarb–Idnani for min ½|z|² s.t. A[:n_equal] z = b[:n_equal] and A[n_equal:R] z ≤
+    b[n_equal:R] (unit rows), in place on z, y (the multipliers), in_set and active (the active
+    rows in the order they were added).  The equalities are added first and never dropped; one
+    in the span of those before it is skipped (the caller's equalities are consistent).
 
     Returns ``(n_active, feasible, iterations, max_violation)``: max_i (a_i·z − b_i) at the
     returned point; ``feasible`` is False when a row provably cannot hold, or when the method
@@ -222,7 +170,6 @@ def _min_norm_point(A, b, R, nz, z, y, in_set, active):
     largest = 1.0
     for i in range(R):
         largest = max(largest, abs(b[i]))
-    tolerance = ROW_TOL * largest
     for i in range(nz):
         z[i] = 0.0
     for i in range(R):
@@ -230,47 +177,50 @@ def _min_norm_point(A, b, R, nz, z, y, in_set, active):
         in_set[i] = False
     n_active = 0
     iterations = 0
-    violations = np.empty(R)
-    for i in range(R):
-        violations[i] = -b[i]  # at z = 0
     G = np.empty((nz, nz))
     rhs = np.empty(nz)
     r = np.empty(nz)
     d = np.empty(nz)
+    for p in range(n_equal):
+        iterations += 1
+        dd = _direction(A, p, active, n_active, nz, G, rhs, r, d)
+        if not (dd > _DEPENDENT and n_active < nz):
+            continue
+        step = (_dot(A[p], z, nz) - b[p]) / dd  # either sign: an equality's multiplier is free
+        for j in range(n_active):
+            y[active[j]] -= step * r[j]
+        for k in range(nz):
+            z[k] -= step * d[k]
+        y[p] = step
+        active[n_active] = p
+        n_active += 1
+        in_set[p] = True
+    violations = np.empty(R)
+    for i in range(R):
+        violations[i] = _dot(A[i], z, nz) - b[i]
     while True:
-        p, worst = -1, tolerance
-        for i in range(R):
+        # Rounding in a·z − b grows with |b| and with |z| (the steps that reached z).
+        p, worst = -1, ROW_TOL * max(largest, math.sqrt(_dot(z, z, nz)))
+        for i in range(n_equal, R):
             if violations[i] > worst and not in_set[i]:
                 p, worst = i, violations[i]
         if p < 0:
-            top = violations[0]
+            top = violations[0] if R > 0 else 0.0
             for i in range(1, R):
-                top = max(top, violations[i])
+                top = max(top, abs(violations[i]) if i < n_equal else violations[i])
             return n_active, True, iterations, top
         y_p = 0.0
         while True:
             iterations += 1
             if iterations > _MAX_ITERATIONS:  # cycling on a degenerate instance: not certified
                 return n_active, False, iterations, worst
-            for k in range(nz):
-                d[k] = A[p, k]
-            if n_active > 0:
-                for i in range(n_active):
-                    rhs[i] = _dot(A[active[i]], A[p], nz)
-                    for j in range(n_active):
-                        G[i, j] = _dot(A[active[i]], A[active[j]], nz)
-                _solve_small(G, rhs, n_active, r)
-                for i in range(n_active):
-                    for k in range(nz):
-                        d[k] -= r[i] * A[active[i], k]
-            # Rows are unit vectors, so dd = sin² of the angle between a_p and the span of the
-            # active rows; below _DEPENDENT a_p counts as dependent (with nz active rows it is).
-            dd = _dot(d, d, nz)
+            dd = _direction(A, p, active, n_active, nz, G, rhs, r, d)
+            # Below _DEPENDENT a_p counts as dependent on the active rows (with nz active, it is).
             independent = dd > _DEPENDENT and n_active < nz
             full = (_dot(A[p], z, nz) - b[p]) / dd if independent else math.inf
             partial, drop = math.inf, -1
             for j in range(n_active):
-                if r[j] > 1e-14 and y[active[j]] / r[j] < partial:
+                if active[j] >= n_equal and r[j] > 1e-14 and y[active[j]] / r[j] < partial:
                     partial, drop = y[active[j]] / r[j], j
             if full == math.inf and partial == math.inf:
                 return n_active, False, iterations, worst  # row p cannot hold with the active rows
@@ -319,11 +269,12 @@ def _refine(A, b, nz, active, n_active, z, y):
 
 
 @jit
-def _kkt_residual(A, b, R, nz, z, y, active, n_active, max_violation):
-    """Max of the KKT violations of min ½|z|² s.t. A z ≤ b, each relative to its own scale:
-    primal feasibility (``max_violation``), complementarity (an active row with a positive
-    multiplier must hold with equality), the dual sign (y ≥ 0, relative to max(1, max y)) and
-    stationarity z + Aᵀy = 0 relative to max(1, |z|, Σ|y|)."""
+def _kkt_residual(A, b, R, n_equal, nz, z, y, active, n_active, max_violation):
+    """Max of the KKT violations of :func:`_min_norm_point`'s problem, each relative to its own
+    scale: primal feasibility (``max_violation``), complementarity (an equality, or an active
+    row with a positive multiplier, must hold with equality), the dual sign of the inequalities
+    (y ≥ 0, relative to max(1, max y)) and stationarity z + Aᵀy = 0 relative to
+    max(1, |z|, Σ|y|)."""
     z_norm = math.sqrt(_dot(z, z, nz))
     scale = max(1.0, z_norm)
     for i in range(R):
@@ -338,8 +289,9 @@ def _kkt_residual(A, b, R, nz, z, y, active, n_active, max_violation):
     for j in range(n_active):
         i = active[j]
         yi = y[i]
-        worst = max(worst, -yi / dual_scale)
-        if yi > 0.0:
+        if i >= n_equal:
+            worst = max(worst, -yi / dual_scale)
+        if yi > 0.0 or i < n_equal:
             worst = max(worst, abs(_dot(A[i], z, nz) - b[i]) / scale)
         for k in range(nz):
             stationarity[k] += yi * A[i, k]
@@ -352,20 +304,6 @@ def _kkt_residual(A, b, R, nz, z, y, active, n_active, max_violation):
 
 # ----------------------------------------------------------------------------- least violation
 @jit
-def _patterns(m):
-    """Every bound pattern of m inputs (−1, +1: input j at its bound; 0: free), as rows (3ᵐ, m),
-    in lexicographic order of (−1, 0, +1)."""
-    count = 3**m
-    out = np.empty((count, m))
-    for index in range(count):
-        rest = index
-        for j in range(m - 1, -1, -1):
-            out[index, j] = float(rest % 3) - 1.0
-            rest //= 3
-    return out
-
-
-@jit
 def _bound_scale(limit, m):
     """max(1, max_j ū_j): the scale the least-violation rule's tolerances are relative to."""
     scale = 1.0
@@ -375,227 +313,241 @@ def _bound_scale(limit, m):
 
 
 @jit
-def _least_violation_input(N, c, limit, m):
-    """A minimiser u* over the box |u_j| ≤ limit_j of Σ_i max(0, −(N_i·u + c_i))² (step 1 of the
-    rule): the best of the (row subset × bound pattern) least-squares candidates, each clipped
-    into the box (so each is a feasible point)."""
-    L = N.shape[0]
-    patterns = _patterns(m)
-    best = np.zeros(m)
-    best_score = math.inf
-    matrix = np.zeros((L, m))
-    target = np.zeros(L)
-    fit = np.zeros(m)
-    u = np.zeros(m)
-    for subset in range(2**L):
-        for pi in range(patterns.shape[0]):
-            for i in range(L):
-                on = (subset >> (L - 1 - i)) & 1  # row 0 is the most significant (itertools order)
-                t = -c[i]
-                for j in range(m):
-                    free = patterns[pi, j] == 0.0
-                    matrix[i, j] = N[i, j] if (on and free) else 0.0
-                    if not free:
-                        t -= N[i, j] * patterns[pi, j] * limit[j]
-                target[i] = t if on else 0.0
-            _least_squares_min_norm(matrix, target, L, m, fit)
-            for j in range(m):
-                value = patterns[pi, j] * limit[j] if patterns[pi, j] != 0.0 else fit[j]
-                u[j] = min(max(value, -limit[j]), limit[j])
-            score = 0.0
-            for i in range(L):
-                v = max(0.0, -(_dot(N[i], u, m) + c[i]))
-                score += v * v
-            if score < best_score:
-                best_score = score
-                copy_into(u, best)
-    return best
+def _free_least_squares(E, rhs, free, n_free, rows, Q, R, z):
+    """z[:n_free] = argmin |E[:, free[:n_free]] z − rhs[:rows]| by a QR factorisation (modified
+    Gram–Schmidt, each column orthogonalised twice), so the columns' condition is not squared.
+    Returns False, leaving z unset, when a column is in the span of the ones before it (its
+    sin² against them ≤ ``_DEPENDENT``)."""
+    for j in range(n_free):
+        column = free[j]
+        original = 0.0
+        for i in range(rows):
+            Q[i, j] = E[i, column]
+            original += Q[i, j] * Q[i, j]
+        for p in range(n_free):
+            R[p, j] = 0.0
+        for _pass in range(2):
+            for p in range(j):
+                s = 0.0
+                for i in range(rows):
+                    s += Q[i, p] * Q[i, j]
+                R[p, j] += s
+                for i in range(rows):
+                    Q[i, j] -= s * Q[i, p]
+        remaining = 0.0
+        for i in range(rows):
+            remaining += Q[i, j] * Q[i, j]
+        if not remaining > _DEPENDENT * original:
+            return False
+        R[j, j] = math.sqrt(remaining)
+        for i in range(rows):
+            Q[i, j] /= R[j, j]
+    for j in range(n_free - 1, -1, -1):
+        s = 0.0
+        for i in range(rows):
+            s += Q[i, j] * rhs[i]
+        for p in range(j + 1, n_free):
+            s -= R[j, p] * z[p]
+        z[j] = s / R[j, j]
+    return True
 
 
 @jit
-def _closest_minimiser(u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c, violated, u_star, m, tight):
-    """Step 2 of the rule: the minimiser of ½(u − u_p)ᵀH(u − u_p) + ½λδ² over the minimisers of
-    step 1 (the box, N_i·u = N_i·u* for the rows violated at u*, N_j·u + c_j ≥ 0 for the others),
-    by enumeration of (other rows tight × bound pattern × CLF row on/off) KKT candidates: the
-    optimum solves the equality-constrained problem of its active set, so the best feasible
-    candidate is the optimum.  Returns ``(u, slack, residual)`` and writes the tight rows (the L
-    rows, then the 2m bounds) into ``tight``."""
-    L = N.shape[0]
-    others = np.empty(L, dtype=np.int64)
-    n_others = 0
-    for i in range(L):
-        if not violated[i]:
-            others[n_others] = i
-            n_others += 1
-    patterns = _patterns(m)
-    size = m + L + m
-    kkt = np.zeros((size, size))
-    rhs = np.zeros(size)
-    solution = np.zeros(size)
-    on = np.zeros(L, dtype=np.bool_)
-    targets = np.empty(L)
-    for i in range(L):
-        targets[i] = _dot(N[i], u_star, m) if violated[i] else -c[i]
-    scale = _bound_scale(limit, m)
-    tolerance = _CANDIDATE_TOL * scale
-    best_u = np.zeros(m)
-    best_on = np.zeros(L, dtype=np.bool_)
-    best_objective = math.inf
-    best_slack = 0.0
-    best_worst = 0.0
-    u = np.zeros(m)
-    d = np.zeros(m)
-    for clf_on in range(2 if use_clf else 1):
-        for subset in range(2**n_others):
-            for i in range(L):
-                on[i] = violated[i]
-            for s in range(n_others):
-                if (subset >> (n_others - 1 - s)) & 1:
-                    on[others[s]] = True
-            for pi in range(patterns.shape[0]):
-                kkt[:, :] = 0.0
-                rhs[:] = 0.0
-                for a in range(m):
-                    g = 0.0
-                    for bb in range(m):
-                        kkt[a, bb] = H[a, bb] + (slack_weight * clf_a[a] * clf_a[bb] if clf_on else 0.0)
-                        g += H[a, bb] * u_p[bb]
-                    rhs[a] = g - (slack_weight * clf_b * clf_a[a] if clf_on else 0.0)
-                for i in range(L):
-                    row = m + i
-                    if on[i]:
-                        for j in range(m):
-                            kkt[row, j] = N[i, j]
-                            kkt[j, row] = N[i, j]
-                        rhs[row] = targets[i]
-                    else:
-                        kkt[row, row] = 1.0  # an unused multiplier comes out 0
-                for j in range(m):
-                    row = m + L + j
-                    if patterns[pi, j] != 0.0:
-                        kkt[row, j] = 1.0
-                        kkt[j, row] = 1.0
-                        rhs[row] = patterns[pi, j] * limit[j]
-                    else:
-                        kkt[row, row] = 1.0
-                _symmetric_pinv_solve(kkt, rhs, size, solution)
-                for j in range(m):
-                    u[j] = solution[j]
-                # Feasibility in the set of step 1, relative to the row and bound scales.
-                worst = 0.0
-                for i in range(L):
-                    if violated[i]:
-                        worst = max(worst, abs(_dot(N[i], u, m) - targets[i]))
-                    else:
-                        worst = max(worst, -(_dot(N[i], u, m) + c[i]))
-                for j in range(m):
-                    worst = max(worst, abs(u[j]) - limit[j])
-                if worst > tolerance:
-                    continue
-                for j in range(m):
-                    d[j] = u[j] - u_p[j]
-                objective = 0.0
-                for a in range(m):
-                    for bb in range(m):
-                        objective += 0.5 * d[a] * H[a, bb] * d[bb]
-                slack = max(0.0, _dot(u, clf_a, m) + clf_b) if use_clf else 0.0
-                objective += 0.5 * slack_weight * slack * slack
-                if objective < best_objective:
-                    best_objective = objective
-                    copy_into(u, best_u)
-                    copy_into(on, best_on)
-                    best_slack = slack
-                    best_worst = worst
-    tight[:] = False
-    if best_objective == math.inf:  # no candidate certified (not seen in tests): u* minimises step 1
-        for j in range(m):
-            best_u[j] = min(max(u_star[j], -limit[j]), limit[j])
-        for i in range(L):
-            tight[i] = violated[i]
-        slack = max(0.0, _dot(best_u, clf_a, m) + clf_b) if use_clf else 0.0
-        return best_u, slack, math.nan
-    for j in range(m):
-        best_u[j] = min(max(best_u[j], -limit[j]), limit[j])
-    for i in range(L):
-        tight[i] = (best_on[i] and abs(_dot(N[i], best_u, m) + c[i]) <= tolerance) or violated[i]
-    for j in range(m):
-        at_bound = abs(abs(best_u[j]) - limit[j]) <= tolerance
-        tight[L + 2 * j] = at_bound and best_u[j] > 0.0
-        tight[L + 2 * j + 1] = at_bound and best_u[j] < 0.0
-    return best_u, best_slack, max(best_worst, 0.0) / scale
+def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, level, u_star, pinned):
+    """Stage 1 of the least-violation rule (module docstring): writes σ* into ``sigma`` (k,; 0 for
+    absent and constant rows, and for violations within ``ROW_TOL`` of the scale
+    max(1, max_j ū_j, max_i |c_i|)), and for each violated row N_i·(u_p − u*) into ``level``
+    (k,: the row through u* in the QP's variables, from bounded numbers only, never c_i), a
+    minimiser into ``u_star`` (m,) and into ``pinned`` (m,) +1 or −1 for an input that sits at
+    its upper or lower bound in every minimiser, else 0; returns ``(iterations, converged)``.
 
+    As bounded-variable least squares (the active-set method of Stark & Parker, 1995, which
+    extends Lawson & Hanson's NNLS): with N_i = a_i/|Tᵀa_i|, c_i = b_i/|Tᵀa_i| for the L rows
+    that depend on u, x = u/ū ∈ [−1, 1]ᵐ and v ∈ [0, ∞)ᴸ the rows' surplus,
+    Σ_i σ_i(u)² = min_v |N diag(ū) x − v + c|², so stage 1 is min |E x − f|² over the bounds with
+    E = [N diag(ū), −I] and f = −c.  Every variable starts at a bound; each iteration frees the
+    bound variable whose gradient points inward the most, solves the least-squares problem of
+    the free variables exactly (QR), and steps back to the first bound crossed on the way,
+    fixing that variable there, until the free solution lies inside its bounds.
 
-@jit
-def _least_violation(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, slack_weight, u_out, active):
-    """The least-violation rule (module docstring); writes u and the active labels (layout of
-    :func:`solve_instance`), returns ``(slack, feasible, residual)``."""
-    m = u_p.shape[0]
+    Exact arithmetic gives what the iteration count rests on: a freed column is independent of
+    the free ones (its gradient is nonzero while the residual is orthogonal to their span), so
+    every least-squares problem has one solution; each iteration lowers Σσ², so no free set
+    recurs; and at the end every bound variable's gradient points outward, the KKT conditions of
+    stage 1.  In floating point a variable whose freeing does not lower Σσ² (rounding) is
+    skipped until the point moves.  The loop stops after ``3(m + L) + 10`` iterations (not
+    reached in the tests, where the most is reported by ``iterations``); ``converged`` says
+    whether it stopped at the KKT point.  Either way ``u_star`` is in the box and σ = σ(u_star)
+    holds exactly, so stage 2's relaxed rows always admit ``u_star``.
+
+    Pinned inputs: Σσ² is differentiable with the gradient −Σ_i σ_i N_i, the same at every
+    minimiser (σ is), and it is orthogonal to the segment between two minimisers; so an input
+    at a bound with a gradient strictly outward there is at that bound in every minimiser."""
+    m = limit.shape[0]
     k = cbf_b.shape[0]
-    offset = 1 if use_clf else 0
     norms = np.zeros(k)
     L = 0
     for i in range(k):
+        sigma[i] = 0.0
         if present[i]:
             s = 0.0
             for col in range(m):
-                w = 0.0
-                for j in range(m):
-                    w += cbf_a[i, j] * T[j, col]  # (Tᵀa)_col: the row in the H-metric
-                s += w * w
+                w = cbf_a[i, col] if identity else _column_dot(T, cbf_a[i], col, m)
+                s += w * w  # (Tᵀa)_col: the row in the H-metric
             norms[i] = math.sqrt(s)
             if norms[i] >= ZERO_ROW:
                 L += 1
-    N = np.empty((L, m))
-    c = np.empty(L)
+    n = m + L
+    E = np.zeros((L, n))
+    f = np.empty(L)
     rows = np.empty(L, dtype=np.int64)
-    constant_ok = True
-    n = 0
+    r = 0
     for i in range(k):
-        if not present[i]:
-            continue
-        if norms[i] >= ZERO_ROW:
+        if present[i] and norms[i] >= ZERO_ROW:
             for j in range(m):
-                N[n, j] = cbf_a[i, j] / norms[i]
-            c[n] = cbf_b[i] / norms[i]
-            rows[n] = i
-            n += 1
-        elif cbf_b[i] < -ROW_TOL * max(1.0, abs(cbf_b[i])):
-            constant_ok = False  # a zero row's violation max(0, −b_i) does not depend on u
-    if L > 0:
-        u_star = _least_violation_input(N, c, limit, m)
-    else:
-        u_star = np.empty(m)
+                E[r, j] = cbf_a[i, j] / norms[i] * limit[j]
+            E[r, m + r] = -1.0
+            f[r] = -cbf_b[i] / norms[i]
+            rows[r] = i
+            r += 1
+    # Gradient tolerance: rounding in a residual grows with the terms it sums.
+    residual_scale = 1.0
+    for r in range(L):
+        terms = abs(f[r])
         for j in range(m):
-            u_star[j] = min(max(u_p[j], -limit[j]), limit[j])
-    violated = np.zeros(L, dtype=np.bool_)
+            terms += abs(E[r, j])
+        residual_scale = max(residual_scale, terms)
+    column_norm = np.empty(n)
+    for j in range(n):
+        s = 0.0
+        for r in range(L):
+            s += E[r, j] * E[r, j]
+        column_norm[j] = math.sqrt(s)
+    # state: −1 at the lower bound, +1 at the upper (u only; v has none), 0 free.
+    x = np.zeros(n)
+    state = np.empty(n, dtype=np.int64)
+    for j in range(m):  # each input starts at the bound its gradient at u = 0 points to
+        g = 0.0
+        for r in range(L):
+            g += E[r, j] * f[r]
+        state[j] = 1 if g > 0.0 else -1
+        x[j] = float(state[j])
+    for j in range(m, n):
+        state[j] = -1
+    free = np.empty(n, dtype=np.int64)
+    skipped = np.zeros(n, dtype=np.bool_)
+    residual = np.empty(L)
+    rhs = np.empty(L)
+    Q = np.empty((L, n))
+    R = np.empty((n, n))
+    z = np.empty(n)
+    n_free = 0
+    iterations = 0
+    converged = False
+    limit_iterations = 3 * n + 10
+    while iterations < limit_iterations:
+        iterations += 1
+        for r in range(L):
+            residual[r] = f[r] - _dot(E[r], x, n)
+        entering, best = -1, 0.0
+        for j in range(n):
+            if state[j] == 0 or skipped[j] or column_norm[j] == 0.0:
+                continue
+            w = 0.0  # the negative gradient −∂/∂x_j ½|E x − f|²
+            for r in range(L):
+                w += E[r, j] * residual[r]
+            inward = (w if state[j] < 0 else -w) / column_norm[j]
+            if inward > _LV_GRADIENT_TOL * residual_scale and inward > best:
+                entering, best = j, inward
+        if entering < 0:
+            converged = True
+            break
+        from_state = state[entering]
+        state[entering] = 0
+        free[n_free] = entering
+        n_free += 1
+        first = True
+        while True:
+            for r in range(L):
+                rhs[r] = f[r]
+                for j in range(n):
+                    if state[j] != 0:
+                        rhs[r] -= E[r, j] * x[j]
+            solved = _free_least_squares(E, rhs, free, n_free, L, Q, R, z)
+            if first and (not solved or (z[n_free - 1] - x[entering]) * from_state >= 0.0):
+                # Rounding: freeing it does not move it inward.  Back to its bound, skipped.
+                n_free -= 1
+                state[entering] = from_state
+                skipped[entering] = True
+                break
+            first = False
+            step, leaving = 1.0, -1
+            for p in range(n_free):
+                j = free[p]
+                lower = -1.0 if j < m else 0.0
+                if z[p] <= lower:
+                    bound = lower
+                elif j < m and z[p] >= 1.0:
+                    bound = 1.0
+                else:
+                    continue
+                t = (bound - x[j]) / (z[p] - x[j])
+                if t < step:
+                    step, leaving = t, p
+            skipped[:] = False
+            if leaving < 0:
+                for p in range(n_free):
+                    x[free[p]] = z[p]
+                break
+            for p in range(n_free):
+                j = free[p]
+                x[j] += step * (z[p] - x[j])
+            # Fix the variable that reached its bound (and any other there), keep the rest free.
+            kept = 0
+            for p in range(n_free):
+                j = free[p]
+                if j < m and (p == leaving or abs(x[j]) >= 1.0):
+                    x[j] = 1.0 if x[j] > 0.0 else -1.0
+                    state[j] = 1 if x[j] > 0.0 else -1
+                elif j >= m and (p == leaving or x[j] <= 0.0):
+                    x[j] = 0.0
+                    state[j] = -1
+                else:
+                    free[kept] = j
+                    kept += 1
+            n_free = kept
+    for r in range(L):
+        residual[r] = f[r] - _dot(E[r], x, n)
+    for j in range(m):
+        u_star[j] = x[j] * limit[j]
+        pinned[j] = 0
+        if state[j] != 0 and column_norm[j] > 0.0:
+            w = 0.0
+            for r in range(L):
+                w += E[r, j] * residual[r]
+            if -state[j] * w / column_norm[j] < -_LV_GRADIENT_TOL * residual_scale:
+                pinned[j] = state[j]
+    # A violation at rounding level counts as none, as a row within ROW_TOL holds in the QP.
     scale = _bound_scale(limit, m)
-    top_sigma = 0.0
-    for i in range(L):
-        sigma = max(0.0, -(_dot(N[i], u_star, m) + c[i]))
-        violated[i] = sigma > 0.0
-        top_sigma = max(top_sigma, sigma)
-        scale = max(scale, abs(c[i]))
-    feasible = constant_ok and top_sigma <= ROW_TOL * scale
-    tight = np.zeros(L + 2 * m, dtype=np.bool_)
-    u, slack, residual = _closest_minimiser(
-        u_p, H, use_clf, clf_a, clf_b, slack_weight, limit, N, c, violated, u_star, m, tight
-    )
-    copy_into(u, u_out)
-    for i in range(L):
-        active[offset + rows[i]] = tight[i]
-    for j in range(2 * m):
-        active[offset + k + j] = tight[L + j]
-    return slack, feasible, residual
+    for r in range(L):
+        scale = max(scale, abs(f[r]))
+    for r in range(L):
+        violation = f[r]
+        shift = 0.0
+        for j in range(m):
+            violation -= E[r, j] * x[j]  # −(N_i·u* + c_i)
+            shift += E[r, j] * (u_p[j] / limit[j] - x[j])
+        sigma[rows[r]] = violation if violation > ROW_TOL * scale else 0.0
+        level[rows[r]] = shift
+    return iterations, converged
 
 
 # ----------------------------------------------------------------------------- one instance
 @jit
-def solve_instance(
-    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, slack_weight, u_out, active
-):
+def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active):
     """Solve one QP (module docstring) on arrays: u_p (m,), cbf_a (k, m), cbf_b (k,), present (k,)
     bool (the rows the instance has), the bounds ū (m,), the CLF row (``use_clf``; clf_a (m,), clf_b),
-    H (m, m) with T = L⁻ᵀ (``identity``: H = T = I), λ.
+    T = L⁻ᵀ (m, m) for the cost H = L Lᵀ (``identity``: H = T = I), λ.
 
     Writes the safe input into ``u_out`` (m,) and the active rows into ``active``
     (use_clf + k + 2m: "clf", the CBF rows, then u_max:j, u_min:j per input) and returns
@@ -675,28 +627,71 @@ def solve_instance(
     y = np.zeros(R)
     in_set = np.zeros(R, dtype=np.bool_)
     order = np.zeros(nz, dtype=np.int64)
-    n_active, feasible, iterations, max_violation = _min_norm_point(A, b, R, nz, z, y, in_set, order)
-    if not (feasible and constant_ok):
-        slack, lv_feasible, residual = _least_violation(
-            u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, slack_weight, u_out, active
+    n_active, feasible, iterations, max_violation = _min_norm_point(A, b, R, 0, nz, z, y, in_set, order)
+    status = 1
+    n_equal = 0
+    least_violation = not (feasible and constant_ok)
+    sigma = np.zeros(k)
+    if least_violation:
+        # The least-violation rule: stage 1 gives σ*; stage 2 is this QP with each violated row
+        # relaxed by its σ* (moved through u*), whose feasible set is exactly stage 1's minimisers (a point of the
+        # relaxed set violates no row by more than σ*, so by exactly σ*).  That set is often
+        # thin (a vertex of the box, say), so what holds with equality on all of it is stated
+        # as equalities: the violated rows and the pinned inputs' bounds.
+        pinned = np.zeros(m, dtype=np.int64)
+        level = np.zeros(k)
+        stage_one, converged = _least_violation(
+            u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, level, u_out, pinned
         )
-        return (1 if lv_feasible else 0), slack, residual, 0
-    residual = _kkt_residual(A, b, R, nz, z, y, order, n_active, max_violation)
+        status = 1 if constant_ok else 0
+        for i in range(k):
+            if sigma[i] > 0.0:
+                status = 0
+        for i in range(R):
+            row = label[i] - offset
+            if 0 <= row < k:
+                equal = sigma[row] > 0.0
+                if equal:
+                    b[i] = level[row]  # = b_i + σ_i: unit rows in the H-metric move by σ
+            else:
+                bound = label[i] - offset - k  # 2j (u_j ≤ ū_j) or 2j + 1 (−u_j ≤ ū_j)
+                equal = bound >= 0 and pinned[bound // 2] == (1 if bound % 2 == 0 else -1)
+            if equal:
+                _swap_rows(A, b, label, i, n_equal, nz)
+                n_equal += 1
+        n_active, solved, stage_two, max_violation = _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, order)
+        iterations += stage_one + stage_two
+        if not (solved and converged):  # not seen in the tests: stage 1's point, uncertified
+            for i in range(k):
+                active[offset + i] = sigma[i] > 0.0
+            slack = max(0.0, _dot(u_out, clf_a, m) + clf_b) if use_clf else 0.0
+            return status, slack, math.nan, iterations
+    residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation)
     if residual > _REFINE_ABOVE and n_active > 0:
         _refine(A, b, nz, order, n_active, z, y)
-        max_violation = _dot(A[0], z, nz) - b[0]
-        for i in range(1, R):
-            max_violation = max(max_violation, _dot(A[i], z, nz) - b[i])
-        residual = _kkt_residual(A, b, R, nz, z, y, order, n_active, max_violation)
+        max_violation = 0.0
+        for i in range(R):
+            violation = _dot(A[i], z, nz) - b[i]
+            max_violation = max(max_violation, abs(violation) if i < n_equal else violation)
+        residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation)
     # Rows hold to ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
     for j in range(m):
         value = u_p[j] + (z[j] if identity else _dot(T[j], z, m))  # (T w)_j
         u_out[j] = min(max(value, -limit[j]), limit[j])
-    for i in range(n_active):
-        if y[order[i]] > 0.0:
-            active[label[order[i]]] = True
+    if least_violation:  # the rows that hold with equality: the violated ones, relaxed, do
+        largest = 1.0
+        for i in range(R):
+            largest = max(largest, abs(b[i]))
+        tolerance = ROW_TOL * max(largest, math.sqrt(_dot(z, z, nz)))
+        for i in range(R):
+            if i < n_equal or abs(_dot(A[i], z, nz) - b[i]) <= tolerance:
+                active[label[i]] = True
+    else:
+        for i in range(n_active):
+            if y[order[i]] > 0.0:
+                active[label[order[i]]] = True
     slack = z[m] / math.sqrt(slack_weight) if use_clf else 0.0
-    return 1, slack, residual, iterations
+    return status, slack, residual, iterations
 
 
 @jit
@@ -706,6 +701,15 @@ def _column_dot(T, a, col, m):
     for j in range(m):
         s += T[j, col] * a[j]
     return s
+
+
+@jit
+def _swap_rows(A, b, label, i, j, nz):
+    """Exchange rows i and j of the unit-row system (A, b) and their labels."""
+    for col in range(nz):
+        A[i, col], A[j, col] = A[j, col], A[i, col]
+    b[i], b[j] = b[j], b[i]
+    label[i], label[j] = label[j], label[i]
 
 
 @jit
@@ -723,8 +727,8 @@ def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
 
 
 @jit
-def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, slack_weight, u, active):
-    """:func:`solve_instance` for every instance of a batch (leading axis N on every array but H,
+def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u, active):
+    """:func:`solve_instance` for every instance of a batch (leading axis N on every array but
     T); returns status, slack, residual and iterations per instance."""
     n = u_p.shape[0]
     status = np.empty(n, dtype=np.int64)
@@ -741,7 +745,6 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, i
             use_clf,
             clf_a[i],
             clf_b[i],
-            H,
             T,
             identity,
             slack_weight,
@@ -752,14 +755,14 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, i
 
 
 # ----------------------------------------------------------------------------- Python entry points
-_TRANSFORMS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+_TRANSFORMS: dict[bytes, np.ndarray] = {}
 
 
 @functools.lru_cache(maxsize=16)
-def _identity(m: int) -> tuple[np.ndarray, np.ndarray, bool]:
+def _identity(m: int) -> tuple[np.ndarray, bool]:
     eye = np.eye(m)
     eye.setflags(write=False)
-    return eye, eye, True
+    return eye, True
 
 
 @functools.lru_cache(maxsize=16)
@@ -782,19 +785,19 @@ def _labels(k: int, m: int, use_clf: bool, cbf_labels: tuple[str, ...] | None) -
     return (("clf",) if use_clf else ()) + tuple(cbf) + box_labels(m)
 
 
-def metric_arrays(H: np.ndarray | None, m: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    """``(H, T, identity)`` for the kernel: T = L⁻ᵀ with H = L Lᵀ (cached per H)."""
+def metric_arrays(H: np.ndarray | None, m: int) -> tuple[np.ndarray, bool]:
+    """``(T, identity)`` for the kernel: T = L⁻ᵀ with H = L Lᵀ (cached per H)."""
     if H is None:
         return _identity(m)
     H = np.ascontiguousarray(H, dtype=float)
     key = H.tobytes()
-    pair = _TRANSFORMS.get(key)
-    if pair is None:
+    T = _TRANSFORMS.get(key)
+    if T is None:
         T = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(H)).T)
         if len(_TRANSFORMS) > 64:
             _TRANSFORMS.clear()
-        pair = _TRANSFORMS[key] = (H, T)
-    return pair[0], pair[1], False
+        _TRANSFORMS[key] = T
+    return T, False
 
 
 def _raise_for(status: int, where: str, parts: dict) -> None:
@@ -812,7 +815,7 @@ def solve(problem: QPProblem) -> QPResult:
     cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float)
     use_clf = problem.clf_a is not None
     clf_a = np.ascontiguousarray(problem.clf_a, dtype=float) if use_clf else _no_clf_row(m)
-    H, T, identity = metric_arrays(problem.H, m)
+    T, identity = metric_arrays(problem.H, m)
     u = np.empty(m)
     labels = _labels(len(cbf_b), m, use_clf, problem.cbf_labels)
     active = np.empty(len(labels), dtype=np.bool_)
@@ -825,7 +828,6 @@ def solve(problem: QPProblem) -> QPResult:
         use_clf,
         clf_a,
         float(problem.clf_b),
-        H,
         T,
         identity,
         float(problem.slack_weight),
@@ -857,8 +859,8 @@ def batch_arrays(batch: QPBatch) -> tuple:
     use_clf = batch.clf_a is not None
     clf_a = np.ascontiguousarray(batch.clf_a, dtype=float) if use_clf else np.zeros((n, m))
     clf_b = np.ascontiguousarray(batch.clf_b, dtype=float) if use_clf else np.zeros(n)
-    H, T, identity = metric_arrays(batch.H, m)
-    return u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, H, T, identity, float(batch.slack_weight)
+    T, identity = metric_arrays(batch.H, m)
+    return u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, float(batch.slack_weight)
 
 
 def solve_batch(batch: QPBatch) -> BatchQPResult:
