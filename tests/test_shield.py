@@ -10,7 +10,8 @@ import pytest
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
-from geocbf_gym.control import CBFCLFQP, Adversarial
+from geocbf_gym.control import CBFCLFQP, Adversarial, qp
+from geocbf_gym.control.qp import reference as reference_backend
 from geocbf_gym.shields import CBFShield
 from geocbf_gym.train.safety_eval import run_episode, scenario_runs
 
@@ -103,6 +104,43 @@ def test_cvxpy_backend_agrees_with_the_exact_solver():
         np.testing.assert_allclose(safe[1], safe[0], atol=1e-5)
         for env in envs:
             env.step(safe[0])
+
+
+def test_cvxpy_backend_solves_the_free_flyers_qps_and_never_calls_a_failure_infeasible(monkeypatch):
+    # With the CLF row, Clarabel at 1e-12 raises SolverError on about a quarter of these QPs, and
+    # the shield flagged them infeasible; at the tolerances it can meet it solves them all.  Both
+    # envs take the exact answer, unshielded, so that they stay in the same state.
+    envs = [CBFShield(gym.make("geocbf/FreeFlyer-v0"), use_clf=True, backend=b) for b in ("active-set", "cvxpy")]
+    rng = np.random.default_rng(0)
+    for env in envs:
+        env.reset(seed=3)
+
+    def shield_both():
+        action = rng.uniform(-1, 1, size=6)
+        (safe, report), (reference, reference_report) = (env.shield(action) for env in envs)
+        for env in envs:
+            env.env.step(safe)
+        return safe, report, reference, reference_report
+
+    problems = []
+    monkeypatch.setattr(qp, "problem_hooks", [lambda problem, _result: problems.append(problem)])
+    for _ in range(150):
+        safe, report, reference, reference_report = shield_both()
+        assert report["feasible"] and reference_report["feasible"]
+        np.testing.assert_allclose(reference, safe, atol=1e-4)
+    assert envs[1].total_backend_failures == 0
+    # At the tightest tolerance alone Clarabel fails on some of these QPs: the retry is needed.
+    monkeypatch.setattr(reference_backend, "CVXPY_TOLERANCES", reference_backend.CVXPY_TOLERANCES[:1])
+    assert sum(qp.solve_cvxpy(problem)[0] is None for problem in problems) > 0
+    monkeypatch.undo()
+    # A numerical failure of Clarabel (forced here) keeps the exact answer with its own verdict.
+    monkeypatch.setattr(qp, "solve_cvxpy", lambda problem, **options: (None, "error: SolverError"))
+    with pytest.warns(RuntimeWarning, match="cvxpy backend failed"):
+        for _ in range(5):
+            safe, report, reference, reference_report = shield_both()
+            assert reference_report["feasible"] == report["feasible"]
+            np.testing.assert_array_equal(reference, safe)
+    assert envs[1].total_backend_failures == 5
 
 
 def test_shield_works_inside_gymnasium_wrappers(tmp_path):

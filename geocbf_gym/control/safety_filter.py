@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -326,7 +327,9 @@ class SafetyFilter:
 
     ``gamma``, ``mu`` (CBF), ``alpha``, ``epsilon``, ``eta`` (CLF), ``slack_weight`` (λ), ``H``
     (m×m symmetric positive definite cost, None for the identity), ``margin`` (m ≥ 0),
-    ``use_clf`` and ``backend`` ("active-set" or "cvxpy").
+    ``use_clf`` and ``backend`` ("active-set" or "cvxpy": Clarabel's answer replaces the exact one
+    where Clarabel solves; where it fails numerically the exact answer stands with its own
+    verdict, ``backend_failures`` counts the QP and the first failure warns).
     """
 
     def __init__(
@@ -376,6 +379,7 @@ class SafetyFilter:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.backend = backend
+        self.backend_failures = 0  # QPs the cvxpy backend could not solve (_backend_failed)
         self.use_clf = bool(use_clf)
         if energy_limit is not None and energy_limit == float("inf"):
             energy_limit = None  # an infinite cap is no cap
@@ -461,17 +465,30 @@ class SafetyFilter:
             problem = batch.problem(i, self.H, self.slack_weight, self.use_clf)
             result = batch.result(i)
             if self.backend == "cvxpy":
-                reference, _status = qp.solve_cvxpy(problem)
-                if reference is not None:  # Clarabel gave no solution: keep the exact answer, flagged
+                reference, status = qp.solve_cvxpy(problem)
+                if reference is not None:
                     result = reference
-                else:
-                    result = qp.QPResult(result.u, result.slack, False, result.active, result.kkt_residual, 0)
-                batch.u[i], batch.slack[i], batch.status[i] = result.u, result.slack, 1 if result.feasible else 0
-                batch.active[i] = [label in result.active for label in batch.labels]
-                batch.residual[i] = result.kkt_residual
-                batch.correction[i] = np.linalg.norm(batch.u[i] - batch.u_p[i])
+                    batch.u[i], batch.slack[i], batch.status[i] = result.u, result.slack, 1
+                    batch.active[i] = False
+                    batch.residual[i] = result.kkt_residual
+                    batch.correction[i] = np.linalg.norm(batch.u[i] - batch.u_p[i])
+                elif not (status == "infeasible" and not result.feasible):
+                    self._backend_failed(status)
             for hook in qp.problem_hooks:
                 hook(problem, result)
+
+    def _backend_failed(self, status: str) -> None:
+        """Clarabel gave no answer where the exact solver found one (or found the QP feasible
+        where Clarabel says infeasible): the exact answer stands, with its own verdict, and the
+        failure is counted and warned about once; a solver's failure is never called infeasibility."""
+        self.backend_failures += 1
+        if self.backend_failures == 1:
+            warnings.warn(
+                f"the cvxpy backend failed on a QP (Clarabel status {status!r}); the exact solver's answer "
+                "is used there, and the shield's total_backend_failures counts such QPs",
+                RuntimeWarning,
+                stacklevel=4,
+            )
 
     def solve(
         self,

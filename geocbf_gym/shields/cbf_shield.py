@@ -151,6 +151,10 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     total_interventions = property(lambda self: self._core.total_interventions, doc="Steps the shield changed.")
     total_infeasible = property(lambda self: self._core.total_infeasible, doc="Steps with an infeasible QP.")
     total_solve_seconds = property(lambda self: self._core.total_solve_seconds, doc="Wall-clock time in the QP.")
+    total_backend_failures = property(
+        lambda self: self._core.filter.backend_failures,
+        doc='QPs the "cvxpy" backend could not solve (the exact answer was used there).',
+    )
     episode_interventions = property(
         lambda self: int(self._core.episode_interventions[0]), doc="Interventions in this episode."
     )

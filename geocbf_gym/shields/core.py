@@ -168,7 +168,9 @@ class ShieldCore:
         and a new batch, whose inputs the caller fills again)."""
         if gains == self.gains:
             return False
+        failures = self.filter.backend_failures if self.gains is not None else 0
         self.filter = SafetyFilter(self.system, use_clf=self.use_clf, **(gain_options(gains) | self.overrides))
+        self.filter.backend_failures = failures  # counted over the shield's life, warned about once
         self.batch = self.filter.batch(self.n, self.slots)
         # The report's labels: a read-only (N, rows) view of one row of names (module docstring).
         self.labels = np.broadcast_to(np.array(self.batch.labels), (self.n, len(self.batch.labels)))

@@ -19,12 +19,23 @@ __all__ = ["quadprog_arrays", "solve_cvxpy", "solve_quadprog"]
 
 _CVXPY_CACHE: dict = {}
 
+#: Clarabel's tolerances, tightest first.  Its defaults (1e-8 gaps, 1e-6 KKT ratio) leave errors
+#: near 1e-5 on these problems.  Measured on 1000 free-flyer QPs along shielded episodes: at 1e-12
+#: 172 raise SolverError (the rest agree with the exact solver to 6e-7), at 1e-11 31, at 1e-10
+#: none (agreement 6e-6); the defaults are the last resort.
+CVXPY_TOLERANCES = tuple(
+    {"tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "tol_ktratio": tol * 100} for tol in (1e-12, 1e-10, 1e-8)
+)
+
 
 def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, str]:
     """The same QP through cvxpy + Clarabel (parametrised, built once per shape and reused).
 
     Returns ``(result, status)``; the result is None unless Clarabel reports it solved.  The
-    hard rows are normalised (Clarabel's accuracy needs it) and the tolerances are tightened.
+    hard rows are normalised (Clarabel's accuracy needs it).  Clarabel runs at the tightest of
+    :data:`CVXPY_TOLERANCES` it can meet: a numerical failure (cvxpy's ``SolverError``, status
+    ``"error: SolverError"``, or an inaccurate answer) is retried at the next; a proof of
+    infeasibility is final.  ``solver_options`` override the tolerances of every attempt.
     """
     import cvxpy as cp
 
@@ -61,20 +72,21 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
         # The soft CLF row is left as it is: scaling it would rescale δ and change the cost.
         params["clf_a"].value = problem.clf_a
         params["clf_b"].value = problem.clf_b
-    # Clarabel's defaults (1e-8 gaps, 1e-6 KKT ratio) leave errors near 1e-5 on these problems.
-    options = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10, "max_iter": 200}
-    options |= solver_options
-    try:
-        with warnings.catch_warnings():
-            # "Solution may be inaccurate" comes with status optimal_inaccurate, reported below.
-            warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-            prob.solve(solver="CLARABEL", **options)
-    except Exception as exc:  # cvxpy raises SolverError when Clarabel stalls numerically
-        return None, f"error: {type(exc).__name__}"
-    status = prob.status
-    if status not in ("optimal",):
-        return None, status
-    return QPResult(np.array(u.value), float(delta.value), True, (), float("nan"), 0), status
+    for tolerances in CVXPY_TOLERANCES:
+        try:
+            with warnings.catch_warnings():
+                # "Solution may be inaccurate" comes with status optimal_inaccurate: retried.
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                prob.solve(solver="CLARABEL", **(tolerances | {"max_iter": 200} | solver_options))
+        except cp.SolverError as exc:  # Clarabel stalled numerically
+            status = f"error: {type(exc).__name__}"
+            continue
+        status = prob.status
+        if status == "optimal":
+            return QPResult(np.array(u.value), float(delta.value), True, (), float("nan"), 0), status
+        if status == "infeasible":
+            break
+    return None, status
 
 
 # ----------------------------------------------------------------------------- quadprog reference
