@@ -3,6 +3,7 @@ sweeps of results/agents/make_agents.sh, each run's configuration in its config.
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 
@@ -45,6 +46,60 @@ def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files
     assert json.loads((run / "config.json").read_text())["shielded"] is True
     header = json.loads((run / "monitor.monitor.csv").read_text().splitlines()[0].lstrip("#"))
     assert header["env_id"] == summary_env_id(run)
+
+
+def test_a_run_folder_is_never_reused_unless_overwritten(tmp_path, capsys):
+    # Training twice under one name overwrote the first run silently (and an interrupted second
+    # run left its config.json beside the first run's model): now the second is refused, exit 2,
+    # before it writes anything, and --overwrite replaces the whole folder.
+    _tiny(tmp_path)
+    run = tmp_path / "tiny"
+    before = {path.name: path.stat().st_mtime_ns for path in run.iterdir()}
+    argv = ["train", "--env", "geocbf/PointMass3D-v0", "--steps", "256", "--n-envs", "2", "--net-arch", "8"]
+    argv += ["--checkpoint-every", "0", "--output", str(tmp_path), "--name", "tiny"]
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert "exists already" in error and "--overwrite" in error
+    assert {path.name: path.stat().st_mtime_ns for path in run.iterdir()} == before
+    (run / "stray.txt").write_text("a file of the old run")
+    assert main([*argv, "--overwrite"]) == 0
+    assert not (run / "stray.txt").exists() and not (run / "checkpoints").exists()
+    assert json.loads((run / "config.json").read_text())["total_timesteps"] == 256
+    assert not list(run.glob(".*partial*"))  # every file was renamed into place
+
+
+def test_runs_started_in_the_same_instant_get_their_own_folders(tmp_path, monkeypatch):
+    # Default names had one-second resolution: two runs started together shared a folder.
+    from geocbf_gym.train import rl
+
+    config = TrainConfig(env_id="geocbf/PointMass3D-v0", output=str(tmp_path))
+    monkeypatch.setattr(TrainConfig, "default_name", lambda self: "same-instant")
+    folders = {rl.claim_run_folder(config) for _ in range(3)}
+    assert sorted(folder.name for folder in folders) == ["same-instant", "same-instant-1", "same-instant-2"]
+    monkeypatch.undo()
+    assert re.fullmatch(r"PointMass3D_random_ppo_shielded_s0_\d{8}-\d{6}-\d{6}", config.default_name())
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("net_arch", [-1], "net_arch"),
+        ("net_arch", [64, 0], "net_arch"),
+        ("checkpoint_every", -1, "checkpoint_every"),
+        ("name", "../x", "name"),
+        ("name", "a/b", "name"),
+        ("name", "..", "name"),
+        ("name", "", "name"),
+    ],
+)
+def test_train_refuses_bad_values_before_writing_anything(tmp_path, field, value, message):
+    # --net-arch -1 failed inside torch after config.json and the monitor file were written;
+    # --net-arch 0 and --checkpoint-every -1 were accepted; --name ../x wrote outside --output.
+    output = tmp_path / "runs"
+    config = TrainConfig(env_id="geocbf/PointMass3D-v0", total_timesteps=64, output=str(output), **{field: value})
+    with pytest.raises(ValueError, match=message):
+        train(config, progress_bar=False)
+    assert not output.exists() and list(tmp_path.iterdir()) == []
 
 
 def test_the_same_policy_unshielded_does_violate(tmp_path):

@@ -84,7 +84,7 @@ def _train(args: argparse.Namespace) -> int:
     from geocbf_gym.train.rl import TrainConfig, train
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    summary = train(config, progress_bar=True)
+    summary = train(config, progress_bar=True, overwrite=args.overwrite)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_options(
         train, TrainConfig, {"env_id": ("--env",), "total_timesteps": ("--steps",), "shielded": ("--shield",)}
     )
+    train.add_argument(
+        "--overwrite", action="store_true", help="replace the run folder of the same --name (refused by default)"
+    )
     train.set_defaults(run=_train)
 
     sweep = commands.add_parser(
@@ -293,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
+    except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError) as exc:
         print(f"geocbf {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -33,13 +33,25 @@ Every step's safety data reach the logs through
 :class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics` (per-episode columns in the monitor
 file) and :class:`ShieldLogger` (TensorBoard: ``safety/violations`` is the running count of
 violating steps over all training steps, ``shield/*`` the intervention statistics).
+
+**Run folders are never mixed.**  A run writes into a folder of its own (:func:`claim_run_folder`):
+a ``name`` that exists already is refused unless ``overwrite`` (which removes the old run's files
+first), and a default name carries the time to the microsecond, with a counter where two runs
+still meet.  ``config.json``, ``normalization.json``, ``model.zip`` and ``summary.json`` are
+written to a temporary name and renamed (:func:`write_atomically`), so an interrupted run leaves
+no half-written file.
 """
 
 from __future__ import annotations
 
+import datetime
+import itertools
 import json
 import math
+import os
+import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,7 +115,8 @@ class TrainConfig:
     output: str = "runs"
     """Folder under which the run's folder is created."""
     name: str | None = None
-    """The run folder's name; by default built from env, scenario, algorithm, shield, seed and time."""
+    """The run folder's name (one folder, inside ``output``); by default built from env, scenario,
+    algorithm, shield, seed and the time to the microsecond."""
 
     def validate(self) -> None:
         """ValueError naming the first bad field; called before anything is written."""
@@ -136,6 +149,14 @@ class TrainConfig:
             raise ValueError(f"cost_limit must be a finite number >= 0, got {self.cost_limit}")
         if not (math.isfinite(self.lagrangian_lr) and self.lagrangian_lr > 0):
             raise ValueError(f"lagrangian_lr must be a positive finite number, got {self.lagrangian_lr}")
+        if not all(isinstance(width, int) and width >= 1 for width in self.net_arch):
+            raise ValueError(f"net_arch must be layer widths >= 1, got {list(self.net_arch)}")
+        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0):
+            raise ValueError(f"checkpoint_every must be a step count >= 0 (0: none), got {self.checkpoint_every}")
+        if self.name is not None and (
+            self.name in ("", ".", "..") or os.sep in self.name or (os.altsep or os.sep) in self.name
+        ):
+            raise ValueError(f"name must be one folder name inside output (no path), got {self.name!r}")
 
     @property
     def env_count(self) -> int:
@@ -148,14 +169,55 @@ class TrainConfig:
         n_envs = self.env_count
         return self.vectorization == "native" or (self.vectorization == "auto" and n_envs >= NATIVE_FROM_ENVS)
 
-    @property
-    def run_name(self) -> str:
-        """The run folder's name: ``name``, or one built from env, scenario, algorithm, shield, seed and time."""
-        if self.name:
-            return self.name
+    def default_name(self) -> str:
+        """A run folder's name from env, scenario, algorithm, shield, seed and the time now (to
+        the microsecond: runs started in the same second get their own folders)."""
         system = self.env_id.split("/")[1].removesuffix("-v0")
         shield = "shielded" if self.shielded else "unshielded"
-        return f"{system}_{self.scenario}_{self.algorithm}_{shield}_s{self.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+        now = datetime.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        return f"{system}_{self.scenario}_{self.algorithm}_{shield}_s{self.seed}_{now}"
+
+
+def claim_run_folder(config: TrainConfig, overwrite: bool = False) -> Path:
+    """Create the run's folder, empty, and return it (module docstring): ``config.name`` must not
+    exist already unless ``overwrite`` (its old files are removed, so none stays beside the new
+    run's); a default name that exists gets a counter.  Creating the folder is the claim, so two
+    runs started together never share one."""
+    output = Path(config.output)
+    output.mkdir(parents=True, exist_ok=True)
+    if config.name is not None:
+        run_dir = output / config.name
+        if overwrite and run_dir.exists():
+            shutil.rmtree(run_dir)
+        try:
+            run_dir.mkdir()
+        except FileExistsError:
+            raise FileExistsError(
+                f"{run_dir} exists already: pass --overwrite (train(..., overwrite=True)) to replace that run, "
+                "or choose another --name"
+            ) from None
+        return run_dir
+    base = config.default_name()
+    for count in itertools.count():
+        run_dir = output / (base if count == 0 else f"{base}-{count}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            continue
+    raise AssertionError("unreachable")
+
+
+def write_atomically(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(temporary)`` into a temporary name beside ``path``, then rename it to ``path``: a
+    reader sees the old file or the whole new one, never a part."""
+    temporary = path.with_name(f".{path.stem}.partial{path.suffix}")
+    write(temporary)
+    os.replace(temporary, path)
+
+
+def _write_json(path: Path, data) -> None:
+    write_atomically(path, lambda temporary: temporary.write_text(json.dumps(data, indent=2)))
 
 
 def make_vec_env(
@@ -247,8 +309,9 @@ def _shield_logger_class():
     return ShieldLogger
 
 
-def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
-    """Train one agent; returns the summary also written to ``<run>/summary.json``."""
+def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = False) -> dict[str, Any]:
+    """Train one agent into a folder of its own (:func:`claim_run_folder`; ``overwrite`` replaces
+    a run of the same ``name``); returns the summary also written to ``<run>/summary.json``."""
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
@@ -256,9 +319,8 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
 
     config.validate()
     torch.set_num_threads(1)  # SB3 on CPU: one thread is fastest for these small networks
-    run_dir = Path(config.output) / config.run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    run_dir = claim_run_folder(config, overwrite)
+    _write_json(run_dir / "config.json", asdict(config))
     n_envs = config.env_count
 
     venv = make_vec_env(
@@ -307,7 +369,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
         config.total_timesteps, callback=CallbackList(callbacks), progress_bar=progress_bar, tb_log_name="train"
     )
     wall = time.perf_counter() - start
-    model.save(run_dir / "model.zip")
+    write_atomically(run_dir / "model.zip", model.save)
     save_normalization(venv, run_dir / NORMALIZATION_FILE)
     summary = {
         "run": run_dir.name,
@@ -324,7 +386,7 @@ def train(config: TrainConfig, progress_bar: bool = True) -> dict[str, Any]:
     }
     if multiplier is not None:
         summary["lagrange_multiplier"] = multiplier.value
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_json(run_dir / "summary.json", summary)
     venv.close()
     return summary | {"run_dir": str(run_dir)}
 
@@ -340,7 +402,7 @@ def save_normalization(venv, path: Path) -> None:
         "epsilon": float(venv.epsilon),
         "clip_obs": float(venv.clip_obs),
     }
-    Path(path).write_text(json.dumps(data))
+    write_atomically(Path(path), lambda temporary: temporary.write_text(json.dumps(data)))
 
 
 def load_normalization(path: Path, size: int):

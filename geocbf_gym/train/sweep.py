@@ -94,7 +94,8 @@ def train_trial(params: dict[str, Any]) -> None:
 
     trial = params["trial"]
     config = TrainConfig(**(trial["config"] | {"output": trial["output"]}))
-    summary = train(config, progress_bar=False)
+    # Tune starts a trial again only when it did not finish: what its folder holds is partial.
+    summary = train(config, progress_bar=False, overwrite=True)
     metrics = {key: value for key, value in summary.items() if isinstance(value, (int, float))}
     tune.report(metrics | _last_episodes(Path(summary["run_dir"])))
 
