@@ -6,6 +6,7 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,6 +291,75 @@ def test_runs_of_one_variant_are_one_approach_with_curves_and_a_training_row_ove
     config_file.write_text(json.dumps(json.loads(config_file.read_text()) | {"learning_rate": 1e-3}))
     with pytest.raises(ValueError, match="learning_rate"):
         evaluate.find_approaches(tmp_path, "PointMass3D")
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """One finished tiny PointMass3D run, named as an agent run, to copy."""
+    root = tmp_path_factory.mktemp("finished")
+    _tiny(root)
+    return root / "tiny"
+
+
+def _corrupt(run, how: str) -> None:
+    config_file = run / "config.json"
+    config = json.loads(config_file.read_text())
+    if how == "normalisation of the wrong size":  # a free-flyer run with a point mass's statistics
+        config_file.write_text(json.dumps(config | {"env_id": "geocbf/FreeFlyer-v0", "scenario": "inspection"}))
+        return
+    edits = {
+        "truncated config.json": lambda: config_file.write_text(config_file.read_text()[:40]),
+        "config.json is a list": lambda: config_file.write_text("[]"),
+        "an unexpected key": lambda: config_file.write_text(json.dumps(config | {"gamma": 0.9})),
+        "algorithm a2c": lambda: config_file.write_text(json.dumps(config | {"algorithm": "a2c"})),
+        "a string residual_scale": lambda: config_file.write_text(json.dumps(config | {"residual_scale": "0.5"})),
+        "sac on a ppo model": lambda: config_file.write_text(json.dumps(config | {"algorithm": "sac", "n_envs": 1})),
+        "truncated model.zip": lambda: (run / "model.zip").write_bytes((run / "model.zip").read_bytes()[:500]),
+        "no model.zip": lambda: (run / "model.zip").unlink(),
+        "no summary.json": lambda: (run / "summary.json").unlink(),
+    }
+    edits[how]()
+
+
+@pytest.mark.parametrize(
+    "how",
+    [
+        "normalisation of the wrong size",
+        "truncated config.json",
+        "config.json is a list",
+        "an unexpected key",
+        "algorithm a2c",
+        "a string residual_scale",
+        "sac on a ppo model",
+        "truncated model.zip",
+        "no model.zip",
+        "no summary.json",
+    ],
+)
+def test_evaluate_checks_every_run_before_it_writes_anything(tmp_path, finished_run, capsys, how):
+    # A good point-mass run and a bad run of a later system: the bad one was found after the
+    # first system's figures were in --output (and some were a traceback, exit 1, or a run
+    # skipped silently).  Now each is exit 2 naming the file, with --output as it was.
+    import shutil
+
+    agents, output = tmp_path / "agents", tmp_path / "report"
+    shutil.copytree(finished_run, agents / "PointMass3D-ppo-shielded-s0")
+    system = "FreeFlyer" if how == "normalisation of the wrong size" else "PointMass3D"
+    bad = agents / f"{system}-ppo-other-s0"
+    shutil.copytree(finished_run, bad)
+    _corrupt(bad, how)
+    output.mkdir()
+    (output / "README.md").write_text("the committed report")
+    assert main(["evaluate", "--agents", str(agents), "--output", str(output), "--episodes", "1"]) == 2
+    assert str(bad) in capsys.readouterr().err
+    assert [path.name for path in output.iterdir()] == ["README.md"]
+    assert (output / "README.md").read_text() == "the committed report"
+    assert [path.name for path in tmp_path.iterdir()] == ["agents", "report"]  # no staging folder left
+
+
+def test_evaluate_writes_into_a_folder_of_its_own_by_default():
+    args = build_parser().parse_args(["evaluate"])
+    assert Path(args.output) != Path(args.agents) == Path("results/agents")
 
 
 def _episode(episode_return):

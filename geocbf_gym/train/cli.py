@@ -254,7 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--agents", default="results/agents", help="folder with run folders <System>-<variant>-s<seed>/ (any depth)"
     )
-    evaluate.add_argument("--output", default="results/agents", help="folder for README.md and figures")
+    evaluate.add_argument(
+        "--output",
+        default="evaluation",
+        help="folder for README.md and figures (not the committed results/agents, which `geocbf report` rewrites)",
+    )
     evaluate.add_argument(
         "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
     )

@@ -26,8 +26,11 @@ return is also compared pairwise, episode by episode, with the interval over see
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import os
 import re
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,17 +88,59 @@ def _label(config: TrainConfig) -> str:
     return label + (" + shield" if config.shielded else "")
 
 
+_SUMMARY_KEYS = ("steps", "wall_seconds", "steps_per_second", "violations", "infeasible")
+
+
+def read_run_config(run: Path, env_id: str) -> TrainConfig:
+    """The training configuration of the run folder ``run``, checked (module docstring): a
+    finished run of ``env_id`` whose ``config.json`` is a valid configuration and whose
+    ``summary.json`` has the numbers the report reads; a ValueError or FileNotFoundError names
+    the file otherwise."""
+    config_file, summary_file = run / "config.json", run / "summary.json"
+    if not (run / "model.zip").exists():
+        raise FileNotFoundError(
+            f"{run} has a config.json but no model.zip: an unfinished or interrupted run (finish it or remove it; "
+            "evaluating without it would drop its seed)"
+        )
+    try:
+        data = json.loads(config_file.read_text())
+    except ValueError as exc:
+        raise ValueError(f"{config_file} is not valid JSON ({exc})") from None
+    fields = {field.name for field in dataclasses.fields(TrainConfig)}
+    if not isinstance(data, dict) or not set(data) <= fields:
+        unknown = sorted(set(data) - fields) if isinstance(data, dict) else type(data).__name__
+        raise ValueError(f"{config_file} is not a training configuration (unexpected: {unknown})")
+    try:
+        config = TrainConfig(**data)
+        config.validate()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{config_file}: {exc}") from None
+    if config.env_id != env_id:
+        raise ValueError(f"{config_file} trained {config.env_id}, but the folder name {run.name} says {env_id}")
+    if not summary_file.exists():
+        raise FileNotFoundError(f"{summary_file} is missing: the run did not finish")
+    try:
+        summary = json.loads(summary_file.read_text())
+        numbers = all(isinstance(summary[key], (int, float)) for key in _SUMMARY_KEYS)
+    except (ValueError, KeyError, TypeError):
+        numbers = False
+    if not numbers:
+        raise ValueError(f"{summary_file} is not a training summary (it needs the numbers {list(_SUMMARY_KEYS)})")
+    return config
+
+
 def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
-    """The approaches of ``system`` under ``agents_dir``: its run folders (``config.json`` and
-    ``model.zip``, at any depth) grouped by variant, shielded ones first and residual learners
-    before plain ones.  Two runs of one
-    variant and seed, or runs of one variant whose configurations differ in more than the seed,
-    are a ValueError naming them (they would be averaged as if they were one approach)."""
+    """The approaches of ``system`` under ``agents_dir``: its run folders (``config.json``, at any
+    depth; each checked by :func:`read_run_config`) grouped by variant, shielded ones first and
+    residual learners before plain ones.  Two runs of one variant and seed, or runs of one
+    variant whose configurations differ in more than the seed, are a ValueError naming them
+    (they would be averaged as if they were one approach)."""
+    env_id = f"geocbf/{system}-v0"
     groups: dict[str, dict[int, Path]] = {}
     for config_file in sorted(Path(agents_dir).glob("**/config.json")):
         run = config_file.parent
         match = _RUN_NAME.match(run.name)
-        if not match or match["system"] != system or not (run / "model.zip").exists():
+        if not match or match["system"] != system:
             continue
         seeds = groups.setdefault(match["variant"], {})
         seed = int(match["seed"])
@@ -104,7 +149,7 @@ def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
         seeds[seed] = run
     approaches = []
     for runs in groups.values():
-        configs = {seed: TrainConfig(**json.loads((run / "config.json").read_text())) for seed, run in runs.items()}
+        configs = {seed: read_run_config(run, env_id) for seed, run in runs.items()}
         first = configs[min(configs)]
         for seed, config in configs.items():
             differing = [
@@ -127,13 +172,33 @@ def _episode_runs(env_id: str, episodes: int) -> list[tuple[str, int]]:
     return [("random", EVAL_SEED_OFFSET + i) for i in range(episodes)] + [(name, 0) for name in named]
 
 
-def evaluate_system(env_id: str, approaches: list[Approach], episodes: int, progress=None) -> dict:
-    """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
-    (seed 0), over ``episodes`` held-out random scenarios and each named scenario."""
+def load_policies(approaches: list[Approach]) -> dict[Path, Policy]:
+    """Every run's saved agent as a rollout policy, loaded once; a model or normalisation file
+    that does not load is a ValueError naming the run (``rl.load_agent`` names missing files)."""
     from geocbf_gym.train.rl import agent_policy
 
+    policies = {}
+    for approach in approaches:
+        for run in approach.runs.values():
+            try:
+                policies[run] = agent_policy(run)
+            except (ValueError, FileNotFoundError):
+                raise
+            except Exception as exc:  # SB3 and zipfile raise their own kinds for a bad model.zip
+                algorithm = approach.config.algorithm
+                raise ValueError(f"{run / 'model.zip'} does not load as a {algorithm} model: {exc}") from None
+    return policies
+
+
+def evaluate_system(
+    env_id: str, approaches: list[Approach], episodes: int, progress=None, policies: dict[Path, Policy] | None = None
+) -> dict:
+    """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
+    (seed 0), over ``episodes`` held-out random scenarios and each named scenario; the agents
+    from ``policies`` (:func:`load_policies`, loaded here if not given)."""
+    policies = load_policies(approaches) if policies is None else policies
     actors = [
-        (approach.label, seed, agent_policy(run), approach.shielded)
+        (approach.label, seed, policies[run], approach.shielded)
         for approach in approaches
         for seed, run in approach.runs.items()
     ]
@@ -305,10 +370,12 @@ def learning_curves(approaches: list[Approach], system: str, path: Path) -> None
 def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> str:
     """Evaluate the agents of every system; write ``output/README.md`` and figures.
 
-    Raises (before writing anything) if ``agents_dir`` is not a folder or holds no agent run, if
-    a system's runs are inconsistent (:func:`find_approaches`), or if ``episodes`` < 1."""
-    from geocbf_gym.train.rl import agent_policy
-
+    Nothing is written before everything is read: every run folder is checked
+    (:func:`read_run_config`) and its agent loaded, once (:func:`load_policies`), before the
+    first episode, so an agents folder that is not a folder or holds no run, an incomplete or
+    corrupt run, runs that disagree (:func:`find_approaches`) or ``episodes`` < 1 raise with
+    ``output`` untouched.  The report and its figures are written into a temporary folder
+    beside ``output`` and moved in at the end: a failed evaluation leaves ``output`` as it was."""
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if not agents_dir.is_dir():
@@ -318,22 +385,34 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> s
     if not any(found.values()):
         expected = "folders <System>-<variant>-s<seed> with model.zip"
         raise ValueError(f"no agent runs under {agents_dir} (expected {expected})")
-    output.mkdir(parents=True, exist_ok=True)
+    policies = {system: load_policies(approaches) for system, approaches in found.items()}
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{output.name}.partial-", dir=output.parent) as staging:
+        text = _write_report(Path(staging), agents_dir, found, policies, episodes, progress)
+        output.mkdir(exist_ok=True)
+        for written in Path(staging).iterdir():
+            os.replace(written, output / written.name)
+    return text
+
+
+def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, episodes: int, progress) -> str:
+    """Evaluate every system's approaches and write the report and its figures into ``staging``."""
+    import matplotlib.image
+
     sections = []
-    for env_id, system in zip(geocbf_gym.ENV_IDS, systems):
+    for env_id in geocbf_gym.ENV_IDS:
+        system = env_id.split("/")[1].removesuffix("-v0")
         approaches = found[system]
         if not approaches:
             sections.append(f"## {system}\n\nNo agent runs under `{agents_dir}`.\n")
             continue
-        results = evaluate_system(env_id, approaches, episodes, progress)
-        learning_curves(approaches, system, output / f"{system}-learning-curves.png")
+        results = evaluate_system(env_id, approaches, episodes, progress, policies[system])
+        learning_curves(approaches, system, staging / f"{system}-learning-curves.png")
         shown = next((a for a in approaches if a.shielded), approaches[0])
         run = next(iter(shown.runs.values()))
         shown_scenario = geocbf_gym.scenario_names(env_id)[-2]  # paper-moving; inspection
-        frame = run_episode(env_id, shown_scenario, 0, agent_policy(run), shown.shielded, frame_at=10.0).frame
-        import matplotlib.image
-
-        matplotlib.image.imsave(output / f"{system}-agent.png", frame)
+        frame = run_episode(env_id, shown_scenario, 0, policies[system][run], shown.shielded, frame_at=10.0).frame
+        matplotlib.image.imsave(staging / f"{system}-agent.png", frame)
         sections.append(
             f"## {system}\n\nTraining (scenario `random`):\n\n{training_table(approaches)}\n\n"
             f"Evaluation ({episodes} held-out random scenarios per seed, seeds {EVAL_SEED_OFFSET}–"
@@ -343,5 +422,5 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> s
             f"![{shown.label}, seed {next(iter(shown.runs))}, {shown_scenario} at t = 10 s]({system}-agent.png)\n"
         )
     text = "# RL agents\n\n" + __doc__.split("\n\n", 1)[1] + "\n" + "\n".join(sections)
-    (output / "README.md").write_text(text)
+    (staging / "README.md").write_text(text)
     return text

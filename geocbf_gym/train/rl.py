@@ -436,7 +436,8 @@ def load_agent(run_dir: Path):
     trained with.
 
     ``model.zip`` is loaded with SB3, which deserialises Python objects: load runs from trusted
-    sources only (module docstring).  Missing files are a FileNotFoundError naming them."""
+    sources only (module docstring).  Missing files are a FileNotFoundError naming them; a model
+    whose spaces are not those of the run's env is a ValueError (it was trained on another)."""
     from stable_baselines3 import PPO, SAC
 
     run_dir = Path(run_dir)
@@ -449,6 +450,14 @@ def load_agent(run_dir: Path):
         raise ValueError(f"{run_dir / 'config.json'} names algorithm {algorithm!r}, expected one of {ALGORITHMS}")
     # SB3 appends ".zip" to a path it cannot find; the path is checked above, so pass it as is.
     model = (SAC if algorithm == "sac" else PPO).load(run_dir / "model.zip", device="cpu")
+    env = gym.make(config.get("env_id"))
+    expected = (env.observation_space.shape, env.action_space.shape)
+    env.close()
+    if (model.observation_space.shape, model.action_space.shape) != expected:
+        raise ValueError(
+            f"{run_dir / 'model.zip'} observes {model.observation_space.shape} and acts {model.action_space.shape}, "
+            f"but {config.get('env_id')} (its config.json) observes {expected[0]} and acts {expected[1]}"
+        )
     normalise = load_normalization(run_dir / NORMALIZATION_FILE, model.observation_space.shape[0])
     return model, normalise
 
