@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 
 import pytest
 
@@ -33,6 +34,41 @@ def test_the_grid_is_every_point_validated_before_anything_runs(tmp_path):
         sweep.grid(BASE, ["geocbf/PointMass3D-v0"], ["ppo"], "sometimes", [0])
     with pytest.raises(ValueError, match="repeated"):
         sweep.grid(BASE, ["geocbf/PointMass3D-v0"], ["ppo"], "on", [0, 0])
+
+
+def test_a_sweep_that_cannot_start_is_refused_before_anything_is_written(tmp_path):
+    # --cpus-per-trial 3 on a 2-core machine never started a trial (Ray waited forever, grid.json
+    # and tune/ already written); a corrupt grid.json was a JSON error that named no file.
+    configs = sweep.grid(BASE, ["geocbf/PointMass3D-v0"], ["ppo"], "on", [0])
+    too_many = max(os.cpu_count(), 2) + 1
+    with pytest.raises(ValueError, match=r"cpus_per_trial=\d+ is more than"):
+        sweep.run_sweep(configs, tmp_path / "sweep", cpus_per_trial=too_many, verbose=0)
+    assert not (tmp_path / "sweep").exists()
+    (tmp_path / "old").mkdir()
+    grid_file = tmp_path / "old" / "grid.json"
+    grid_file.write_text('[{"config": {"env_id": "geocbf/Point')
+    with pytest.raises(ValueError, match=re.escape(f"{grid_file} is not valid JSON")):
+        sweep.run_sweep(configs, tmp_path / "old", verbose=0)
+    assert [path.name for path in (tmp_path / "old").iterdir()] == ["grid.json"]
+
+
+def test_trials_a_stopped_sweep_did_not_finish_are_listed_not_a_crash(tmp_path):
+    # Ctrl-C ended in "TypeError: unsupported format string passed to NoneType.__format__" in
+    # the report, with unfinished trials as rows of nulls.
+    from types import SimpleNamespace
+
+    metrics = {key: 1.0 for key in sweep._METRICS}
+
+    def result(name, error=None, metrics=None):
+        config = {"name": name, "env_id": "geocbf/PointMass3D-v0", "algorithm": "ppo", "shielded": True, "seed": 0}
+        return SimpleNamespace(config={"trial": {"config": config}}, error=error, metrics=metrics)
+
+    results = [result("done", metrics=metrics), result("stopped", metrics={"steps": None}), result("never")]
+    result_ = sweep.collect(results, tmp_path)
+    assert [row["run"] for row in result_.rows] == ["done"] and result_.unfinished == ["never", "stopped"]
+    assert not result_.ok
+    text = sweep.report(result_)
+    assert "## Trials that did not finish" in text and "* `stopped`" in text and "| done |" in text
 
 
 @pytest.mark.slow  # a local Ray instance and training trials

@@ -150,7 +150,8 @@ def _sweep(args: argparse.Namespace) -> int:
     print(sweep.report(result))
     print(f"wrote {Path(args.output) / 'sweep.md'}")
     if not result.ok:
-        print(f"geocbf sweep: {len(result.failures)} of {len(configs)} trials failed", file=sys.stderr)
+        failed, unfinished = len(result.failures), len(result.unfinished)
+        print(f"geocbf sweep: of {len(configs)} trials {failed} failed, {unfinished} did not finish", file=sys.stderr)
         return 1
     return 0
 

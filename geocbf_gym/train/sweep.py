@@ -14,7 +14,12 @@ steps of its last training episodes, read from its monitor file.
   unfinished and errored ones are started again from scratch.  A different grid on the same
   folder is refused (ValueError) rather than mixed in.
 * **Failures are reported, not hidden.**  A trial that raises is listed with its error in the
-  summary and ``sweep.md``, and the command exits with status 1.
+  summary and ``sweep.md``, and the command exits with status 1.  So is one that did not finish
+  (the sweep was stopped, e.g. by Ctrl-C): ``sweep.md`` lists it, and running the same sweep again
+  resumes it.
+* **Checked first.**  A trial needs at most the CPUs there are (``cpus_per_trial`` against this
+  machine's cores, or the cluster's), and a ``grid.json`` already in the folder must be readable:
+  both before anything is written or started.
 
     geocbf sweep --envs geocbf/SphericalPendulum-v0 --algorithms ppo --shield both --seeds 0 1 2
 """
@@ -32,7 +37,7 @@ from typing import Any
 
 from geocbf_gym.train.rl import MONITOR_FILE, TrainConfig, train
 
-__all__ = ["SHIELD_OPTIONS", "SweepResult", "grid", "run_sweep", "train_trial"]
+__all__ = ["SHIELD_OPTIONS", "SweepResult", "collect", "grid", "report", "run_sweep", "train_trial"]
 
 #: ``shield`` choices of a sweep: the shielded runs, the unshielded ones, or both.
 SHIELD_OPTIONS = {"on": (True,), "off": (False,), "both": (True, False)}
@@ -102,16 +107,18 @@ def train_trial(params: dict[str, Any]) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class SweepResult:
-    """The outcome of a sweep: one row per trial (its grid point and metrics) and the failures."""
+    """The outcome of a sweep: one row per finished trial (its grid point and metrics), the
+    failed trials and those that did not finish."""
 
     rows: list[dict[str, Any]]
     failures: list[tuple[str, str]]  # (run name, error)
     experiment: Path
+    unfinished: list[str] = dataclasses.field(default_factory=list)  # run names
 
     @property
     def ok(self) -> bool:
-        """True if no trial failed."""
-        return not self.failures
+        """True if every trial finished without an error."""
+        return not self.failures and not self.unfinished
 
 
 def run_sweep(
@@ -136,18 +143,32 @@ def run_sweep(
     experiment = output / "tune"
     if not (cpus_per_trial > 0):
         raise ValueError(f"cpus_per_trial must be positive, got {cpus_per_trial!r}")
+    local = address is None and not ray.is_initialized()
+    if local and cpus_per_trial > os.cpu_count():
+        raise ValueError(
+            f"cpus_per_trial={cpus_per_trial:g} is more than this machine's {os.cpu_count()} cores: "
+            "no trial could start"
+        )
     trials = [{"config": dataclasses.asdict(config), "output": str(runs)} for config in configs]
     grid_file = output / "grid.json"
     # Checked before anything is written or started: a folder holds one sweep.
-    if grid_file.exists() and json.loads(grid_file.read_text()) != trials:
-        raise ValueError(f"{output} holds a different sweep; resume it with the same grid, or use another output")
-    output.mkdir(parents=True, exist_ok=True)
-    grid_file.write_text(json.dumps(trials, indent=2))
+    if grid_file.exists():
+        try:
+            existing = json.loads(grid_file.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{grid_file} is not valid JSON ({exc}); remove it to start this sweep afresh") from None
+        if existing != trials:
+            raise ValueError(f"{output} holds a different sweep; resume it with the same grid, or use another output")
     if not ray.is_initialized():  # else the caller's Ray instance is used
         if address is None:
             ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=verbose > 1)
         else:
             ray.init(address=address, log_to_driver=verbose > 1)
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if cpus_per_trial > cpus:
+        raise ValueError(f"cpus_per_trial={cpus_per_trial:g} is more than the Ray cluster's {cpus:g} CPUs")
+    output.mkdir(parents=True, exist_ok=True)
+    grid_file.write_text(json.dumps(trials, indent=2))
     trainable = tune.with_resources(trainable, {"cpu": cpus_per_trial})
     if tune.Tuner.can_restore(experiment):
         tuner = tune.Tuner.restore(str(experiment), trainable=trainable, restart_errored=True)
@@ -165,8 +186,18 @@ def run_sweep(
                 failure_config=tune.FailureConfig(max_failures=0),
             ),
         )
-    results = tuner.fit()
-    rows, failures = [], []
+    sweep = collect(tuner.fit(), experiment)
+    (output / "sweep.json").write_text(
+        json.dumps({"rows": sweep.rows, "failures": sweep.failures, "unfinished": sweep.unfinished}, indent=2)
+    )
+    (output / _REPORT).write_text(report(sweep))
+    return sweep
+
+
+def collect(results, experiment: Path) -> SweepResult:
+    """The :class:`SweepResult` of Tune's results: a trial with an error failed; one without the
+    final metrics of :func:`train_trial` did not finish (the sweep was stopped before it ended)."""
+    rows, failures, unfinished = [], [], []
     for result in results:
         config = result.config["trial"]["config"]
         name = config["name"]
@@ -174,6 +205,9 @@ def run_sweep(
             failures.append((name, _error_text(result.error)))
             continue
         metrics = result.metrics or {}
+        if any(metrics.get(key) is None for key in _METRICS):
+            unfinished.append(name)
+            continue
         rows.append(
             {
                 "run": name,
@@ -185,10 +219,7 @@ def run_sweep(
             }
         )
     rows.sort(key=lambda row: row["run"])
-    sweep = SweepResult(rows, sorted(failures), experiment)
-    (output / "sweep.json").write_text(json.dumps({"rows": rows, "failures": failures}, indent=2))
-    (output / _REPORT).write_text(report(sweep))
-    return sweep
+    return SweepResult(rows, sorted(failures), experiment, sorted(unfinished))
 
 
 def _trial_name(trial) -> str:
@@ -225,4 +256,7 @@ def report(sweep: SweepResult) -> str:
         )
     if sweep.failures:
         lines += ["", "## Failed trials", ""] + [f"* `{name}`: {error}" for name, error in sweep.failures]
+    if sweep.unfinished:
+        lines += ["", "## Trials that did not finish (run the same sweep again to resume them)", ""]
+        lines += [f"* `{name}`" for name in sweep.unfinished]
     return "\n".join(lines) + "\n"
