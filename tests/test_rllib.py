@@ -40,11 +40,38 @@ def test_the_creator_builds_single_and_vector_envs_shielded_or_not():
         ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shielded": "yes"}, "shielded"),
         ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": ["use_clf"]}, "shield"),
         ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "scenario": "nowhere"}, "scenario"),
+        # Each of these was a TypeError or AttributeError, or was accepted (issue: the creator's configs).
+        (None, "env_config must be a dict"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": {"gama": 1.0}}, r"env_config\['shield'\] has \['gama'\]"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "num_envs": 2, "shield": {"backend": "cvxpy"}}, "backend"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": {"use_clf": "yes"}}, r"env_config\['shield'\]"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "wind": 3.0}, r"env_config \(the env's keywords\).*wind"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "num_envs": 2, "max_episode_steps": 10}, "max_episode_steps"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "num_envs": 2, "vectorization_mode": "sync"}, "vectorization_mode"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": []}, "shield"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shield": 0}, "shield"),
+        ({"env_id": geocbf_gym.PAPER_ENV_IDS[0], "shielded": False, "shield": {"gamma": -5}}, "shielded=False"),
     ],
 )
 def test_bad_env_configs_are_rejected_by_name(config, message):
     with pytest.raises(ValueError, match=message):
         geocbf_rllib.make_env(config)
+
+
+def test_the_violation_callback_names_the_extra_it_needs_without_rllib(monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def without_rllib(name, *args, **kwargs):
+        if name.startswith("ray.rllib"):
+            raise ModuleNotFoundError("No module named 'tree'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.delitem(geocbf_rllib.__dict__, "ViolationCallback", raising=False)
+    monkeypatch.setattr(builtins, "__import__", without_rllib)
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[rllib\]'"):
+        geocbf_rllib.ViolationCallback  # noqa: B018  (the attribute access builds the class)
 
 
 def _require_rllib():

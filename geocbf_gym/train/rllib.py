@@ -25,6 +25,7 @@ gymnasium 1.2.2); docs/guides/training.md shows a full run.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,8 +44,12 @@ ViolationCallback: type  # defined on first access (``__getattr__`` below)
 
 def make_env(env_config: Mapping[str, Any]) -> gym.Env | gym.vector.VectorEnv:
     """The env of ``env_config`` (module docstring): a single env, or a native vector env when
-    ``num_envs`` is given; under the shield unless ``shielded`` is False.  A missing or unknown
-    ``env_id`` or a bad ``shielded`` / ``shield`` entry is a ValueError naming it."""
+    ``num_envs`` is given; under the shield unless ``shielded`` is False.  Every bad entry is a
+    ValueError naming it: a missing or unknown ``env_id``, a ``shielded`` that is not a bool, a
+    ``shield`` that is not a dict of the shield's arguments (or is given with ``shielded``
+    False, where it would be ignored), or an env keyword or value the env refuses."""
+    if not isinstance(env_config, Mapping):
+        raise ValueError(f"env_config must be a dict with at least 'env_id', got {env_config!r}")
     config = dict(env_config.items())
     env_id = config.get("env_id")
     if env_id not in geocbf_gym.ENV_IDS:
@@ -52,15 +57,40 @@ def make_env(env_config: Mapping[str, Any]) -> gym.Env | gym.vector.VectorEnv:
     shielded = config.get("shielded", True)
     if not isinstance(shielded, bool):
         raise ValueError(f"env_config['shielded'] must be a bool, got {shielded!r}")
-    shield_options = config.get("shield") or {}
+    vector = "num_envs" in config
+    shield_class = VectorCBFShield if vector else CBFShield
+    shield_options = config.get("shield", {})
+    if shield_options is None:
+        shield_options = {}
     if not isinstance(shield_options, Mapping):
-        raise ValueError(f"env_config['shield'] must be a dict of CBFShield arguments, got {shield_options!r}")
+        raise ValueError(
+            f"env_config['shield'] must be a dict of {shield_class.__name__} arguments, got {shield_options!r}"
+        )
+    if shield_options and not shielded:
+        raise ValueError(
+            f"env_config['shield'] = {dict(shield_options)!r} is given with shielded=False: it would be ignored"
+        )
+    accepted = [name for name in inspect.signature(shield_class.__init__).parameters if name not in ("self", "env")]
+    unknown = sorted(set(shield_options) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"env_config['shield'] has {unknown}, which {shield_class.__name__} does not take (it takes {accepted})"
+        )
     env_kwargs = {key: value for key, value in config.items() if key not in _OWN_KEYS}
-    if "num_envs" in config:
-        envs = gym.make_vec(env_id, num_envs=config["num_envs"], vectorization_mode="vector_entry_point", **env_kwargs)
-        return VectorCBFShield(envs, **shield_options) if shielded else envs
-    env = gym.make(env_id, **env_kwargs)
-    return CBFShield(env, **shield_options) if shielded else env
+    where = "env_config (the env's keywords)"
+    try:
+        if vector:
+            env = gym.make_vec(
+                env_id, num_envs=config["num_envs"], vectorization_mode="vector_entry_point", **env_kwargs
+            )
+        else:
+            env = gym.make(env_id, **env_kwargs)
+        if not shielded:
+            return env
+        where = "env_config['shield']"
+        return shield_class(env, **shield_options)
+    except TypeError as exc:  # an unknown keyword, or a value of the wrong kind
+        raise ValueError(f"{where}: {exc}") from None
 
 
 def register(name: str = RLLIB_ENV) -> str:
@@ -97,6 +127,10 @@ def __getattr__(name: str):
     # ViolationCallback subclasses RLlib's callback class, so it is defined on first access and
     # the module imports without ray; its module and name make it picklable by reference.
     if name == "ViolationCallback":
-        globals()[name] = cls = _violation_callback_class()
+        try:
+            cls = _violation_callback_class()
+        except ImportError as exc:
+            raise ImportError(f"ViolationCallback needs RLlib: pip install -e '.[rllib]' ({exc})") from None
+        globals()[name] = cls
         return cls
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
