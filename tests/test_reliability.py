@@ -253,6 +253,40 @@ def test_action_wrappers_under_the_shield_are_refused():
         )
 
 
+def test_action_wrappers_are_refused_by_the_wrapper_message_and_under_the_vector_shield_at_construction():
+    # ClipAction and RescaleAction (which change the space too) were refused with a message about
+    # the action space; a vector TransformAction was accepted and failed only at the first step.
+    for wrapper in (gym.wrappers.ClipAction, lambda env: gym.wrappers.RescaleAction(env, -2.0, 2.0)):
+        with pytest.raises(TypeError, match="put action wrappers outside the shield"):
+            CBFShield(wrapper(gym.make("geocbf/SphericalPendulum-v0")))
+    envs = gym.make_vec("geocbf/SphericalPendulum-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    flipped = gym.wrappers.vector.TransformAction(envs, lambda a: -a)
+    with pytest.raises(TypeError, match=r"TransformAction.*put action wrappers outside the shield"):
+        VectorCBFShield(flipped)
+
+
+def test_numpy_integer_seeds_are_taken_alike_by_the_single_and_the_vector_env():
+    single, vector = gym.make("geocbf/PointMass3D-v0"), gym.make_vec("geocbf/PointMass3D-v0", num_envs=1)
+    obs, _ = single.reset(seed=np.int64(7))
+    np.testing.assert_array_equal(obs, single.reset(seed=7)[0])
+    np.testing.assert_array_equal(vector.reset(seed=np.int64(7))[0][0], obs)
+    for bad in (True, np.bool_(True), -1, np.int64(-1), 1.5):
+        with pytest.raises((ValueError, gym.error.Error)):
+            single.reset(seed=bad)
+
+
+def test_the_residual_policy_refuses_an_infinite_learner_action():
+    # +inf passed the clip as a full-force proposal (NaN was already refused).
+    from geocbf_gym.train.residual import ResidualAction
+
+    env = ResidualAction(CBFShield(gym.make("geocbf/PointMass3D-v0")), 0.5)
+    env.reset(seed=0)
+    for bad in (np.array([np.inf, 0.0, 0.0]), np.array([0.0, -np.inf, 0.0]), np.array([np.nan, 0.0, 0.0])):
+        with pytest.raises(ValueError, match="finite"):
+            env.step(bad)
+    env.step(np.array([0.3, 0.0, -0.2]))
+
+
 class _FlipsActions(gym.Wrapper):
     """Changes the action without being an ActionWrapper: only the per-step check can see it."""
 
@@ -358,7 +392,7 @@ def _fake_run(tmp_path, algorithm="ppo"):
     run = tmp_path / "run"
     run.mkdir()
     model.save(run / "model.zip")
-    (run / "config.json").write_text(json.dumps({"algorithm": algorithm}))
+    (run / "config.json").write_text(json.dumps({"algorithm": algorithm, "env_id": "geocbf/SphericalPendulum-v0"}))
     from geocbf_gym.train.rl import save_normalization
 
     save_normalization(venv, run / NORMALIZATION_FILE)

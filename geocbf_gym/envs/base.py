@@ -388,6 +388,10 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         scenario and the RNG as they were.
         """
         state = self._validated_reset_options(options)
+        if isinstance(seed, (bool, np.bool_)):  # an int to Python, never a seed (the vector env agrees)
+            raise ValueError(f"seed must be None or a non-negative int, got {seed!r}")
+        if isinstance(seed, np.integer):
+            seed = int(seed)  # numpy's ints, as the vector env takes them (gymnasium takes Python's only)
         super().reset(seed=seed)  # gymnasium validates the seed before replacing the generator
         scenario = self.episode_scenario(self.np_random)
         q, v = state if state is not None else (scenario.initial_configuration.copy(), scenario.initial_velocity.copy())

@@ -135,8 +135,9 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(
                 f"CBFShield needs a geocbf env exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
-        require_unit_box(env.action_space, "CBFShield", model.system.input_dim)
+        # The wrappers first: ClipAction or RescaleAction under the shield also change the space.
         require_no_action_wrappers(env, "CBFShield")
+        require_unit_box(env.action_space, "CBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "CBFShield", self.max_control_period)
         slots = getattr(model, "max_regions", None) or len(model.scenario.regions)
         self._core = ShieldCore(

@@ -91,9 +91,10 @@ def require_supported_period(control_period: float, shield: str, limit: float = 
 
 
 def require_no_action_wrappers(env, shield: str) -> None:
-    """TypeError if a wrapper that changes actions sits between the shield and the env."""
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, gym.ActionWrapper):
+    """TypeError if a wrapper that changes actions sits between the shield and the env (a single
+    env's ``gym.ActionWrapper`` or a vector env's ``gym.vector.VectorActionWrapper``)."""
+    while isinstance(env, (gym.Wrapper, gym.vector.VectorWrapper)):
+        if isinstance(env, (gym.ActionWrapper, gym.vector.VectorActionWrapper)):
             raise TypeError(
                 f"{shield} must sit directly over the env's actions, but {type(env).__name__} (an ActionWrapper) is "
                 "between them and would change the safe action; put action wrappers outside the shield"

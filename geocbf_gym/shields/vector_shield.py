@@ -33,6 +33,7 @@ from geocbf_gym.shields.core import (
     MAX_CONTROL_PERIOD,
     ShieldCore,
     check_applied_input,
+    require_no_action_wrappers,
     require_supported_period,
     require_unit_box,
 )
@@ -80,6 +81,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
                 f"VectorCBFShield needs a geocbf vector env (gym.make_vec(..., vectorization_mode="
                 f"'vector_entry_point')) exposing {_MODEL_ATTRIBUTES}; {type(model).__name__} lacks {missing}"
             )
+        require_no_action_wrappers(env, "VectorCBFShield")
         require_unit_box(env.single_action_space, "VectorCBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
         options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)

@@ -44,8 +44,12 @@ class ResidualPolicy:
         self.controller = CLFMinNorm()
 
     def __call__(self, env, action) -> np.ndarray:
-        """The proposal for ``env``'s current state and the learner's ``action``."""
-        return np.clip(self.controller(env) + self.scale * np.asarray(action, dtype=float), -1.0, 1.0)
+        """The proposal for ``env``'s current state and the learner's ``action`` (finite: an
+        infinite correction would pass the clip as a full-force proposal; a ValueError)."""
+        correction = np.asarray(action, dtype=float)
+        if not np.all(np.isfinite(correction)):
+            raise ValueError(f"the learner's action must be finite, got {correction.tolist()}")
+        return np.clip(self.controller(env) + self.scale * correction, -1.0, 1.0)
 
 
 class ResidualAction(gym.ActionWrapper):

@@ -449,14 +449,17 @@ def load_agent(run_dir: Path):
     if algorithm not in ALGORITHMS:
         raise ValueError(f"{run_dir / 'config.json'} names algorithm {algorithm!r}, expected one of {ALGORITHMS}")
     # SB3 appends ".zip" to a path it cannot find; the path is checked above, so pass it as is.
+    env_id = config.get("env_id")
+    if env_id not in geocbf_gym.ENV_IDS:
+        raise ValueError(f"{run_dir / 'config.json'} names env_id {env_id!r}, expected one of {geocbf_gym.ENV_IDS}")
     model = (SAC if algorithm == "sac" else PPO).load(run_dir / "model.zip", device="cpu")
-    env = gym.make(config.get("env_id"))
+    env = gym.make(env_id)
     expected = (env.observation_space.shape, env.action_space.shape)
     env.close()
     if (model.observation_space.shape, model.action_space.shape) != expected:
         raise ValueError(
             f"{run_dir / 'model.zip'} observes {model.observation_space.shape} and acts {model.action_space.shape}, "
-            f"but {config.get('env_id')} (its config.json) observes {expected[0]} and acts {expected[1]}"
+            f"but {env_id} (its config.json) observes {expected[0]} and acts {expected[1]}"
         )
     normalise = load_normalization(run_dir / NORMALIZATION_FILE, model.observation_space.shape[0])
     return model, normalise
