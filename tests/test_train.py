@@ -184,6 +184,20 @@ def test_intervention_penalty_lowers_the_reward_by_the_documented_term(native):
     assert corrected > 10  # the shield did correct, so the penalty was tested
 
 
+@pytest.mark.parametrize("run", ["Pendulum3D-ppo-shielded-s0", "Pendulum3D-sac-residual-shielded-s0"])
+def test_the_fast_deterministic_actor_gives_sb3_predicts_actions_exactly(run):
+    from geocbf_gym.train.rl import deterministic_actor, load_agent
+
+    model, _ = load_agent(Path("results/agents") / run)
+    act = deterministic_actor(model)
+    rng = np.random.default_rng(0)
+    for scale in (0.1, 1.0, 5.0, 50.0):  # 50: far out, where PPO's mean is clipped to the box
+        for obs in rng.normal(size=(50, model.observation_space.shape[0])) * scale:
+            expected = model.predict(obs, deterministic=True)[0]
+            action = act(obs)
+            assert action.dtype == expected.dtype and np.array_equal(action, expected), (run, scale)
+
+
 def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):
     from geocbf_gym.train.rl import agent_policy
 
@@ -355,6 +369,22 @@ def test_evaluate_checks_every_run_before_it_writes_anything(tmp_path, finished_
     assert [path.name for path in output.iterdir()] == ["README.md"]
     assert (output / "README.md").read_text() == "the committed report"
     assert [path.name for path in tmp_path.iterdir()] == ["agents", "report"]  # no staging folder left
+
+
+def test_evaluation_in_worker_processes_gives_the_serial_results(tmp_path, finished_run):
+    # geocbf report evaluates in one process per core: every episode is seeded, so the same numbers.
+    import shutil
+
+    shutil.copytree(finished_run, tmp_path / "PointMass3D-ppo-shielded-s0")
+    approaches = evaluate.find_approaches(tmp_path, "PointMass3D")
+    serial = evaluate.evaluate_system("geocbf/PointMass3D-v0", approaches, 2)
+    pool = evaluate.evaluation_pool(2)
+    try:
+        parallel = evaluate.evaluate_system("geocbf/PointMass3D-v0", approaches, 2, pool=pool)
+    finally:
+        pool.shutdown()
+    assert parallel == serial and set(serial) == {"PPO + shield", "CLF min-norm", "CLF min-norm + shield"}
+    assert evaluate.evaluation_pool(1) is None
 
 
 def test_evaluate_writes_into_a_folder_of_its_own_by_default():

@@ -380,6 +380,7 @@ class SafetyFilter:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.backend = backend
         self.backend_failures = 0  # QPs the cvxpy backend could not solve (_backend_failed)
+        self._single_batches: dict[int, FilterBatch] = {}  # solve_flat's, by slot count
         self.use_clf = bool(use_clf)
         if energy_limit is not None and energy_limit == float("inf"):
             energy_limit = None  # an infinite cap is no cap
@@ -506,7 +507,10 @@ class SafetyFilter:
 
     def solve_flat(self, x, t: float, regions, reference: MovingPoint, u_proposed, limit) -> FilterResult:
         """:meth:`solve` for the flat state ``x = [q (row-major), v]`` (an env's ``state_flat``)."""
-        batch = self.batch(1, len(regions))
+        # One batch per slot count, kept with its bound kernel: a controller calls this every step.
+        batch = self._single_batches.get(len(regions))
+        if batch is None:
+            batch = self._single_batches[len(regions)] = self.batch(1, len(regions))
         batch.X[0] = x
         batch.regions[0] = region_rows(regions, len(regions))
         batch.references[0] = reference.row

@@ -8,6 +8,7 @@ import dataclasses
 import inspect
 import itertools
 import json
+import os
 import re
 import sys
 import textwrap
@@ -167,7 +168,8 @@ def _positive_int(text: str) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from geocbf_gym.train import evaluate
 
-    evaluate.main(Path(args.agents), Path(args.output), episodes=args.episodes, progress=_progress)
+    workers = args.workers or os.cpu_count()
+    evaluate.main(Path(args.agents), Path(args.output), episodes=args.episodes, progress=_progress, workers=workers)
     print(f"wrote {Path(args.output) / 'README.md'}")
     return 0
 
@@ -175,7 +177,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     """The main job: the paper's scenarios, then the committed agents, into results/."""
     _reproduce(argparse.Namespace(output="results/paper"))
-    return _evaluate(argparse.Namespace(agents="results/agents", output="results/agents", episodes=args.episodes))
+    committed = argparse.Namespace(agents="results/agents", output="results/agents")
+    return _evaluate(argparse.Namespace(**vars(committed), episodes=args.episodes, workers=args.workers))
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -263,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
     )
+    evaluate.add_argument(
+        "--workers", type=_positive_int, default=None, help="processes for the episodes (default: one per core)"
+    )
     evaluate.set_defaults(run=_evaluate)
 
     bench = commands.add_parser(
@@ -287,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="the main job: reproduce the paper, evaluate the committed agents")
     report.add_argument(
         "--episodes", type=_positive_int, default=30, help="held-out random scenarios per agent seed and baseline"
+    )
+    report.add_argument(
+        "--workers", type=_positive_int, default=None, help="processes for the episodes (default: one per core)"
     )
     report.set_defaults(run=_report)
     for command in commands.choices.values():

@@ -25,9 +25,11 @@ return is also compared pairwise, episode by episode, with the interval over see
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import json
+import multiprocessing
 import os
 import re
 import tempfile
@@ -190,25 +192,67 @@ def load_policies(approaches: list[Approach]) -> dict[Path, Policy]:
     return policies
 
 
+def actor_episodes(
+    env_id: str, run: Path | None, shielded: bool, episodes: list[tuple[str, int]], act: Policy | None = None
+) -> list[Episode]:
+    """The episodes ``(scenario, seed)`` of one actor: the agent of ``run`` (loaded here unless
+    ``act`` is given), or the CLF controller for ``run`` None; shielded or not.  A worker process
+    of :func:`evaluate_system` runs this with picklable arguments only."""
+    if act is None:
+        from geocbf_gym.train.rl import agent_policy
+
+        act = agent_policy(run) if run is not None else _clf_actor()
+    return [run_episode(env_id, scenario, seed, act, shielded) for scenario, seed in episodes]
+
+
+def evaluation_pool(workers: int) -> concurrent.futures.Executor | None:
+    """Worker processes for :func:`evaluate_system` (None for one: the episodes run here).  Fresh
+    ("spawn") processes with one torch thread each: the results do not depend on the count."""
+    if workers <= 1:
+        return None
+    return concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_torch_thread
+    )
+
+
+def _one_torch_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def evaluate_system(
-    env_id: str, approaches: list[Approach], episodes: int, progress=None, policies: dict[Path, Policy] | None = None
+    env_id: str,
+    approaches: list[Approach],
+    episodes: int,
+    progress=None,
+    policies: dict[Path, Policy] | None = None,
+    pool: concurrent.futures.Executor | None = None,
 ) -> dict:
     """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
-    (seed 0), over ``episodes`` held-out random scenarios and each named scenario; the agents
-    from ``policies`` (:func:`load_policies`, loaded here if not given)."""
-    policies = load_policies(approaches) if policies is None else policies
+    (seed 0), over ``episodes`` held-out random scenarios and each named scenario.  One actor
+    (an agent seed, or a baseline) at a time, with the agents of ``policies``
+    (:func:`load_policies`, loaded here if not given); or, given a ``pool``
+    (:func:`evaluation_pool`), the actors in its worker processes, each loading its agent once.
+    Every episode is seeded, so both give the same results."""
     actors = [
-        (approach.label, seed, policies[run], approach.shielded)
-        for approach in approaches
-        for seed, run in approach.runs.items()
+        (approach.label, seed, run, approach.shielded) for approach in approaches for seed, run in approach.runs.items()
     ]
-    actors += [("CLF min-norm", 0, _clf_actor(), False), (BASELINE, 0, _clf_actor(), True)]
+    actors += [("CLF min-norm", 0, None, False), (BASELINE, 0, None, True)]
+    runs = _episode_runs(env_id, episodes)
+    desc = f"{env_id.split('/')[1]}: agent seeds and baselines"
+    if pool is None:
+        policies = load_policies(approaches) if policies is None else policies
+        outcomes = (
+            actor_episodes(env_id, run, shielded, runs, policies[run] if run is not None else _clf_actor())
+            for _, _, run, shielded in (progress(actors, desc=desc) if progress else actors)
+        )
+    else:
+        futures = [pool.submit(actor_episodes, env_id, run, shielded, runs) for _, _, run, shielded in actors]
+        outcomes = (future.result() for future in (progress(futures, desc=desc) if progress else futures))
     results: dict = {}
-    for label, seed, act, shielded in actors:
-        runs = _episode_runs(env_id, episodes)
-        name = f"{env_id.split('/')[1]} {label} s{seed}"
-        for scenario, episode_seed in progress(runs, desc=name) if progress else runs:
-            result = run_episode(env_id, scenario, episode_seed, act, shielded)
+    for (label, seed, _, _), episodes_of_actor in zip(actors, outcomes):
+        for (scenario, _), result in zip(runs, episodes_of_actor):
             results.setdefault(label, {}).setdefault(seed, {}).setdefault(scenario, []).append(result)
     return results
 
@@ -367,7 +411,7 @@ def learning_curves(approaches: list[Approach], system: str, path: Path) -> None
     plt.close(fig)
 
 
-def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> str:
+def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None, workers: int = 1) -> str:
     """Evaluate the agents of every system; write ``output/README.md`` and figures.
 
     Nothing is written before everything is read: every run folder is checked
@@ -375,7 +419,9 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> s
     first episode, so an agents folder that is not a folder or holds no run, an incomplete or
     corrupt run, runs that disagree (:func:`find_approaches`) or ``episodes`` < 1 raise with
     ``output`` untouched.  The report and its figures are written into a temporary folder
-    beside ``output`` and moved in at the end: a failed evaluation leaves ``output`` as it was."""
+    beside ``output`` and moved in at the end: a failed evaluation leaves ``output`` as it was.
+    ``workers`` > 1 runs the episodes in that many processes (:func:`evaluation_pool`), with the
+    same results."""
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if not agents_dir.is_dir():
@@ -387,15 +433,20 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None) -> s
         raise ValueError(f"no agent runs under {agents_dir} (expected {expected})")
     policies = {system: load_policies(approaches) for system, approaches in found.items()}
     output.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=f".{output.name}.partial-", dir=output.parent) as staging:
-        text = _write_report(Path(staging), agents_dir, found, policies, episodes, progress)
-        output.mkdir(exist_ok=True)
-        for written in Path(staging).iterdir():
-            os.replace(written, output / written.name)
+    pool = evaluation_pool(workers)
+    try:
+        with tempfile.TemporaryDirectory(prefix=f".{output.name}.partial-", dir=output.parent) as staging:
+            text = _write_report(Path(staging), agents_dir, found, policies, episodes, progress, pool)
+            output.mkdir(exist_ok=True)
+            for written in Path(staging).iterdir():
+                os.replace(written, output / written.name)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return text
 
 
-def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, episodes: int, progress) -> str:
+def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, episodes: int, progress, pool) -> str:
     """Evaluate every system's approaches and write the report and its figures into ``staging``."""
     import matplotlib.image
 
@@ -406,7 +457,7 @@ def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, 
         if not approaches:
             sections.append(f"## {system}\n\nNo agent runs under `{agents_dir}`.\n")
             continue
-        results = evaluate_system(env_id, approaches, episodes, progress, policies[system])
+        results = evaluate_system(env_id, approaches, episodes, progress, policies[system], pool)
         learning_curves(approaches, system, staging / f"{system}-learning-curves.png")
         shown = next((a for a in approaches if a.shielded), approaches[0])
         run = next(iter(shown.runs.values()))

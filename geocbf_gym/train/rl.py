@@ -471,8 +471,44 @@ def agent_policy(run_dir: Path):
     residual proposal if the run learned a residual (``residual_scale``).  Loads with
     :func:`load_agent` (trusted sources only)."""
     model, normalise = load_agent(run_dir)
+    act = deterministic_actor(model)
     scale = json.loads((Path(run_dir) / "config.json").read_text()).get("residual_scale", 0.0)
     if not scale:
-        return lambda env, obs: model.predict(normalise(obs), deterministic=True)[0]
+        return lambda env, obs: act(normalise(obs))
     residual = ResidualPolicy(scale)
-    return lambda env, obs: residual(env, model.predict(normalise(obs), deterministic=True)[0])
+    return lambda env, obs: residual(env, act(normalise(obs)))
+
+
+def deterministic_actor(model):
+    """``obs -> action``: what ``model.predict(obs, deterministic=True)[0]`` returns for one
+    observation, the same numbers (tests/test_train.py), at a fifth of its cost: SB3's predict
+    sets the training mode, builds an action distribution and converts types on every call,
+    which took more time than the env and the shield in an evaluation episode.  PPO's action is
+    its Gaussian's mean, clipped to the box; SAC's the squashed mean, unscaled to the box."""
+    import torch
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+
+    policy = model.policy
+    policy.set_training_mode(False)
+    shape, low, high = model.action_space.shape, model.action_space.low, model.action_space.high
+    if isinstance(policy, ActorCriticPolicy) and isinstance(policy.action_dist, DiagGaussianDistribution):
+
+        def act(obs):
+            with torch.no_grad():
+                x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+                latent = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
+                mean = policy.action_net(latent)
+            return np.clip(mean.numpy().reshape(shape), low, high)
+
+        return act
+    if isinstance(policy, SACPolicy):
+
+        def act(obs):
+            with torch.no_grad():
+                squashed = policy.actor(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), deterministic=True)
+            return policy.unscale_action(squashed.numpy().reshape(shape))
+
+        return act
+    return lambda obs: model.predict(obs, deterministic=True)[0]
