@@ -19,19 +19,20 @@ from pathlib import Path
 import geocbf_gym
 
 
-def _progress(items, desc: str = "episodes"):
-    """A progress bar on a terminal; where standard error is a log or a file (CI, a cluster job),
-    a plain line about every 30 s instead of a bar redrawn into it."""
+def _progress(items, desc: str = "episodes", unit: str = "episodes"):
+    """A progress bar over ``items`` (counted in ``unit``) on a terminal; where standard error is
+    a log or a file (CI, a cluster job), a plain line about every 30 s instead of a bar redrawn
+    into it."""
     if not sys.stderr.isatty():
-        return _progress_lines(items, desc)
+        return _progress_lines(items, desc, unit=unit)
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm comes with the train extra; without it, no bar
         return items
-    return tqdm(items, desc=desc, unit="ep")
+    return tqdm(items, desc=desc, unit=unit)
 
 
-def _progress_lines(items, desc: str, every: float = 30.0):
+def _progress_lines(items, desc: str, every: float = 30.0, unit: str = "episodes"):
     total = f"/{len(items)}" if hasattr(items, "__len__") else ""
     start = last = time.monotonic()
     done = 0
@@ -40,7 +41,7 @@ def _progress_lines(items, desc: str, every: float = 30.0):
         done += 1
         now = time.monotonic()
         if now - last >= every:
-            print(f"{desc}: {done}{total} episodes, {now - start:.0f} s", file=sys.stderr, flush=True)
+            print(f"{desc}: {done}{total} {unit}, {now - start:.0f} s", file=sys.stderr, flush=True)
             last = now
 
 

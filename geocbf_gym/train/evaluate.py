@@ -240,16 +240,20 @@ def evaluate_system(
     ]
     actors += [("CLF min-norm", 0, None, False), (BASELINE, 0, None, True)]
     runs = _episode_runs(env_id, episodes)
-    desc = f"{env_id.split('/')[1]}: agent seeds and baselines"
+
+    def shown(items):
+        desc = f"{env_id.split('/')[1]}, {len(runs)} episodes each"
+        return progress(items, desc=desc, unit="agent seeds and baselines") if progress else items
+
     if pool is None:
         policies = load_policies(approaches) if policies is None else policies
         outcomes = (
             actor_episodes(env_id, run, shielded, runs, policies[run] if run is not None else _clf_actor())
-            for _, _, run, shielded in (progress(actors, desc=desc) if progress else actors)
+            for _, _, run, shielded in shown(actors)
         )
     else:
         futures = [pool.submit(actor_episodes, env_id, run, shielded, runs) for _, _, run, shielded in actors]
-        outcomes = (future.result() for future in (progress(futures, desc=desc) if progress else futures))
+        outcomes = (future.result() for future in shown(futures))
     results: dict = {}
     for (label, seed, _, _), episodes_of_actor in zip(actors, outcomes):
         for (scenario, _), result in zip(runs, episodes_of_actor):
