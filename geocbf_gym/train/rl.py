@@ -45,6 +45,7 @@ no half-written file.
 from __future__ import annotations
 
 import datetime
+import functools
 import itertools
 import json
 import math
@@ -481,34 +482,61 @@ def agent_policy(run_dir: Path):
 
 def deterministic_actor(model):
     """``obs -> action``: what ``model.predict(obs, deterministic=True)[0]`` returns for one
-    observation, the same numbers (tests/test_train.py), at a fifth of its cost: SB3's predict
-    sets the training mode, builds an action distribution and converts types on every call,
-    which took more time than the env and the shield in an evaluation episode.  PPO's action is
-    its Gaussian's mean, clipped to the box; SAC's the squashed mean, unscaled to the box."""
+    observation, the same numbers (tests/test_train.py), at a fraction of its cost: SB3's predict
+    sets the training mode, builds an action distribution and converts types on every call, and
+    each layer's ``nn.Module`` call costs more than its arithmetic; together they took more time
+    than the env and the shield in an evaluation episode.  PPO's action is its Gaussian's mean,
+    clipped to the box; SAC's the squashed mean, unscaled to the box; both through the layers'
+    own torch functions.  Any other policy falls back to ``predict``."""
     import torch
     from stable_baselines3.common.distributions import DiagGaussianDistribution
     from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
     from stable_baselines3.sac.policies import SACPolicy
 
     policy = model.policy
     policy.set_training_mode(False)
     shape, low, high = model.action_space.shape, model.action_space.low, model.action_space.high
-    if isinstance(policy, ActorCriticPolicy) and isinstance(policy.action_dist, DiagGaussianDistribution):
+    ppo = (
+        isinstance(policy, ActorCriticPolicy)
+        and isinstance(policy.action_dist, DiagGaussianDistribution)
+        and isinstance(policy.pi_features_extractor, FlattenExtractor)
+    )
+    sac = isinstance(policy, SACPolicy) and isinstance(policy.actor.features_extractor, FlattenExtractor)
+    if ppo:
+        layers = _torch_functions([*policy.mlp_extractor.policy_net, policy.action_net])
+    elif sac and not policy.actor.use_sde:
+        layers = _torch_functions([*policy.actor.latent_pi, policy.actor.mu])
+    else:
+        layers = None
+    if layers is None:
+        return lambda obs: model.predict(obs, deterministic=True)[0]
 
-        def act(obs):
-            with torch.no_grad():
-                x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-                latent = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
-                mean = policy.action_net(latent)
-            return np.clip(mean.numpy().reshape(shape), low, high)
+    def act(obs):
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)  # as predict's preprocessing
+            for layer in layers:
+                x = layer(x)
+        if ppo:
+            return np.clip(x.numpy().reshape(shape), low, high)
+        return policy.unscale_action(torch.tanh(x).numpy().reshape(shape))  # the squashed mean
 
-        return act
-    if isinstance(policy, SACPolicy):
+    return act
 
-        def act(obs):
-            with torch.no_grad():
-                squashed = policy.actor(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1), deterministic=True)
-            return policy.unscale_action(squashed.numpy().reshape(shape))
 
-        return act
-    return lambda obs: model.predict(obs, deterministic=True)[0]
+def _torch_functions(modules):
+    """The layers ``modules`` (Linear, Tanh, ReLU) as the torch functions their ``forward`` calls,
+    without ``nn.Module``'s call machinery; None if another kind of layer is among them."""
+    import torch
+
+    functions = []
+    for module in modules:
+        if isinstance(module, torch.nn.Linear):
+            functions.append(functools.partial(torch.nn.functional.linear, weight=module.weight, bias=module.bias))
+        elif isinstance(module, torch.nn.Tanh):
+            functions.append(torch.tanh)
+        elif isinstance(module, torch.nn.ReLU):
+            functions.append(torch.relu)
+        else:
+            return None
+    return functions
