@@ -21,10 +21,11 @@ _CVXPY_CACHE: dict = {}
 
 #: Clarabel's tolerances, tightest first.  Its defaults (1e-8 gaps, 1e-6 KKT ratio) leave errors
 #: near 1e-5 on these problems.  Measured on 1000 free-flyer QPs along shielded episodes: at 1e-12
-#: 172 raise SolverError (the rest agree with the exact solver to 6e-7), at 1e-11 31, at 1e-10
-#: none (agreement 6e-6); the defaults are the last resort.
+#: 146 raise SolverError (the rest agree with the exact solver to 7e-7), at 1e-10 4 (agreement
+#: 7e-6), at 1e-9 none (1.5e-5); the defaults are the last resort.
 CVXPY_TOLERANCES = tuple(
-    {"tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "tol_ktratio": tol * 100} for tol in (1e-12, 1e-10, 1e-8)
+    {"tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "tol_ktratio": tol * 100}
+    for tol in (1e-12, 1e-10, 1e-9, 1e-8)
 )
 
 
@@ -77,7 +78,8 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
             with warnings.catch_warnings():
                 # "Solution may be inaccurate" comes with status optimal_inaccurate: retried.
                 warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-                prob.solve(solver="CLARABEL", **(tolerances | {"max_iter": 200} | solver_options))
+                # No warm start: the answer must not depend on which QP the cached problem solved last.
+                prob.solve(solver="CLARABEL", warm_start=False, **(tolerances | {"max_iter": 200} | solver_options))
         except cp.SolverError as exc:  # Clarabel stalled numerically
             status = f"error: {type(exc).__name__}"
             continue
