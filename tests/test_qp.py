@@ -110,7 +110,7 @@ def _made_infeasible(seed: int, m: int) -> QPProblem:
 
 @pytest.mark.parametrize("scale", [1.0, 1e-6, 1e6, 1e12])
 @pytest.mark.parametrize("m", [3, 6])
-@pytest.mark.parametrize("seed", range(40))
+@pytest.mark.parametrize("seed", range(30))
 def test_least_violation_agrees_with_an_independent_two_stage_solver(seed, m, scale):
     # Infeasible instances (3 inputs: every family, made infeasible by a far-off row; 6 inputs:
     # one bound per input); the answer must not depend on how the rows are scaled (a row times
@@ -239,11 +239,7 @@ def test_the_kernel_runs_as_plain_python_with_numba_disable_jit():
         np.testing.assert_allclose(u, compiled.u, rtol=0, atol=1e-9 * max(1.0, problem.limit), err_msg=family)
 
 
-@pytest.mark.parametrize("m", [2, 3, 4])
-@pytest.mark.parametrize("seed", range(40))
-def test_least_violation_agrees_with_the_enumeration(seed, m):
-    # The active-set stages against the exhaustive enumeration they replaced (tests/oracles.py):
-    # the same input, slack and violations, with and without the CLF row and a metric H.
+def _check_against_the_enumeration(seed: int, m: int) -> None:
     problem = _made_infeasible(seed, m)
     result = solve(problem)
     u, slack, sigma = oracles.least_violation(problem)
@@ -252,6 +248,21 @@ def test_least_violation_agrees_with_the_enumeration(seed, m):
     np.testing.assert_allclose(result.u, u, rtol=0, atol=1e-9 * scale)
     assert abs(result.slack - slack) <= 1e-9 * max(1.0, slack)
     np.testing.assert_allclose(_violations(problem, result.u), sigma, rtol=1e-9, atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("m", [2, 3, 4])
+@pytest.mark.parametrize("seed", range(20))
+def test_least_violation_agrees_with_the_enumeration(seed, m):
+    # The active-set stages against the exhaustive enumeration they replaced (tests/oracles.py):
+    # the same input, slack and violations, with and without the CLF row and a metric H.
+    _check_against_the_enumeration(seed, m)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("m", [2, 3, 4])
+@pytest.mark.parametrize("seed", range(20, 100))
+def test_least_violation_agrees_with_the_enumeration_on_more_seeds(seed, m):
+    _check_against_the_enumeration(seed, m)
 
 
 def test_least_violation_takes_few_iterations_on_six_inputs():

@@ -371,6 +371,7 @@ def test_evaluate_checks_every_run_before_it_writes_anything(tmp_path, finished_
     assert [path.name for path in tmp_path.iterdir()] == ["agents", "report"]  # no staging folder left
 
 
+@pytest.mark.slow  # two fresh worker processes import torch, SB3 and the package
 def test_evaluation_in_worker_processes_gives_the_serial_results(tmp_path, finished_run):
     # geocbf report evaluates in one process per core: every episode is seeded, so the same numbers.
     import shutil
