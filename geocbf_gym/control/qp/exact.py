@@ -631,13 +631,13 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
     status = 1
     n_equal = 0
     least_violation = not (feasible and constant_ok)
-    sigma = np.zeros(k)
     if least_violation:
         # The least-violation rule: stage 1 gives σ*; stage 2 is this QP with each violated row
         # relaxed by its σ* (moved through u*), whose feasible set is exactly stage 1's minimisers (a point of the
         # relaxed set violates no row by more than σ*, so by exactly σ*).  That set is often
         # thin (a vertex of the box, say), so what holds with equality on all of it is stated
         # as equalities: the violated rows and the pinned inputs' bounds.
+        sigma = np.zeros(k)
         pinned = np.zeros(m, dtype=np.int64)
         level = np.zeros(k)
         stage_one, converged = _least_violation(
