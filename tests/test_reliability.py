@@ -288,23 +288,40 @@ def test_the_residual_policy_refuses_an_infinite_learner_action():
 
 
 class _FlipsActions(gym.Wrapper):
-    """Changes the action without being an ActionWrapper: only the per-step check can see it."""
+    """Changes the action without being an ActionWrapper: only the step can see it."""
 
     def step(self, action):
         return self.env.step(-np.asarray(action))
 
 
-def test_a_wrapper_that_changes_the_applied_input_is_caught_at_the_first_step():
-    env = CBFShield(_FlipsActions(gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving")))
+class _RepeatsLastStep(gym.Wrapper):
+    """Returns the first step's result again without stepping the env."""
+
+    def step(self, action):
+        if not hasattr(self, "last"):
+            self.last = self.env.step(action)
+        return self.last
+
+
+def test_a_wrapper_that_changes_the_action_or_skips_the_step_is_caught_before_the_env_moves():
+    make = lambda: gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving")  # noqa: E731
+    env = CBFShield(_FlipsActions(make()))
     env.reset(seed=0)
-    with pytest.raises(ShieldBypassError, match="applied"):
-        for _ in range(5):
-            env.step(np.array([0.5, -0.2, 0.3]))
-    # Without the wrapper the same steps pass the check (the test can tell them apart).
-    env = CBFShield(gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving"))
+    before = env.unwrapped.state_flat
+    with pytest.raises(ShieldBypassError, match="changes actions"):
+        env.step(np.array([0.5, -0.2, 0.3]))
+    np.testing.assert_array_equal(env.unwrapped.state_flat, before)
+    env = CBFShield(_RepeatsLastStep(make()))
+    env.reset(seed=0)
+    env.step(np.array([0.5, -0.2, 0.3]))
+    with pytest.raises(ShieldBypassError, match="did not run through the shield"):
+        env.step(np.array([0.5, -0.2, 0.3]))
+    # Without the wrappers the same steps pass, and the env applies u_safe exactly.
+    env = CBFShield(make())
     env.reset(seed=0)
     for _ in range(5):
-        env.step(np.array([0.5, -0.2, 0.3]))
+        _, _, _, _, info = env.step(np.array([0.5, -0.2, 0.3]))
+        np.testing.assert_array_equal(info["u"], info["shield"]["u_safe"])
 
 
 # ----------------------------------------------------------------------------- 7. state changed by a rejected call

@@ -153,31 +153,44 @@ def test_same_step_autoreset_and_counters():
     np.testing.assert_array_equal(envs.episode_interventions, [0, 0])  # the ended episode's counts are done
 
 
-class _LyingAtEpisodeEnds(gym.vector.VectorWrapper):
-    """Reports, for the sub-envs whose episode ended in a step, an applied input other than the
-    one they applied (what a wrapper changing actions under the shield would show)."""
+class _FlipsActions(gym.vector.VectorWrapper):
+    """Changes the actions without being a VectorActionWrapper: only the step can see it."""
 
     def step(self, actions):
-        obs, reward, terminated, truncated, info = self.env.step(actions)
-        if "final_info" in info:
-            info["final_info"]["u"] = info["final_info"]["u"] + 1.0
-        return obs, reward, terminated, truncated, info
+        return self.env.step(-np.asarray(actions))
 
 
-def test_same_step_autoreset_checks_the_input_of_the_step_that_ended_the_episode():
+def test_a_wrapper_that_changes_actions_under_the_shield_is_caught_before_any_sub_env_moves():
+    envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    envs = VectorCBFShield(_FlipsActions(envs))
+    envs.reset(seed=0)
+    before = envs.unwrapped.state_flat, envs.unwrapped.time
+    with pytest.raises(ShieldBypassError, match="changes actions"):
+        envs.step(np.full((2, 3), 0.5))
+    np.testing.assert_array_equal(envs.unwrapped.state_flat, before[0])
+    np.testing.assert_array_equal(envs.unwrapped.time, before[1])
+    # Zero actions are their own negation: the same wrapper then changes nothing and passes.
+    envs.step(np.zeros((2, 3)))
+
+
+def test_every_sub_env_applies_its_safe_input_bit_for_bit_also_where_its_episode_ends():
     # With SAME_STEP every sub-env of this scenario ends at the same step (the horizon) and
-    # reports its applied input in final_info only: the shield checks it there.
+    # reports its applied input in final_info only: it is the shield's answer there too.
     envs = gym.make_vec(
         "geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="paper-static",
         autoreset_mode=AutoresetMode.SAME_STEP,
     )  # fmt: skip
-    envs = VectorCBFShield(_LyingAtEpisodeEnds(envs))
+    envs = VectorCBFShield(envs)
     envs.reset(seed=0)
-    for _ in range(999):
-        _, _, _, truncated, _ = envs.step(np.zeros((2, 3)))
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, 2, 3))
+    for k in range(999):
+        _, _, _, truncated, info = envs.step(actions[k])
         assert not truncated.any()
-    with pytest.raises(ShieldBypassError, match="the env applied"):
-        envs.step(np.zeros((2, 3)))
+        np.testing.assert_array_equal(info["u"], info["shield"]["u_safe"])
+    assert envs.total_interventions > 0  # the answers differ from the proposals at some steps
+    _, _, _, truncated, info = envs.step(actions[999])
+    assert truncated.all() and "u" not in info
+    np.testing.assert_array_equal(info["final_info"]["u"], info["shield"]["u_safe"])
 
 
 def test_bad_input_is_rejected_and_changes_nothing():
@@ -189,7 +202,7 @@ def test_bad_input_is_rejected_and_changes_nothing():
     envs.step(np.full((3, 3), 0.3))
     before = envs.unwrapped.state_flat, envs.unwrapped.time
     for actions in (np.zeros((2, 3)), np.full((3, 3), np.nan), np.full((3, 3), np.inf)):
-        with pytest.raises(ValueError, match="proposed actions"):
+        with pytest.raises(ValueError, match="actions"):
             envs.step(actions)
     np.testing.assert_array_equal(envs.unwrapped.state_flat, before[0])
     np.testing.assert_array_equal(envs.unwrapped.time, before[1])

@@ -48,6 +48,7 @@ from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
     "BACKENDS",
+    "INTERVENTION_TOLERANCE",
     "FilterBatch",
     "FilterInputs",
     "FilterOutputs",
@@ -56,9 +57,14 @@ __all__ = [
     "SafetyFilter",
     "ShieldArrays",
     "shield_kernel",
+    "shielded_step",
 ]
 
 BACKENDS = ("active-set", "cvxpy")
+
+#: A correction |u − u_p| below this fraction of the largest input bound is rounding, not an
+#: intervention.
+INTERVENTION_TOLERANCE = 1e-12
 
 # Entries of the settings array the kernel reads.
 _GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
@@ -108,6 +114,7 @@ class FilterOutputs(NamedTuple):
     residual: np.ndarray  #: (N,) KKT residual
     iterations: np.ndarray  #: (N,) int
     correction: np.ndarray  #: (N,) |u − u_p|
+    intervened: np.ndarray  #: (N,) bool: the correction is more than rounding
 
 
 class ShieldArrays(NamedTuple):
@@ -121,105 +128,151 @@ class ShieldArrays(NamedTuple):
 
 
 @jit
+def _rows(system, arrays, i, need_reference):
+    """The QP data of state i (:class:`ShieldArrays`): the CBF rows of its K region slots
+    (inactive slots are absent), the energy row (``use_energy``), and, with ``need_reference``,
+    the reference's CLF row, V and u_ff (NaN otherwise)."""
+    settings, inputs, outputs = arrays.settings, arrays.inputs, arrays.outputs
+    p, values = settings.p, settings.values
+    x, t, regions = inputs.X[i], inputs.times[i], inputs.regions
+    cbf_a, cbf_b, present, h = outputs.cbf_a, outputs.cbf_b, outputs.present, outputs.h
+    m = outputs.u.shape[1]
+    k = regions.shape[1]
+    scratch = arrays.scratch
+    out, work, value, rate, accel = scratch.errors, scratch.work, scratch.value, scratch.rate, scratch.accel
+    gamma, mu, kappa, margin = values[_GAMMA], values[_MU], values[_KAPPA], values[_MARGIN]
+    for slot in range(k):
+        region = regions[i, slot]
+        if region[kernels.REGION_ACTIVE] == 0.0:
+            present[i, slot] = False
+            h[i, slot] = np.inf
+            cbf_b[i, slot] = 0.0
+            cbf_a[i, slot] = 0.0
+            continue
+        row = cbf_a[i, slot]
+        _, _, h_i, phi1 = barrier_row(system, x, p, region, t, gamma, margin, out, work, row, value, rate, accel)
+        present[i, slot] = True
+        h[i, slot] = h_i
+        cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i
+    present[i, k] = settings.use_energy
+    if settings.use_energy:
+        # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
+        E, free = energy_row(system, x, p, settings.energy_metric, out, work, cbf_a[i, k], value, rate)
+        for j in range(m):
+            cbf_a[i, k, j] = -cbf_a[i, k, j]
+        cbf_b[i, k] = values[_E_RATE] * (values[_E_MAX] - E) - free
+    else:
+        cbf_a[i, k] = 0.0
+        cbf_b[i, k] = 0.0
+    V, feedforward, clf_a, clf_b = outputs.V, outputs.feedforward, outputs.clf_a, outputs.clf_b
+    if need_reference:
+        V[i], psi1 = lyapunov_row(
+            system,
+            x,
+            p,
+            settings.metric,
+            inputs.references[i],
+            t,
+            values[_A_PSI],
+            values[_A_C],
+            out,
+            work,
+            clf_a[i],
+            feedforward[i],
+            value,
+            rate,
+            accel,
+        )
+        clf_b[i] = psi1 + values[_ETA] * V[i]
+    else:
+        V[i] = np.nan
+        feedforward[i] = np.nan
+        clf_a[i] = 0.0
+        clf_b[i] = 0.0
+
+
+@jit
+def _solve(arrays, i):
+    """The QP of state i from its data and the proposal ``u_p[i]`` (``qp.exact.solve_instance``),
+    its distance |u − u_p| from the proposal and whether that is an intervention (more than
+    ``INTERVENTION_TOLERANCE`` times the largest input bound)."""
+    settings, outputs, limit = arrays.settings, arrays.outputs, arrays.inputs.limit
+    u, u_p = outputs.u, outputs.u_p
+    outputs.status[i], outputs.slack[i], outputs.residual[i], outputs.iterations[i] = solve_instance(
+        u_p[i],
+        outputs.cbf_a[i],
+        outputs.cbf_b[i],
+        outputs.present[i],
+        limit[i],
+        settings.use_clf,
+        outputs.clf_a[i],
+        outputs.clf_b[i],
+        settings.T,
+        settings.identity,
+        settings.values[_LAMBDA],
+        u[i],
+        outputs.active[i],
+    )
+    squared = 0.0
+    largest = 0.0
+    for j in range(u.shape[1]):
+        squared += (u[i, j] - u_p[i, j]) ** 2
+        largest = max(largest, limit[i, j])
+    outputs.correction[i] = math.sqrt(squared)
+    outputs.intervened[i] = outputs.correction[i] > INTERVENTION_TOLERANCE * largest
+
+
+@jit
 def shield_kernel(system, arrays):
-    """For every state i: the CBF rows of its K region slots (inactive slots are absent), the
-    energy row (``use_energy``), the reference's CLF row and u_ff when needed (``use_clf``, or no
-    proposal: ``proposed[i]`` False proposes u_ff), then the QP by ``qp.exact.solve_instance``.
+    """For every state i: the QP data (:func:`_rows`; the CLF row and u_ff when needed:
+    ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
+    (:func:`_solve`).
 
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
     :class:`ShieldArrays`, packed."""
-    settings, inputs, outputs = arrays.settings, arrays.inputs, arrays.outputs
-    X, regions, references, times = inputs.X, inputs.regions, inputs.references, inputs.times
-    u_proposed, proposed, limit = inputs.u_proposed, inputs.proposed, inputs.limit
-    p, metric, energy_metric = settings.p, settings.metric, settings.energy_metric
-    use_clf, use_energy = settings.use_clf, settings.use_energy
-    T, identity = settings.T, settings.identity
-    values = settings.values
-    cbf_a, cbf_b, present = outputs.cbf_a, outputs.cbf_b, outputs.present
-    clf_a, clf_b, h, V, feedforward = outputs.clf_a, outputs.clf_b, outputs.h, outputs.V, outputs.feedforward
-    u_p, u, active, status, slack = outputs.u_p, outputs.u, outputs.active, outputs.status, outputs.slack
-    residual, iterations, correction = outputs.residual, outputs.iterations, outputs.correction
-    n = X.shape[0]
-    m = u.shape[1]
-    k = regions.shape[1]
-    scratch = arrays.scratch
-    out, work, value, rate, accel = scratch.errors, scratch.work, scratch.value, scratch.rate, scratch.accel
-    gamma, mu, kappa, margin = values[_GAMMA], values[_MU], values[_KAPPA], values[_MARGIN]
-    for i in range(n):
-        x = X[i]
-        t = times[i]
-        for slot in range(k):
-            region = regions[i, slot]
-            if region[kernels.REGION_ACTIVE] == 0.0:
-                present[i, slot] = False
-                h[i, slot] = np.inf
-                cbf_b[i, slot] = 0.0
-                cbf_a[i, slot] = 0.0
-                continue
-            row = cbf_a[i, slot]
-            _, _, h_i, phi1 = barrier_row(system, x, p, region, t, gamma, margin, out, work, row, value, rate, accel)
-            present[i, slot] = True
-            h[i, slot] = h_i
-            cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i
-        present[i, k] = use_energy
-        if use_energy:
-            # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
-            E, free = energy_row(system, x, p, energy_metric, out, work, cbf_a[i, k], value, rate)
+    inputs, outputs = arrays.inputs, arrays.outputs
+    use_clf = arrays.settings.use_clf
+    for i in range(inputs.X.shape[0]):
+        proposed = inputs.proposed[i]
+        _rows(system, arrays, i, use_clf or not proposed)
+        kernels.copy_into(inputs.u_proposed[i] if proposed else outputs.feedforward[i], outputs.u_p[i])
+        _solve(arrays, i)
+
+
+@jit
+def shielded_step(system, arrays, env, period, minimum, observe, solve):
+    """The shielded step of N envs in one call: the QP of every env at its state (``arrays``,
+    :class:`ShieldArrays`, whose state, region, reference, time and bound inputs are the env's
+    own arrays) for the proposal ``env.A[i] · limit[i]`` (with ``solve``; without, the answers
+    already in ``arrays``), the answer held as the env's input U[i] (its action A[i] = U[i] / ū
+    for the reward), then ``kernels.step`` of the envs (with ``observe``) or ``kernels.advance``.
+
+    Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
+    inputs, outputs = arrays.inputs, arrays.outputs
+    limit, u, u_p = inputs.limit, outputs.u, outputs.u_p
+    use_clf = arrays.settings.use_clf
+    n, m = u.shape
+    if solve:
+        for i in range(n):
+            _rows(system, arrays, i, use_clf)
             for j in range(m):
-                cbf_a[i, k, j] = -cbf_a[i, k, j]
-            cbf_b[i, k] = values[_E_RATE] * (values[_E_MAX] - E) - free
-        else:
-            cbf_a[i, k] = 0.0
-            cbf_b[i, k] = 0.0
-        if use_clf or not proposed[i]:
-            V[i], psi1 = lyapunov_row(
-                system,
-                x,
-                p,
-                metric,
-                references[i],
-                t,
-                values[_A_PSI],
-                values[_A_C],
-                out,
-                work,
-                clf_a[i],
-                feedforward[i],
-                value,
-                rate,
-                accel,
-            )
-            clf_b[i] = psi1 + values[_ETA] * V[i]
-        else:
-            V[i] = np.nan
-            feedforward[i] = np.nan
-            clf_a[i] = 0.0
-            clf_b[i] = 0.0
-        if proposed[i]:
-            kernels.copy_into(u_proposed[i], u_p[i])
-        else:
-            kernels.copy_into(feedforward[i], u_p[i])
-        status[i], slack[i], residual[i], iterations[i] = solve_instance(
-            u_p[i],
-            cbf_a[i],
-            cbf_b[i],
-            present[i],
-            limit[i],
-            use_clf,
-            clf_a[i],
-            clf_b[i],
-            T,
-            identity,
-            values[_LAMBDA],
-            u[i],
-            active[i],
-        )
-        squared = 0.0
+                u_p[i, j] = env.A[i, j] * limit[i, j]
+            _solve(arrays, i)
+        for i in range(n):
+            if outputs.status[i] < 0:
+                return False
+    for i in range(n):
         for j in range(m):
-            squared += (u[i, j] - u_p[i, j]) ** 2
-        correction[i] = math.sqrt(squared)
+            env.U[i, j] = u[i, j]
+            # u is within the bounds up to rounding; the clip keeps the action in the box exactly.
+            env.A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)
+    if observe:
+        kernels.step(system, env, period, minimum)
+    else:
+        kernels.advance(system, env, period, minimum)
+    return True
 
 
 class FilterBatch:
@@ -263,18 +316,21 @@ class FilterBatch:
         self.residual = np.zeros(n)
         self.iterations = np.zeros(n, dtype=np.int64)
         self.correction = np.zeros(n)
+        self.intervened = np.zeros(n, dtype=np.bool_)
         self.scratch = kernels.scratch(system.state_size, system.velocity_dim, m)
-        self.call = None  # the compiled shield kernel bound to these arrays (SafetyFilter.run)
-        self.call_filter = None
+        # The arrays packed for the kernels, the compiled kernels bound to them (SafetyFilter.run,
+        # SafetyFilter.step_envs) and the filter they were bound for.
+        self.arrays = self.call = self.step_call = self.call_filter = None
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "call": None, "call_filter": None}  # native entry points do not pickle
+        # Native entry points do not pickle.
+        return {**self.__dict__, "arrays": None, "call": None, "step_call": None, "call_filter": None}
 
     def replace(self, **inputs: np.ndarray) -> None:
         """Replace input arrays by others of the same type and shape (e.g. ``X=``, ``regions=``)."""
         for name, array in inputs.items():
             setattr(self, name, array)
-        self.call = None
+        self.call = self.step_call = None
 
     def problem(self, i: int, H, slack_weight: float, use_clf: bool) -> qp.QPProblem:
         """The QP instance of state i of the last call (its present rows only)."""
@@ -426,6 +482,33 @@ class SafetyFilter:
             self._after_kernel(batch)
         return elapsed
 
+    def step_envs(self, batch: FilterBatch, envs, period: float, minimum: int, observe: bool) -> float:
+        """One shielded step of N envs whose arrays are the inputs of ``batch`` (state, regions,
+        reference, time and bounds): the QP of every env for its action as the proposal, the
+        answers held as the envs' inputs, and ``kernels.step`` (``observe``) or
+        ``kernels.advance`` of the envs, in one compiled call (:func:`shielded_step`); returns
+        its seconds.  ``envs``: the envs' compiled step (``envs/base.py``'s ``EnvKernels``: its
+        packed ``arrays`` and its actions ``A``).
+
+        Raises ValueError, before any env moves, for data with no answer.  The cvxpy backend and
+        the problem hooks see every QP before the envs move, as in :meth:`run`."""
+        call, env = batch.step_call, envs.arrays
+        if call is None or batch.call_filter is not self:
+            self._bind(batch)
+            call = batch.step_call = functools.partial(
+                self.system.bound(shielded_step, batch.arrays, env, float(period), int(minimum), True, True),
+                batch.arrays,
+            )
+        start = time.perf_counter()
+        if self.backend == "cvxpy" or qp.problem_hooks:
+            np.multiply(batch.limit, envs.A, out=batch.u_proposed)
+            batch.proposed[:] = True
+            self.run(batch)
+            call(env, period, minimum, observe, False)
+        elif not call(env, period, minimum, observe, True):
+            self._after_kernel(batch)  # raises: some QP had no answer, and no env moved
+        return time.perf_counter() - start
+
     def _bind(self, batch: FilterBatch):
         """The compiled shield kernel with every argument fixed to ``batch``'s arrays and this
         filter's settings (kept on the batch until its arrays are replaced: ``FilterBatch.replace``)."""
@@ -441,11 +524,12 @@ class SafetyFilter:
             identity,
         )
         # The kernel only reads its inputs: as read-only views they have one type whether they
-        # are the batch's own arrays (the single shield) or the vector env's read-only rows.
+        # are the batch's own arrays (a controller's) or an env's (a shield's).
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
-        arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
+        batch.arrays = arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
         batch.call = functools.partial(self.system.bound(shield_kernel, arrays), arrays)
+        batch.step_call = None
         batch.call_filter = self
         return batch.call
 

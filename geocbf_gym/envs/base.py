@@ -131,8 +131,13 @@ class EnvKernels:
     kernels read and write: the single env holds one of N = 1, the vector env one of N.
 
     Row i of every array is env i: ``X`` (N, state_size) the flat states, ``regions``
-    (N, K, REGION_ROW), ``references`` (N, CURVE_ROW), ``steps`` (N,) the control periods taken,
-    ``horizon`` (N,), and the outputs of the last call."""
+    (N, K, REGION_ROW), ``references`` (N, CURVE_ROW), ``limit`` (N, m) the input bounds,
+    ``steps`` (N,) the control periods taken, ``horizon`` (N,), ``times`` (N,) the times last
+    observed (the current ones between steps), and the outputs of the last call.
+
+    ``driver`` is None, or, for the duration of a shield's step, the shield's core
+    (``shields/core.py``): the env's step then hands its actions to ``driver.step_envs``, which
+    solves the QPs and advances the envs with their answers in one compiled call."""
 
     def __init__(self, system: ManifoldSystem, n: int, slots: int, observation_size: int) -> None:
         self.system = system
@@ -142,6 +147,7 @@ class EnvKernels:
         self.A = np.zeros((n, m))
         self.regions = np.zeros((n, slots, kernels.REGION_ROW))
         self.references = np.zeros((n, kernels.CURVE_ROW))
+        self.limit = np.ones((n, m))
         self.steps = np.zeros(n, dtype=np.int64)
         self.horizon = np.ones(n)
         self.stepping = np.ones(n, dtype=np.bool_)
@@ -153,6 +159,7 @@ class EnvKernels:
         self.reward = np.zeros(n)
         self.times = np.zeros(n)
         self.scratch = kernels.scratch(nx, system.velocity_dim, m)
+        self.driver = None
         self._bundle()
 
     def _bundle(self) -> None:
@@ -169,7 +176,8 @@ class EnvKernels:
 
     def __getstate__(self) -> dict:
         # Native entry points do not pickle, and views would come back as copies: both are made again.
-        return {k: v for k, v in self.__dict__.items() if k not in ("arrays", "_calls")}
+        # A driver is set only during a shield's step.
+        return {k: v for k, v in self.__dict__.items() if k not in ("arrays", "_calls", "driver")} | {"driver": None}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -200,6 +208,7 @@ class EnvKernels:
         self.X[i] = self.system.flatten_state(q, v)
         self.steps[i] = 0
         self.horizon[i] = scenario.horizon
+        self.limit[i] = scenario.action_limit
         self.regions[i] = region_rows(scenario.regions, self.regions.shape[1])
         self.references[i] = scenario.reference.row
 
@@ -329,6 +338,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return int(self._core.steps[0]) * self.control_period
 
     @property
+    def kernels(self) -> EnvKernels:
+        """The env's compiled step and its arrays (a batch of one), which a shield drives
+        (``shields/core.py``)."""
+        return self._core
+
+    @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the current configuration and velocity ``(q, v)``."""
         self._require_reset()
@@ -452,14 +467,18 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._episode_over:
             raise ResetNeeded(f"the episode ended (terminated or truncated) at t = {self.time:g} s; call reset()")
         a = self._validated_action(action)
-        u = self.scenario.action_limit * a
         core = self._core
         core.A[0] = a
-        core.U[0] = u
         # One kernel integrates the period (enough RK4 substeps that none turns the body by more
         # than MAX_TURN_PER_SUBSTEP, the constraints checked after each), observes and rewards.
-        # It writes the state only if the whole period succeeded.
-        core.step(self.control_period, self.substeps)
+        # It writes the state only if the whole period succeeded.  Under a shield's step, the
+        # shield's kernel first replaces the action by the QP's answer (class EnvKernels).
+        if core.driver is None:
+            core.U[0] = self.scenario.action_limit * a
+            core.step(self.control_period, self.substeps)
+        else:
+            core.driver.step_envs(core, action, self.control_period, self.substeps, True)
+        u = core.U[0].copy()
         status = int(core.status[0])
         if status != kernels.STEP_OK:
             if status == kernels.STEP_TOO_FAST:  # the same rule in Python raises, naming the speed

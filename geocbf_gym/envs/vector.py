@@ -110,8 +110,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
         self._core = EnvKernels(self.system, n, self._slots, self.single_observation_space.shape[0])
         self._episode_steps = np.ones(n, dtype=np.int64)
-        # One bound per sub-env, or per sub-env and input where the family bounds each input.
-        self._limit = np.ones((n, *np.shape(template.scenario_action_limit)))
+        # The family bounds every input alike (one number) or each input (the free flyer).
+        self._limit_per_input = np.ndim(template.scenario_action_limit) > 0
         self._active = np.zeros((n, self._slots), dtype=bool)
         self._scenarios: list[Scenario | None] = [None] * n
         self._rngs: list[np.random.Generator | None] = [None] * n
@@ -156,6 +156,11 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         return kernels.read_only(self._core.references)
 
     @property
+    def kernels(self) -> EnvKernels:
+        """The sub-envs' compiled step and its arrays, which a shield drives (``shields/core.py``)."""
+        return self._core
+
+    @property
     def autoreset_pending(self) -> np.ndarray:
         """Sub-envs (N,) whose episode ended at the last step; with NEXT_STEP the next step()
         resets them and ignores their actions."""
@@ -170,7 +175,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
     def action_limit(self) -> np.ndarray:
         """Physical input per unit action of every sub-env: (N,), or (N, m) for a family with one
         bound per input (the free-flyer's force and torque)."""
-        return self._limit.copy()
+        limit = self._core.limit
+        return limit.copy() if self._limit_per_input else limit[:, 0].copy()
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -230,8 +236,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             )
         stepping = ~resetting
         all_stepping = not resetting.any()
-        u = (self._limit[:, None] if self._limit.ndim == 1 else self._limit) * a
-        g_min = self._integrate(u, a, stepping)
+        g_min = self._integrate(actions, a, stepping)
+        u = self._core.U.copy()  # the inputs applied (a shield's answers under its step)
         violation = np.min(g_min, axis=1) < 0.0
         for i in np.flatnonzero(resetting):
             self._reset_one(int(i), None, None)
@@ -324,22 +330,26 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
         self._core.load(i, scenario, q, v)
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
-        self._limit[i] = scenario.action_limit
         self._active[i] = [slot < len(scenario.regions) for slot in range(self._slots)]
         self._scenarios[i] = scenario
 
-    def _integrate(self, u: np.ndarray, a: np.ndarray, stepping: np.ndarray) -> np.ndarray:
-        """One control period for every stepping sub-env (the single env's kernel); returns
-        g_min (N, K) over its substeps.
+    def _integrate(self, actions, a: np.ndarray, stepping: np.ndarray) -> np.ndarray:
+        """One control period for every stepping sub-env (the single env's kernel) under its
+        action a[i] (``actions`` as the caller gave them, validated and clipped); returns g_min
+        (N, K) over its substeps.  Under a shield's step the shield's kernel holds the QP's
+        answers instead (``envs/base.py``'s ``EnvKernels``).
 
         Raises :class:`IntegrationError` naming the stepping sub-envs that cannot be integrated;
         then no sub-env changes (the rows of sub-envs about to be reset are not stepped)."""
         core = self._core
         before = core.X.copy()
-        core.U[:] = u
         core.A[:] = a
         core.stepping[:] = stepping
-        core.advance(self.control_period, self.substeps)
+        if core.driver is None:
+            np.multiply(core.limit, a, out=core.U)
+            core.advance(self.control_period, self.substeps)
+        else:
+            core.driver.step_envs(core, actions, self.control_period, self.substeps, False)
         failed = np.flatnonzero(stepping & (core.status != kernels.STEP_OK))
         if len(failed):
             core.X[:] = before
@@ -347,7 +357,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             if np.any(core.status[failed] == kernels.STEP_TOO_FAST):
                 fast = failed[core.status[failed] == kernels.STEP_TOO_FAST]
                 try:
-                    self.system.substeps_for(core.X[fast], u[fast], self.control_period, self.substeps)
+                    self.system.substeps_for(core.X[fast], core.U[fast], self.control_period, self.substeps)
                 except IntegrationError as exc:
                     raise IntegrationError(f"sub-envs {bad}: {exc}", bad) from None
             raise IntegrationError(

@@ -27,14 +27,18 @@ covers it.  So the shield **refuses control periods above** ``MAX_CONTROL_PERIOD
 construction, naming the limit, rather than accept a period at which its guarantee is not
 measured to hold (results/shield/ has the table for 5–100 ms).
 
-**It checks that the env applied its input.**  A wrapper between the shield and the env that
-changes actions (``TransformAction``, ``RescaleAction``, ``ClipAction``: any
-``gymnasium.ActionWrapper``) would silently defeat it, so such wrappers are refused at
-construction, and after every step the shield compares ``info["u"]`` (the input the env
-applied) with its ``u_safe`` and raises :class:`ShieldBypassError` if they differ.  Wrappers that
-leave actions alone may sit under it: gymnasium's ``TimeLimit``, ``OrderEnforcing``,
-``PassiveEnvChecker``, ``RecordEpisodeStatistics``, observation and reward wrappers, SB3's
-``Monitor``.
+**The env applies the shield's input by construction.**  A shielded step is one compiled call:
+the shield's step passes the action down the wrappers under it as any step does, and the env,
+driven by the shield for the duration of that step, solves the QP at its state and integrates
+the period under the answer in one kernel (``shields/core.py``).  The action is validated and
+clipped once, by the env, and the answer is held exactly (no rescaling round trip), so
+``info["u"]`` is ``u_safe`` bit for bit.  A wrapper between the shield and the env that changes
+actions (``TransformAction``, ``RescaleAction``, ``ClipAction``: any ``gymnasium.ActionWrapper``)
+would make the report describe another proposal, so such wrappers are refused at construction,
+and a wrapper that changes the action otherwise, or does not pass the step on to the env, raises
+:class:`ShieldBypassError` at its first step, before the env moves.  Wrappers that leave actions
+alone may sit under it: gymnasium's ``TimeLimit``, ``OrderEnforcing``, ``PassiveEnvChecker``,
+``RecordEpisodeStatistics``, observation and reward wrappers, SB3's ``Monitor``.
 
 **Infeasibility.**  If the input bounds cannot satisfy every CBF row, the QP's least-violation
 rule picks the action (``control/qp.py``), ``info["shield"]["feasible"]`` is False and the
@@ -45,7 +49,8 @@ counter ``infeasible`` grows; the proposed action is never passed through silent
 (labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
 sample, one per region slot as ``info["g"]``) and ``kkt_residual``.  The report is a function of
 the state and the action alone (gymnasium's and SB3's ``check_env`` compare infos of identical
-steps): wall-clock time is kept on the wrapper instead, in ``total_solve_seconds``.
+steps): wall-clock time is kept on the wrapper instead, in ``total_solve_seconds`` (the shield's
+compiled calls: in a step, the QP with the env's integration under its answer).
 Gymnasium's SyncVectorEnv batches these reports too (``wrappers=[CBFShield]``).
 """
 
@@ -62,17 +67,15 @@ from geocbf_gym.shields.core import (
     MAX_CONTROL_PERIOD,
     ShieldBypassError,
     ShieldCore,
-    check_applied_input,
     report_row,
     require_no_action_wrappers,
     require_supported_period,
     require_unit_box,
 )
-from geocbf_gym.systems.regions import region_rows
 
 __all__ = ["DEFAULT_LINEAR_RATE", "MAX_CONTROL_PERIOD", "CBFShield", "ShieldBypassError"]
 
-_MODEL_ATTRIBUTES = ("system", "scenario", "scenario_gains", "state", "time", "action_limit")
+_MODEL_ATTRIBUTES = ("system", "scenario", "scenario_gains", "state", "time", "action_limit", "kernels")
 
 
 class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -139,12 +142,16 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require_no_action_wrappers(env, "CBFShield")
         require_unit_box(env.action_space, "CBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "CBFShield", self.max_control_period)
-        slots = getattr(model, "max_regions", None) or len(model.scenario.regions)
         self._core = ShieldCore(
-            model.system, model.scenario_gains, 1, slots, use_clf=use_clf, backend=backend, options=options
+            model.system,
+            model.scenario_gains,
+            model.kernels,
+            use_clf=use_clf,
+            backend=backend,
+            options=options,
+            name="CBFShield",
         )
         self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit
-        self._scenario = None  # the scenario whose regions the batch holds
         self._ready = False  # a reset of this wrapper must come first
 
     # The counters, from the shared core (``shields/core.py``).
@@ -164,42 +171,32 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     )
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset the env, load the new scenario's regions into the shield and restart its episode counts."""
+        """Reset the env, take the new scenario's gains and restart the shield's episode counts
+        (the regions, the reference and the bounds are the env's own arrays)."""
         obs, info = self.env.reset(seed=seed, options=options)
-        scenario = self.env.unwrapped.scenario
-        core = self._core
-        if core.use_gains(scenario.gains) or scenario is not self._scenario:
-            core.batch.regions[0] = region_rows(scenario.regions, core.slots)
-            core.batch.references[0] = scenario.reference.row
-            self._scenario = scenario
-        core.start_episodes(0)
+        self._core.use_gains(self.env.unwrapped.scenario.gains)
+        self._core.start_episodes(0)
         self._ready = True
         return obs, info
 
     def shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
-        """The safe action for ``action`` at the env's current state, and the shield's report."""
-        safe_action, report = self._shield(action)
-        return safe_action, report_row(report, 0)
-
-    def _shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
-        """:meth:`shield` with the core's live batched report (a batch of one, ``shields/core.py``)."""
-        if not self._ready:
-            raise gym.error.ResetNeeded("call reset() before step()")
+        """The safe action for ``action`` at the env's current state, and the shield's report,
+        without stepping (the step solves the same QP: ``step`` applies this action)."""
+        self._require_reset()
         a = validated_action_array(action, self.env.action_space.shape, "proposed action")
-        model = self.env.unwrapped
-        batch = self._core.batch
-        batch.X[0] = model.state_flat if hasattr(model, "state_flat") else model.system.flatten_state(*model.state)
-        batch.times[0] = model.time
-        a = np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's Python wrapper costs more than the work
-        safe_actions = self._core.solve(a[None], np.array([model.action_limit]))
-        return safe_actions[0], self._core.live_report()
+        safe_actions = self._core.solve(np.minimum(np.maximum(a, -1.0), 1.0)[None])
+        return safe_actions[0], report_row(self._core.live_report(), 0)
 
     def step(self, action):
-        """Shield ``action`` and step the env with the safe one; ``info["shield"]`` holds the report."""
-        safe_action, live = self._shield(action)
-        report = report_row(live, 0)
-        obs, reward, terminated, truncated, info = self.env.step(safe_action)
-        check_applied_input(info.get("u"), report["u_safe"], self.env.unwrapped.action_limit, "CBFShield")
+        """Step the env with the safe action for ``action`` (the module docstring: one compiled
+        call solves the QP and integrates); ``info["shield"]`` holds the report."""
+        self._require_reset()
+        obs, reward, terminated, truncated, info = self._core.drive(self.env.step, action)
+        report = report_row(self._core.live_report(), 0)
         info["shield"] = report
-        self._core.count(live)
+        self._core.count_one(report)
         return obs, reward, terminated, truncated, info
+
+    def _require_reset(self) -> None:
+        if not self._ready:
+            raise gym.error.ResetNeeded("call reset() before step()")

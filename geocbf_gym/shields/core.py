@@ -1,8 +1,18 @@
-"""What the single and the vector shield share: the filter, its batch, the report and the counters.
+"""What the single and the vector shield share: the filter, its batch, the step, the report and the counters.
 
-:class:`CBFShield` is a :class:`ShieldCore` of one env and :class:`VectorCBFShield` one of N;
-both fill the batch's inputs from their env, call :meth:`ShieldCore.solve` and count with
-:meth:`ShieldCore.count`.  The report is built once, batched (:meth:`ShieldCore.live_report`;
+:class:`CBFShield` is a :class:`ShieldCore` of one env and :class:`VectorCBFShield` one of N.
+The batch's inputs (states, regions, references, times, input bounds) *are* the env's compiled
+arrays (``envs/base.py``'s ``EnvKernels``), so nothing is copied into it.  A shield's step is
+one compiled call (:meth:`ShieldCore.step_envs`, ``control/safety_filter.py``'s
+``shielded_step``): for the duration of the shield's step the core is the env's ``driver``, the
+env validates and clips the action as it always does, then hands it to the core, whose kernel
+solves the QP at the env's state and advances the env with its answer.  So the env applies the
+shield's input by construction: there is no second validation, no unit round trip and no check
+of ``info["u"]`` afterwards.  What the shield still checks is that the action the env received is
+the one it was given (a wrapper under it that changes actions would make the report describe
+another proposal), and that the env's step ran through it at all.
+
+Both count with :meth:`ShieldCore.count`.  The report is built once, batched (:meth:`ShieldCore.live_report`;
 ``info["shield"]`` of the vector shield); :func:`report_row` gives env i's part of it in the
 single shield's form (Python scalars, ``active`` as the labels of the active rows), which is
 what the single shield reports and what the SB3 adapter splits a vector step into
@@ -32,7 +42,6 @@ __all__ = [
     "MAX_CONTROL_PERIOD",
     "ShieldBypassError",
     "ShieldCore",
-    "check_applied_input",
     "filter_overrides",
     "report_row",
     "require_no_action_wrappers",
@@ -45,18 +54,12 @@ DEFAULT_LINEAR_RATE = 20.0
 # Longest control period (s) at which the defaults are measured to keep every episode safe
 # (``shields/cbf_shield.py``); the shields refuse longer ones.
 MAX_CONTROL_PERIOD = 0.02
-# Relative agreement of the applied input info["u"] with u_safe: the env rescales the action
-# (u_safe / ū) · ū, which costs a few ulps.
-_APPLIED_INPUT_RTOL = 1e-9
 
 
 class ShieldBypassError(RuntimeError):
-    """The env applied an input other than the shield's safe one (a wrapper under the shield
-    changed the action); the shield cannot vouch for the state any more."""
-
-
-# A correction below this fraction of the input bound is rounding, not an intervention.
-_INTERVENTION_TOLERANCE = 1e-12
+    """The env's step did not go through the shield as given: a wrapper under the shield changed
+    the proposed action, or did not pass the step on to the env; the shield's report would not
+    describe what the env did."""
 
 
 def filter_overrides(system, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
@@ -102,31 +105,6 @@ def require_no_action_wrappers(env, shield: str) -> None:
         env = env.env
 
 
-def check_applied_input(u_applied, u_safe, limit, shield: str, rows=None) -> None:
-    """ShieldBypassError unless the env applied ``u_safe`` (to rounding).  ``limit`` is the input
-    bound, one number or one per input (m,); for a batch (N,) or (N, m), and ``rows`` (N,) bool
-    selects the sub-envs that applied an input this step."""
-    if rows is not None and not np.any(rows):
-        return  # no sub-env applied an input in this step (all were being reset)
-    if u_applied is None:
-        raise ShieldBypassError(f"{shield} cannot check the applied input: the step's info has no 'u'")
-    if rows is None and isinstance(u_applied, np.ndarray) and u_applied.shape == np.shape(u_safe):
-        # One env: compare on floats (a third of the numpy version's cost, on every step).
-        tolerance = _APPLIED_INPUT_RTOL * float(np.max(limit))
-        if all(abs(x - y) <= tolerance for x, y in zip(u_applied.tolist(), u_safe.tolist())):
-            return
-    u_applied, u_safe, limit = np.asarray(u_applied, dtype=float), np.asarray(u_safe), np.asarray(limit, dtype=float)
-    tolerance = _APPLIED_INPUT_RTOL * (limit[:, None] if limit.ndim == 1 and rows is not None else limit)
-    differs = np.abs(u_applied - u_safe) > tolerance if u_applied.shape == u_safe.shape else np.True_
-    if rows is not None and u_applied.shape == u_safe.shape:
-        differs = differs & np.asarray(rows)[:, None]
-    if np.any(differs):
-        raise ShieldBypassError(
-            f"{shield}: the env applied u = {u_applied.tolist()} but the shield chose u_safe = {u_safe.tolist()}; a "
-            "wrapper between the shield and the env changes actions (only action-preserving wrappers may sit under it)"
-        )
-
-
 def require_unit_box(space, shield: str, inputs: int) -> None:
     """The geocbf envs' action space Box(-1, 1, (inputs,)), or a TypeError naming the shield."""
     unit_box = isinstance(space, spaces.Box) and space.shape == (inputs,)
@@ -135,25 +113,26 @@ def require_unit_box(space, shield: str, inputs: int) -> None:
 
 
 class ShieldCore:
-    """The filter of a shield for the scenario's gains, its batch of N states, and the counters.
+    """The filter of a shield for the scenario's gains, its batch over the env's N states, the
+    step it drives and the counters.
 
     Args:
         system: the env's system.
         gains: the gains of the env's scenarios (validated now, before any reset).
-        n: how many envs (1 for the single shield).
-        slots: region slots per env.
+        envs: the env's compiled step (``env.unwrapped.kernels``: N = 1 for the single shield).
         use_clf: add the soft CLF row.
         backend: the QP backend (``control.BACKENDS``).
         options: the shield's gain and sampled-data options (None: the default).
+        name: the shield's name, for its errors.
     """
 
-    def __init__(
-        self, system, gains, n: int, slots: int, *, use_clf: bool, backend: str, options: dict[str, Any]
-    ) -> None:
+    def __init__(self, system, gains, envs, *, use_clf: bool, backend: str, options: dict[str, Any], name: str) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.system = system
-        self.n, self.slots = n, slots
+        self.envs = envs
+        self.n, self.slots = envs.X.shape[0], envs.regions.shape[1]
+        self.name = name
         self.use_clf = validated_flag("use_clf", use_clf)
         self.overrides = filter_overrides(system, **options) | {"backend": backend}
         self.margin, self.energy_limit = self.overrides["margin"], self.overrides["energy_limit"]
@@ -161,43 +140,80 @@ class ShieldCore:
         self.use_gains(gains)
         self.total_steps = self.total_interventions = self.total_infeasible = 0
         self.total_solve_seconds = 0.0
-        self.episode_interventions = np.zeros(n, dtype=np.int64)
-        self.episode_infeasible = np.zeros(n, dtype=np.int64)
+        self.episode_interventions = np.zeros(self.n, dtype=np.int64)
+        self.episode_infeasible = np.zeros(self.n, dtype=np.int64)
+        self._proposal = None  # the action of the shield's step in progress (:meth:`drive`)
+        self._driven = 0  # steps the env ran through :meth:`step_envs`
 
     def use_gains(self, gains) -> bool:
-        """Solve with ``gains`` from now on; True if they differ from the last ones (a new filter
-        and a new batch, whose inputs the caller fills again)."""
+        """Solve with ``gains`` from now on; True if they differ from the last ones (a new filter,
+        and a new batch on the env's arrays)."""
         if gains == self.gains:
             return False
         failures = self.filter.backend_failures if self.gains is not None else 0
         self.filter = SafetyFilter(self.system, use_clf=self.use_clf, **(gain_options(gains) | self.overrides))
         self.filter.backend_failures = failures  # counted over the shield's life, warned about once
         self.batch = self.filter.batch(self.n, self.slots)
+        envs = self.envs
+        # The env's arrays themselves (read-only views only inside the kernels): never copied.
+        self.batch.replace(
+            X=envs.X, regions=envs.regions, references=envs.references, times=envs.times, limit=envs.limit
+        )
         # The report's labels: a read-only (N, rows) view of one row of names (module docstring).
         self.labels = np.broadcast_to(np.array(self.batch.labels), (self.n, len(self.batch.labels)))
         self.gains = gains
         return True
 
-    def solve(self, a: np.ndarray, limit: np.ndarray) -> np.ndarray:
-        """The safe actions (N, m) for the proposed actions ``a`` (N, m) in [−1, 1] with the input
-        bounds ``limit`` (N,) or, one per input, (N, m), at the states and times the caller filled
-        into :attr:`batch`; the rest of the answer stays in the batch for :meth:`live_report`."""
+    def solve(self, a: np.ndarray) -> np.ndarray:
+        """The safe actions (N, m) for the proposed actions ``a`` (N, m) in [−1, 1] at the env's
+        current states, without stepping; the rest of the answer stays in the batch for
+        :meth:`live_report`."""
         batch = self.batch
-        bounds = limit[:, None] if limit.ndim == 1 else limit
-        np.multiply(a, bounds, out=batch.u_proposed)
-        batch.limit[:] = bounds
+        np.multiply(a, batch.limit, out=batch.u_proposed)
         self.total_solve_seconds += self.filter.run(batch)
-        return np.minimum(np.maximum(batch.u / bounds, -1.0), 1.0)
+        return np.minimum(np.maximum(batch.u / batch.limit, -1.0), 1.0)
+
+    def drive(self, step, action):
+        """Run ``step(action)`` (the wrapped env's step, through the wrappers under the shield)
+        with this core as the env's driver (module docstring); its result.  ShieldBypassError if
+        the env's step did not run through :meth:`step_envs`."""
+        envs = self.envs
+        driven = self._driven
+        envs.driver, self._proposal = self, action
+        try:
+            result = step(action)
+        finally:
+            envs.driver = self._proposal = None
+        if self._driven == driven:
+            raise ShieldBypassError(
+                f"{self.name}: the env's step did not run through the shield (a wrapper under it returned without "
+                "stepping the env, or another shield sits under this one)"
+            )
+        return result
+
+    def step_envs(self, envs, action, period: float, minimum: int, observe: bool) -> None:
+        """The env's step under the shield (called by the env, ``envs/base.py``): the QPs for
+        its actions ``envs.A`` (``action`` clipped, as the env received it) and the step with
+        their answers, in one compiled call (``SafetyFilter.step_envs``)."""
+        proposal = self._proposal
+        if action is not proposal and not _same_values(action, proposal):
+            raise ShieldBypassError(
+                f"{self.name}: the env received the action {np.asarray(action).tolist()} but the shield was given "
+                f"{np.asarray(proposal).tolist()}; a wrapper between the shield and the env changes actions (only "
+                "action-preserving wrappers may sit under it)"
+            )
+        self.total_solve_seconds += self.filter.step_envs(self.batch, envs, period, minimum, observe)
+        self._driven += 1
 
     def live_report(self) -> dict[str, Any]:
-        """The report of the last :meth:`solve` (module docstring), batched, on the batch's own
-        arrays: valid until the next solve (``report_row`` copies what it takes; the vector
+        """The report of the last solve or step (module docstring), batched, on the batch's own
+        arrays: valid until the next one (``report_row`` copies what it takes; the vector
         shield copies it whole, :meth:`report`)."""
         batch = self.batch
         return {
-            "u_proposed": batch.u_proposed,
+            "u_proposed": batch.u_p,
             "u_safe": batch.u,
-            "intervened": batch.correction > _INTERVENTION_TOLERANCE * batch.limit.max(axis=1),
+            "intervened": batch.intervened,
             "correction": batch.correction,
             "slack": batch.slack,
             "feasible": batch.status == 1,
@@ -229,10 +245,29 @@ class ShieldCore:
         if shielded is not None:
             self.start_episodes(~shielded)
 
+    def count_one(self, row: dict[str, Any]) -> None:
+        """:meth:`count` for a single env's report row (``report_row``), on its Python scalars."""
+        self.total_steps += 1
+        if row["intervened"]:
+            self.total_interventions += 1
+            self.episode_interventions[0] += 1
+        if not row["feasible"]:
+            self.total_infeasible += 1
+            self.episode_infeasible[0] += 1
+
     def start_episodes(self, envs) -> None:
         """Envs ``envs`` (a mask or indices) start new episodes: their episode counts restart."""
         self.episode_interventions[envs] = 0
         self.episode_infeasible[envs] = 0
+
+
+def _same_values(action, proposal) -> bool:
+    """Whether ``action`` holds the numbers of ``proposal`` (another array of the same values,
+    e.g. a copy a wrapper made, is the same action)."""
+    try:
+        return np.array_equal(np.asarray(action, dtype=float), np.asarray(proposal, dtype=float))
+    except (TypeError, ValueError):
+        return False
 
 
 def report_row(report: dict[str, Any], i: int) -> dict[str, Any]:

@@ -3,10 +3,9 @@
 It is :class:`~geocbf_gym.shields.CBFShield` applied to every sub-env of a
 :class:`~geocbf_gym.envs.ManifoldSafetyVectorEnv`: the same rows (margin, linear class-K term,
 kinetic-energy cap, optional CLF row; see ``shields/cbf_shield.py`` for why they make the
-sampled-data hold safe), built by the same float code run on rows of N states, and the same QP
-solver: ``qp.solve_batch`` runs the single shield's compiled QP kernel for every sub-env
-(``control/qp/exact.py``; ``tests/test_vector_shield.py`` holds every sub-env's safe action within
-1e-9 of the single shield's).
+sampled-data hold safe), and the same step: one compiled call solves every sub-env's QP and advances the
+sub-envs under the answers (``shields/core.py``), the kernel the single shield runs on a batch of
+one (``tests/test_vector_shield.py`` holds sub-env i to the single shield with the same seed).
 
 ``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
@@ -16,8 +15,8 @@ region slots), ``active`` (N, rows) bool over the row names ``labels`` (N, rows)
 every row: like every entry of the info, batched by sub-env, so gymnasium's ``DictInfoToList``
 (and RLlib, which uses it) splits the info into one dict per sub-env.
 Wall-clock time is kept on the wrapper (``total_solve_seconds``), not in the report.  Like the
-single shield, it refuses control periods above ``MAX_CONTROL_PERIOD`` and checks after every
-step that each sub-env applied its ``u_safe`` (``ShieldBypassError`` otherwise).
+single shield, it refuses control periods above ``MAX_CONTROL_PERIOD``, and a wrapper under it
+that changes the actions raises ``ShieldBypassError`` before any sub-env moves.
 """
 
 from __future__ import annotations
@@ -32,7 +31,6 @@ from geocbf_gym.envs.base import validated_action_array
 from geocbf_gym.shields.core import (
     MAX_CONTROL_PERIOD,
     ShieldCore,
-    check_applied_input,
     require_no_action_wrappers,
     require_supported_period,
     require_unit_box,
@@ -47,8 +45,7 @@ _MODEL_ATTRIBUTES = (
     "state_flat",
     "time",
     "action_limit",
-    "region_rows",
-    "reference_rows",
+    "kernels",
 )
 
 
@@ -89,11 +86,11 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,
-            self.num_envs,
-            model.max_regions,
+            model.kernels,
             use_clf=use_clf,
             backend="active-set",
             options=options,
+            name="VectorCBFShield",
         )
         self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit
         self._ready = False  # a reset of this wrapper must come first
@@ -125,46 +122,28 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         return obs, info
 
     def shield(self, actions) -> tuple[np.ndarray, dict[str, Any]]:
-        """The safe actions (N, m) for the proposed ``actions`` at the current states, and the report."""
-        if not self._ready:
-            raise ResetNeeded("call reset() before step()")
+        """The safe actions (N, m) for the proposed ``actions`` at the current states, and the
+        report, without stepping."""
+        self._require_reset()
         a = validated_action_array(actions, (self.num_envs, *self.single_action_space.shape), "proposed actions")
-        model = self.env.unwrapped
-        self._core.batch.replace(  # the env's rows (read-only views), not copies
-            X=model.state_flat,
-            regions=model.region_rows,
-            references=model.reference_rows,
-            times=model.time,
-        )
-        safe_actions = self._core.solve(np.clip(a, -1.0, 1.0), model.action_limit)
+        safe_actions = self._core.solve(np.clip(a, -1.0, 1.0))
         return safe_actions, self._core.report()
 
     def step(self, actions):
-        """Shield ``actions`` (N, m) and step the vector env with the safe ones (module docstring)."""
-        safe_actions, report = self.shield(actions)
+        """Step the vector env with the safe actions for ``actions`` (N, m) (module docstring)."""
+        self._require_reset()
         shielded = ~self.env.unwrapped.autoreset_pending if _next_step(self.env) else np.ones(self.num_envs, dtype=bool)
-        obs, reward, terminated, truncated, info = self.env.step(safe_actions)
-        u, applied = _applied_inputs(info, shielded)
-        check_applied_input(u, report["u_safe"], self.env.unwrapped.action_limit, "VectorCBFShield", applied)
+        obs, reward, terminated, truncated, info = self._core.drive(self.env.step, actions)
+        report = self._core.report()
         info["shield"], info["_shield"] = report, shielded
         self._core.count(report, shielded)
         if not _next_step(self.env):  # SAME_STEP: the counts of an ended episode are in this step's report only
             self._core.start_episodes(terminated | truncated)
         return obs, reward, terminated, truncated, info
 
-
-def _applied_inputs(info: dict, shielded: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
-    """The inputs the shielded sub-envs applied in this step, and which of them report one:
-    ``info["u"]`` for the sub-envs that go on, and, with SAME_STEP autoreset, ``final_info["u"]``
-    for those whose episode ended in this step (they report the reset's keys only)."""
-    u = info.get("u")
-    reporting = np.asarray(info["_u"]) if u is not None else np.zeros_like(shielded)
-    final = info.get("final_info")
-    if final is not None and "u" in final:
-        ended = np.asarray(final["_u"])
-        u = final["u"] if u is None else np.where(ended[:, None], final["u"], u)
-        reporting = reporting | ended
-    return u, reporting & shielded
+    def _require_reset(self) -> None:
+        if not self._ready:
+            raise ResetNeeded("call reset() before step()")
 
 
 def _next_step(env) -> bool:
