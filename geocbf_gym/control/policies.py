@@ -2,7 +2,7 @@
 
 A policy is called as ``policy(env, obs=None) -> action``, the convention of every loop of the
 library (``train/rollout.py``): ``env`` is any object with the model that ``env.unwrapped`` of a
-geocbf env exposes (``system``, ``scenario``, ``state``, ``time``, ``action_limit``), the
+geocbf env exposes (``system``, ``scenario``, ``state``, ``state_flat``, ``time``, ``action_limit``), the
 observation is accepted and not needed (these policies read the model), and the action lies in
 [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
@@ -31,7 +31,7 @@ def _model(env):
 
 
 def _to_action(u: np.ndarray, limit) -> np.ndarray:
-    return np.clip(u / limit, -1.0, 1.0)
+    return np.minimum(np.maximum(u / limit, -1.0), 1.0)  # np.clip's Python wrapper costs more than the work
 
 
 def gain_options(gains) -> dict:
@@ -87,9 +87,11 @@ class _QPPolicy:
         if self._filter is None or self._scenario is not model.scenario:  # gains follow the scenario
             self._filter = filter_for(model, use_clf=self.use_clf, **self.filter_options)
             self._scenario = model.scenario
-        q, v = model.state
         regions = model.scenario.regions if self.with_barriers else ()
-        result = self._filter.solve(q, v, model.time, regions, model.scenario.reference, None, model.action_limit)
+        scenario = model.scenario
+        result = self._filter.solve_flat(
+            model.state_flat, model.time, regions, scenario.reference, None, model.action_limit
+        )
         self.last_result = result
         return _to_action(result.qp.u, model.action_limit)
 

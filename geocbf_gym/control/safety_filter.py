@@ -115,6 +115,7 @@ class FilterOutputs(NamedTuple):
     iterations: np.ndarray  #: (N,) int
     correction: np.ndarray  #: (N,) |u − u_p|
     intervened: np.ndarray  #: (N,) bool: the correction is more than rounding
+    feasible: np.ndarray  #: (N,) bool: status 1, the QP's answer (not the least-violation rule's)
 
 
 class ShieldArrays(NamedTuple):
@@ -220,6 +221,7 @@ def _solve(arrays, i):
         largest = max(largest, limit[i, j])
     outputs.correction[i] = math.sqrt(squared)
     outputs.intervened[i] = outputs.correction[i] > INTERVENTION_TOLERANCE * largest
+    outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
 
 
 @jit
@@ -231,14 +233,17 @@ def shield_kernel(system, arrays):
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
-    :class:`ShieldArrays`, packed."""
+    :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0)."""
     inputs, outputs = arrays.inputs, arrays.outputs
     use_clf = arrays.settings.use_clf
+    answered = True
     for i in range(inputs.X.shape[0]):
         proposed = inputs.proposed[i]
         _rows(system, arrays, i, use_clf or not proposed)
         kernels.copy_into(inputs.u_proposed[i] if proposed else outputs.feedforward[i], outputs.u_p[i])
         _solve(arrays, i)
+        answered = answered and outputs.status[i] >= 0
+    return answered
 
 
 @jit
@@ -317,6 +322,7 @@ class FilterBatch:
         self.iterations = np.zeros(n, dtype=np.int64)
         self.correction = np.zeros(n)
         self.intervened = np.zeros(n, dtype=np.bool_)
+        self.feasible = np.zeros(n, dtype=np.bool_)
         self.scratch = kernels.scratch(system.state_size, system.velocity_dim, m)
         # The arrays packed for the kernels, the compiled kernels bound to them (SafetyFilter.run,
         # SafetyFilter.step_envs) and the filter they were bound for.
@@ -349,14 +355,14 @@ class FilterBatch:
 
     def result(self, i: int) -> qp.QPResult:
         """The QP answer of state i as a :class:`~geocbf_gym.control.qp.QPResult`."""
-        active = tuple(label for label, on in zip(self.labels, self.active[i]) if on)
+        active = tuple(label for label, on in zip(self.labels, self.active[i].tolist()) if on)
         return qp.QPResult(
             self.u[i].copy(),
-            float(self.slack[i]),
-            bool(self.status[i] == 1),
+            self.slack.item(i),
+            self.feasible.item(i),
             active,
-            float(self.residual[i]),
-            int(self.iterations[i]),
+            self.residual.item(i),
+            self.iterations.item(i),
         )
 
 
@@ -476,9 +482,9 @@ class SafetyFilter:
         if call is None or batch.call_filter is not self:
             call = self._bind(batch)
         start = time.perf_counter()
-        call()
+        answered = call()
         elapsed = time.perf_counter() - start
-        if self.backend == "cvxpy" or qp.problem_hooks or batch.status.min() < 0:
+        if not answered or self.backend == "cvxpy" or qp.problem_hooks:
             self._after_kernel(batch)
         return elapsed
 
@@ -554,6 +560,7 @@ class SafetyFilter:
                 if reference is not None:
                     result = reference
                     batch.u[i], batch.slack[i], batch.status[i] = result.u, result.slack, 1
+                    batch.feasible[i] = True
                     batch.active[i] = False
                     batch.residual[i] = result.kkt_residual
                     batch.correction[i] = np.linalg.norm(batch.u[i] - batch.u_p[i])

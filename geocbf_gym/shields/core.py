@@ -216,7 +216,7 @@ class ShieldCore:
             "intervened": batch.intervened,
             "correction": batch.correction,
             "slack": batch.slack,
-            "feasible": batch.status == 1,
+            "feasible": batch.feasible,
             "active": batch.active,
             "labels": self.labels,
             "h": batch.h,
@@ -272,17 +272,17 @@ def _same_values(action, proposal) -> bool:
 
 def report_row(report: dict[str, Any], i: int) -> dict[str, Any]:
     """Env i's part of a batched report, in the single shield's form (module docstring), on
-    arrays and numbers of its own."""
+    arrays and numbers of its own (``item`` gives Python's numbers without numpy's scalars)."""
     flags = report["active"][i].tolist()
     return {
         "u_proposed": report["u_proposed"][i].copy(),
         "u_safe": report["u_safe"][i].copy(),
-        "intervened": bool(report["intervened"][i]),
-        "correction": float(report["correction"][i]),
-        "slack": float(report["slack"][i]),
-        "feasible": bool(report["feasible"][i]),
+        "intervened": report["intervened"].item(i),
+        "correction": report["correction"].item(i),
+        "slack": report["slack"].item(i),
+        "feasible": report["feasible"].item(i),
         # Most steps have no active row: skip building the tuple then.
         "active": tuple(str(label) for label, on in zip(report["labels"][i], flags) if on) if True in flags else (),
         "h": report["h"][i].copy(),
-        "kkt_residual": float(report["kkt_residual"][i]),
+        "kkt_residual": report["kkt_residual"].item(i),
     }

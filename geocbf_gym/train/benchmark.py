@@ -52,6 +52,7 @@ from geocbf_gym.control.policies import filter_for
 from geocbf_gym.control.qp import QPBatch, solve_batch
 from geocbf_gym.control.qp.exact import batch_arrays, solve_many
 from geocbf_gym.shields import CBFShield, VectorCBFShield
+from geocbf_gym.shields.core import report_row
 from geocbf_gym.systems import FreeFlyer, RigidBodyPendulum, SphericalPendulum
 from geocbf_gym.systems.regions import region_rows
 from geocbf_gym.train.rollout import rollout
@@ -360,6 +361,61 @@ def time_shield_call(env_id: str, repeats: int) -> tuple[float, float]:
     return timings[0], timings[1]
 
 
+def time_step_parts(env_id: str, repeats: int) -> dict[str, float]:
+    """Where a single shielded step of ``env_id`` spends its time, in seconds per step (the best
+    of three rounds), all from one state (its first named scenario after 100 seeded random
+    steps, restored before every call) and one random action: the whole step through
+    ``gym.make`` with and without the shield, the env's own step kernel and the shielded-step
+    kernel (QP and step in one call) called directly, and the report the shield builds and
+    counts from the kernel's outputs."""
+    shield, plain = CBFShield(gym.make(env_id)), gym.make(env_id)
+    shield.action_space.seed(0)
+    shield.reset(seed=0)
+    plain.reset(seed=0)
+    for _ in range(100):
+        shield.step(shield.action_space.sample())
+    action = shield.action_space.sample()
+    model, core = shield.unwrapped, shield._core
+    state, steps = model.kernels.X.copy(), model.kernels.steps.copy()
+
+    def best(call) -> float:
+        rounds = []
+        for _ in range(3):
+            start = time.perf_counter()
+            for _ in range(repeats):
+                call()
+            rounds.append((time.perf_counter() - start) / repeats)
+        return min(rounds)
+
+    def restarted(env, call):
+        """``call`` from the saved state (the restored state is never at the episode's end)."""
+        envs = env.unwrapped.kernels
+
+        def run() -> None:
+            envs.X[:] = state
+            envs.steps[:] = steps
+            env.unwrapped._episode_over = False
+            call()
+
+        return run
+
+    envs = model.kernels
+    envs.A[0] = action
+    envs.U[0] = model.action_limit * action
+    restart = best(restarted(shield, lambda: None))
+    period, substeps = model.control_period, model.substeps
+    return {
+        "step": best(restarted(plain, lambda: plain.step(action))) - restart,
+        "shielded_step": best(restarted(shield, lambda: shield.step(action))) - restart,
+        "kernel": best(restarted(shield, lambda: envs.step(period, substeps))) - restart,
+        "shielded_kernel": best(
+            restarted(shield, lambda: core.filter.step_envs(core.batch, envs, period, substeps, True))
+        )
+        - restart,
+        "report": best(lambda: core.count_one(report_row(core.live_report(), 0))),
+    }
+
+
 def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[str, float]]:
     pendulum = time_env("Pendulum-v1", sizes.env_steps)
     env_lines = [
@@ -425,6 +481,26 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
         one, work = time_shield_call(env_id, repeats=max(200, sizes.env_steps))
         worst_overhead = max(worst_overhead, one - work)
         shield_lines.append(f"| {env_id} | {one * 1e6:.2f} | {work * 1e6:.2f} | {(one - work) * 1e6:.2f} |")
+    shield_lines += [
+        "",
+        "Where a single shielded step's time goes (µs per step, one state and one random action, "
+        "restored before every call): the whole step with and without the shield, the env's step "
+        "kernel and the shielded-step kernel (the QP and the step in one compiled call) called "
+        "directly, and the report the shield builds and counts.  The QP's share is the difference "
+        "of the kernels; what the shield's Python adds is the rest of the difference of the steps.",
+        "",
+        "| env | unshielded step | shielded step | env kernel | shielded kernel | QP's share | report "
+        "| shield's Python, report included |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for env_id in geocbf_gym.ENV_IDS:
+        parts = {key: value * 1e6 for key, value in time_step_parts(env_id, max(200, sizes.env_steps)).items()}
+        qp_share = parts["shielded_kernel"] - parts["kernel"]
+        python = parts["shielded_step"] - parts["step"] - qp_share
+        shield_lines.append(
+            f"| {env_id} | {parts['step']:.1f} | {parts['shielded_step']:.1f} | {parts['kernel']:.1f} "
+            f"| {parts['shielded_kernel']:.1f} | {qp_share:.1f} | {parts['report']:.1f} | {python:.1f} |"
+        )
     again = time_env("Pendulum-v1", sizes.env_steps)
     env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
     numbers = {
@@ -531,6 +607,7 @@ event.register("numba:compile", recorder)
 import gymnasium as gym
 import geocbf_gym
 from geocbf_gym.shields import CBFShield, VectorCBFShield
+from geocbf_gym.shields.core import report_row
 vector = "--vector" in sys.argv
 marks = {}
 for env_id in (a for a in sys.argv[1:] if a != "--vector"):

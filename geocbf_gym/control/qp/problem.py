@@ -35,7 +35,8 @@ def input_bounds(limit, m: int) -> np.ndarray:
     bounds = np.asarray(limit, dtype=float)
     if bounds.shape not in ((), (m,)):
         raise ValueError(f"the input bound must be a number or one per input ({m},), got shape {bounds.shape}")
-    return np.ascontiguousarray(np.broadcast_to(bounds, (m,)))
+    # np.full and a copy, not np.broadcast_to: a controller calls this every step.
+    return np.full(m, bounds) if bounds.ndim == 0 else bounds.copy()
 
 
 def batch_input_bounds(limit, n: int, m: int) -> np.ndarray:
