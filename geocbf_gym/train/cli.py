@@ -175,10 +175,40 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+_REPORTS = ("paper", "agents")  # the main job's reports, results/<name>/README.md
+
+
 def _report(args: argparse.Namespace) -> int:
-    """The main job: the paper's scenarios, then the committed agents, into results/."""
-    _reproduce(argparse.Namespace(output="results/paper"))
-    committed = argparse.Namespace(agents="results/agents", output="results/agents")
+    """The main job: the paper's scenarios, then the committed agents, into results/ (with
+    ``--check``, into a temporary folder, compared with the committed reports)."""
+    if not args.check:
+        return _main_job(Path("results"), args)
+    import tempfile
+
+    from geocbf_gym.train.tables import table_differences
+
+    with tempfile.TemporaryDirectory(prefix="geocbf-report-check-") as folder:
+        _main_job(Path(folder), args)
+        differences = [
+            f"results/{name}/README.md: {difference}"
+            for name in _REPORTS
+            for difference in table_differences(
+                (Path("results") / name / "README.md").read_text(), (Path(folder) / name / "README.md").read_text()
+            )
+        ]
+    for difference in differences:
+        print(difference, file=sys.stderr)
+    if differences:
+        print(f"geocbf report --check: {len(differences)} committed cells differ from the main job's", file=sys.stderr)
+        return 1
+    print("the committed reports' tables are what the main job writes (timing columns aside)")
+    return 0
+
+
+def _main_job(results: Path, args: argparse.Namespace) -> int:
+    """The paper's scenarios into ``results/paper``, the committed agents evaluated into ``results/agents``."""
+    _reproduce(argparse.Namespace(output=str(results / "paper")))
+    committed = argparse.Namespace(agents="results/agents", output=str(results / "agents"))
     return _evaluate(argparse.Namespace(**vars(committed), episodes=args.episodes, workers=args.workers))
 
 
@@ -297,6 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     report.add_argument(
         "--workers", type=_positive_int, default=None, help="processes for the episodes (default: one per core)"
+    )
+    report.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing: run the main job into a temporary folder and compare its tables with the committed "
+        "results/paper and results/agents reports (timing columns aside); exit 1 naming every cell that differs",
     )
     report.set_defaults(run=_report)
     for command in commands.choices.values():
