@@ -185,16 +185,16 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._require_reset()
         a = validated_action_array(action, self.env.action_space.shape, "proposed action")
         safe_actions = self._core.solve(np.minimum(np.maximum(a, -1.0), 1.0)[None])
-        return safe_actions[0], report_row(self._core.live_report(), 0)
+        return safe_actions[0], report_row(self._core.live_report(), 0, self._core.batch.labels)
 
     def step(self, action):
         """Step the env with the safe action for ``action`` (the module docstring: one compiled
         call solves the QP and integrates); ``info["shield"]`` holds the report."""
         self._require_reset()
-        obs, reward, terminated, truncated, info = self._core.drive(self.env.step, action)
-        report = report_row(self._core.live_report(), 0)
-        info["shield"] = report
-        self._core.count_one(report)
+        core = self._core
+        obs, reward, terminated, truncated, info = core.drive(self.env.step, action)
+        info["shield"] = report = report_row(core.live_report(), 0, core.batch.labels)
+        core.count_one(report)
         return obs, reward, terminated, truncated, info
 
     def _require_reset(self) -> None:

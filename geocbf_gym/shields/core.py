@@ -27,6 +27,7 @@ env's info is batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib re
 
 from __future__ import annotations
 
+from itertools import compress
 from typing import Any
 
 import gymnasium as gym
@@ -270,10 +271,15 @@ def _same_values(action, proposal) -> bool:
         return False
 
 
-def report_row(report: dict[str, Any], i: int) -> dict[str, Any]:
+def report_row(report: dict[str, Any], i: int, labels: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Env i's part of a batched report, in the single shield's form (module docstring), on
-    arrays and numbers of its own (``item`` gives Python's numbers without numpy's scalars)."""
+    arrays and numbers of its own (``item`` gives Python's numbers without numpy's scalars).
+    ``labels``: the row names as a tuple, if the caller has them (the report's are an array)."""
     flags = report["active"][i].tolist()
+    if True in flags:  # most steps have no active row: the names are looked up only when one is
+        active = tuple(compress(report["labels"][i].tolist() if labels is None else labels, flags))
+    else:
+        active = ()
     return {
         "u_proposed": report["u_proposed"][i].copy(),
         "u_safe": report["u_safe"][i].copy(),
@@ -281,8 +287,7 @@ def report_row(report: dict[str, Any], i: int) -> dict[str, Any]:
         "correction": report["correction"].item(i),
         "slack": report["slack"].item(i),
         "feasible": report["feasible"].item(i),
-        # Most steps have no active row: skip building the tuple then.
-        "active": tuple(str(label) for label, on in zip(report["labels"][i], flags) if on) if True in flags else (),
+        "active": active,
         "h": report["h"][i].copy(),
         "kkt_residual": report["kkt_residual"].item(i),
     }

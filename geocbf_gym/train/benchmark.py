@@ -394,14 +394,14 @@ def time_step_parts(env_id: str, repeats: int) -> dict[str, float]:
         def run() -> None:
             envs.X[:] = state
             envs.steps[:] = steps
+            envs.A[0] = action  # the shielded kernel replaces it by the answer
             env.unwrapped._episode_over = False
             call()
 
         return run
 
     envs = model.kernels
-    envs.A[0] = action
-    envs.U[0] = model.action_limit * action
+    envs.U[0] = model.action_limit * action  # the env kernel's input
     restart = best(restarted(shield, lambda: None))
     period, substeps = model.control_period, model.substeps
     return {
@@ -412,7 +412,7 @@ def time_step_parts(env_id: str, repeats: int) -> dict[str, float]:
             restarted(shield, lambda: core.filter.step_envs(core.batch, envs, period, substeps, True))
         )
         - restart,
-        "report": best(lambda: core.count_one(report_row(core.live_report(), 0))),
+        "report": best(lambda: core.count_one(report_row(core.live_report(), 0, core.batch.labels))),
     }
 
 
