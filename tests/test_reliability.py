@@ -156,6 +156,37 @@ def test_vector_env_names_the_sub_env_that_cannot_be_integrated_and_changes_none
     np.testing.assert_array_equal(envs.time, before[1])
 
 
+def test_a_state_beyond_the_state_bound_is_refused_and_every_observation_before_it_is_finite():
+    from geocbf_gym.systems.kernels import STATE_BOUND
+
+    env = gym.make("geocbf/PointMass3D-v0", scenario="paper-static")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="STATE_BOUND"):
+        env.reset(seed=0, options={"state": (np.zeros(3), np.array([1e30, 0.0, 0.0]))})
+    # Half the bound: accepted, and it runs away at 1e16 m per period until a step would leave
+    # the bound; that step is refused and every observation until then is finite.
+    obs, _ = env.reset(seed=0, options={"state": (np.zeros(3), np.array([0.5 * STATE_BOUND, 0.0, 0.0]))})
+    steps = 0
+    with pytest.raises(IntegrationError, match="STATE_BOUND"):
+        while True:
+            assert env.observation_space.contains(obs) and np.all(np.isfinite(obs)), steps
+            before = env.unwrapped.state_flat
+            obs, *_ = env.step(np.zeros(3))
+            steps += 1
+    assert 90 <= steps <= 110  # about STATE_BOUND / (0.5 STATE_BOUND · 20 ms) periods
+    np.testing.assert_array_equal(env.unwrapped.state_flat, before)
+    assert np.max(np.abs(before)) <= STATE_BOUND
+    # The vector env refuses the same step for the one sub-env that makes it, and no sub-env moves.
+    envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    q, v = np.zeros((2, 3)), np.zeros((2, 3))
+    q[1, 0], v[1, 0] = 0.999 * STATE_BOUND, 0.5 * STATE_BOUND
+    envs.reset(seed=0, options={"state": (q, v)})
+    before = envs.unwrapped.state_flat
+    with pytest.raises(IntegrationError, match=r"sub-envs \[1\]: one control period leaves STATE_BOUND"):
+        envs.step(np.zeros((2, 3)))
+    np.testing.assert_array_equal(envs.unwrapped.state_flat, before)
+
+
 # ----------------------------------------------------------------------------- 3. the shield crashes
 def test_shield_with_huge_gains_flags_instead_of_crashing():
     env = CBFShield(gym.make("geocbf/PointMass3D-v0"), gamma=1e5)

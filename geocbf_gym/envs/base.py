@@ -14,10 +14,12 @@ the resolution at which violations are counted.
 
 **Never wrong silently.**  A period that would need more than ``MAX_SUBSTEPS`` = 1000 substeps
 raises :class:`~geocbf_gym.systems.IntegrationError` before integrating (within microseconds),
-and so does a step whose state or constraint values come out non-finite; the state, time and
-RNG are then those before the call.  ``reset(options={"state": ...})`` rejects a state that one
-period under the largest input could not integrate (on SO(3) |Ω| must stay below about
-5000 rad/s at Δ = 20 ms; R³ steps exactly at any speed).  Every rejected call (bad action,
+and so does a step whose state or constraint values come out non-finite, or whose state leaves
+``STATE_BOUND`` = 1e18 (``systems/kernels.py``: below it every entry of the float32 observation
+is finite); the state, time and RNG are then those before the call.
+``reset(options={"state": ...})`` rejects a state beyond that bound and one that a period under
+the largest input could not integrate (on SO(3) |Ω| must stay below about 5000 rad/s at
+Δ = 20 ms; R³ steps exactly at any speed).  Every rejected call (bad action,
 seed, option or state) leaves the env exactly as it was.  Stepping after the episode ended
 (``terminated`` or ``truncated``) raises :class:`gymnasium.error.ResetNeeded`.
 
@@ -78,7 +80,6 @@ __all__ = [
 
 #: Weights of Ψ, |e_v|² and |a|² in the reward (module docstring).
 TRACKING_WEIGHTS = np.array([1.0, 0.1, 0.01])
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def validated_period(name: str, value) -> float:
@@ -440,14 +441,15 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         return self.validated_start_state(q, v)
 
     def validated_start_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
-        """``(q, v)`` as float copies if an episode may start there: on the manifold, within the
-        float32 observation's range, and slow enough that one control period under the largest
-        input of the box needs at most ``MAX_SUBSTEPS`` substeps; a ValueError otherwise."""
+        """``(q, v)`` as float copies if an episode may start there: on the manifold, within
+        ``STATE_BOUND`` (module docstring), and slow enough that one control period under the
+        largest input of the box needs at most ``MAX_SUBSTEPS`` substeps; a ValueError otherwise."""
         q, v = self.system.validate_state(q, v)
         largest = float(max(np.max(np.abs(q)), np.max(np.abs(v))))
-        if largest > _FLOAT32_MAX:
+        if largest > kernels.STATE_BOUND:
             raise ValueError(
-                f"options['state'] has entries up to {largest:.3g}, beyond the float32 observation's range"
+                f"options['state'] has entries up to {largest:.3g}, beyond STATE_BOUND = {kernels.STATE_BOUND:g}, "
+                "the range in which every entry of the float32 observation is finite"
             )
         largest_input = np.full(self.system.input_dim, 1.0) * self.scenario_action_limit
         try:
@@ -484,6 +486,11 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             if status == kernels.STEP_TOO_FAST:  # the same rule in Python raises, naming the speed
                 self.system.substeps_for(core.X[0], u, self.control_period, self.substeps)
             q, v = self.state
+            if status == kernels.STEP_OUT_OF_RANGE:
+                raise IntegrationError(
+                    f"one control period from q={q}, v={v} under u = {u} leaves STATE_BOUND = {kernels.STATE_BOUND:g}, "
+                    "beyond which the float32 observation overflows; the state is left unchanged"
+                )
             raise IntegrationError(
                 f"the state became non-finite in one control period from q={q}, v={v} under u = {u}; "
                 "the state is left unchanged"

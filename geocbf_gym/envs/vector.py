@@ -360,8 +360,16 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                     self.system.substeps_for(core.X[fast], core.U[fast], self.control_period, self.substeps)
                 except IntegrationError as exc:
                     raise IntegrationError(f"sub-envs {bad}: {exc}", bad) from None
+            if np.all(core.status[failed] == kernels.STEP_OUT_OF_RANGE):
+                raise IntegrationError(
+                    f"sub-envs {bad}: one control period leaves STATE_BOUND = {kernels.STATE_BOUND:g}, beyond which "
+                    "the float32 observation overflows; no sub-env changed",
+                    bad,
+                )
             raise IntegrationError(
-                f"sub-envs {bad}: the state became non-finite in one control period; no sub-env changed", bad
+                f"sub-envs {bad}: the state became non-finite (or left STATE_BOUND) in one control period; "
+                "no sub-env changed",
+                bad,
             )
         core.steps[stepping] += 1
         return core.g_min.copy()

@@ -79,8 +79,10 @@ __all__ = [
     "ROTATION",
     "SCALAR",
     "SPHERICAL",
+    "STATE_BOUND",
     "STEP_NONFINITE",
     "STEP_OK",
+    "STEP_OUT_OF_RANGE",
     "STEP_TOO_FAST",
     "SYSTEM_KERNELS",
     "Bundle",
@@ -149,7 +151,13 @@ def errors_size(nv, m):
 
 
 # Status codes of a step, per env.
-STEP_OK, STEP_TOO_FAST, STEP_NONFINITE = 0, 1, 2
+STEP_OK, STEP_TOO_FAST, STEP_NONFINITE, STEP_OUT_OF_RANGE = 0, 1, 2, 3
+#: Largest magnitude a state entry may reach (a position in m, a speed, a rotation entry).  The
+#: observation is float32 (largest value 3.4e38) and holds errors that grow up to quadratically
+#: with the state (Ψ = ½|q − c|² on R³, |e_v|² in the reward): below 1e18 every one of them is
+#: finite in float32 with a margin of 100, so an env refuses a start state or a step beyond it
+#: (``STEP_OUT_OF_RANGE``) rather than return an observation holding inf.
+STATE_BOUND = 1e18
 
 
 # ----------------------------------------------------------------------------- systems
@@ -506,8 +514,9 @@ class EnvArrays(NamedTuple):
 def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i], g_min[i] the least g of each region over the
-    substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, or the state or g became
-    non-finite) keeps its row: X[i] is written only when the whole period succeeded.
+    substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, the state or g became
+    non-finite, or a state entry passed ``STATE_BOUND``) keeps its row: X[i] is written only
+    when the whole period succeeded.
 
     The substeps of env i are Δ/n_i with n_i from :func:`substep_count`; substep j ends at
     t0 + jΔ/n_i, the last one exactly at the next control instant (steps[i] + 1)Δ."""
@@ -540,13 +549,18 @@ def advance(system, env, period, minimum):
         # A NaN compares False with everything, so a lost state would read as "no violation":
         # one sum propagates any NaN or inf of the state or of an active g.
         total = 0.0
+        largest = 0.0
         for j in range(nx):
             total += x[j]
+            largest = max(largest, abs(x[j]))
         for k in range(n_regions):
             if regions[i, k, REGION_ACTIVE] != 0.0:
                 total += g_min[i, k]
         if not math.isfinite(total):
             status[i] = STEP_NONFINITE
+            continue
+        if largest > STATE_BOUND:
+            status[i] = STEP_OUT_OF_RANGE
             continue
         copy_into(x, X[i])
 
