@@ -202,7 +202,15 @@ DAMAGE = {
 }
 
 
-@pytest.mark.parametrize("damage", list(DAMAGE))
+# One damage of each file kind by default (each case starts two fresh processes, 5 s); the
+# other two in the slow checks.
+@pytest.mark.parametrize(
+    "damage",
+    [
+        damage if damage in ("truncated index", "garbage data") else pytest.param(damage, marks=pytest.mark.slow)
+        for damage in DAMAGE
+    ],
+)
 def test_a_damaged_cache_entry_is_compiled_again_with_a_warning_naming_it(tmp_path, damage):
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     first = _python(SMALL, env, tmp_path)
@@ -268,14 +276,25 @@ from geocbf_gym.control import safety_filter
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import kernels
 
+plain = gym.make("geocbf/PointMass3D-v0")
+plain.reset(seed=0)
+plain.step(np.full(3, 0.5))
 env = CBFShield(gym.make("geocbf/PointMass3D-v0"))
 env.reset(seed=0)
 env.step(np.full(3, 0.5))
+env.shield(np.full(3, 0.5))
 envs = VectorCBFShield(gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point"))
 envs.reset(seed=0)
 envs.step(np.full((2, 3), 0.5))
 stats = {}
-for name, kernel in (("step", kernels.step), ("observe", kernels.observe), ("shield", safety_filter.shield_kernel)):
+generic = (
+    ("step", kernels.step),
+    ("observe", kernels.observe),
+    ("rewards", kernels.rewards),
+    ("shield", safety_filter.shield_kernel),
+    ("shielded step", safety_filter.shielded_step),
+)
+for name, kernel in generic:
     stats[name] = [sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.values())]
 print(json.dumps(stats))
 """

@@ -393,7 +393,14 @@ def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
     CBFShield(gym.make(env_id, control_period=MAX_CONTROL_PERIOD))  # the limit itself is accepted
 
 
-@pytest.mark.parametrize("env_id", geocbf_gym.PAPER_ENV_IDS)
+# The SO(3) pendulum's case (8 s, its substeps at 5 ms) is in the slow checks.
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        pytest.param(env_id, marks=pytest.mark.slow) if env_id == "geocbf/Pendulum3D-v0" else env_id
+        for env_id in geocbf_gym.PAPER_ENV_IDS
+    ],
+)
 def test_zero_violations_at_short_periods_and_violations_past_the_limit(env_id):
     # Accepted periods: safe under the adversarial policy (5 ms and 10 ms; 20 ms is the default
     # that tests/test_shield.py covers with 52 episodes per env and policy).

@@ -336,7 +336,7 @@ class FilterBatch:
         """Replace input arrays by others of the same type and shape (e.g. ``X=``, ``regions=``)."""
         for name, array in inputs.items():
             setattr(self, name, array)
-        self.call = self.step_call = None
+        self.arrays = self.call = self.step_call = None
 
     def problem(self, i: int, H, slack_weight: float, use_clf: bool) -> qp.QPProblem:
         """The QP instance of state i of the last call (its present rows only)."""
@@ -480,7 +480,8 @@ class SafetyFilter:
         Raises ValueError for data with no answer (a non-finite state gives non-finite rows)."""
         call = batch.call
         if call is None or batch.call_filter is not self:
-            call = self._bind(batch)
+            arrays = self._packed(batch)
+            call = batch.call = functools.partial(self.system.bound(shield_kernel, arrays), arrays)
         start = time.perf_counter()
         answered = call()
         elapsed = time.perf_counter() - start
@@ -500,10 +501,9 @@ class SafetyFilter:
         the problem hooks see every QP before the envs move, as in :meth:`run`."""
         call, env = batch.step_call, envs.arrays
         if call is None or batch.call_filter is not self:
-            self._bind(batch)
+            arrays = self._packed(batch)
             call = batch.step_call = functools.partial(
-                self.system.bound(shielded_step, batch.arrays, env, float(period), int(minimum), True, True),
-                batch.arrays,
+                self.system.bound(shielded_step, arrays, env, float(period), int(minimum), True, True), arrays
             )
         start = time.perf_counter()
         if self.backend == "cvxpy" or qp.problem_hooks:
@@ -515,9 +515,13 @@ class SafetyFilter:
             self._after_kernel(batch)  # raises: some QP had no answer, and no env moved
         return time.perf_counter() - start
 
-    def _bind(self, batch: FilterBatch):
-        """The compiled shield kernel with every argument fixed to ``batch``'s arrays and this
-        filter's settings (kept on the batch until its arrays are replaced: ``FilterBatch.replace``)."""
+    def _packed(self, batch: FilterBatch):
+        """``batch``'s arrays and this filter's settings packed for the kernels (``kernels.pack``),
+        kept on the batch until its arrays are replaced (``FilterBatch.replace``) or another
+        filter runs it.  The kernels are bound to them at their first use (:meth:`run`,
+        :meth:`step_envs`), so a shield that only steps never compiles ``shield_kernel``."""
+        if batch.arrays is not None and batch.call_filter is self:
+            return batch.arrays
         T, identity = self._metric
         settings = FilterSettings(
             self.system.parameters,
@@ -533,11 +537,10 @@ class SafetyFilter:
         # are the batch's own arrays (a controller's) or an env's (a shield's).
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
-        batch.arrays = arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
-        batch.call = functools.partial(self.system.bound(shield_kernel, arrays), arrays)
-        batch.step_call = None
+        batch.arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
+        batch.call = batch.step_call = None
         batch.call_filter = self
-        return batch.call
+        return batch.arrays
 
     def _after_kernel(self, batch: FilterBatch) -> None:
         """What a plain shield step does not need: errors for data with no answer, the cvxpy
