@@ -161,6 +161,9 @@ def _violations(env, steps=1000):
     return violations, infeasible
 
 
+# The env-level checks compile every generic kernel for this new system (about a minute on a
+# cold cache, on top of the four shipped systems): they run in the slow checks.
+@pytest.mark.slow
 def test_the_shield_keeps_the_new_system_safe_and_the_raw_env_is_not():
     shielded = CBFShield(gym.wrappers.PassiveEnvChecker(AnisotropicEnv(scenario())))
     assert _violations(shielded) == (0, 0)
@@ -168,6 +171,7 @@ def test_the_shield_keeps_the_new_system_safe_and_the_raw_env_is_not():
     assert violations > 100
 
 
+@pytest.mark.slow
 def test_the_vector_env_and_shield_are_single_envs_bit_for_bit():
     n, steps = 4, 120
     envs = VectorCBFShield(AnisotropicVectorEnv(n, scenario()))
@@ -189,6 +193,7 @@ def test_the_vector_env_and_shield_are_single_envs_bit_for_bit():
     assert violations == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("checker", ["gymnasium", "sb3"])
 def test_check_env_passes(checker):
     if checker == "gymnasium":  # the raw env, as gymnasium asks; SB3's checker takes the shielded one
