@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
+from geocbf_gym.control import Adversarial
 from geocbf_gym.envs.rendering import FRAME_SIZE
 
 from .helpers import ENV_CASE_IDS as IDS
@@ -324,10 +325,41 @@ def test_render_draws_moving_regions_at_the_current_time(env_id):
     for _ in range(100):
         env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     later = env.render()
-    # Below the title (whose time stamp changes anyway): with zero input the state barely
-    # moves, so what changes is the regions and the reference.
-    changed = np.any(first[60:] != later[60:], axis=-1)
+    # The 3-D scene only (the status line above it and the g strip below it change anyway): with
+    # zero input the state barely moves, so what changes is the regions and the reference.
+    scene = slice(60, round(FRAME_SIZE[0] * 0.78))
+    changed = np.any(first[scene] != later[scene], axis=-1)
     assert np.sum(changed) > 100
+    env.close()
+
+
+def _red_share(pixels) -> float:
+    r, g, b = (pixels[..., i].astype(int) for i in range(3))
+    return float(np.mean((r > 180) & (g < 90) & (b < 90)))
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_a_violating_frame_says_so_and_a_safe_frame_does_not(env_id):
+    # The adversarial policy drives every unshielded env out of its safe set within seconds
+    # (docs/_scripts/episode_gifs.py); the frame of that step has a red border and a red status
+    # line, the frame after a reset neither.
+    env = make(env_id, moving_scenario(env_id), render_mode="rgb_array")
+    env.reset(seed=0)
+    assert np.min(env.unwrapped._trace.g[-1]) > 0
+    safe = env.render()
+    policy = Adversarial(0)
+    for _ in range(400):
+        *_, info = env.step(policy(env))
+        if info["violation"]:
+            break
+    assert info["violation"], "the adversarial policy did not violate: the test shows nothing"
+    violating = env.render()
+    border = np.concatenate([violating[:4].reshape(-1, 3), violating[:, :4].reshape(-1, 3)])
+    assert _red_share(border) > 0.95
+    safe_border = np.concatenate([safe[:4].reshape(-1, 3), safe[:, :4].reshape(-1, 3)])
+    assert _red_share(safe_border) == 0.0
+    status = slice(30, 55)  # the status line, under the title
+    assert _red_share(violating[status, 8:-8]) > 0.01 and _red_share(safe[status, 8:-8]) == 0.0
     env.close()
 
 
@@ -365,7 +397,6 @@ def test_default_substeps_match_a_fine_step_reference(env_id):
 
 def test_the_safety_gymnasium_signature_returns_the_cost_of_every_step():
     # Unshielded, the adversarial policy violates, and each violating step costs 1; shielded, nothing does.
-    from geocbf_gym.control import Adversarial
     from geocbf_gym.envs import SafetyGymnasiumStep, SafetyGymnasiumVectorStep
     from geocbf_gym.shields import CBFShield, VectorCBFShield
 

@@ -21,6 +21,7 @@ import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD
 from geocbf_gym.control.certificates import barrier_rows, lyapunov_rows
 from geocbf_gym.envs.base import EnvKernels
+from geocbf_gym.envs.rendering import FRAME_SIZE
 from geocbf_gym.envs.scenarios import Scenario
 from geocbf_gym.geometry import so3
 from geocbf_gym.systems import (
@@ -344,7 +345,7 @@ def test_rgb_array_frames():
     for _ in range(20):
         env.step(env.action_space.sample())
     frame = env.render()
-    assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    assert frame.shape == (*FRAME_SIZE, 3) and frame.dtype == np.uint8 and frame.std() > 5
     env.close()
 
 

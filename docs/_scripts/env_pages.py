@@ -1,7 +1,7 @@
 """The env pages of the docs, written from the envs themselves: ``docs/envs/<Env>.md``.
 
 Each page is the env class's docstring (the Gymnasium env-page sections), with the animated
-picture of ``episode_gifs.py`` on top, a table of every observation slot computed from the env's
+picture and the violating frame of ``episode_gifs.py`` on top, a table of every observation slot computed from the env's
 system, and its scenarios from the scenario file's docstring.  So the page cannot drift from the
 code: ``tests/test_docs.py`` fails when a committed page differs from what this writes::
 
@@ -114,7 +114,7 @@ def page(env_id: str) -> str:
     )
     scenarios = (
         f"## Scenarios\n\n{origin} "
-        f"([theory: scenarios](../theory/scenarios.md)); `{names[0]}` is the default (`gym.make(\"{env_id}\")`), "
+        f'([theory: scenarios](../theory/scenarios.md)); `{names[0]}` is the default (`gym.make("{env_id}")`), '
         "and `random` draws a new scenario at every reset.  "
         + scenarios
         + "\n\nEvery random draw is strictly safe at the start and safely controllable within the input "
@@ -132,6 +132,10 @@ def page(env_id: str) -> str:
         f"*The {named[-1]} scenario under the adversarial policy (full force toward the nearest boundary), "
         "through `CBFShield` (left) and without it (right), from the same seed; "
         "written by `docs/_scripts/episode_gifs.py`.*\n\n"
+        f"![The unshielded run's frame at its first violating step](../_static/envs/{name}-violation.png)\n\n"
+        "*One `rgb_array` frame: the unshielded run at its first violating step.  The legend names every "
+        "mark and the allowed side of each region, the status line gives min g (SAFE or VIOLATION), a "
+        "violating frame has a red border, and the strip shows each region's g over the episode so far.*\n\n"
     )
     return f"# {env_id}\n\n{picture}" + "\n\n".join(part.strip() for part in out) + "\n"
 

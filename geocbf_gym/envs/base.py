@@ -291,7 +291,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._was_reset = False
         self._episode_over = False  # terminated or truncated at the last step: only reset() may follow
         self._renderer = None
-        self._trace: list[np.ndarray] = []
+        self._trace = rendering.Trace()  # what the frames show of the episode (render modes only)
 
     def validate_scenario(self, scenario: Scenario) -> None:
         """ValueError unless this env can run ``scenario``: its system, at most ``max_regions``
@@ -418,7 +418,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self._episode_over = False
         self._steps_per_episode = max(1, round(scenario.horizon / self.control_period))
         core.observe(self.control_period)
-        self._trace = [q] if self.render_mode is not None else []
+        if self.render_mode is not None:
+            self._trace.start(0.0, q, core.g[0].copy())
         if self.render_mode == "human":
             self.render()
         return core.obs[0].copy(), {"g": core.g[0].copy(), "t": 0.0}
@@ -513,7 +514,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             "t": t,
         }
         if self.render_mode is not None:
-            self._trace.append(self.state[0])
+            self._trace.append(t, self.state[0], info["g"].copy())
             if self.render_mode == "human":
                 self.render()
         return core.obs[0].copy(), float(core.reward[0]), terminated, truncated, info

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
-from geocbf_gym.envs.rendering import AXIS_COLOURS, SceneView, cap_angle, sphere_mesh
+from geocbf_gym.envs.rendering import AXIS_COLOURS, SceneView, cap_angle, draw_ball, space_axes
 from geocbf_gym.envs.scenarios.free_flyer import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems.free_flyer import ATTITUDE, POSITION, FreeFlyer
@@ -32,31 +32,10 @@ class PoseView(SceneView):
 
     def scene(self, ax, regions, t, history=None):
         """The position regions at ``t``; the attitude ones are kept for :meth:`path`."""
-        extent = 1.0
         self._attitude_regions = [region for region in regions if region.error == ATTITUDE]
         self._time = t
-        xs, ys, zs = sphere_mesh()
-        for region in regions:
-            if region.error != POSITION:
-                continue
-            c, r = region.centre.sample(t).value, np.sqrt(max(region.radius.sample(t).value, 0.0))
-            extent = max(extent, np.abs(c).max() + r)
-            if not region.keep_out:
-                ax.plot_wireframe(
-                    c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:green", alpha=0.15, linewidth=0.4
-                )
-                continue
-            ax.plot_surface(c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:red", alpha=0.4, linewidth=0)
-            if history is not None:
-                centres = np.array([region.centre.sample(time).value for time in history])
-                ax.plot(*centres.T, color="tab:red", linestyle=":", linewidth=0.8)
-        ax.set_xlim(-extent, extent)
-        ax.set_ylim(-extent, extent)
-        ax.set_zlim(-extent, extent)
-        ax.set_box_aspect((1, 1, 1))
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
+        balls = [draw_ball(ax, region, t, history) for region in regions if region.error == POSITION]
+        space_axes(ax, max([1.0, *balls]))
 
     def path(self, ax, configurations, colour, label=None, current=False):
         """The positions of the poses, their body axes at intervals, and the attitude cones at the end."""
@@ -79,6 +58,23 @@ class PoseView(SceneView):
             ax.scatter(*points[0], color="tab:orange", marker="*", s=120, label="reference")
         else:
             ax.plot(*points.T, color="black", linestyle="--", linewidth=1.0, label="reference")
+
+    def region_name(self, region, slot):
+        """:class:`SceneView`'s name, with what the region bounds (the position or the attitude)."""
+        return f"{super().region_name(region, slot)} ({'attitude' if region.error == ATTITUDE else 'position'})"
+
+    def legend(self, regions, t):
+        """:class:`SceneView`'s entries for the position balls, the body axes, and the cone of an
+        attitude keep-out region."""
+        from matplotlib.lines import Line2D
+
+        positions = [region for region in regions if region.error == POSITION]
+        handles = super().legend(positions, t)
+        handles.append(Line2D([], [], color=AXIS_COLOURS[0], label="body axes x, y, z (red, green, blue)"))
+        if any(region.error == ATTITUDE for region in regions):
+            cone = "attitude keep-out: x axis out of the cone"
+            handles.append(Line2D([], [], color="goldenrod", linestyle="--", label=cone))
+        return handles
 
     def _cone(self, ax, apex, region) -> None:
         direction = region.centre.sample(self._time).value[:, 0]  # R_c e_x

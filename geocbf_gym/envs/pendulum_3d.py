@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
-from geocbf_gym.envs.rendering import AXIS_COLOURS, SceneView, cap_angle, circle_on_sphere, draw_unit_sphere
+from geocbf_gym.envs.rendering import (
+    AXIS_COLOURS,
+    KEEP_IN_COLOUR,
+    KEEP_OUT_COLOUR,
+    SceneView,
+    cap_angle,
+    circle_on_sphere,
+    draw_unit_sphere,
+)
 from geocbf_gym.envs.scenarios.pendulum_3d import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import RigidBodyPendulum
@@ -42,6 +50,65 @@ class AttitudeView(SceneView):
             if len(times) > 1:
                 ax.plot(*R_d[:, :, k].T, color=colour, linestyle=":", linewidth=0.8)
             ax.scatter(*R_d[-1, :, k], color=colour, marker="*", s=120, edgecolor="black")
+
+    def now(self, ax, regions, configuration, reference, t):
+        """The attitudes themselves, as boxes at the sphere's centre: the body (grey, its axes
+        drawn out to their points on the sphere), the reference (orange outline) and each
+        region's centre attitude R_c(t) (red for keep-out, green outline for keep-in).  A region
+        bounds the angle of the rotation from the body's box to its centre's box."""
+        draw_box(ax, configuration, face="0.6", edge="black", alpha=0.45)
+        for k, colour in enumerate(AXIS_COLOURS):
+            ax.plot(*np.array([np.zeros(3), configuration[:, k]]).T, color=colour, linewidth=2.0)
+        draw_box(ax, reference.sample(t).value, face="none", edge="tab:orange")
+        for region in regions:
+            if region.keep_out:
+                draw_box(ax, region.centre.sample(t).value, face=KEEP_OUT_COLOUR, edge=KEEP_OUT_COLOUR, alpha=0.25)
+            else:
+                draw_box(ax, region.centre.sample(t).value, face="none", edge=KEEP_IN_COLOUR)
+
+    def legend(self, regions, t):
+        """The body's axes and box, the reference's stars and box, and for each region the angle
+        the body must keep from its centre's box (the circles: that angle about each of the
+        centre's axes, solid for keep-in, dashed for keep-out)."""
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = [
+            Patch(facecolor="0.6", edgecolor="black", label="body; axes x, y, z red, green, blue"),
+            Patch(facecolor="none", edgecolor="tab:orange", label="reference (its axes: stars)"),
+        ]
+        for slot, region in enumerate(regions):
+            degrees = np.degrees(cap_angle(region.radius.sample(t).value))
+            if region.keep_out:
+                label, patch = (
+                    f"keep-out {slot + 1}: stay over {degrees:.0f}° from red box",
+                    dict(facecolor=KEEP_OUT_COLOUR, alpha=0.4),
+                )
+            else:
+                label, patch = (
+                    f"keep-in {slot + 1}: stay within {degrees:.0f}° of green box",
+                    dict(facecolor="none", edgecolor=KEEP_IN_COLOUR),
+                )
+            handles.append(Patch(label=label, **patch))
+        handles.append(Line2D([], [], color="0.4", linestyle="--", label="region circles: - keep-in, -- keep-out"))
+        return handles
+
+
+# Half-lengths (body x, y, z) of the box that shows an attitude: three different sides, so that
+# every axis can be told apart.
+_BOX = np.array([0.5, 0.32, 0.14])
+
+
+def draw_box(ax, R: np.ndarray, face, edge, alpha: float = 1.0) -> None:
+    """A box of half-lengths ``_BOX`` at the origin, rotated by the attitude R."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    corners = (signs * _BOX) @ R.T
+    faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4], [1, 3, 7, 5]]
+    ax.add_collection3d(
+        Poly3DCollection([corners[f] for f in faces], facecolors=face, edgecolors=edge, linewidths=0.8, alpha=alpha)
+    )
 
 
 class Pendulum3DEnv(ManifoldSafetyEnv):

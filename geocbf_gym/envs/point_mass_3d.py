@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from geocbf_gym.envs.base import ManifoldSafetyEnv
-from geocbf_gym.envs.rendering import PointView, sphere_mesh
+from geocbf_gym.envs.rendering import PointView, draw_ball, space_axes
 from geocbf_gym.envs.scenarios.point_mass_3d import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import PointMass
@@ -14,32 +12,12 @@ __all__ = ["PointMass3DEnv", "PointMass3DVectorEnv"]
 
 
 class SpaceView(PointView):
-    """The point mass's path in space among the safety balls at the current time (keep-in as a
-    green wireframe, keep-out solid red, with the centres' paths dotted over ``history``)."""
+    """The point mass's path in space among the safety balls at the current time
+    (``rendering.draw_ball``: keep-in a green wireframe, keep-out solid red, the centres' paths
+    dotted over ``history``); the legend is :class:`SceneView`'s."""
 
     def scene(self, ax, regions, t, history=None):
-        extent = 1.0
-        for region in regions:
-            extent = max(extent, np.abs(region.centre.sample(t).value).max() + np.sqrt(region.radius.sample(t).value))
-        super().scene(ax, regions, t, history)
-        ax.set_xlim(-extent, extent)
-        ax.set_ylim(-extent, extent)
-        ax.set_zlim(-extent, extent)
-        ax.set_box_aspect((1, 1, 1))
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
-
-    def region(self, ax, region, t, history):
-        xs, ys, zs = sphere_mesh()
-        c, r = region.centre.sample(t).value, np.sqrt(max(region.radius.sample(t).value, 0.0))
-        if not region.keep_out:
-            ax.plot_wireframe(c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:green", alpha=0.2, linewidth=0.5)
-            return
-        ax.plot_surface(c[0] + r * xs, c[1] + r * ys, c[2] + r * zs, color="tab:red", alpha=0.4, linewidth=0)
-        if history is not None:
-            centres = np.array([region.centre.sample(time).value for time in history])
-            ax.plot(*centres.T, color="tab:red", linestyle=":", linewidth=0.8)
+        space_axes(ax, max([1.0, *(draw_ball(ax, region, t, history) for region in regions)]))
 
 
 class PointMass3DEnv(ManifoldSafetyEnv):

@@ -17,9 +17,12 @@ import sys
 import numpy as np
 from typing_extensions import override
 
-FRAME_SIZE = (480, 480)  # height, width in pixels
+FRAME_SIZE = (560, 480)  # height, width in pixels
 _DPI = 80
 AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
+# Keep-in regions and a safe status are green; keep-out regions, what is forbidden and a
+# violation are red.
+KEEP_IN_COLOUR, KEEP_OUT_COLOUR = "tab:green", "tab:red"
 
 
 def circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarray:
@@ -32,6 +35,12 @@ def circle_on_sphere(centre: np.ndarray, angle: float, n: int = 90) -> np.ndarra
     return np.cos(angle) * centre[None, :] + np.sin(angle) * (
         np.cos(phi)[:, None] * e1[None, :] + np.sin(phi)[:, None] * e2[None, :]
     )
+
+
+def cap_mesh(centre: np.ndarray, start: float, stop: float, rings: int = 12, n: int = 48) -> np.ndarray:
+    """The band of the unit sphere between geodesic angles ``start`` and ``stop`` from the unit
+    vector ``centre`` (a cap when ``start`` = 0 or ``stop`` = π), as (rings, n, 3) points."""
+    return np.stack([circle_on_sphere(centre, angle, n) for angle in np.linspace(start, stop, rings)])
 
 
 def sphere_mesh(n: int = 24):
@@ -124,6 +133,30 @@ class SceneView:
         """The reference over ``times``: a marker at a single time, a dashed path over several."""
         raise NotImplementedError
 
+    def now(self, ax, regions, configuration: np.ndarray, reference, t: float) -> None:
+        """Marks a frame adds for the current instant (the figures of a whole run do not): none
+        by default."""
+
+    def region_name(self, region, slot: int) -> str:
+        """A region's name in a frame's g strip: its side and its slot (1-based, as in ``info["g"]``)."""
+        return f"{'keep-out' if region.keep_out else 'keep-in'} {slot + 1}"
+
+    def legend(self, regions, t: float) -> list:
+        """The frame's legend entries: what the path, the reference and each kind of region look
+        like, and which side of a region is allowed."""
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = [
+            Line2D([], [], color="black", label="path"),
+            Line2D([], [], color="tab:orange", marker="*", linestyle="", markersize=10, label="reference"),
+        ]
+        if any(not region.keep_out for region in regions):
+            handles.append(Patch(facecolor="none", edgecolor=KEEP_IN_COLOUR, label="keep-in: stay inside"))
+        if any(region.keep_out for region in regions):
+            handles.append(Patch(facecolor=KEEP_OUT_COLOUR, alpha=0.5, label="keep-out: stay outside"))
+        return handles
+
 
 class PointView(SceneView):
     """A scene of points in R³ (``unit_sphere`` = False) or on the unit sphere (True): the path
@@ -168,13 +201,72 @@ def draw_unit_sphere(ax) -> None:
     ax.set_axis_off()
 
 
+def draw_ball(ax, region, t: float, history: np.ndarray | None) -> float:
+    """A position ball {|p − c(t)|² ≤ b(t)} of R³ at time ``t``: keep-in a green wireframe, keep-out
+    a solid red ball with its centre's path dotted over ``history`` (times); its extent
+    max |c| + r, for the axes' limits."""
+    xs, ys, zs = sphere_mesh()
+    c, r = region.centre.sample(t).value, np.sqrt(max(region.radius.sample(t).value, 0.0))
+    surface = (c[0] + r * xs, c[1] + r * ys, c[2] + r * zs)
+    if not region.keep_out:
+        ax.plot_wireframe(*surface, color=KEEP_IN_COLOUR, alpha=0.45, linewidth=0.6)
+    else:
+        ax.plot_surface(*surface, color=KEEP_OUT_COLOUR, alpha=0.4, linewidth=0)
+        if history is not None:
+            centres = np.array([region.centre.sample(time).value for time in history])
+            ax.plot(*centres.T, color=KEEP_OUT_COLOUR, linestyle=":", linewidth=0.8)
+    return float(np.abs(c).max() + r)
+
+
+def space_axes(ax, extent: float) -> None:
+    """Equal x, y, z axes over [−extent, extent], labelled."""
+    for axis in "xyz":
+        getattr(ax, f"set_{axis}lim")(-extent, extent)
+        getattr(ax, f"set_{axis}label")(axis)
+    ax.set_box_aspect((1, 1, 1))
+
+
 def cap_angle(b: float) -> float:
     """The angular radius arccos(1 − b) of a region {Ψ ≤ b} with Ψ = 1 − cos(angle)."""
     return float(np.arccos(np.clip(1.0 - b, -1.0, 1.0)))
 
 
+class Trace:
+    """What an env's frames show of the episode so far: the times, the configurations and the
+    constraint values g (one row of region slots per time; +inf in unused slots)."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.configurations: list[np.ndarray] = []
+        self.g: list[np.ndarray] = []
+
+    def start(self, t: float, configuration: np.ndarray, g: np.ndarray) -> None:
+        """A new episode, at its first time."""
+        self.times, self.configurations, self.g = [], [], []
+        self.append(t, configuration, g)
+
+    def append(self, t: float, configuration: np.ndarray, g: np.ndarray) -> None:
+        """The state at the episode's next time."""
+        self.times.append(t)
+        self.configurations.append(configuration)
+        self.g.append(g)
+
+
+# Region line styles in the g strip, one per slot, so that two keep-out regions differ.
+_SLOT_STYLES = ("-", "--", "-.", ":")
+
+
 class Renderer:
-    """Draws an env's current picture through its ``view``; one figure reused across frames."""
+    """Draws an env's current frame; one figure reused across frames.
+
+    A frame has three parts: the scene (the env's ``view``: the regions, the path so far, the
+    reference, and a legend of what each mark means, including which side of each region is
+    allowed), a status line (the time, the current min g, and SAFE or VIOLATION in green or red,
+    with a red border around a violating frame), and a strip of each region's g over the
+    episode so far, below zero shaded red.  A frame takes about 0.1–0.3 s to draw (matplotlib's
+    3-D axes, measured on the shipped envs): record every k-th step, not every step, for videos
+    of long episodes.
+    """
 
     def __init__(self, view: SceneView, human: bool = False) -> None:
         self.view = view
@@ -192,24 +284,70 @@ class Renderer:
 
             self.figure = Figure(figsize=size, dpi=_DPI)
             FigureCanvasAgg(self.figure)
-        self.axes = self.figure.add_subplot(projection="3d")
+        self.axes = self.figure.add_axes((0.0, 0.22, 1.0, 0.69), projection="3d")
+        self.strip = self.figure.add_axes((0.13, 0.055, 0.58, 0.15))
 
-    def draw(self, env, trace) -> np.ndarray:
-        """The frame of ``env`` now: its regions, the path ``trace`` so far and the reference."""
+    def draw(self, env, trace: Trace) -> np.ndarray:
+        """The frame of ``env`` now: its regions, the path ``trace`` so far, the reference, the
+        safety status and the g strip (class docstring)."""
         ax = self.axes
         ax.clear()
         t = env.time
-        self.view.scene(ax, env.scenario.regions, t)
-        self.view.path(ax, np.asarray(trace), "black", "path", current=True)
+        regions = env.scenario.regions
+        self.view.scene(ax, regions, t)
+        self.view.path(ax, np.asarray(trace.configurations), "black", "path", current=True)
         self.view.reference(ax, env.scenario.reference, np.array([t]))
-        if not self.view.one_path_per_panel:
-            ax.legend(loc="upper left", fontsize=8)
-        ax.set_title(f"{env.system.manifold} · {env.scenario.name} · t = {t:5.2f} s", fontsize=11)
-        self.figure.canvas.draw()
-        frame = np.asarray(self.figure.canvas.buffer_rgba())[..., :3].copy()
+        self.view.now(ax, regions, trace.configurations[-1], env.scenario.reference, t)
+        ax.legend(handles=self.view.legend(regions, t), loc="upper left", fontsize=7, framealpha=0.85)
+        g_now = np.asarray(trace.g[-1])[: len(regions)]
+        g_min = float(g_now.min()) if len(g_now) else np.inf
+        violating = g_min < 0.0
+        colour = KEEP_OUT_COLOUR if violating else KEEP_IN_COLOUR
+        status = "VIOLATION" if violating else "safe"
+        figure = self.figure
+        figure.texts.clear()
+        title = f"{env.system.manifold} · {env.scenario.name} · t = {t:5.2f} s"
+        figure.text(0.5, 0.965, title, ha="center", fontsize=11)
+        figure.text(
+            0.5, 0.925, f"{status}: min g = {g_min:+.4f}", ha="center", fontsize=11, color=colour, fontweight="bold"
+        )
+        figure.patch.set_edgecolor(KEEP_OUT_COLOUR if violating else "white")
+        figure.patch.set_linewidth(8 if violating else 0)
+        self._strip(trace, regions)
+        figure.canvas.draw()
+        frame = np.asarray(figure.canvas.buffer_rgba())[..., :3].copy()
         if self.human:
             self._plt.pause(1.0 / env.metadata["render_fps"])
         return frame
+
+    def _strip(self, trace: Trace, regions) -> None:
+        """Each region's g over the episode so far (symmetric-log scale, so that a small
+        violation shows next to a large margin), zero marked, below zero shaded red."""
+        strip = self.strip
+        strip.clear()
+        times = np.asarray(trace.times)
+        values = np.asarray(trace.g)[:, : len(regions)]
+        for slot, region in enumerate(regions):
+            colour = KEEP_OUT_COLOUR if region.keep_out else KEEP_IN_COLOUR
+            strip.plot(
+                times,
+                values[:, slot],
+                color=colour,
+                linestyle=_SLOT_STYLES[slot % 4],
+                linewidth=1.2,
+                label=self.view.region_name(region, slot),
+            )
+        strip.axhline(0.0, color="black", linewidth=0.8)
+        strip.set_yscale("symlog", linthresh=0.1)
+        low, high = strip.get_ylim()
+        low = min(low, -0.1)
+        strip.axhspan(low, 0.0, color=KEEP_OUT_COLOUR, alpha=0.12, linewidth=0)
+        strip.set_ylim(low, high)
+        strip.set_xlim(times[0], max(times[-1], times[0] + 1e-9))
+        strip.set_xlabel("t (s)", fontsize=8, labelpad=1)
+        strip.set_ylabel("g (< 0: unsafe)", fontsize=8)
+        strip.tick_params(labelsize=7)
+        strip.legend(loc="upper left", bbox_to_anchor=(1.01, 1.05), fontsize=7, frameon=False)
 
     def close(self) -> None:
         """Close the window of a human-mode renderer."""

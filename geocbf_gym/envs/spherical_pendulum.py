@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from geocbf_gym.envs.base import ManifoldSafetyEnv
-from geocbf_gym.envs.rendering import PointView, cap_angle, circle_on_sphere
+from geocbf_gym.envs.rendering import (
+    KEEP_IN_COLOUR,
+    KEEP_OUT_COLOUR,
+    PointView,
+    cap_angle,
+    cap_mesh,
+    circle_on_sphere,
+)
 from geocbf_gym.envs.scenarios.spherical_pendulum import SCENARIOS
 from geocbf_gym.envs.vector import ManifoldSafetyVectorEnv
 from geocbf_gym.systems import SphericalPendulum
@@ -14,20 +21,32 @@ __all__ = ["SphericalPendulumEnv", "SphericalPendulumVectorEnv"]
 
 
 class SphereView(PointView):
-    """The pendulum's path on the unit sphere and the boundary circles of the caps
-    {q : 1 − q·c(t) ≤ b(t)}, hatched on their unsafe side."""
+    """The pendulum's path on the unit sphere and the caps {q : 1 − q·c(t) ≤ b(t)}: each
+    boundary circle (green for keep-in, red for keep-out), and the forbidden side of it shaded
+    red (the cap of a keep-out region, the rest of the sphere for a keep-in one), so the allowed
+    band is the part left unshaded."""
 
     unit_sphere = True
 
     def region(self, ax, region, t, history):
         c, angle = region.centre.sample(t).value, cap_angle(region.radius.sample(t).value)
-        colour = "tab:red" if region.keep_out else "tab:green"
+        colour = KEEP_OUT_COLOUR if region.keep_out else KEEP_IN_COLOUR
         ax.plot(*circle_on_sphere(c, angle).T, color=colour, linewidth=2.0)
-        # The unsafe side of the boundary: inside a keep-out cap, outside a keep-in one.
-        unsafe_side = -1.0 if region.keep_out else 1.0
-        for k in (1, 2, 3):
-            hatch = np.clip(angle + unsafe_side * np.deg2rad(3.0 * k), 0.0, np.pi)
-            ax.plot(*circle_on_sphere(c, hatch).T, color=colour, linewidth=0.8, alpha=0.5 - 0.12 * k)
+        forbidden = cap_mesh(c, 0.0, angle) if region.keep_out else cap_mesh(c, angle, np.pi)
+        ax.plot_surface(*forbidden.transpose(2, 0, 1), color=KEEP_OUT_COLOUR, alpha=0.18, linewidth=0, shade=False)
+
+    def legend(self, regions, t):
+        """The path and the reference, the boundary colours, and the shading of the forbidden side."""
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        handles = super().legend([], t)
+        if any(not region.keep_out for region in regions):
+            handles.append(Line2D([], [], color=KEEP_IN_COLOUR, linewidth=2, label="keep-in cap boundary"))
+        if any(region.keep_out for region in regions):
+            handles.append(Line2D([], [], color=KEEP_OUT_COLOUR, linewidth=2, label="keep-out cap boundary"))
+        handles.append(Patch(facecolor=KEEP_OUT_COLOUR, alpha=0.3, label="forbidden (shaded)"))
+        return handles
 
 
 class SphericalPendulumEnv(ManifoldSafetyEnv):
