@@ -239,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True)
     demo = commands.add_parser("demo", help="one episode per env x scenario; a table and rendered frames")
-    demo.add_argument("--output", default="results", help="folder for demo.md and frames/ (default: results)")
+    demo.add_argument(
+        "--output", default="demo", help="folder for demo.md and frames/ (default: demo, in the working directory)"
+    )
     demo.add_argument("--seed", type=int, default=0, help="seed of the random policy and random scenarios")
     demo.set_defaults(run=_demo)
     reproduce = commands.add_parser(
