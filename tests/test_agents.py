@@ -2,6 +2,7 @@
 the five approaches with their seeds, each shielded agent acts without a violation on held-out
 scenarios, and the unshielded ones, the same learner without the shield, do violate."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,16 @@ def test_every_system_has_the_committed_approaches_and_seeds(env_id):
     system = env_id.split("/")[1].removesuffix("-v0")
     approaches = evaluate.find_approaches(AGENTS, system)
     assert {a.label: len(a.runs) for a in approaches} == SEEDS
+
+
+def test_committed_configurations_name_their_folder_and_no_path_of_the_machine_that_trained_them():
+    configs = sorted(AGENTS.glob("*/config.json"))
+    assert len(configs) >= 57
+    for config_file in configs:
+        config = json.loads(config_file.read_text())
+        assert config["name"] == config_file.parent.name and "output" not in config, config_file
+        paths = [value for value in config.values() if isinstance(value, str) and ("/" in value[:1] or ":\\" in value)]
+        assert not paths, (config_file, paths)
 
 
 @pytest.mark.slow

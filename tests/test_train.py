@@ -44,7 +44,9 @@ def test_tiny_shielded_training_run_records_zero_violations_and_writes_its_files
         assert (run / name).exists(), name
     assert list((run / "checkpoints").glob("*.zip"))
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
-    assert json.loads((run / "config.json").read_text())["shielded"] is True
+    config = json.loads((run / "config.json").read_text())
+    # Where the folder sat is not recorded (a run folder can move); its name is the folder's.
+    assert config["shielded"] is True and "output" not in config and config["name"] == "tiny"
     header = json.loads((run / "monitor.monitor.csv").read_text().splitlines()[0].lstrip("#"))
     assert header["env_id"] == summary_env_id(run)
 

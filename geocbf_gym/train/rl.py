@@ -37,7 +37,8 @@ violating steps over all training steps, ``shield/*`` the intervention statistic
 **Run folders are never mixed.**  A run writes into a folder of its own (:func:`claim_run_folder`):
 a ``name`` that exists already is refused unless ``overwrite`` (which removes the old run's files
 first), and a default name carries the time to the microsecond, with a counter where two runs
-still meet.  ``config.json``, ``normalization.json``, ``model.zip`` and ``summary.json`` are
+still meet.  ``config.json`` (the :class:`TrainConfig` without ``output``, with ``name`` the run
+folder's: a run folder can move), ``normalization.json``, ``model.zip`` and ``summary.json`` are
 written to a temporary name and renamed (:func:`write_atomically`), so an interrupted run leaves
 no half-written file.
 """
@@ -321,7 +322,10 @@ def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = Fals
     config.validate()
     torch.set_num_threads(1)  # SB3 on CPU: one thread is fastest for these small networks
     run_dir = claim_run_folder(config, overwrite)
-    _write_json(run_dir / "config.json", asdict(config))
+    # Where the folder sits is not part of the run (committed runs move between machines): the
+    # saved configuration leaves ``output`` out and names the folder the run claimed.
+    saved = {key: value for key, value in asdict(config).items() if key != "output"}
+    _write_json(run_dir / "config.json", saved | {"name": run_dir.name})
     n_envs = config.env_count
 
     venv = make_vec_env(
