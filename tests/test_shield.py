@@ -56,15 +56,19 @@ def test_shield_info_and_intervention_semantics():
     np.testing.assert_array_equal(report["u_safe"], info["u"])
     # Full force at the keep-out sphere, many times: the shield must step in.
     toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
-    interventions = 0
+    interventions, active = 0, dict.fromkeys(env.total_active, 0)
     for _ in range(100):
         *_, info = env.step(toward)
         interventions += info["shield"]["intervened"]
         np.testing.assert_allclose(info["u"], info["shield"]["u_safe"], atol=1e-12)
         if info["shield"]["intervened"]:
             assert info["shield"]["correction"] > 0 and info["shield"]["active"]
+        for label in info["shield"]["active"]:
+            active[label] += 1
     assert interventions > 10 and env.total_interventions == interventions
     assert env.total_infeasible == 0
+    # Per row: the keep-out sphere's barrier row (slot 1) did the work; the counts are the reports'.
+    assert env.total_active == active and active["cbf:1"] >= 10 and active["cbf:0"] == 0
 
 
 def test_shield_with_clf_and_proposal_uff_is_the_papers_qp():

@@ -489,7 +489,23 @@ def test_the_report_evaluates_every_seed_against_the_baselines(tmp_path):
     assert rows[("PPO residual + shield", "random")].split("|")[3:6] == [" 2 ", " 2 ", " 0 "]
     assert rows[("CLF min-norm + shield", "random")].split("|")[3:6] == [" 1 ", " 2 ", " 0 "]
     assert int(rows[("PPO residual", "paper-static")].split("|")[5].replace(",", "")) > 0  # unshielded violates
+    # The active rows: an unshielded approach has none; the shielded CLF controller on the paper's
+    # static scenario leans on the keep-out sphere's barrier row (slot 1).
+    assert rows[("PPO residual", "random")].split("|")[9].strip() == "–"
+    assert "cbf:1 " in rows[("CLF min-norm + shield", "paper-static")].split("|")[9]
     assert "* PPO residual + shield: " in text and "over 2 seeds" in text
     for name in ("README.md", "PointMass3D-learning-curves.png", "PointMass3D-agent.png"):
         assert (tmp_path / "report" / name).exists()
     assert "No agent runs" in text  # the other two systems
+
+
+def test_the_active_rows_are_shares_of_every_step_most_active_first():
+    from geocbf_gym.train.rollout import Episode
+
+    def episode(active):
+        return Episode(500, 0.0, 0, 1.0, 1.0, 0.1, 0, 0, active=active)
+
+    episodes = [episode({"energy": 400, "cbf:0": 380, "cbf:3": 4}), episode({"energy": 430, "cbf:0": 386})]
+    # 830 and 766 of 1,000 steps; cbf:3's 4 steps (0.4%) are below the 0.5% shown.
+    assert evaluate.active_rows(episodes, 1000) == "energy 0.83, cbf:0 0.77"
+    assert evaluate.active_rows([episode({})], 500) == "–"

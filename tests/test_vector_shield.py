@@ -145,11 +145,15 @@ def test_same_step_autoreset_and_counters():
     envs = make_vec(env_id, 2, scenario="paper-static", control_period=0.02, autoreset_mode=AutoresetMode.SAME_STEP)
     envs.reset(seed=0)
     toward = -np.array([1.5, 0.0, 1.1]) / np.linalg.norm([1.5, 0.0, 1.1])
+    active = np.zeros(len(envs.total_active), dtype=int)
     for _ in range(1000):  # the 20 s horizon
         _, _, _, truncated, info = envs.step(np.stack([toward, toward]))
         assert info["_shield"].all()
+        active += info["shield"]["active"].sum(axis=0)
     assert truncated.all() and "final_obs" in info
     assert envs.total_interventions > 0 and envs.total_steps == 2000
+    # Per row, the counts are the reports' (the keep-out sphere's barrier row, slot 1, among them).
+    assert list(envs.total_active.values()) == active.tolist() and envs.total_active["cbf:1"] > 0
     np.testing.assert_array_equal(envs.episode_interventions, [0, 0])  # the ended episode's counts are done
 
 

@@ -154,11 +154,17 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit
         self._ready = False  # a reset of this wrapper must come first
 
-    # The counters, from the shared core (``shields/core.py``).
+    # The counters, from the shared core (``shields/core.py``).  The row labels of
+    # ``total_active``: ``cbf:i`` region i's barrier row, ``energy`` the kinetic-energy cap,
+    # ``clf`` the CLF row, ``u_max:k`` / ``u_min:k`` the bounds of input k.
     total_steps = property(lambda self: self._core.total_steps, doc="Shielded steps so far.")
     total_interventions = property(lambda self: self._core.total_interventions, doc="Steps the shield changed.")
     total_infeasible = property(lambda self: self._core.total_infeasible, doc="Steps with an infeasible QP.")
     total_solve_seconds = property(lambda self: self._core.total_solve_seconds, doc="Wall-clock time in the QP.")
+    total_active = property(
+        lambda self: dict(self._core.total_active),
+        doc="Steps in which each QP row was active, by row label.",
+    )
     total_backend_failures = property(
         lambda self: self._core.filter.backend_failures,
         doc='QPs the "cvxpy" backend could not solve (the exact answer was used there).',

@@ -12,11 +12,12 @@ of ``info["u"]`` afterwards.  What the shield still checks is that the action th
 the one it was given (a wrapper under it that changes actions would make the report describe
 another proposal), and that the env's step ran through it at all.
 
-Both count with :meth:`ShieldCore.count`.  The report is built once, batched (:meth:`ShieldCore.live_report`;
-``info["shield"]`` of the vector shield); :func:`report_row` gives env i's part of it in the
-single shield's form (Python scalars, ``active`` as the labels of the active rows), which is
-what the single shield reports and what the SB3 adapter splits a vector step into
-(``train/sb3_vector.py``).
+Both count with :meth:`ShieldCore.count`: steps, interventions, infeasible QPs, and the steps in
+which each QP row was active (``total_active``, by row label).  The report is built once,
+batched (:meth:`ShieldCore.live_report`; ``info["shield"]`` of the vector shield);
+:func:`report_row` gives env i's part of it in the single shield's form (Python scalars,
+``active`` as the labels of the active rows), which is what the single shield reports and what
+the SB3 adapter splits a vector step into (``train/sb3_vector.py``).
 
 Report keys (``shields/cbf_shield.py``): ``u_proposed``, ``u_safe`` (physical inputs),
 ``intervened``, ``correction`` = |u_safe − u_proposed|, ``slack``, ``feasible``, ``active``,
@@ -141,6 +142,9 @@ class ShieldCore:
         self.use_gains(gains)
         self.total_steps = self.total_interventions = self.total_infeasible = 0
         self.total_solve_seconds = 0.0
+        # Steps in which each QP row was active (at its bound), by row: what the shield's
+        # interventions were for (an energy cap and an obstacle are different stories).
+        self.total_active = dict.fromkeys(self.batch.labels, 0)
         self.episode_interventions = np.zeros(self.n, dtype=np.int64)
         self.episode_infeasible = np.zeros(self.n, dtype=np.int64)
         self._proposal = None  # the action of the shield's step in progress (:meth:`drive`)
@@ -243,6 +247,10 @@ class ShieldCore:
         if infeasibles:
             self.total_infeasible += infeasibles
             self.episode_infeasible += infeasible
+        active = report["active"] if shielded is None else report["active"] & shielded[:, None]
+        if active.any():
+            for label, steps in zip(self.batch.labels, active.sum(axis=0).tolist()):
+                self.total_active[label] += steps
         if shielded is not None:
             self.start_episodes(~shielded)
 
@@ -255,6 +263,8 @@ class ShieldCore:
         if not row["feasible"]:
             self.total_infeasible += 1
             self.episode_infeasible[0] += 1
+        for label in row["active"]:
+            self.total_active[label] += 1
 
     def start_episodes(self, envs) -> None:
         """Envs ``envs`` (a mask or indices) start new episodes: their episode counts restart."""

@@ -103,6 +103,10 @@ class VectorCBFShield(gym.vector.VectorWrapper):
     total_interventions = property(lambda self: self._core.total_interventions, doc="Sub-env steps changed.")
     total_infeasible = property(lambda self: self._core.total_infeasible, doc="Sub-env steps with an infeasible QP.")
     total_solve_seconds = property(lambda self: self._core.total_solve_seconds, doc="Wall-clock time in the QPs.")
+    total_active = property(
+        lambda self: dict(self._core.total_active),
+        doc="Sub-env steps in which each QP row was active, by row label.",
+    )
     episode_interventions = property(lambda self: self._core.episode_interventions.copy(), doc="Per sub-env (N,).")
     episode_infeasible = property(lambda self: self._core.episode_infeasible.copy(), doc="Per sub-env (N,).")
 

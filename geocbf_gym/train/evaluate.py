@@ -14,11 +14,15 @@ action projected by the shield (**CLF min-norm + shield**).
 
 Every approach runs the same episodes: held-out seeds of the random scenario (from
 ``EVAL_SEED_OFFSET`` on; training never draws them) and the named scenarios (the paper's two;
-the free flyer's inspection).  Per approach:
-violating steps (any g_i < 0 at any substep), episode return, mean tracking error Ψ(q, q_d),
-intervention rate and infeasible QPs.  The spread that matters for a learner is the one over
-training seeds, so an agent's figure is the mean over its seeds of each seed's mean over the
-episodes, with a 95% Student-t interval over the seeds; a baseline (one deterministic
+the free flyer's inspection).  Per approach: violating steps (any g_i < 0 at any substep),
+episode return, mean tracking error Ψ(q, q_d), intervention rate (the share of steps in which
+the shield changed the action), the active rows (the share of steps in which each QP row was at
+its bound: ``cbf:i`` region i's barrier, ``energy`` the kinetic-energy cap,
+``u_max:k``/``u_min:k`` input k's bounds; rows are often active together, and a row can be
+active where the proposal already met it, so the shares neither add up to the intervention rate
+nor are bounded by it) and infeasible QPs.  The spread that matters for a learner is the one
+over training seeds, so an agent's figure is the mean over its seeds of each seed's mean over
+the episodes, with a 95% Student-t interval over the seeds; a baseline (one deterministic
 controller) gets the interval over the episodes.  Against **CLF min-norm + shield** each agent's
 return is also compared pairwise, episode by episode, with the interval over seeds.
 """
@@ -287,8 +291,8 @@ def results_table(results: dict) -> str:
     """The Markdown table of the results per approach and scenario set (module docstring)."""
     rows = [
         "| approach | scenarios | seeds | episodes per seed | violating steps (all seeds) | return "
-        "| tracking error Ψ | intervention rate | infeasible QPs |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| tracking error Ψ | intervention rate | active rows (share of steps) | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, seeds in results.items():
         for scenario in next(iter(seeds.values())):
@@ -299,9 +303,22 @@ def results_table(results: dict) -> str:
                 f"| {label} | {scenario} | {len(per_seed)} | {len(every) // len(per_seed)} "
                 f"| {sum(e.violations for e in every):,} | {_spread(per_seed, lambda e: e.episode_return)} "
                 f"| {_spread(per_seed, lambda e: e.tracking_error)} "
-                f"| {sum(e.interventions for e in every) / steps:.2f} | {sum(e.infeasible for e in every)} |"
+                f"| {sum(e.interventions for e in every) / steps:.2f} | {active_rows(every, steps)} "
+                f"| {sum(e.infeasible for e in every)} |"
             )
     return "\n".join(rows)
+
+
+def active_rows(episodes: list[Episode], steps: int) -> str:
+    """The QP rows that were active in at least 0.5% of the ``steps`` of ``episodes``, most active
+    first, with their share (``energy 0.83, cbf:0 0.77``); "–" where none was."""
+    totals: dict[str, int] = {}
+    for episode in episodes:
+        for label, count in episode.active.items():
+            totals[label] = totals.get(label, 0) + count
+    shares = sorted(((count / steps, label) for label, count in totals.items()), key=lambda item: (-item[0], item[1]))
+    shown = [f"{label} {share:.2f}" for share, label in shares if share >= 0.005]
+    return ", ".join(shown) if shown else "–"
 
 
 def comparison(results: dict) -> list[tuple[str, float, float, int]]:

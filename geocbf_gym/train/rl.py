@@ -281,6 +281,7 @@ def _shield_logger_class():
         def __init__(self) -> None:
             super().__init__()
             self.violations = self.steps = self.interventions = self.infeasible = 0
+            self.active: dict[str, int] = {}  # steps each QP row was active, by row label
             self._corrections: list[float] = []
             self._slacks: list[float] = []
             self.returns: list[float] = []  # of every finished episode (VecMonitor's, unnormalised)
@@ -297,6 +298,8 @@ def _shield_logger_class():
                     self.infeasible += not shield["feasible"]
                     self._corrections.append(shield["correction"])
                     self._slacks.append(shield["slack"])
+                    for label in shield["active"]:
+                        self.active[label] = self.active.get(label, 0) + 1
             self.logger.record("safety/violations", self.violations)
             self.logger.record("safety/steps", self.steps)
             if self._corrections:
@@ -304,6 +307,8 @@ def _shield_logger_class():
                 self.logger.record("shield/correction_mean", float(np.mean(self._corrections)))
                 self.logger.record("shield/slack_mean", float(np.mean(self._slacks)))
                 self.logger.record("shield/infeasible", self.infeasible)
+                for label, steps in self.active.items():
+                    self.logger.record(f"shield/active_rate/{label}", steps / self.steps)
                 self._corrections.clear()
                 self._slacks.clear()
             return True
@@ -384,6 +389,7 @@ def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = Fals
         "violations": logger.violations,
         "interventions": logger.interventions,
         "infeasible": logger.infeasible,
+        "active_rows": logger.active,
         "episodes": len(logger.returns),
         # The return of the training episodes: all of them, and the last ten (the latest policy's).
         "episode_return_mean": float(np.mean(logger.returns)) if logger.returns else None,

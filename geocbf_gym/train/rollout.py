@@ -4,7 +4,8 @@
 ``policy(env, obs) -> action`` until the episode ends (or ``max_steps``), and sums up what the
 reports and the safety tests read, in an :class:`Episode`: the return, the violating steps, the
 min of g over all substeps, the mean tracking error Ψ(q, q_d), and — through a shield — its
-interventions and infeasible QPs.  ``observe(env, info)`` sees the reset and every step (the
+interventions, infeasible QPs and the steps each QP row was active (by the row labels of
+``info["shield"]["active"]``).  ``observe(env, info)`` sees the reset and every step (the
 reproduction's traces); ``frame_at`` renders one frame at a time in seconds.
 
 The evaluation of agents (``evaluate.py``), the hostile-policy evaluation (``safety_eval.py``),
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -43,6 +44,7 @@ class Episode:
     interventions: int  # steps in which a shield changed the action (0 unshielded)
     infeasible: int  # steps in which a shield's QP was infeasible (0 unshielded)
     frame: np.ndarray | None = None  # the frame rendered at ``frame_at``, if asked
+    active: dict[str, int] = field(default_factory=dict)  # steps each QP row was active, by label
 
 
 def rollout(
@@ -67,6 +69,7 @@ def rollout(
     steps = violations = interventions = infeasible = 0
     total = psi_sum = 0.0
     g_min, frame = math.inf, None
+    active: dict[str, int] = {}
     done = False
     while not done and (max_steps is None or steps < max_steps):
         obs, reward, terminated, truncated, info = env.step(policy(env, obs))
@@ -80,8 +83,11 @@ def rollout(
         if shield is not None:
             interventions += bool(shield["intervened"])
             infeasible += not shield["feasible"]
+            for label in shield["active"]:
+                active[label] = active.get(label, 0) + 1
         if observe is not None:
             observe(env, info)
         if frame_at is not None and frame is None and model.time >= frame_at:
             frame = env.render()
-    return Episode(steps, total, violations, g_min, g_start, psi_sum / max(steps, 1), interventions, infeasible, frame)
+    tracking = psi_sum / max(steps, 1)
+    return Episode(steps, total, violations, g_min, g_start, tracking, interventions, infeasible, frame, active)
