@@ -27,6 +27,15 @@ def test_the_docs_build_with_warnings_as_errors(tmp_path):
     for page in ("index.html", "api.html", "theory/qp.html", "theory/sampled-data.html", "theory/paper.html"):
         assert page in pages, page
     assert "CBFShield" in (tmp_path / "api.html").read_text()
+    # The pages read offline: MathJax is a file of the build, and no page loads a script from
+    # another site (it came from a CDN before).
+    theory = (tmp_path / "theory" / "qp.html").read_text()
+    script = re.search(r'<script[^>]*src="([^"]*mathjax[^"]*)"', theory, re.IGNORECASE)
+    assert script is not None and not script.group(1).startswith(("http:", "https:", "//")), script
+    assert (tmp_path / "theory" / script.group(1).split("?")[0]).resolve().is_file()
+    for page in tmp_path.rglob("*.html"):
+        remote = re.findall(r'<script[^>]*src="((?:https?:)?//[^"]*)"', page.read_text())
+        assert not remote, (page.name, remote)
 
 
 def test_no_file_cites_the_planning_documents():
