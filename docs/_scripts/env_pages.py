@@ -134,7 +134,7 @@ def page(env_id: str) -> str:
         "written by `docs/_scripts/episode_gifs.py`.*\n\n"
         f"![The unshielded run's frame at its first violating step](../_static/envs/{name}-violation.png)\n\n"
         "*One `rgb_array` frame: the unshielded run at its first violating step.  The legend names every "
-        "mark and the allowed side of each region, the status line gives min g (SAFE or VIOLATION), a "
+        "mark and the allowed side of each region, the status line gives min g (safe or VIOLATION), a "
         "violating frame has a red border, and the strip shows each region's g over the episode so far.*\n\n"
     )
     return f"# {env_id}\n\n{picture}" + "\n\n".join(part.strip() for part in out) + "\n"
