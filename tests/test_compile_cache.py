@@ -134,6 +134,40 @@ def test_closure_constants_and_called_kernels_are_in_the_digest():
     assert digest([_caller(_add_one)]) != digest([_caller(_add_two)])
 
 
+def _write_one(x):
+    x[0] = 1.0
+
+
+def _allocate(n):
+    return np.empty(n)
+
+
+def _calls_allocating(n):
+    return _allocating_kernel(n)[0]
+
+
+_allocating_kernel = compilation.jit(_allocate)
+
+
+def test_a_borrowing_kernel_is_keyed_apart_and_cannot_allocate():
+    # Compiled without reference counting, a kernel's machine code differs, and so does the key
+    # of every kernel that calls it.
+    digest = compilation.code_digest
+    plain, borrowing = compilation.jit(_write_one), compilation.jit(borrows=True)(_write_one)
+    assert digest([plain]) != digest([borrowing])
+    assert digest([_caller(plain)]) != digest([_caller(borrowing)])
+    # numba refuses a borrowing kernel that allocates, or that calls a kernel that does (the
+    # callee is compiled without reference counting as well), so no array can leak.
+    for function in (_allocate, _calls_allocating):
+        with pytest.raises(numba.core.errors.TypingError):
+            compilation.jit(borrows=True)(function)(3)
+    # The env's step kernels borrow, with everything their loops call; their entry points,
+    # which read the packed arrays, do not.
+    for work in (kernels._advance, kernels._observe, kernels._step, kernels.rk4_step, kernels.sample_curve):
+        assert work.targetoptions["_nrt"] is False, work
+    assert "_nrt" not in kernels.step.targetoptions
+
+
 def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():
     from geocbf_gym.systems import PointMass, RigidBodyPendulum
 

@@ -78,7 +78,7 @@ class LyapunovRow:
 
 
 # ----------------------------------------------------------------------------- kernels
-@jit
+@jit(borrows=True)
 def _dot(a, b, n):
     """Σ_j a[j] b[j] for j < n (the blocks of an errors output are passed as slices: a kernel
     given constant offsets would be compiled once per constant)."""
@@ -88,7 +88,7 @@ def _dot(a, b, n):
     return s
 
 
-@jit
+@jit(borrows=True)
 def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, rate, accel):
     """``(g, ġ, h, φ1)`` of one region row at time t, with φ0 written into ``phi0`` (m,).
 
@@ -111,7 +111,7 @@ def barrier_row(system, x, p, region, t, gamma, margin, out, work, phi0, value, 
     return g, g_dot, gamma * g + g_dot, phi1
 
 
-@jit
+@jit(borrows=True)
 def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0, feedforward, value, rate, accel):
     """``(V, ψ1)`` of the CLF for the reference curve row at time t, with ψ0 and the
     reference's u_ff written into ``psi0`` and ``feedforward`` (m,); scratch as :func:`barrier_row`."""
@@ -133,7 +133,7 @@ def lyapunov_row(system, x, p, metric, reference, t, a_psi, a_c, out, work, psi0
     return V, psi1
 
 
-@jit
+@jit(borrows=True)
 def energy_row(system, x, p, metric, out, work, gradient, value, still):
     """``(E, b)`` of the kinetic energy E = ½vᵀMv, Ė = a·u + b, with a = BᵀMv written into
     ``gradient`` (m,).  Scratch: ``out``, ``work`` as :func:`barrier_row`, ``value`` a curve-value

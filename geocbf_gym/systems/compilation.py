@@ -71,6 +71,10 @@ def _hash_value(value, digest, names: tuple) -> None:
     function = getattr(value, "py_func", value)  # a kernel's Python function, or a plain one
     if isinstance(function, types.FunctionType) and not _external(function.__module__ or ""):
         digest.update(_function_digest(function))
+        # How a kernel is compiled is part of its machine code (``jit``'s ``borrows``).
+        options = getattr(value, "targetoptions", {})
+        if options.get("_nrt") is False:
+            digest.update(b"borrows")
     elif isinstance(value, np.ndarray):
         digest.update(f"{value.dtype.str}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
     elif isinstance(value, (tuple, list)):
@@ -154,13 +158,13 @@ class _CodeStampedFile(IndexDataCacheFile):
     """numba's index and data files of one kernel, stamped with the kernel's code digest (taken
     when first needed: at the first load, every global the kernel names is defined)."""
 
-    def __init__(self, cache_path: str, filename_base: str, py_func) -> None:
+    def __init__(self, cache_path: str, filename_base: str, kernel) -> None:
         super().__init__(cache_path, filename_base, source_stamp=None)
-        self._py_func = py_func
+        self._kernel = kernel
 
     @property
     def _source_stamp(self) -> str:
-        return code_digest([self._py_func])
+        return code_digest([self._kernel])
 
     @_source_stamp.setter
     def _source_stamp(self, value) -> None:
@@ -170,11 +174,12 @@ class _CodeStampedFile(IndexDataCacheFile):
 class _KernelCache(FunctionCache):
     """numba's per-kernel disk cache with the changes of the module docstring."""
 
-    def __init__(self, py_func) -> None:
+    def __init__(self, kernel) -> None:
+        py_func = kernel.py_func
         super().__init__(py_func)
         name = f"{py_func.__module__}.{py_func.__qualname__}".replace(".", "_").replace("<", "").replace(">", "")
         self._cache_file = _CodeStampedFile(
-            self._cache_path, f"{name}.py{sys.version_info.major}{sys.version_info.minor}", py_func
+            self._cache_path, f"{name}.py{sys.version_info.major}{sys.version_info.minor}", kernel
         )
 
     def load_overload(self, sig, target_context):
@@ -219,9 +224,9 @@ class _KernelCache(FunctionCache):
         )
 
 
-def _cache_for(py_func):
+def _cache_for(kernel):
     try:
-        return _KernelCache(py_func)
+        return _KernelCache(kernel)
     except RuntimeError as error:  # numba: "cannot cache function ...: no locator available"
         _warn_once(
             "locator",
@@ -247,10 +252,20 @@ class _Kernel(CPUDispatcher):
         return super().get_call_template(plain, {name: numba.types.unliteral(t) for name, t in kws.items()})
 
 
-def jit(function=None, *, always_inline: bool = False):
+def jit(function=None, *, always_inline: bool = False, borrows: bool = False):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
-    ``@jit`` or ``@jit(always_inline=True)``.
+    ``@jit``, ``@jit(always_inline=True)``, ``@jit(borrows=True)``.
+
+    ``borrows``: the kernel only reads and writes arrays it is given (it allocates none, calls
+    no kernel that returns a new array, and reads no packed bundle), so it is compiled without
+    numba's reference counting.  numba otherwise counts a reference to every array passed from
+    one kernel to another, an atomic increment and decrement around each call: profiled, 58 % of
+    a vector env's step kernel, and the single reason a compiled RK4 substep of the point mass
+    took 180 ns where its arithmetic takes 20.  The env's step kernels and everything they call
+    in their loops borrow (``systems/kernels.py``); kernels that allocate (the QP's) do not.
+    numba refuses to compile a borrowing kernel that allocates, or that calls a kernel that
+    allocates (the callee is compiled without reference counting too), so none can leak.
 
     Kernels are not inlined at numba's IR level (LLVM inlines the small ones): measured on the
     point mass and the free flyer, IR-inlining even the smallest helpers saved no compile time,
@@ -262,12 +277,14 @@ def jit(function=None, *, always_inline: bool = False):
     which the library never does) is not built: 45 → 39 s to the point mass's first shielded step
     on an empty cache, 143 → 103 s for all four envs."""
     if function is None:
-        return functools.partial(jit, always_inline=always_inline)
+        return functools.partial(jit, always_inline=always_inline, borrows=borrows)
     if numba.config.DISABLE_JIT:
         return function
     options = {"nopython": True, "fastmath": False, "no_cfunc_wrapper": True, "forceinline": always_inline}
+    if borrows:
+        options["_nrt"] = False  # numba's switch for its reference counting (its own tests use it)
     dispatcher = _Kernel(function, locals={}, targetoptions=options)
-    dispatcher._cache = _cache_for(dispatcher.py_func)
+    dispatcher._cache = _cache_for(dispatcher)
     return dispatcher
 
 

@@ -53,7 +53,7 @@ _V, _W = 16, 19  # where v and Ω start in the flat state
 _P = (3, 7, 11)  # where p's components sit in the 4×4 pose
 
 
-@jit
+@jit(borrows=True)
 def _derivative(x, u, p, out):
     inv_m = 1.0 / p[0]
     for k in range(3):
@@ -65,19 +65,19 @@ def _derivative(x, u, p, out):
     attitude_derivative(x, 0, 4, _W, u[3], u[4], u[5], p[1], p[2], p[3], out)
 
 
-@jit
+@jit(borrows=True)
 def _project(x, p):
     attitude_project(x, 0, 4)
 
 
-@jit
+@jit(borrows=True)
 def _rate_bound(x, u, duration, p):
     # Only the attitude turns; the translation is integrated to RK4's accuracy at any speed.
     torque = math.sqrt(u[3] * u[3] + u[4] * u[4] + u[5] * u[5])
     return attitude_rate_bound(x, _W, torque, duration, p[1], p[2], p[3])
 
 
-@jit
+@jit(borrows=True)
 def _position_part(x, c0, c1, c2, c_rate, c_accel, p, out):
     # e = p − c, e_v = v − ċ, ė_q = 2 e_v, drift = −c̈ (ė_v = R f/m − c̈), f_ff = m Rᵀ c̈.
     e0, e1, e2 = x[3] - c0, x[7] - c1, x[11] - c2
@@ -94,7 +94,7 @@ def _position_part(x, c0, c1, c2, c_rate, c_accel, p, out):
     return e0 * e0 + e1 * e1 + e2 * e2
 
 
-@jit
+@jit(borrows=True)
 def _still_attitude(x, p, out):
     # No attitude error: e_R = ė_R = 0, e_Ω = Ω, the free drift J⁻¹(JΩ × Ω) and the torque
     # Ω × JΩ that cancels it.
@@ -110,7 +110,7 @@ def _still_attitude(x, p, out):
     out[28], out[29], out[30] = -J0 * d0, -J1 * d1, -J2 * d2
 
 
-@jit
+@jit(borrows=True)
 def _still_position(x, out):
     # No position error: e = ė_q = drift = f_ff = 0, e_v = v.
     for k in range(3):
@@ -121,13 +121,13 @@ def _still_position(x, out):
         out[25 + k] = 0.0
 
 
-@jit
+@jit(borrows=True)
 def _psi(x, c, p):
     r0, r1, r2 = x[3] - c[3], x[7] - c[7], x[11] - c[11]
     return r0 * r0 + r1 * r1 + r2 * r2 + p[4] * attitude_psi(x, 0, 4, c, 0, 4)
 
 
-@jit
+@jit(borrows=True)
 def _errors(x, c, c_rate, c_accel, p, out):
     # Kind 0: the position part of the pose and κ times the attitude part.
     kappa = p[4]
@@ -139,30 +139,30 @@ def _errors(x, c, c_rate, c_accel, p, out):
     out[0] = psi_p + kappa * psi_r
 
 
-@jit
+@jit(borrows=True)
 def _position_psi(x, c, p):
     r0, r1, r2 = x[3] - c[0], x[7] - c[1], x[11] - c[2]
     return r0 * r0 + r1 * r1 + r2 * r2
 
 
-@jit
+@jit(borrows=True)
 def _position_errors(x, c, c_rate, c_accel, p, out):
     out[0] = _position_part(x, c[0], c[1], c[2], c_rate, c_accel, p, out)
     _still_attitude(x, p, out)
 
 
-@jit
+@jit(borrows=True)
 def _attitude_psi(x, c, p):
     return attitude_psi(x, 0, 4, c, 0, 3)
 
 
-@jit
+@jit(borrows=True)
 def _attitude_errors(x, c, c_rate, c_accel, p, out):
     out[0] = attitude_errors(x, 0, 4, _W, c, 0, 3, c_rate, c_accel, 0, p[1], p[2], p[3], out, 6, 3)
     _still_position(x, out)
 
 
-@jit
+@jit(borrows=True)
 def _input_transpose(x, w, p, out):
     # Bᵀw = (Rᵀ w_p / m, J⁻¹ w_R).
     inv_m = 1.0 / p[0]

@@ -135,7 +135,7 @@ _VALUE = 16
 _RATE = 8
 
 
-@jit
+@jit(borrows=True)
 def copy_into(source, target):
     """``target[:] = source`` for vectors, written as a loop: numba compiles a slice assignment
     between arrays with its shape-error formatting, seconds of compile time per process for a
@@ -241,7 +241,7 @@ def _kind_choice(choices: tuple):
     kind is checked against the system when its scenario is built.  Not cached on disk (the
     kernels that call it are), and inlined into its callers by LLVM: it is a branch or three."""
     head = choices[0]
-    compiled = numba.njit(fastmath=False, no_cfunc_wrapper=True, forceinline=True)
+    compiled = numba.njit(fastmath=False, no_cfunc_wrapper=True, forceinline=True, _nrt=False)
     if len(choices) == 1:
         return compiled(lambda kind, *args: head(*args))
     tail = _kind_choice(choices[1:])
@@ -295,7 +295,7 @@ def sample_buffers():
 
 
 # ----------------------------------------------------------------------------- curves
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def sample_scalar(params, t):
     """x, ẋ, ẍ of x(t) = offset + slope·t + amplitude·sin(frequency·t + phase), with those five
     parameters in ``params[0:5]`` (a slice of a curve row)."""
@@ -307,7 +307,7 @@ def sample_scalar(params, t):
     return offset + slope * t + s, slope + amplitude * frequency * math.cos(arg), -frequency * frequency * s
 
 
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def _rotate(frame, x0, x1, x2, out):
     """out[0:3] = F x for the 3×3 matrix F stored row-major in ``frame[0:9]``."""
     out[0] = frame[0] * x0 + frame[1] * x1 + frame[2] * x2
@@ -317,7 +317,7 @@ def _rotate(frame, x0, x1, x2, out):
 
 # The curve helpers take the part of a row, and of the outputs, they work on as slices: each
 # reads its own entries from 0, whichever kind or pose part it serves.
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def _sample_part(row, t, value, rate, accel):
     """Sample the curve of every kind but a pose whose row is ``row`` (from its kind code), into
     ``value``, ``rate`` and ``accel`` (from their first entries)."""
@@ -363,7 +363,7 @@ def _sample_part(row, t, value, rate, accel):
             accel[k] = th_dd * row[33 + k]
 
 
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def sample_curve(row, t, value, rate, accel):
     """Value, first and second derivative of the curve ``row`` at time t (module docstring).
 
@@ -385,7 +385,7 @@ def sample_curve(row, t, value, rate, accel):
     value[12], value[13], value[14], value[15] = 0.0, 0.0, 0.0, 1.0
 
 
-@jit
+@jit(borrows=True)
 def curve_sizes(row):
     """``(value entries, rate entries)`` of a sample of the curve ``row``: what the kind writes."""
     kind = int(row[0])
@@ -408,20 +408,20 @@ def sample_values(row, times, values):
             values[j, k] = value[k]
 
 
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def region_centre(region, t, value, rate, accel):
     """The centre c(t), ċ, c̈ of the region row ``region`` into ``value``, ``rate``, ``accel``."""
     sample_curve(region[REGION_CENTRE:REGION_RADIUS], t, value, rate, accel)
 
 
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def region_radius(region, t):
     """b(t), ḃ, b̈ of the region row ``region`` (its radius, a scalar curve)."""
     return sample_scalar(region[REGION_RADIUS + 1 : REGION_RADIUS + 6], t)  # after the radius curve's kind code
 
 
 # ----------------------------------------------------------------------------- integrator
-@jit
+@jit(borrows=True)
 def rk4_step(system, x, u, p, dt, k1, k2, k3, k4, stage):
     """One classical Runge–Kutta step of ẋ = f(x, u) with u held, then the projection, in place.
 
@@ -445,7 +445,7 @@ def rk4_step(system, x, u, p, dt, k1, k2, k3, k4, stage):
     system.project(x, p)
 
 
-@jit
+@jit(borrows=True)
 def substep_count(system, x, u, p, period, minimum):
     """``max(minimum, ⌈ω̄ Δ / MAX_TURN_PER_SUBSTEP⌉)`` with ω̄ the system's rate bound over the
     period, so that no substep turns the body by more than ``MAX_TURN_PER_SUBSTEP``; −1 where
@@ -456,7 +456,7 @@ def substep_count(system, x, u, p, period, minimum):
     return max(minimum, math.ceil(turn))
 
 
-@jit(always_inline=True)
+@jit(always_inline=True, borrows=True)
 def _constraint(system, x, region, t, p, value, rate, accel):
     """The constraint g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot);
     the centre's sample at t is left in ``value``, ``rate``, ``accel``."""
@@ -510,8 +510,8 @@ class EnvArrays(NamedTuple):
     scratch: Scratch  #: the kernels' work arrays
 
 
-@jit
-def advance(system, env, period, minimum):
+@jit(borrows=True)
+def _advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i], g_min[i] the least g of each region over the
     substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, the state or g became
@@ -565,7 +565,7 @@ def advance(system, env, period, minimum):
         copy_into(x, X[i])
 
 
-@jit
+@jit(borrows=True)
 def _write_point(row, at, value, rate, sizes, nc, nv):
     """A moving point's value and rate (``sizes``: the entries its curve kind has) into ``row``
     from ``at``, each zero-padded to the nc and nv entries of the system's own configuration and
@@ -578,8 +578,8 @@ def _write_point(row, at, value, rate, sizes, nc, nv):
     return at + nc + nv
 
 
-@jit
-def observe(system, env):
+@jit(borrows=True)
+def _observe(system, env):
     """The observation of every env (``envs/base.py``) at its time ``env.times[i]``
     (:class:`EnvArrays`), its g (+inf in unused slots) and its tracking errors
     ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
@@ -630,7 +630,7 @@ def observe(system, env):
         row[at] = t / horizon[i]
 
 
-@jit
+@jit(borrows=True)
 def rewards(tracking, A, weights, period, out):
     """The reward of every env: ``−(w_Ψ Ψ + w_v |e_v|² + w_a |a|²) Δ`` with (Ψ, |e_v|²) from
     :func:`observe` and the action A[i] in [−1, 1]^m."""
@@ -641,16 +641,47 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@jit
-def step(system, env, period, minimum):
-    """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
-    :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
-    at its old time)."""
-    advance(system, env, period, minimum)
+@jit(borrows=True)
+def _step(system, env, period, minimum):
+    _advance(system, env, period, minimum)
     for i in range(env.X.shape[0]):
         env.times[i] = (env.steps[i] + (1 if env.stepping[i] and env.status[i] == STEP_OK else 0)) * period
-    observe(system, env)
+    _observe(system, env)
     rewards(env.tracking, env.A, env.weights, period, env.reward)
+
+
+# The entry points take the env's arrays packed (``pack``: one argument from Python) and hand
+# them, unpacked, to the work kernels above, which borrow (``compilation.jit``): reading a
+# packed field counts a reference, so it is done once per call here, not in the loops.
+@jit
+def _unpacked(env):
+    """The :class:`EnvArrays` of a packed bundle (or of the NamedTuple itself)."""
+    return EnvArrays(
+        env.X, env.U, env.A, env.p, env.nv, env.regions, env.references, env.steps, env.horizon, env.weights,
+        env.stepping, env.g_min, env.status, env.times, env.obs, env.g, env.tracking, env.reward, env.scratch,
+    )  # fmt: skip
+
+
+@jit
+def advance(system, env, period, minimum):
+    """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`, packed):
+    X[i] advanced in place under the held input U[i], g_min[i] the least g of each region over
+    the substeps, status[i] a ``STEP_*`` code (:func:`_advance`)."""
+    _advance(system, _unpacked(env), period, minimum)
+
+
+@jit
+def observe(system, env):
+    """The observation, g and tracking errors of every env at its time (:func:`_observe`)."""
+    _observe(system, _unpacked(env))
+
+
+@jit
+def step(system, env, period, minimum):
+    """A whole env step for every env (:class:`EnvArrays`, packed): :func:`advance`, then
+    :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
+    at its old time)."""
+    _step(system, _unpacked(env), period, minimum)
 
 
 # ----------------------------------------------------------------------------- Python binding

@@ -36,33 +36,33 @@ from geocbf_gym.systems.rigid_body import (
 __all__ = ["RigidBodyPendulum"]
 
 
-@jit
+@jit(borrows=True)
 def _derivative(x, u, p, out):
     attitude_derivative(x, 0, 3, 9, u[0], u[1], u[2], p[0], p[1], p[2], out)
 
 
-@jit
+@jit(borrows=True)
 def _project(x, p):
     attitude_project(x, 0, 3)
 
 
-@jit
+@jit(borrows=True)
 def _rate_bound(x, u, duration, p):
     torque = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
     return attitude_rate_bound(x, 9, torque, duration, p[0], p[1], p[2])
 
 
-@jit
+@jit(borrows=True)
 def _psi(x, c, p):
     return attitude_psi(x, 0, 3, c, 0, 3)
 
 
-@jit
+@jit(borrows=True)
 def _errors(x, c, c_rate, c_accel, p, out):
     out[0] = attitude_errors(x, 0, 3, 9, c, 0, 3, c_rate, c_accel, 0, p[0], p[1], p[2], out, 3, 0)
 
 
-@jit
+@jit(borrows=True)
 def _input_transpose(x, w, p, out):
     out[0], out[1], out[2] = w[0] / p[0], w[1] / p[1], w[2] / p[2]  # B = J⁻¹ is diagonal
 

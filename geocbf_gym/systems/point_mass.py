@@ -18,7 +18,7 @@ from geocbf_gym.systems.compilation import jit
 __all__ = ["PointMass"]
 
 
-@jit
+@jit(borrows=True)
 def _derivative(x, u, p, out):
     inv_m = 1.0 / p[0]
     for k in range(3):
@@ -26,23 +26,23 @@ def _derivative(x, u, p, out):
         out[3 + k] = u[k] * inv_m
 
 
-@jit
+@jit(borrows=True)
 def _project(x, p):
     pass  # R³ is flat: nothing to project
 
 
-@jit
+@jit(borrows=True)
 def _rate_bound(x, u, duration, p):
     return 0.0  # nothing turns: RK4 is exact for the held input (q is quadratic in t)
 
 
-@jit
+@jit(borrows=True)
 def _psi(x, c, p):
     r0, r1, r2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
     return r0 * r0 + r1 * r1 + r2 * r2
 
 
-@jit
+@jit(borrows=True)
 def _errors(x, c, c_rate, c_accel, p, out):
     m = p[0]
     psi = 0.0
@@ -58,7 +58,7 @@ def _errors(x, c, c_rate, c_accel, p, out):
     out[0] = psi
 
 
-@jit
+@jit(borrows=True)
 def _input_transpose(x, w, p, out):
     inv_m = 1.0 / p[0]
     for k in range(3):

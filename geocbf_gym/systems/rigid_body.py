@@ -37,7 +37,7 @@ _ONE_STEP_DRIFT = 1e-8
 _MAX_PROJECTION_STEPS = 4
 
 
-@jit
+@jit(borrows=True)
 def attitude_derivative(x, r, stride, w, torque0, torque1, torque2, J0, J1, J2, out):
     """Ṙ = R hat(Ω) and Ω̇ = (JΩ × Ω + τ)/J into ``out`` at the state's own indices."""
     # Row i of Ṙ is (row i of R) × Ω; Ω̇ divides by J, as J⁻¹ is applied everywhere else.
@@ -54,7 +54,7 @@ def attitude_derivative(x, r, stride, w, torque0, torque1, torque2, J0, J1, J2, 
     out[w + 2] = (j0 * w1 - j1 * w0 + torque2) / J2
 
 
-@jit
+@jit(borrows=True)
 def attitude_project(x, r, stride):
     """R moved onto SO(3) in place by Newton–Schulz steps R ← R(3I − RᵀR)/2."""
     # Convergence toward the polar factor is quadratic (error ε → about ¾ε²), so one step takes
@@ -91,7 +91,7 @@ def attitude_project(x, r, stride):
     x[r + 2 * s], x[r + 2 * s + 1], x[r + 2 * s + 2] = g, h, i
 
 
-@jit
+@jit(borrows=True)
 def attitude_rate_bound(x, w, torque_norm, duration, J0, J1, J2):
     """A bound on |Ω| within ``duration`` under a held torque of norm ``torque_norm``."""
     # With E = ½ΩᵀJΩ: Ė = Ω·τ (the gyroscopic term does no work) and |Ω|² ≤ 2E/J_min, so
@@ -102,7 +102,7 @@ def attitude_rate_bound(x, w, torque_norm, duration, J0, J1, J2):
     return energy_term + torque_norm * (duration / j_min)
 
 
-@jit
+@jit(borrows=True)
 def attitude_psi(x, r, stride, c, c_r, c_stride):
     """½ tr(I − R_cᵀR) = (3 − Σ_ij (R_c)_ij R_ij) / 2."""
     total = 0.0
@@ -112,7 +112,7 @@ def attitude_psi(x, r, stride, c, c_r, c_stride):
     return 0.5 * (3.0 - total)
 
 
-@jit
+@jit(borrows=True)
 def attitude_errors(x, r, stride, w, c, c_r, c_stride, c_rate, c_accel, rate_at, J0, J1, J2, out, nv, at):
     """The errors w.r.t. the moving rotation (R_c, Ω_c, Ω̇_c) (module docstring): e_R, e_Ω, ė_R,
     the drift and τ_ff written at ``at`` of their blocks of ``out``; returns Ψ."""

@@ -26,7 +26,7 @@ from geocbf_gym.systems.compilation import jit
 __all__ = ["SphericalPendulum"]
 
 
-@jit
+@jit(borrows=True)
 def _derivative(x, u, p, out):
     # −|q̇|² q is the centripetal term; dividing q·u by the instantaneous |q|² keeps the embedded
     # ODE consistent with |q| = 1 even at the off-manifold RK4 stages.
@@ -36,7 +36,7 @@ def _derivative(x, u, p, out):
     out[3], out[4], out[5] = u[0] - k * q0, u[1] - k * q1, u[2] - k * q2
 
 
-@jit
+@jit(borrows=True)
 def _project(x, p):
     # q ← q/|q|, then v ← v − (q·v) q onto the tangent plane.
     inv = 1.0 / math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
@@ -45,19 +45,19 @@ def _project(x, p):
     x[3], x[4], x[5] = x[3] - n * x[0], x[4] - n * x[1], x[5] - n * x[2]
 
 
-@jit
+@jit(borrows=True)
 def _rate_bound(x, u, duration, p):
     # d|q̇|²/dt = 2 q̇·q̈ = 2 q̇·P_q u ≤ 2|q̇||u| (q̇ ⊥ q), so |q̇| grows by at most |u| per second.
     speed = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
     return speed + math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) * duration
 
 
-@jit
+@jit(borrows=True)
 def _psi(x, c, p):
     return 1.0 - (x[0] * c[0] + x[1] * c[1] + x[2] * c[2])
 
 
-@jit
+@jit(borrows=True)
 def _errors(x, c, c_rate, c_accel, p, out):
     q0, q1, q2, v0, v1, v2 = x[0], x[1], x[2], x[3], x[4], x[5]
     c0, c1, c2 = c[0], c[1], c[2]
@@ -81,7 +81,7 @@ def _errors(x, c, c_rate, c_accel, p, out):
     out[13], out[14], out[15] = r0 - qr * q0, r1 - qr * q1, r2 - qr * q2  # u_ff = P_q a_ref
 
 
-@jit
+@jit(borrows=True)
 def _input_transpose(x, w, p, out):
     # P_q = I − q qᵀ is symmetric.
     n = x[0] * w[0] + x[1] * w[1] + x[2] * w[2]
