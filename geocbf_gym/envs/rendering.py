@@ -263,7 +263,7 @@ class Renderer:
     reference, and a legend of what each mark means, including which side of each region is
     allowed), a status line (the time, the current min g, and safe or VIOLATION in green or red,
     with a red border around a violating frame), and a strip of each region's g over the
-    episode so far, below zero shaded red.  A frame takes about 0.1–0.3 s to draw (matplotlib's
+    episode so far, below zero shaded red.  A frame takes about 0.2–0.4 s to draw (matplotlib's
     3-D axes, measured on the shipped envs): record every k-th step, not every step, for videos
     of long episodes.
     """
