@@ -48,6 +48,13 @@ position and the attitude of a rigid body, whose centres are a point and a rotat
 (microseconds for the envs' twenty-odd arrays); :func:`bind` compiles a kernel once for a
 system's token and argument types and returns its native entry point, which costs a fraction
 of that.
+
+**The env's step kernels borrow their arrays** (``compilation.jit(borrows=True)``: compiled
+without numba's reference counting, which put an atomic increment and decrement around every
+array passed from kernel to kernel, 58 % of a vector step).  So :func:`advance`,
+:func:`observe` and :func:`step`, which take the env's arrays packed (:func:`pack`: one
+argument from Python), read the packed fields once per call and hand them to their work
+kernels (:func:`_advance`, :func:`_observe`, :func:`_step`); everything those call borrows.
 """
 
 from __future__ import annotations
