@@ -161,11 +161,12 @@ def test_a_borrowing_kernel_is_keyed_apart_and_cannot_allocate():
     for function in (_allocate, _calls_allocating):
         with pytest.raises(numba.core.errors.TypingError):
             compilation.jit(borrows=True)(function)(3)
-    # The env's step kernels borrow, with everything their loops call; their entry points,
-    # which read the packed arrays, do not.
-    for work in (kernels._advance, kernels._observe, kernels._step, kernels.rk4_step, kernels.sample_curve):
+    # What the env's step kernels call in their loops borrows; the step kernels themselves read
+    # the packed arrays, which needs the counting.
+    for work in (kernels.rk4_step, kernels.substep_count, kernels.sample_curve, kernels.rewards, kernels.copy_into):
         assert work.targetoptions["_nrt"] is False, work
-    assert "_nrt" not in kernels.step.targetoptions
+    for entry in (kernels.step, kernels.advance, kernels.observe):
+        assert "_nrt" not in entry.targetoptions, entry
 
 
 def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():

@@ -262,8 +262,8 @@ def jit(function=None, *, always_inline: bool = False, borrows: bool = False):
     numba's reference counting.  numba otherwise counts a reference to every array passed from
     one kernel to another, an atomic increment and decrement around each call: profiled, 58 % of
     a vector env's step kernel, and the single reason a compiled RK4 substep of the point mass
-    took 180 ns where its arithmetic takes 20.  The env's step kernels and everything they call
-    in their loops borrow (``systems/kernels.py``); kernels that allocate (the QP's) do not.
+    took 180 ns where its arithmetic takes 20.  Everything the env's step kernels call in their
+    loops borrows (``systems/kernels.py``); kernels that allocate (the QP's) do not.
     numba refuses to compile a borrowing kernel that allocates, or that calls a kernel that
     allocates (the callee is compiled without reference counting too), so none can leak.
 

@@ -49,12 +49,13 @@ position and the attitude of a rigid body, whose centres are a point and a rotat
 system's token and argument types and returns its native entry point, which costs a fraction
 of that.
 
-**The env's step kernels borrow their arrays** (``compilation.jit(borrows=True)``: compiled
-without numba's reference counting, which put an atomic increment and decrement around every
-array passed from kernel to kernel, 58 % of a vector step).  So :func:`advance`,
-:func:`observe` and :func:`step`, which take the env's arrays packed (:func:`pack`: one
-argument from Python), read the packed fields once per call and hand them to their work
-kernels (:func:`_advance`, :func:`_observe`, :func:`_step`); everything those call borrows.
+**What the env's step kernels call borrows its arrays** (``compilation.jit(borrows=True)``:
+compiled without numba's reference counting, which put an atomic increment and decrement
+around every array passed from kernel to kernel, 58 % of a vector step).  :func:`advance`,
+:func:`observe` and :func:`step` themselves read the env's packed arrays (:func:`pack`, which
+needs the counting) once, at the top; every kernel their loops call borrows.  (Wrapping
+borrowing copies of their loops in thin counting entry points ran as fast but cost 9 s more
+of cold compile: numba optimises every kernel with its whole call tree linked in.)
 """
 
 from __future__ import annotations
@@ -517,8 +518,8 @@ class EnvArrays(NamedTuple):
     scratch: Scratch  #: the kernels' work arrays
 
 
-@jit(borrows=True)
-def _advance(system, env, period, minimum):
+@jit
+def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i], g_min[i] the least g of each region over the
     substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, the state or g became
@@ -585,8 +586,8 @@ def _write_point(row, at, value, rate, sizes, nc, nv):
     return at + nc + nv
 
 
-@jit(borrows=True)
-def _observe(system, env):
+@jit
+def observe(system, env):
     """The observation of every env (``envs/base.py``) at its time ``env.times[i]``
     (:class:`EnvArrays`), its g (+inf in unused slots) and its tracking errors
     ``tracking[i] = (Ψ, |e_v|²)`` for the reward.
@@ -648,47 +649,16 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@jit(borrows=True)
-def _step(system, env, period, minimum):
-    _advance(system, env, period, minimum)
-    for i in range(env.X.shape[0]):
-        env.times[i] = (env.steps[i] + (1 if env.stepping[i] and env.status[i] == STEP_OK else 0)) * period
-    _observe(system, env)
-    rewards(env.tracking, env.A, env.weights, period, env.reward)
-
-
-# The entry points take the env's arrays packed (``pack``: one argument from Python) and hand
-# them, unpacked, to the work kernels above, which borrow (``compilation.jit``): reading a
-# packed field counts a reference, so it is done once per call here, not in the loops.
-@jit
-def _unpacked(env):
-    """The :class:`EnvArrays` of a packed bundle (or of the NamedTuple itself)."""
-    return EnvArrays(
-        env.X, env.U, env.A, env.p, env.nv, env.regions, env.references, env.steps, env.horizon, env.weights,
-        env.stepping, env.g_min, env.status, env.times, env.obs, env.g, env.tracking, env.reward, env.scratch,
-    )  # fmt: skip
-
-
-@jit
-def advance(system, env, period, minimum):
-    """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`, packed):
-    X[i] advanced in place under the held input U[i], g_min[i] the least g of each region over
-    the substeps, status[i] a ``STEP_*`` code (:func:`_advance`)."""
-    _advance(system, _unpacked(env), period, minimum)
-
-
-@jit
-def observe(system, env):
-    """The observation, g and tracking errors of every env at its time (:func:`_observe`)."""
-    _observe(system, _unpacked(env))
-
-
 @jit
 def step(system, env, period, minimum):
-    """A whole env step for every env (:class:`EnvArrays`, packed): :func:`advance`, then
+    """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
     :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
     at its old time)."""
-    _step(system, _unpacked(env), period, minimum)
+    advance(system, env, period, minimum)
+    for i in range(env.X.shape[0]):
+        env.times[i] = (env.steps[i] + (1 if env.stepping[i] and env.status[i] == STEP_OK else 0)) * period
+    observe(system, env)
+    rewards(env.tracking, env.A, env.weights, period, env.reward)
 
 
 # ----------------------------------------------------------------------------- Python binding
