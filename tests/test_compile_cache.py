@@ -375,7 +375,10 @@ def _scaled_copy(pair):
         pair.target[j] = pair.scale * pair.source[j]
 
 
-def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies():
+def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies(monkeypatch):
+    # This test's NamedTuple lives under tests/: kept out of the shared cache, whose `_pack` index
+    # a process that cannot import `tests` would otherwise find unreadable.
+    monkeypatch.setattr(kernels._pack, "_cache", numba.core.caching.NullCache())
     source, target = np.arange(4.0), np.zeros(4)
     bundle = kernels.pack(_Pair(kernels.read_only(source), target, 2.0))
     assert isinstance(bundle, kernels.Bundle)

@@ -23,14 +23,16 @@ caller resets ended sub-envs with ``reset(options={"reset_mask": mask})``.
 **info** has the single env's keys, batched, each with Gymnasium's ``_key`` mask of the sub-envs
 that report it (a sub-env that was reset in this step reports only ``g`` and ``t``):
 ``g`` (N, K), ``g_min`` (N, K), ``violation`` (N,), ``cost`` (N,), ``u`` (N, m), ``t`` (N,).
-K = ``max_regions`` = 3 in every scenario; the slots a sub-env does not use hold +inf, as in the
-single env.  Every rejected call (bad actions, seeds, reset options) leaves every sub-env, its
+K = ``max_regions`` (3; 4 for the free flyer) in every scenario; the slots a sub-env does not
+use hold +inf, as in the single env.  Every rejected call (bad actions, seeds, reset options) leaves every sub-env, its
 time and its RNG as they were.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
 (N,), :attr:`state` (and :attr:`state_flat`), :attr:`action_limit` (N,) or (N, m),
-:attr:`autoreset_pending`, and the kernels' rows of the regions and references
-(:attr:`region_rows`, :attr:`reference_rows`).
+:attr:`autoreset_pending`, and the env's compiled step :attr:`kernels` (``envs/base.py``'s
+``EnvKernels``: the arrays ``VectorCBFShield`` solves on and steps through).  The kernels' rows
+of the regions and references are also readable as :attr:`region_rows` and
+:attr:`reference_rows`.
 Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
 """
 
