@@ -41,6 +41,16 @@ def _axis(row, t, k):
     return offset + amplitude * math.sin(angle), amplitude * frequency * math.cos(angle)
 
 
+@numba.njit(inline="always")
+def _ball(row, t, x):
+    """g = s (b − |q − c(t)|²) of a ball region row with a harmonic centre, and c(t), ċ(t)."""
+    c0, r0 = _axis(row[CENTRE:], t, 0)
+    c1, r1 = _axis(row[CENTRE:], t, 1)
+    c2, r2 = _axis(row[CENTRE:], t, 2)
+    d0, d1, d2 = x[0] - c0, x[1] - c1, x[2] - c2
+    return row[SIGN] * (row[RADIUS + 1] - (d0 * d0 + d1 * d1 + d2 * d2)), c0, c1, c2, r0, r1, r2
+
+
 @numba.njit
 def limit_step(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights):
     """One step of every sub-env: the point mass, harmonic centres, constant radii, 3 regions."""
@@ -75,12 +85,7 @@ def limit_step(X, U, A, regions, references, steps, horizon, obs, g_min, g, rewa
                 x[j] += dt / 6.0 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
             t = steps[i] * period + s * dt
             for r in range(regions.shape[1]):
-                row = regions[i, r]
-                c0, _ = _axis(row[CENTRE:], t, 0)
-                c1, _ = _axis(row[CENTRE:], t, 1)
-                c2, _ = _axis(row[CENTRE:], t, 2)
-                d0, d1, d2 = x[0] - c0, x[1] - c1, x[2] - c2
-                g_min[i, r] = min(g_min[i, r], row[SIGN] * (row[RADIUS + 1] - (d0 * d0 + d1 * d1 + d2 * d2)))
+                g_min[i, r] = min(g_min[i, r], _ball(regions[i, r], t, x)[0])
         for j in range(6):
             X[i, j] = x[j]
         steps[i] += 1
@@ -100,11 +105,7 @@ def limit_step(X, U, A, regions, references, steps, horizon, obs, g_min, g, rewa
         at = 19
         for r in range(regions.shape[1]):
             row = regions[i, r]
-            c0, r0 = _axis(row[CENTRE:], t, 0)
-            c1, r1 = _axis(row[CENTRE:], t, 1)
-            c2, r2 = _axis(row[CENTRE:], t, 2)
-            d0, d1, d2 = x[0] - c0, x[1] - c1, x[2] - c2
-            g[i, r] = row[SIGN] * (row[RADIUS + 1] - (d0 * d0 + d1 * d1 + d2 * d2))
+            g[i, r], c0, c1, c2, r0, r1, r2 = _ball(row, t, x)
             o[at], o[at + 1], o[at + 2], o[at + 3], o[at + 4], o[at + 5] = c0, c1, c2, r0, r1, r2
             o[at + 6], o[at + 7], o[at + 8], o[at + 9], o[at + 10] = row[RADIUS + 1], 0.0, row[SIGN], 1.0, g[i, r]
             at += 11
