@@ -41,7 +41,7 @@ import numpy as np
 
 from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
-from geocbf_gym.control.qp.exact import solve_instance
+from geocbf_gym.control.qp.exact import QPWork, solve_instance, workspace
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
 from geocbf_gym.systems.compilation import jit
 from geocbf_gym.systems.regions import region_rows
@@ -126,20 +126,19 @@ class ShieldArrays(NamedTuple):
     inputs: FilterInputs
     outputs: FilterOutputs
     scratch: kernels.Scratch
+    qp: QPWork  #: the QP solver's work arrays, shared by the states (solved one after another)
 
 
-@jit
-def _rows(system, arrays, i, need_reference):
-    """The QP data of state i (:class:`ShieldArrays`): the CBF rows of its K region slots
-    (inactive slots are absent), the energy row (``use_energy``), and, with ``need_reference``,
-    the reference's CLF row, V and u_ff (NaN otherwise)."""
-    settings, inputs, outputs = arrays.settings, arrays.inputs, arrays.outputs
+@jit(borrows=True)
+def _rows(system, settings, inputs, outputs, scratch, i, need_reference):
+    """The QP data of state i (the bundles of :class:`ShieldArrays`): the CBF rows of its K
+    region slots (inactive slots are absent), the energy row (``use_energy``), and, with
+    ``need_reference``, the reference's CLF row, V and u_ff (NaN otherwise)."""
     p, values = settings.p, settings.values
     x, t, regions = inputs.X[i], inputs.times[i], inputs.regions
     cbf_a, cbf_b, present, h = outputs.cbf_a, outputs.cbf_b, outputs.present, outputs.h
     m = outputs.u.shape[1]
     k = regions.shape[1]
-    scratch = arrays.scratch
     out, work, value, rate, accel = scratch.errors, scratch.work, scratch.value, scratch.rate, scratch.accel
     gamma, mu, kappa, margin = values[_GAMMA], values[_MU], values[_KAPPA], values[_MARGIN]
     for slot in range(k):
@@ -192,13 +191,12 @@ def _rows(system, arrays, i, need_reference):
         clf_b[i] = 0.0
 
 
-@jit
-def _solve(arrays, i):
+@jit(borrows=True)
+def _solve(settings, inputs, outputs, work, i):
     """The QP of state i from its data and the proposal ``u_p[i]`` (``qp.exact.solve_instance``),
     its distance |u − u_p| from the proposal and whether that is an intervention (more than
     ``INTERVENTION_TOLERANCE`` times the largest input bound)."""
-    settings, outputs, limit = arrays.settings, arrays.outputs, arrays.inputs.limit
-    u, u_p = outputs.u, outputs.u_p
+    limit, u, u_p = inputs.limit, outputs.u, outputs.u_p
     outputs.status[i], outputs.slack[i], outputs.residual[i], outputs.iterations[i] = solve_instance(
         u_p[i],
         outputs.cbf_a[i],
@@ -213,6 +211,7 @@ def _solve(arrays, i):
         settings.values[_LAMBDA],
         u[i],
         outputs.active[i],
+        work,
     )
     squared = 0.0
     largest = 0.0
@@ -224,26 +223,46 @@ def _solve(arrays, i):
     outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
 
 
+@jit(borrows=True)
+def _shield_states(system, settings, inputs, outputs, scratch, work, actions, from_actions):
+    """The QP data (:func:`_rows`) and the QP (:func:`_solve`) of every state i, for the proposal
+    ``actions[i] · limit[i]`` (``from_actions``: a shielded env step) or else ``u_proposed[i]``
+    (``proposed[i]``) or u_ff; the CLF row and u_ff are computed when needed (``use_clf``, or no
+    proposal).  Returns whether every QP had an answer (no status < 0).
+
+    It takes the bundles unpacked and borrows them: a kernel reading a packed bundle counts a
+    reference to every array it takes from it, which per state cost more than the QP."""
+    u_p, limit = outputs.u_p, inputs.limit
+    use_clf = settings.use_clf
+    answered = True
+    for i in range(u_p.shape[0]):
+        if from_actions:
+            _rows(system, settings, inputs, outputs, scratch, i, use_clf)
+            for j in range(u_p.shape[1]):
+                u_p[i, j] = actions[i, j] * limit[i, j]
+        else:
+            proposed = inputs.proposed[i]
+            _rows(system, settings, inputs, outputs, scratch, i, use_clf or not proposed)
+            kernels.copy_into(inputs.u_proposed[i] if proposed else outputs.feedforward[i], u_p[i])
+        _solve(settings, inputs, outputs, work, i)
+        answered = answered and outputs.status[i] >= 0
+    return answered
+
+
 @jit
 def shield_kernel(system, arrays):
-    """For every state i: the QP data (:func:`_rows`; the CLF row and u_ff when needed:
-    ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
-    (:func:`_solve`).
+    """For every state i: the QP data (the CBF rows, the energy row, and the CLF row and u_ff
+    when needed: ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
+    (:func:`_shield_states`).
 
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
     :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0)."""
-    inputs, outputs = arrays.inputs, arrays.outputs
-    use_clf = arrays.settings.use_clf
-    answered = True
-    for i in range(inputs.X.shape[0]):
-        proposed = inputs.proposed[i]
-        _rows(system, arrays, i, use_clf or not proposed)
-        kernels.copy_into(inputs.u_proposed[i] if proposed else outputs.feedforward[i], outputs.u_p[i])
-        _solve(arrays, i)
-        answered = answered and outputs.status[i] >= 0
-    return answered
+    inputs = arrays.inputs
+    return _shield_states(
+        system, arrays.settings, inputs, arrays.outputs, arrays.scratch, arrays.qp, inputs.u_proposed, False
+    )
 
 
 @jit
@@ -256,23 +275,14 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
 
     Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
     inputs, outputs = arrays.inputs, arrays.outputs
-    limit, u, u_p = inputs.limit, outputs.u, outputs.u_p
-    use_clf = arrays.settings.use_clf
-    n, m = u.shape
-    if solve:
-        for i in range(n):
-            _rows(system, arrays, i, use_clf)
-            for j in range(m):
-                u_p[i, j] = env.A[i, j] * limit[i, j]
-            _solve(arrays, i)
-        for i in range(n):
-            if outputs.status[i] < 0:
-                return False
-    for i in range(n):
-        for j in range(m):
-            env.U[i, j] = u[i, j]
+    limit, u, U, A = inputs.limit, outputs.u, env.U, env.A
+    if solve and not _shield_states(system, arrays.settings, inputs, outputs, arrays.scratch, arrays.qp, A, True):
+        return False
+    for i in range(u.shape[0]):
+        for j in range(u.shape[1]):
+            U[i, j] = u[i, j]
             # u is within the bounds up to rounding; the clip keeps the action in the box exactly.
-            env.A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)
+            A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)
     if observe:
         kernels.step(system, env, period, minimum)
     else:
@@ -324,6 +334,7 @@ class FilterBatch:
         self.intervened = np.zeros(n, dtype=np.bool_)
         self.feasible = np.zeros(n, dtype=np.bool_)
         self.scratch = kernels.scratch(system.state_size, system.velocity_dim, m)
+        self.qp_work = workspace(rows, m)
         # The arrays packed for the kernels, the compiled kernels bound to them (SafetyFilter.run,
         # SafetyFilter.step_envs) and the filter they were bound for.
         self.arrays = self.call = self.step_call = self.call_filter = None
@@ -537,7 +548,7 @@ class SafetyFilter:
         # are the batch's own arrays (a controller's) or an env's (a shield's).
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
-        batch.arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch))
+        batch.arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch, batch.qp_work))
         batch.call = batch.step_call = None
         batch.call_filter = self
         return batch.arrays

@@ -46,9 +46,17 @@ raises on finite data.  Non-finite data raise ValueError: they come from a lost 
 no meaningful answer.
 
 **One kernel.**  :func:`solve_instance` is the whole solver for one instance, on arrays; the
-batch kernel calls it for every instance, so :func:`solve` and :func:`solve_batch` give the same
-bits.  Nothing in it assumes three inputs.  ``solve`` also reports each problem to the hooks in
-:data:`problem_hooks` (the benchmark records the shield's instances that way).
+batch kernel :func:`solve_many` calls it for every instance, and :func:`solve` is a batch of
+one, so :func:`solve` and :func:`solve_batch` give the same bits.  Nothing in it assumes three
+inputs.  ``solve`` also reports each problem to the hooks in :data:`problem_hooks` (the
+benchmark records the shield's instances that way).
+
+**No allocation.**  Every array the solver works on is in a :class:`QPWork` that its caller
+makes once (:func:`workspace`; one per batch, one per shield), so the solver allocates nothing
+and its kernels borrow their arrays (``compilation.jit``).  Measured on 400 free-flyer
+instances made infeasible, back to back: 21.5 → 12.5 µs per least-violation answer (the two
+stages allocated 25 arrays); a feasible instance, which allocated 14 when it needed a
+correction, moved less than this machine's noise.
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,6 +84,8 @@ __all__ = [
     "ROW_TOL",
     "STATUS_BAD_LIMIT",
     "STATUS_NONFINITE",
+    "STATUS_SMALL_WORKSPACE",
+    "QPWork",
     "batch_arrays",
     "metric_arrays",
     "problem_hooks",
@@ -82,6 +93,7 @@ __all__ = [
     "solve_batch",
     "solve_instance",
     "solve_many",
+    "workspace",
 ]
 
 ROW_TOL = 1e-13  # a unit row counts as violated beyond this times max(1, max|b|, |z|) (module docstring)
@@ -94,16 +106,97 @@ _LV_GRADIENT_TOL = 1e-12  # stage 1 frees a variable whose gradient exceeds this
 #: Status codes of :func:`solve_instance` beyond feasible/infeasible.
 STATUS_NONFINITE = -1
 STATUS_BAD_LIMIT = -2
+STATUS_SMALL_WORKSPACE = -3
 
 #: Called as ``hook(problem, result)`` after every :func:`solve` (e.g. to record instances).
 problem_hooks: list[Callable[[QPProblem, QPResult], None]] = []
 
 
-# ----------------------------------------------------------------------------- small dense algebra
+# ----------------------------------------------------------------------------- work arrays
+class QPWork(NamedTuple):
+    """The work arrays of :func:`solve_instance` for instances of up to k CBF rows and m inputs
+    (:func:`workspace`): made once by the caller, so that the solver allocates nothing and
+    compiles without reference counting (``compilation.jit``'s ``borrows``).  Sizes: R = 1 + k + 2m
+    unit rows of nz = m + 1 variables (w and the CLF slack); the least-violation rule's
+    n = m + k variables (x = u/ū and the rows' surplus v) and up to k rows."""
+
+    A: np.ndarray  #: (R, nz) the unit rows, then
+    b: np.ndarray  #: (R,) their right-hand sides
+    label: np.ndarray  #: (R,) int: each row's index in the answer's ``active``
+    y: np.ndarray  #: (R,) the multipliers
+    in_set: np.ndarray  #: (R,) bool: the row is active
+    violations: np.ndarray  #: (R,) a·z − b
+    z: np.ndarray  #: (nz,) the point
+    row: np.ndarray  #: (nz,) a row being built
+    order: np.ndarray  #: (nz,) int: the active rows in the order they were added
+    gram: np.ndarray  #: (nz, nz) the active rows' Gram matrix
+    rhs: np.ndarray  #: (nz,) its right-hand side
+    coefficients: np.ndarray  #: (nz,) the active rows' coefficients of a row (``_direction``)
+    direction: np.ndarray  #: (nz,) its part orthogonal to them
+    elimination: np.ndarray  #: (nz, nz + 1) Gaussian elimination's augmented matrix
+    sigma: np.ndarray  #: (k,) the least violation σ* per row
+    level: np.ndarray  #: (k,) each violated row moved through u*
+    norms: np.ndarray  #: (k,) |Tᵀa_i|
+    pinned: np.ndarray  #: (m,) int: +1/−1 for an input at its upper/lower bound in every minimiser
+    E: np.ndarray  #: (k, n) stage 1's least-squares matrix [N diag(ū), −I]
+    f: np.ndarray  #: (k,) its right-hand side
+    lv_rows: np.ndarray  #: (k,) int: the CBF row of each of its rows
+    column_norm: np.ndarray  #: (n,)
+    x: np.ndarray  #: (n,) stage 1's variables
+    state: np.ndarray  #: (n,) int: −1 at the lower bound, +1 at the upper, 0 free
+    free: np.ndarray  #: (n,) int: the free variables
+    skipped: np.ndarray  #: (n,) bool: not freed until the point moves
+    lv_residual: np.ndarray  #: (k,) f − E x
+    lv_rhs: np.ndarray  #: (k,) the free variables' right-hand side
+    Q: np.ndarray  #: (k, n) their QR factorisation's Q
+    R: np.ndarray  #: (n, n) and R
+    lv_z: np.ndarray  #: (n,) their least-squares solution
+
+
 @jit
-def _solve_small(G, rhs, n, x):
-    """x[:n] = G[:n, :n]⁻¹ rhs[:n] by Gaussian elimination with partial pivoting (G is copied)."""
-    M = np.empty((n, n + 1))
+def workspace(k, m):
+    """A :class:`QPWork` for instances of up to k CBF rows and m inputs (from Python or a kernel)."""
+    rows, nz, n = 1 + k + 2 * m, m + 1, m + k
+    return QPWork(
+        np.zeros((rows, nz)),
+        np.zeros(rows),
+        np.zeros(rows, dtype=np.int64),
+        np.zeros(rows),
+        np.zeros(rows, dtype=np.bool_),
+        np.zeros(rows),
+        np.zeros(nz),
+        np.zeros(nz),
+        np.zeros(nz, dtype=np.int64),
+        np.zeros((nz, nz)),
+        np.zeros(nz),
+        np.zeros(nz),
+        np.zeros(nz),
+        np.zeros((nz, nz + 1)),
+        np.zeros(k),
+        np.zeros(k),
+        np.zeros(k),
+        np.zeros(m, dtype=np.int64),
+        np.zeros((k, n)),
+        np.zeros(k),
+        np.zeros(k, dtype=np.int64),
+        np.zeros(n),
+        np.zeros(n),
+        np.zeros(n, dtype=np.int64),
+        np.zeros(n, dtype=np.int64),
+        np.zeros(n, dtype=np.bool_),
+        np.zeros(k),
+        np.zeros(k),
+        np.zeros((k, n)),
+        np.zeros((n, n)),
+        np.zeros(n),
+    )
+
+
+# ----------------------------------------------------------------------------- small dense algebra
+@jit(borrows=True)
+def _solve_small(G, rhs, n, x, M):
+    """x[:n] = G[:n, :n]⁻¹ rhs[:n] by Gaussian elimination with partial pivoting, on M (at least
+    n × (n + 1)) so that G and rhs are kept."""
     for i in range(n):
         for j in range(n):
             M[i, j] = G[i, j]
@@ -129,7 +222,7 @@ def _solve_small(G, rhs, n, x):
         x[i] = s / M[i, i]
 
 
-@jit
+@jit(borrows=True)
 def _dot(a, b, n):
     s = 0.0
     for i in range(n):
@@ -138,11 +231,14 @@ def _dot(a, b, n):
 
 
 # ----------------------------------------------------------------------------- dual active set
-@jit
-def _direction(A, p, active, n_active, nz, G, rhs, r, d):
-    """Write into d the part of row a_p orthogonal to the active rows, into r their coefficients
+@jit(borrows=True)
+def _direction(work, p, n_active, nz):
+    """Write into ``work.direction`` the part of row a_p of ``work.A`` orthogonal to the active
+    rows (``work.order[:n_active]``), into ``work.coefficients`` their coefficients
     (a_p = d + Σ_j r_j a_active[j]); returns |d|², which for unit rows is sin² of the angle
     between a_p and the active rows' span."""
+    A, active, G, rhs = work.A, work.order, work.gram, work.rhs
+    r, d = work.coefficients, work.direction
     for k in range(nz):
         d[k] = A[p, k]
     if n_active > 0:
@@ -150,23 +246,26 @@ def _direction(A, p, active, n_active, nz, G, rhs, r, d):
             rhs[i] = _dot(A[active[i]], A[p], nz)
             for j in range(n_active):
                 G[i, j] = _dot(A[active[i]], A[active[j]], nz)
-        _solve_small(G, rhs, n_active, r)
+        _solve_small(G, rhs, n_active, r, work.elimination)
         for i in range(n_active):
             for k in range(nz):
                 d[k] -= r[i] * A[active[i], k]
     return _dot(d, d, nz)
 
 
-@jit
-def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
+@jit(borrows=True)
+def _min_norm_point(work, R, n_equal, nz):
     """Goldfarb–Idnani for min ½|z|² s.t. A[:n_equal] z = b[:n_equal] and A[n_equal:R] z ≤
-    b[n_equal:R] (unit rows), in place on z, y (the multipliers), in_set and active (the active
-    rows in the order they were added).  The equalities are added first and never dropped; one
-    in the span of those before it is skipped (the caller's equalities are consistent).
+    b[n_equal:R] (unit rows; ``work.A``, ``work.b``), in place on ``work.z``, ``work.y`` (the
+    multipliers), ``work.in_set`` and ``work.order`` (the active rows in the order they were
+    added).  The equalities are added first and never dropped; one in the span of those before
+    it is skipped (the caller's equalities are consistent).
 
     Returns ``(n_active, feasible, iterations, max_violation)``: max_i (a_i·z − b_i) at the
     returned point; ``feasible`` is False when a row provably cannot hold, or when the method
     fails to converge in ``_MAX_ITERATIONS`` (then the least-violation rule decides)."""
+    A, b, z, y, in_set, active = work.A, work.b, work.z, work.y, work.in_set, work.order
+    r, d, violations = work.coefficients, work.direction, work.violations
     largest = 1.0
     for i in range(R):
         largest = max(largest, abs(b[i]))
@@ -177,13 +276,9 @@ def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
         in_set[i] = False
     n_active = 0
     iterations = 0
-    G = np.empty((nz, nz))
-    rhs = np.empty(nz)
-    r = np.empty(nz)
-    d = np.empty(nz)
     for p in range(n_equal):
         iterations += 1
-        dd = _direction(A, p, active, n_active, nz, G, rhs, r, d)
+        dd = _direction(work, p, n_active, nz)
         if not (dd > _DEPENDENT and n_active < nz):
             continue
         step = (_dot(A[p], z, nz) - b[p]) / dd  # either sign: an equality's multiplier is free
@@ -195,7 +290,6 @@ def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
         active[n_active] = p
         n_active += 1
         in_set[p] = True
-    violations = np.empty(R)
     for i in range(R):
         violations[i] = _dot(A[i], z, nz) - b[i]
     while True:
@@ -214,7 +308,7 @@ def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
             iterations += 1
             if iterations > _MAX_ITERATIONS:  # cycling on a degenerate instance: not certified
                 return n_active, False, iterations, worst
-            dd = _direction(A, p, active, n_active, nz, G, rhs, r, d)
+            dd = _direction(work, p, n_active, nz)
             # Below _DEPENDENT a_p counts as dependent on the active rows (with nz active, it is).
             independent = dd > _DEPENDENT and n_active < nz
             full = (_dot(A[p], z, nz) - b[p]) / dd if independent else math.inf
@@ -247,34 +341,34 @@ def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active):
             violations[i] = _dot(A[i], z, nz) - b[i]
 
 
-@jit
-def _refine(A, b, nz, active, n_active, z, y):
-    """Two steps of iterative refinement on the final active set: the active rows hold with
-    equality and z stays in their span (z = −Nᵀy); recovers what nearly parallel rows cost the
-    normal equations (their condition is cond(N)²)."""
-    G = np.empty((n_active, n_active))
+@jit(borrows=True)
+def _refine(work, nz, n_active):
+    """Two steps of iterative refinement on :func:`_min_norm_point`'s final active set: the
+    active rows hold with equality and z stays in their span (z = −Nᵀy); recovers what nearly
+    parallel rows cost the normal equations (their condition is cond(N)²)."""
+    A, b, z, y, active = work.A, work.b, work.z, work.y, work.order
+    G, residual, correction = work.gram, work.rhs, work.coefficients  # free once the method ended
     for i in range(n_active):
         for j in range(n_active):
             G[i, j] = _dot(A[active[i]], A[active[j]], nz)
-    residual = np.empty(n_active)
-    correction = np.empty(n_active)
     for _ in range(2):
         for i in range(n_active):
             residual[i] = b[active[i]] - _dot(A[active[i]], z, nz)
-        _solve_small(G, residual, n_active, correction)
+        _solve_small(G, residual, n_active, correction, work.elimination)
         for i in range(n_active):
             for k in range(nz):
                 z[k] += correction[i] * A[active[i], k]
             y[active[i]] -= correction[i]
 
 
-@jit
-def _kkt_residual(A, b, R, n_equal, nz, z, y, active, n_active, max_violation):
+@jit(borrows=True)
+def _kkt_residual(work, R, n_equal, nz, n_active, max_violation):
     """Max of the KKT violations of :func:`_min_norm_point`'s problem, each relative to its own
     scale: primal feasibility (``max_violation``), complementarity (an equality, or an active
     row with a positive multiplier, must hold with equality), the dual sign of the inequalities
     (y ≥ 0, relative to max(1, max y)) and stationarity z + Aᵀy = 0 relative to
     max(1, |z|, Σ|y|)."""
+    A, b, z, y, active, stationarity = work.A, work.b, work.z, work.y, work.order, work.direction
     z_norm = math.sqrt(_dot(z, z, nz))
     scale = max(1.0, z_norm)
     for i in range(R):
@@ -285,7 +379,8 @@ def _kkt_residual(A, b, R, n_equal, nz, z, y, active, n_active, max_violation):
         dual_scale = max(dual_scale, abs(y[active[j]]))
         total_y += abs(y[active[j]])
     worst = max(max_violation, 0.0) / scale
-    stationarity = z[:nz].copy()
+    for k in range(nz):
+        stationarity[k] = z[k]
     for j in range(n_active):
         i = active[j]
         yi = y[i]
@@ -303,7 +398,7 @@ def _kkt_residual(A, b, R, n_equal, nz, z, y, active, n_active, max_violation):
 
 
 # ----------------------------------------------------------------------------- least violation
-@jit
+@jit(borrows=True)
 def _bound_scale(limit, m):
     """max(1, max_j ū_j): the scale the least-violation rule's tolerances are relative to."""
     scale = 1.0
@@ -312,7 +407,7 @@ def _bound_scale(limit, m):
     return scale
 
 
-@jit
+@jit(borrows=True)
 def _free_least_squares(E, rhs, free, n_free, rows, Q, R, z):
     """z[:n_free] = argmin |E[:, free[:n_free]] z − rhs[:rows]| by a QR factorisation (modified
     Gram–Schmidt, each column orthogonalised twice), so the columns' condition is not squared.
@@ -352,14 +447,15 @@ def _free_least_squares(E, rhs, free, n_free, rows, Q, R, z):
     return True
 
 
-@jit
-def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, level, u_star, pinned):
-    """Stage 1 of the least-violation rule (module docstring): writes σ* into ``sigma`` (k,; 0 for
-    absent and constant rows, and for violations within ``ROW_TOL`` of the scale
-    max(1, max_j ū_j, max_i |c_i|)), and for each violated row N_i·(u_p − u*) into ``level``
-    (k,: the row through u* in the QP's variables, from bounded numbers only, never c_i), a
-    minimiser into ``u_star`` (m,) and into ``pinned`` (m,) +1 or −1 for an input that sits at
-    its upper or lower bound in every minimiser, else 0; returns ``(iterations, converged)``.
+@jit(borrows=True)
+def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_star):
+    """Stage 1 of the least-violation rule (module docstring): writes σ* into ``work.sigma`` (k,;
+    0 for absent and constant rows, and for violations within ``ROW_TOL`` of the scale
+    max(1, max_j ū_j, max_i |c_i|)), and for each violated row N_i·(u_p − u*) into
+    ``work.level`` (k,: the row through u* in the QP's variables, from bounded numbers only,
+    never c_i), a minimiser into ``u_star`` (m,) and into ``work.pinned`` (m,) +1 or −1 for an
+    input that sits at its upper or lower bound in every minimiser, else 0; returns
+    ``(iterations, converged)``.
 
     As bounded-variable least squares (the active-set method of Stark & Parker, 1995, which
     extends Lawson & Hanson's NNLS): with N_i = a_i/|Tᵀa_i|, c_i = b_i/|Tᵀa_i| for the L rows
@@ -385,10 +481,14 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
     at a bound with a gradient strictly outward there is at that bound in every minimiser."""
     m = limit.shape[0]
     k = cbf_b.shape[0]
-    norms = np.zeros(k)
+    sigma, level, pinned, norms = work.sigma, work.level, work.pinned, work.norms
+    E, f, rows, column_norm = work.E, work.f, work.lv_rows, work.column_norm
+    x, state, free, skipped = work.x, work.state, work.free, work.skipped
+    residual, rhs, Q, R, z = work.lv_residual, work.lv_rhs, work.Q, work.R, work.lv_z
     L = 0
     for i in range(k):
         sigma[i] = 0.0
+        level[i] = 0.0
         if present[i]:
             s = 0.0
             for col in range(m):
@@ -398,9 +498,9 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
             if norms[i] >= ZERO_ROW:
                 L += 1
     n = m + L
-    E = np.zeros((L, n))
-    f = np.empty(L)
-    rows = np.empty(L, dtype=np.int64)
+    for r in range(L):
+        for j in range(n):
+            E[r, j] = 0.0
     r = 0
     for i in range(k):
         if present[i] and norms[i] >= ZERO_ROW:
@@ -417,15 +517,15 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
         for j in range(m):
             terms += abs(E[r, j])
         residual_scale = max(residual_scale, terms)
-    column_norm = np.empty(n)
     for j in range(n):
         s = 0.0
         for r in range(L):
             s += E[r, j] * E[r, j]
         column_norm[j] = math.sqrt(s)
     # state: −1 at the lower bound, +1 at the upper (u only; v has none), 0 free.
-    x = np.zeros(n)
-    state = np.empty(n, dtype=np.int64)
+    for j in range(n):
+        x[j] = 0.0
+        skipped[j] = False
     for j in range(m):  # each input starts at the bound its gradient at u = 0 points to
         g = 0.0
         for r in range(L):
@@ -434,13 +534,6 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
         x[j] = float(state[j])
     for j in range(m, n):
         state[j] = -1
-    free = np.empty(n, dtype=np.int64)
-    skipped = np.zeros(n, dtype=np.bool_)
-    residual = np.empty(L)
-    rhs = np.empty(L)
-    Q = np.empty((L, n))
-    R = np.empty((n, n))
-    z = np.empty(n)
     n_free = 0
     iterations = 0
     converged = False
@@ -494,7 +587,8 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
                 t = (bound - x[j]) / (z[p] - x[j])
                 if t < step:
                     step, leaving = t, p
-            skipped[:] = False
+            for j in range(n):
+                skipped[j] = False
             if leaving < 0:
                 for p in range(n_free):
                     x[free[p]] = z[p]
@@ -543,21 +637,27 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, leve
 
 
 # ----------------------------------------------------------------------------- one instance
-@jit
-def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active):
+@jit(borrows=True)
+def solve_instance(
+    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
+):
     """Solve one QP (module docstring) on arrays: u_p (m,), cbf_a (k, m), cbf_b (k,), present (k,)
     bool (the rows the instance has), the bounds ū (m,), the CLF row (``use_clf``; clf_a (m,), clf_b),
-    T = L⁻ᵀ (m, m) for the cost H = L Lᵀ (``identity``: H = T = I), λ.
+    T = L⁻ᵀ (m, m) for the cost H = L Lᵀ (``identity``: H = T = I), λ, and a :class:`QPWork` for
+    at least k rows and m inputs (:func:`workspace`).
 
     Writes the safe input into ``u_out`` (m,) and the active rows into ``active``
     (use_clf + k + 2m: "clf", the CBF rows, then u_max:j, u_min:j per input) and returns
     ``(status, slack, kkt_residual, iterations)``: status 1 feasible, 0 infeasible (the
     least-violation rule answered), ``STATUS_NONFINITE`` or ``STATUS_BAD_LIMIT`` for data with
-    no answer."""
+    no answer, ``STATUS_SMALL_WORKSPACE`` for a workspace made for fewer rows or inputs."""
     m = u_p.shape[0]
     k = cbf_b.shape[0]
     offset = 1 if use_clf else 0
-    active[:] = False
+    if work.E.shape[0] < k or work.pinned.shape[0] < m:  # numba does not check indices
+        return STATUS_SMALL_WORKSPACE, 0.0, 0.0, 0
+    for i in range(active.shape[0]):
+        active[i] = False
     # One sum finds any NaN or inf in the data.
     total = clf_b + _dot(clf_a, clf_a, m) if use_clf else 0.0
     for j in range(m):
@@ -589,12 +689,9 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
         return 1, 0.0, 0.0, 0
     # Unit rows in the scaled variables z = (w, δ'): min ½|z|² s.t. A z ≤ b.
     nz = m + offset
-    A = np.zeros((offset + k + 2 * m, nz))
-    b = np.empty(offset + k + 2 * m)
-    label = np.empty(offset + k + 2 * m, dtype=np.int64)
+    A, b, label, w, z, y = work.A, work.b, work.label, work.row, work.z, work.y
     R = 0
     constant_ok = True
-    w = np.empty(nz)
     if use_clf:
         # ψ0·u − δ ≤ −c  →  (Tᵀψ0)·w − δ'/√λ ≤ −c − ψ0·u_p
         for col in range(m):
@@ -620,14 +717,13 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
             s = 1.0 if sign == 0 else -1.0
             for col in range(m):
                 A[R, col] = s * T[j, col] / norm
+            if use_clf:
+                A[R, m] = 0.0  # the slack is unbounded
             b[R] = (limit[j] - s * u_p[j]) / norm
             label[R] = offset + k + 2 * j + sign
             R += 1
-    z = np.zeros(nz)
-    y = np.zeros(R)
-    in_set = np.zeros(R, dtype=np.bool_)
-    order = np.zeros(nz, dtype=np.int64)
-    n_active, feasible, iterations, max_violation = _min_norm_point(A, b, R, 0, nz, z, y, in_set, order)
+    order = work.order
+    n_active, feasible, iterations, max_violation = _min_norm_point(work, R, 0, nz)
     status = 1
     n_equal = 0
     least_violation = not (feasible and constant_ok)
@@ -637,12 +733,8 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
         # relaxed set violates no row by more than σ*, so by exactly σ*).  That set is often
         # thin (a vertex of the box, say), so what holds with equality on all of it is stated
         # as equalities: the violated rows and the pinned inputs' bounds.
-        sigma = np.zeros(k)
-        pinned = np.zeros(m, dtype=np.int64)
-        level = np.zeros(k)
-        stage_one, converged = _least_violation(
-            u_p, cbf_a, cbf_b, present, limit, T, identity, sigma, level, u_out, pinned
-        )
+        sigma, level, pinned = work.sigma, work.level, work.pinned
+        stage_one, converged = _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_out)
         status = 1 if constant_ok else 0
         for i in range(k):
             if sigma[i] > 0.0:
@@ -659,21 +751,21 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
             if equal:
                 _swap_rows(A, b, label, i, n_equal, nz)
                 n_equal += 1
-        n_active, solved, stage_two, max_violation = _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, order)
+        n_active, solved, stage_two, max_violation = _min_norm_point(work, R, n_equal, nz)
         iterations += stage_one + stage_two
         if not (solved and converged):  # not seen in the tests: stage 1's point, uncertified
             for i in range(k):
                 active[offset + i] = sigma[i] > 0.0
             slack = max(0.0, _dot(u_out, clf_a, m) + clf_b) if use_clf else 0.0
             return status, slack, math.nan, iterations
-    residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation)
+    residual = _kkt_residual(work, R, n_equal, nz, n_active, max_violation)
     if residual > _REFINE_ABOVE and n_active > 0:
-        _refine(A, b, nz, order, n_active, z, y)
+        _refine(work, nz, n_active)
         max_violation = 0.0
         for i in range(R):
             violation = _dot(A[i], z, nz) - b[i]
             max_violation = max(max_violation, abs(violation) if i < n_equal else violation)
-        residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation)
+        residual = _kkt_residual(work, R, n_equal, nz, n_active, max_violation)
     # Rows hold to ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
     for j in range(m):
         value = u_p[j] + (z[j] if identity else _dot(T[j], z, m))  # (T w)_j
@@ -694,7 +786,7 @@ def solve_instance(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, 
     return status, slack, residual, iterations
 
 
-@jit
+@jit(borrows=True)
 def _column_dot(T, a, col, m):
     """(Tᵀa)_col."""
     s = 0.0
@@ -703,7 +795,7 @@ def _column_dot(T, a, col, m):
     return s
 
 
-@jit
+@jit(borrows=True)
 def _swap_rows(A, b, label, i, j, nz):
     """Exchange rows i and j of the unit-row system (A, b) and their labels."""
     for col in range(nz):
@@ -712,7 +804,7 @@ def _swap_rows(A, b, label, i, j, nz):
     label[i], label[j] = label[j], label[i]
 
 
-@jit
+@jit(borrows=True)
 def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
     """Append ``row · z ≤ rhs`` normalised (a constant row is only checked); returns the new row
     count and whether every constant row holds."""
@@ -729,12 +821,14 @@ def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
 @jit
 def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u, active):
     """:func:`solve_instance` for every instance of a batch (leading axis N on every array but
-    T); returns status, slack, residual and iterations per instance."""
-    n = u_p.shape[0]
+    T), with one :class:`QPWork` for all; returns status, slack, residual and iterations per
+    instance."""
+    n, m = u_p.shape
     status = np.empty(n, dtype=np.int64)
     slack = np.empty(n)
     residual = np.empty(n)
     iterations = np.empty(n, dtype=np.int64)
+    work = workspace(cbf_b.shape[1], m)
     for i in range(n):
         status[i], slack[i], residual[i], iterations[i] = solve_instance(
             u_p[i],
@@ -750,6 +844,7 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, iden
             slack_weight,
             u[i],
             active[i],
+            work,
         )
     return status, slack, residual, iterations
 
@@ -763,20 +858,6 @@ def _identity(m: int) -> tuple[np.ndarray, bool]:
     eye = np.eye(m)
     eye.setflags(write=False)
     return eye, True
-
-
-@functools.lru_cache(maxsize=16)
-def _no_clf_row(m: int) -> np.ndarray:
-    zeros = np.zeros(m)  # read by the kernel only when use_clf is set
-    zeros.setflags(write=False)
-    return zeros
-
-
-@functools.lru_cache(maxsize=64)
-def _all_present(k: int) -> np.ndarray:
-    present = np.ones(k, dtype=np.bool_)
-    present.setflags(write=False)
-    return present
 
 
 @functools.lru_cache(maxsize=256)
@@ -808,37 +889,45 @@ def _raise_for(status: int, where: str, parts: dict) -> None:
 
 
 def solve(problem: QPProblem) -> QPResult:
-    """Exact solution of ``problem`` (module docstring).  Never raises on finite data."""
+    """Exact solution of ``problem`` (module docstring).  Never raises on finite data.  It is
+    :func:`solve_many` on a batch of one, so it gives the bits of :func:`solve_batch`."""
     u_p = np.ascontiguousarray(problem.u_proposed, dtype=float)
     m = u_p.shape[0]
-    cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(-1, m)
-    cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float)
+    cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(1, -1, m)
+    k = cbf_a.shape[1]
+    cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float).reshape(1, k)
     use_clf = problem.clf_a is not None
-    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float) if use_clf else _no_clf_row(m)
+    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float).reshape(1, m) if use_clf else np.zeros((1, m))
+    limit = input_bounds(problem.limit, m).reshape(1, m)
     T, identity = metric_arrays(problem.H, m)
-    u = np.empty(m)
-    labels = _labels(len(cbf_b), m, use_clf, problem.cbf_labels)
-    active = np.empty(len(labels), dtype=np.bool_)
-    status, slack, residual, iterations = solve_instance(
-        u_p,
+    labels = _labels(k, m, use_clf, problem.cbf_labels)
+    u = np.empty((1, m))
+    active = np.empty((1, len(labels)), dtype=np.bool_)
+    status, slack, residual, iterations = solve_many(
+        u_p.reshape(1, m),
         cbf_a,
         cbf_b,
-        _all_present(len(cbf_b)),
-        input_bounds(problem.limit, m),
+        np.ones((1, k), dtype=np.bool_),
+        limit,
         use_clf,
         clf_a,
-        float(problem.clf_b),
+        np.full(1, float(problem.clf_b)),
         T,
         identity,
         float(problem.slack_weight),
         u,
         active,
     )
-    if status < 0:
-        parts = {"u_proposed": u_p, "cbf_a": cbf_a, "cbf_b": cbf_b, "limit": problem.limit}
-        _raise_for(status, "", parts | ({"clf_a": clf_a, "clf_b": problem.clf_b} if use_clf else {}))
+    if status[0] < 0:
+        parts = {"u_proposed": u_p, "cbf_a": cbf_a[0], "cbf_b": cbf_b[0], "limit": problem.limit}
+        _raise_for(int(status[0]), "", parts | ({"clf_a": clf_a[0], "clf_b": problem.clf_b} if use_clf else {}))
     result = QPResult(
-        u, slack, status == 1, tuple(label for label, on in zip(labels, active) if on), residual, iterations
+        u[0],
+        slack.item(0),
+        status.item(0) == 1,
+        tuple(label for label, on in zip(labels, active[0].tolist()) if on),
+        residual.item(0),
+        iterations.item(0),
     )
     for hook in problem_hooks:
         hook(problem, result)
