@@ -263,7 +263,8 @@ def jit(function=None, *, always_inline: bool = False, borrows: bool = False):
     one kernel to another, an atomic increment and decrement around each call: profiled, 58 % of
     a vector env's step kernel, and the single reason a compiled RK4 substep of the point mass
     took 180 ns where its arithmetic takes 20.  Everything the env's step kernels call in their
-    loops borrows (``systems/kernels.py``); kernels that allocate (the QP's) do not.
+    loops borrows (``systems/kernels.py``), and so do the QP solver (its work arrays made once by
+    its caller, ``qp.exact.QPWork``) and the shield's per-state loop; kernels that allocate do not.
     numba refuses to compile a borrowing kernel that allocates, or that calls a kernel that
     allocates (the callee is compiled without reference counting too), so none can leak.
 
