@@ -8,7 +8,8 @@ and saying when it compiles.
   docstring edit recompiles nothing; closure constants of a factory-made kernel are in the key.
 * No writable cache folder: the kernels compile in memory with one warning.  A package folder
   that cannot be written: the user's cache folder is used.  A damaged entry: recompiled, with a
-  warning naming the file.
+  warning naming the file; an index naming a type this code lacks (another version's): stale,
+  replaced without a warning.
 """
 
 import json
@@ -299,6 +300,36 @@ def test_an_index_naming_another_signatures_code_is_compiled_again_not_run(tmp_p
     report = json.loads(second.stdout.strip().splitlines()[-1])
     assert report["floats"] == [1.0, 2.0, 3.0] and report["flags"] == [True, False, True]
     assert report["hits"] == 0  # both compiled again
+
+
+class _Elsewhere:
+    """A type of this module, renamed in a pickle to one no module defines (another version's)."""
+
+
+def test_an_index_naming_a_type_this_code_lacks_is_stale_not_damaged(tmp_path):
+    # Another version of the library saved a signature holding a type this version does not
+    # define (the QP's work arrays, say): unpickling its index fails.  That index is stale (its
+    # stamp is another code's digest), so it reads as empty and the next save replaces it,
+    # with no "damaged" warning.
+    import pickle
+    import warnings
+
+    cache_file = compilation._CodeStampedFile(str(tmp_path), "copy_into.py311", kernels.copy_into)
+    key = (("an", "other", "signature"), _Elsewhere())
+    data = pickle.dumps(("another code's digest", {key: "copy_into.py311.1.nbc"}), protocol=-1)
+    assert data.count(b"_Elsewhere") == 1
+    with open(cache_file._index_path, "wb") as f:
+        pickle.dump(cache_file._version, f, protocol=-1)
+        f.write(data.replace(b"_Elsewhere", b"_Vanished_"))  # same length: still a valid pickle
+    with pytest.raises(AttributeError, match="_Vanished_"):
+        with open(cache_file._index_path, "rb") as f:
+            pickle.load(f)
+            pickle.loads(f.read())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cache_file._load_index() == {}
+        cache_file.save(("float64",), b"machine code")
+        assert cache_file.load(("float64",)) == b"machine code"
 
 
 # ----------------------------------------------------------------------------- a new process

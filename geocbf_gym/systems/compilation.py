@@ -17,7 +17,9 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   (numba tries ``NUMBA_CACHE_DIR``, then ``__pycache__`` beside the sources, then the user's
   cache folder, e.g. ``~/.cache/numba``), the kernels are compiled in memory for the process, with one
   :class:`CacheWarning`.  A damaged cache entry (a truncated, empty or garbage file) is
-  removed and compiled again, with a warning naming the file.  An entry whose code was compiled
+  removed and compiled again, with a warning naming the file; an index that names a type this
+  process cannot import (written by another version of the library) is stale, not damaged, and
+  is replaced without a word.  An entry whose code was compiled
   for other argument types than asked (processes writing one kernel's entries at once can
   leave such an index) is compiled again, not run.
 * **It says when it compiles.**  The first compile of a system's kernels, and of the
@@ -169,6 +171,17 @@ class _CodeStampedFile(IndexDataCacheFile):
     @_source_stamp.setter
     def _source_stamp(self, value) -> None:
         pass  # numba's stamp (the file's time) is replaced by the code's digest
+
+    def _load_index(self) -> dict:
+        """The index (numba's) of this kernel's entries, or none when the index names a type this
+        process cannot import: other code wrote it (another version of the library, whose
+        signatures hold a type this one lacks, or a process whose own types entered a
+        signature), so it is stale, as numba treats an index with another stamp, not damaged.
+        The next save replaces it."""
+        try:
+            return super()._load_index()
+        except (AttributeError, ImportError):  # pickle: "Can't get attribute ...", "No module named ..."
+            return {}
 
 
 class _KernelCache(FunctionCache):
