@@ -223,46 +223,36 @@ def _solve(settings, inputs, outputs, work, i):
     outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
 
 
-@jit(borrows=True)
-def _shield_states(system, settings, inputs, outputs, scratch, work, actions, from_actions):
-    """The QP data (:func:`_rows`) and the QP (:func:`_solve`) of every state i, for the proposal
-    ``actions[i] · limit[i]`` (``from_actions``: a shielded env step) or else ``u_proposed[i]``
-    (``proposed[i]``) or u_ff; the CLF row and u_ff are computed when needed (``use_clf``, or no
-    proposal).  Returns whether every QP had an answer (no status < 0).
-
-    It takes the bundles unpacked and borrows them: a kernel reading a packed bundle counts a
-    reference to every array it takes from it, which per state cost more than the QP."""
-    u_p, limit = outputs.u_p, inputs.limit
-    use_clf = settings.use_clf
-    answered = True
-    for i in range(u_p.shape[0]):
-        if from_actions:
-            _rows(system, settings, inputs, outputs, scratch, i, use_clf)
-            for j in range(u_p.shape[1]):
-                u_p[i, j] = actions[i, j] * limit[i, j]
-        else:
-            proposed = inputs.proposed[i]
-            _rows(system, settings, inputs, outputs, scratch, i, use_clf or not proposed)
-            kernels.copy_into(inputs.u_proposed[i] if proposed else outputs.feedforward[i], u_p[i])
-        _solve(settings, inputs, outputs, work, i)
-        answered = answered and outputs.status[i] >= 0
-    return answered
-
-
 @jit
 def shield_kernel(system, arrays):
-    """For every state i: the QP data (the CBF rows, the energy row, and the CLF row and u_ff
-    when needed: ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
-    (:func:`_shield_states`).
+    """For every state i: the QP data (:func:`_rows`; the CLF row and u_ff when needed:
+    ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
+    (:func:`_solve`).
 
     Writes the QP data (``cbf_a`` (N, K + 1, m), ``cbf_b``, ``present``, ``clf_a``, ``clf_b``,
     ``u_p``), h (N, K; +inf in unused slots), V and u_ff (where computed), the QP's answer and
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
-    :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0)."""
-    inputs = arrays.inputs
-    return _shield_states(
-        system, arrays.settings, inputs, arrays.outputs, arrays.scratch, arrays.qp, inputs.u_proposed, False
+    :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0).
+
+    The bundles are taken from the pack once, here: a kernel reading a packed bundle counts a
+    reference to every array it takes from it, which per state cost more than the QP, so the
+    per-state kernels are given the bundles and borrow them."""
+    settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
+    u_proposed, proposed, feedforward, u_p, status = (
+        inputs.u_proposed,
+        inputs.proposed,
+        outputs.feedforward,
+        outputs.u_p,
+        outputs.status,
     )
+    use_clf = settings.use_clf
+    answered = True
+    for i in range(u_p.shape[0]):
+        _rows(system, settings, inputs, outputs, scratch, i, use_clf or not proposed[i])
+        kernels.copy_into(u_proposed[i] if proposed[i] else feedforward[i], u_p[i])
+        _solve(settings, inputs, outputs, work, i)
+        answered = answered and status[i] >= 0
+    return answered
 
 
 @jit
@@ -272,14 +262,24 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
     own arrays) for the proposal ``env.A[i] · limit[i]`` (with ``solve``; without, the answers
     already in ``arrays``), the answer held as the env's input U[i] (its action A[i] = U[i] / ū
     for the reward), then ``kernels.step`` of the envs (with ``observe``) or ``kernels.advance``.
+    The bundles are taken from the pack once, as in :func:`shield_kernel`.
 
     Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
-    inputs, outputs = arrays.inputs, arrays.outputs
-    limit, u, U, A = inputs.limit, outputs.u, env.U, env.A
-    if solve and not _shield_states(system, arrays.settings, inputs, outputs, arrays.scratch, arrays.qp, A, True):
-        return False
-    for i in range(u.shape[0]):
-        for j in range(u.shape[1]):
+    settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
+    limit, u, u_p, status, U, A = inputs.limit, outputs.u, outputs.u_p, outputs.status, env.U, env.A
+    use_clf = settings.use_clf
+    n, m = u.shape
+    if solve:
+        for i in range(n):
+            _rows(system, settings, inputs, outputs, scratch, i, use_clf)
+            for j in range(m):
+                u_p[i, j] = A[i, j] * limit[i, j]
+            _solve(settings, inputs, outputs, work, i)
+        for i in range(n):
+            if status[i] < 0:
+                return False
+    for i in range(n):
+        for j in range(m):
             U[i, j] = u[i, j]
             # u is within the bounds up to rounding; the clip keeps the action in the box exactly.
             A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)

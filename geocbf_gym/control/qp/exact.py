@@ -118,39 +118,27 @@ class QPWork(NamedTuple):
     (:func:`workspace`): made once by the caller, so that the solver allocates nothing and
     compiles without reference counting (``compilation.jit``'s ``borrows``).  Sizes: R = 1 + k + 2m
     unit rows of nz = m + 1 variables (w and the CLF slack); the least-violation rule's
-    n = m + k variables (x = u/ū and the rows' surplus v) and up to k rows."""
+    n = m + k variables (x = u/ū and the rows' surplus v) and up to k rows.  Vectors of one
+    length share an array, one per row (fewer arrays: each costs compile time where the
+    workspace is passed and packed)."""
 
-    A: np.ndarray  #: (R, nz) the unit rows, then
-    b: np.ndarray  #: (R,) their right-hand sides
+    A: np.ndarray  #: (R, nz) the unit rows
+    row_values: np.ndarray  #: (3, R) their right-hand sides b, the multipliers y, and a·z − b
     label: np.ndarray  #: (R,) int: each row's index in the answer's ``active``
-    y: np.ndarray  #: (R,) the multipliers
     in_set: np.ndarray  #: (R,) bool: the row is active
-    violations: np.ndarray  #: (R,) a·z − b
-    z: np.ndarray  #: (nz,) the point
-    row: np.ndarray  #: (nz,) a row being built
+    point: np.ndarray  #: (5, nz) the point z, a row being built, and _direction's rhs, r and d
     order: np.ndarray  #: (nz,) int: the active rows in the order they were added
     gram: np.ndarray  #: (nz, nz) the active rows' Gram matrix
-    rhs: np.ndarray  #: (nz,) its right-hand side
-    coefficients: np.ndarray  #: (nz,) the active rows' coefficients of a row (``_direction``)
-    direction: np.ndarray  #: (nz,) its part orthogonal to them
     elimination: np.ndarray  #: (nz, nz + 1) Gaussian elimination's augmented matrix
-    sigma: np.ndarray  #: (k,) the least violation σ* per row
-    level: np.ndarray  #: (k,) each violated row moved through u*
-    norms: np.ndarray  #: (k,) |Tᵀa_i|
+    row_data: np.ndarray  #: (6, k) σ*, the rows moved through u*, |Tᵀa_i|, f, f − E x, a right-hand side
+    row_index: np.ndarray  #: (k,) int: the CBF row of each of stage 1's rows
     pinned: np.ndarray  #: (m,) int: +1/−1 for an input at its upper/lower bound in every minimiser
-    E: np.ndarray  #: (k, n) stage 1's least-squares matrix [N diag(ū), −I]
-    f: np.ndarray  #: (k,) its right-hand side
-    lv_rows: np.ndarray  #: (k,) int: the CBF row of each of its rows
-    column_norm: np.ndarray  #: (n,)
-    x: np.ndarray  #: (n,) stage 1's variables
-    state: np.ndarray  #: (n,) int: −1 at the lower bound, +1 at the upper, 0 free
-    free: np.ndarray  #: (n,) int: the free variables
+    variables: np.ndarray  #: (3, n) stage 1's column norms, its point x and a least-squares solution
+    variable_state: np.ndarray  #: (2, n) int: −1 at the lower bound, +1 at the upper, 0 free; the free ones
     skipped: np.ndarray  #: (n,) bool: not freed until the point moves
-    lv_residual: np.ndarray  #: (k,) f − E x
-    lv_rhs: np.ndarray  #: (k,) the free variables' right-hand side
-    Q: np.ndarray  #: (k, n) their QR factorisation's Q
-    R: np.ndarray  #: (n, n) and R
-    lv_z: np.ndarray  #: (n,) their least-squares solution
+    E: np.ndarray  #: (k, n) stage 1's least-squares matrix [N diag(ū), −I]
+    Q: np.ndarray  #: (k, n) the free columns' QR factorisation
+    R: np.ndarray  #: (n, n)
 
 
 @jit
@@ -159,36 +147,22 @@ def workspace(k, m):
     rows, nz, n = 1 + k + 2 * m, m + 1, m + k
     return QPWork(
         np.zeros((rows, nz)),
-        np.zeros(rows),
+        np.zeros((3, rows)),
         np.zeros(rows, dtype=np.int64),
-        np.zeros(rows),
         np.zeros(rows, dtype=np.bool_),
-        np.zeros(rows),
-        np.zeros(nz),
-        np.zeros(nz),
+        np.zeros((5, nz)),
         np.zeros(nz, dtype=np.int64),
         np.zeros((nz, nz)),
-        np.zeros(nz),
-        np.zeros(nz),
-        np.zeros(nz),
         np.zeros((nz, nz + 1)),
-        np.zeros(k),
-        np.zeros(k),
-        np.zeros(k),
-        np.zeros(m, dtype=np.int64),
-        np.zeros((k, n)),
-        np.zeros(k),
+        np.zeros((6, k)),
         np.zeros(k, dtype=np.int64),
-        np.zeros(n),
-        np.zeros(n),
-        np.zeros(n, dtype=np.int64),
-        np.zeros(n, dtype=np.int64),
+        np.zeros(m, dtype=np.int64),
+        np.zeros((3, n)),
+        np.zeros((2, n), dtype=np.int64),
         np.zeros(n, dtype=np.bool_),
-        np.zeros(k),
-        np.zeros(k),
+        np.zeros((k, n)),
         np.zeros((k, n)),
         np.zeros((n, n)),
-        np.zeros(n),
     )
 
 
@@ -232,13 +206,10 @@ def _dot(a, b, n):
 
 # ----------------------------------------------------------------------------- dual active set
 @jit(borrows=True)
-def _direction(work, p, n_active, nz):
-    """Write into ``work.direction`` the part of row a_p of ``work.A`` orthogonal to the active
-    rows (``work.order[:n_active]``), into ``work.coefficients`` their coefficients
+def _direction(A, p, active, n_active, nz, G, rhs, r, d, M):
+    """Write into d the part of row a_p orthogonal to the active rows, into r their coefficients
     (a_p = d + Σ_j r_j a_active[j]); returns |d|², which for unit rows is sin² of the angle
-    between a_p and the active rows' span."""
-    A, active, G, rhs = work.A, work.order, work.gram, work.rhs
-    r, d = work.coefficients, work.direction
+    between a_p and the active rows' span.  G, rhs and M are work arrays (:class:`QPWork`)."""
     for k in range(nz):
         d[k] = A[p, k]
     if n_active > 0:
@@ -246,7 +217,7 @@ def _direction(work, p, n_active, nz):
             rhs[i] = _dot(A[active[i]], A[p], nz)
             for j in range(n_active):
                 G[i, j] = _dot(A[active[i]], A[active[j]], nz)
-        _solve_small(G, rhs, n_active, r, work.elimination)
+        _solve_small(G, rhs, n_active, r, M)
         for i in range(n_active):
             for k in range(nz):
                 d[k] -= r[i] * A[active[i], k]
@@ -254,18 +225,16 @@ def _direction(work, p, n_active, nz):
 
 
 @jit(borrows=True)
-def _min_norm_point(work, R, n_equal, nz):
+def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active, G, rhs, r, d, violations, M):
     """Goldfarb–Idnani for min ½|z|² s.t. A[:n_equal] z = b[:n_equal] and A[n_equal:R] z ≤
-    b[n_equal:R] (unit rows; ``work.A``, ``work.b``), in place on ``work.z``, ``work.y`` (the
-    multipliers), ``work.in_set`` and ``work.order`` (the active rows in the order they were
-    added).  The equalities are added first and never dropped; one in the span of those before
-    it is skipped (the caller's equalities are consistent).
+    b[n_equal:R] (unit rows), in place on z, y (the multipliers), in_set and active (the active
+    rows in the order they were added), with the work arrays G, rhs, r, d, violations and M
+    (:class:`QPWork`).  The equalities are added first and never dropped; one in the span of
+    those before it is skipped (the caller's equalities are consistent).
 
     Returns ``(n_active, feasible, iterations, max_violation)``: max_i (a_i·z − b_i) at the
     returned point; ``feasible`` is False when a row provably cannot hold, or when the method
     fails to converge in ``_MAX_ITERATIONS`` (then the least-violation rule decides)."""
-    A, b, z, y, in_set, active = work.A, work.b, work.z, work.y, work.in_set, work.order
-    r, d, violations = work.coefficients, work.direction, work.violations
     largest = 1.0
     for i in range(R):
         largest = max(largest, abs(b[i]))
@@ -278,7 +247,7 @@ def _min_norm_point(work, R, n_equal, nz):
     iterations = 0
     for p in range(n_equal):
         iterations += 1
-        dd = _direction(work, p, n_active, nz)
+        dd = _direction(A, p, active, n_active, nz, G, rhs, r, d, M)
         if not (dd > _DEPENDENT and n_active < nz):
             continue
         step = (_dot(A[p], z, nz) - b[p]) / dd  # either sign: an equality's multiplier is free
@@ -308,7 +277,7 @@ def _min_norm_point(work, R, n_equal, nz):
             iterations += 1
             if iterations > _MAX_ITERATIONS:  # cycling on a degenerate instance: not certified
                 return n_active, False, iterations, worst
-            dd = _direction(work, p, n_active, nz)
+            dd = _direction(A, p, active, n_active, nz, G, rhs, r, d, M)
             # Below _DEPENDENT a_p counts as dependent on the active rows (with nz active, it is).
             independent = dd > _DEPENDENT and n_active < nz
             full = (_dot(A[p], z, nz) - b[p]) / dd if independent else math.inf
@@ -342,19 +311,18 @@ def _min_norm_point(work, R, n_equal, nz):
 
 
 @jit(borrows=True)
-def _refine(work, nz, n_active):
-    """Two steps of iterative refinement on :func:`_min_norm_point`'s final active set: the
-    active rows hold with equality and z stays in their span (z = −Nᵀy); recovers what nearly
-    parallel rows cost the normal equations (their condition is cond(N)²)."""
-    A, b, z, y, active = work.A, work.b, work.z, work.y, work.order
-    G, residual, correction = work.gram, work.rhs, work.coefficients  # free once the method ended
+def _refine(A, b, nz, active, n_active, z, y, G, residual, correction, M):
+    """Two steps of iterative refinement on the final active set: the active rows hold with
+    equality and z stays in their span (z = −Nᵀy); recovers what nearly parallel rows cost the
+    normal equations (their condition is cond(N)²).  G, residual, correction and M are work
+    arrays (:class:`QPWork`)."""
     for i in range(n_active):
         for j in range(n_active):
             G[i, j] = _dot(A[active[i]], A[active[j]], nz)
     for _ in range(2):
         for i in range(n_active):
             residual[i] = b[active[i]] - _dot(A[active[i]], z, nz)
-        _solve_small(G, residual, n_active, correction, work.elimination)
+        _solve_small(G, residual, n_active, correction, M)
         for i in range(n_active):
             for k in range(nz):
                 z[k] += correction[i] * A[active[i], k]
@@ -362,13 +330,12 @@ def _refine(work, nz, n_active):
 
 
 @jit(borrows=True)
-def _kkt_residual(work, R, n_equal, nz, n_active, max_violation):
+def _kkt_residual(A, b, R, n_equal, nz, z, y, active, n_active, max_violation, stationarity):
     """Max of the KKT violations of :func:`_min_norm_point`'s problem, each relative to its own
     scale: primal feasibility (``max_violation``), complementarity (an equality, or an active
     row with a positive multiplier, must hold with equality), the dual sign of the inequalities
     (y ≥ 0, relative to max(1, max y)) and stationarity z + Aᵀy = 0 relative to
-    max(1, |z|, Σ|y|)."""
-    A, b, z, y, active, stationarity = work.A, work.b, work.z, work.y, work.order, work.direction
+    max(1, |z|, Σ|y|); ``stationarity`` (nz,) is a work array."""
     z_norm = math.sqrt(_dot(z, z, nz))
     scale = max(1.0, z_norm)
     for i in range(R):
@@ -449,10 +416,10 @@ def _free_least_squares(E, rhs, free, n_free, rows, Q, R, z):
 
 @jit(borrows=True)
 def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_star):
-    """Stage 1 of the least-violation rule (module docstring): writes σ* into ``work.sigma`` (k,;
+    """Stage 1 of the least-violation rule (module docstring): writes σ* into ``work.row_data[0]`` (k,;
     0 for absent and constant rows, and for violations within ``ROW_TOL`` of the scale
     max(1, max_j ū_j, max_i |c_i|)), and for each violated row N_i·(u_p − u*) into
-    ``work.level`` (k,: the row through u* in the QP's variables, from bounded numbers only,
+    ``work.row_data[1]`` (k,: the row through u* in the QP's variables, from bounded numbers only,
     never c_i), a minimiser into ``u_star`` (m,) and into ``work.pinned`` (m,) +1 or −1 for an
     input that sits at its upper or lower bound in every minimiser, else 0; returns
     ``(iterations, converged)``.
@@ -481,10 +448,11 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_sta
     at a bound with a gradient strictly outward there is at that bound in every minimiser."""
     m = limit.shape[0]
     k = cbf_b.shape[0]
-    sigma, level, pinned, norms = work.sigma, work.level, work.pinned, work.norms
-    E, f, rows, column_norm = work.E, work.f, work.lv_rows, work.column_norm
-    x, state, free, skipped = work.x, work.state, work.free, work.skipped
-    residual, rhs, Q, R, z = work.lv_residual, work.lv_rhs, work.Q, work.R, work.lv_z
+    data, variables, variable_state = work.row_data, work.variables, work.variable_state
+    sigma, level, norms, f, residual, rhs = data[0], data[1], data[2], data[3], data[4], data[5]
+    column_norm, x, z = variables[0], variables[1], variables[2]
+    state, free = variable_state[0], variable_state[1]
+    E, Q, R, rows, pinned, skipped = work.E, work.Q, work.R, work.row_index, work.pinned, work.skipped
     L = 0
     for i in range(k):
         sigma[i] = 0.0
@@ -689,7 +657,10 @@ def solve_instance(
         return 1, 0.0, 0.0, 0
     # Unit rows in the scaled variables z = (w, δ'): min ½|z|² s.t. A z ≤ b.
     nz = m + offset
-    A, b, label, w, z, y = work.A, work.b, work.label, work.row, work.z, work.y
+    # The work arrays (QPWork): the unit rows, the point and multipliers, and the method's own.
+    A, label, in_set, order, G, M = work.A, work.label, work.in_set, work.order, work.gram, work.elimination
+    b, y, violations = work.row_values[0], work.row_values[1], work.row_values[2]
+    z, w, rhs, r, d = work.point[0], work.point[1], work.point[2], work.point[3], work.point[4]
     R = 0
     constant_ok = True
     if use_clf:
@@ -722,8 +693,9 @@ def solve_instance(
             b[R] = (limit[j] - s * u_p[j]) / norm
             label[R] = offset + k + 2 * j + sign
             R += 1
-    order = work.order
-    n_active, feasible, iterations, max_violation = _min_norm_point(work, R, 0, nz)
+    n_active, feasible, iterations, max_violation = _min_norm_point(
+        A, b, R, 0, nz, z, y, in_set, order, G, rhs, r, d, violations, M
+    )
     status = 1
     n_equal = 0
     least_violation = not (feasible and constant_ok)
@@ -733,7 +705,7 @@ def solve_instance(
         # relaxed set violates no row by more than σ*, so by exactly σ*).  That set is often
         # thin (a vertex of the box, say), so what holds with equality on all of it is stated
         # as equalities: the violated rows and the pinned inputs' bounds.
-        sigma, level, pinned = work.sigma, work.level, work.pinned
+        sigma, level, pinned = work.row_data[0], work.row_data[1], work.pinned
         stage_one, converged = _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_out)
         status = 1 if constant_ok else 0
         for i in range(k):
@@ -751,21 +723,23 @@ def solve_instance(
             if equal:
                 _swap_rows(A, b, label, i, n_equal, nz)
                 n_equal += 1
-        n_active, solved, stage_two, max_violation = _min_norm_point(work, R, n_equal, nz)
+        n_active, solved, stage_two, max_violation = _min_norm_point(
+            A, b, R, n_equal, nz, z, y, in_set, order, G, rhs, r, d, violations, M
+        )
         iterations += stage_one + stage_two
         if not (solved and converged):  # not seen in the tests: stage 1's point, uncertified
             for i in range(k):
                 active[offset + i] = sigma[i] > 0.0
             slack = max(0.0, _dot(u_out, clf_a, m) + clf_b) if use_clf else 0.0
             return status, slack, math.nan, iterations
-    residual = _kkt_residual(work, R, n_equal, nz, n_active, max_violation)
+    residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation, d)
     if residual > _REFINE_ABOVE and n_active > 0:
-        _refine(work, nz, n_active)
+        _refine(A, b, nz, order, n_active, z, y, G, rhs, r, M)  # G, rhs, r are free once the method ended
         max_violation = 0.0
         for i in range(R):
             violation = _dot(A[i], z, nz) - b[i]
             max_violation = max(max_violation, abs(violation) if i < n_equal else violation)
-        residual = _kkt_residual(work, R, n_equal, nz, n_active, max_violation)
+        residual = _kkt_residual(A, b, R, n_equal, nz, z, y, order, n_active, max_violation, d)
     # Rows hold to ROW_TOL; clipping makes the physical bounds exact at no cost to the rest.
     for j in range(m):
         value = u_p[j] + (z[j] if identity else _dot(T[j], z, m))  # (T w)_j
