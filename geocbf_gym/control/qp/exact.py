@@ -53,10 +53,13 @@ benchmark records the shield's instances that way).
 
 **No allocation.**  Every array the solver works on is in a :class:`QPWork` that its caller
 makes once (:func:`workspace`; one per batch, one per shield), so the solver allocates nothing
-and its kernels borrow their arrays (``compilation.jit``).  Measured on 400 free-flyer
-instances made infeasible, back to back: 21.5 → 12.5 µs per least-violation answer (the two
-stages allocated 25 arrays); a feasible instance, which allocated 14 when it needed a
-correction, moved less than this machine's noise.
+and its kernels borrow their arrays (``compilation.jit``).  Only :func:`solve_instance` and
+stage 1 take the workspace whole; the helpers take the arrays they use, because numba passes
+a tuple of arrays as all of their fields, and a workspace of 31 arrays passed down every call
+cost 15 s more to compile cold (the 17 arrays now cost none measurable).  Measured with the
+code before, interleaved: a vector shielded sub-env step lower on all eight env × scenario
+pairs of ``geocbf benchmark`` (2.0–6.3 → 1.9–5.6 µs); one QP's own time moved less than this
+machine's noise.
 """
 
 from __future__ import annotations
