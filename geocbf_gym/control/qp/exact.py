@@ -46,8 +46,8 @@ raises on finite data.  Non-finite data raise ValueError: they come from a lost 
 no meaningful answer.
 
 **One kernel.**  :func:`solve_instance` is the whole solver for one instance, on arrays; the
-batch kernel :func:`solve_many` calls it for every instance, and :func:`solve` is a batch of
-one, so :func:`solve` and :func:`solve_batch` give the same bits.  Nothing in it assumes three
+batch kernel :func:`solve_many` calls it for every instance, and :func:`solve` calls it through
+:func:`solve_alone`, so :func:`solve` and :func:`solve_batch` give the same bits.  Nothing in it assumes three
 inputs.  ``solve`` also reports each problem to the hooks in :data:`problem_hooks` (the
 benchmark records the shield's instances that way).
 
@@ -93,6 +93,7 @@ __all__ = [
     "metric_arrays",
     "problem_hooks",
     "solve",
+    "solve_alone",
     "solve_batch",
     "solve_instance",
     "solve_many",
@@ -826,6 +827,16 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, iden
     return status, slack, residual, iterations
 
 
+@jit
+def solve_alone(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active):
+    """:func:`solve_instance` with a workspace of its own: :func:`solve`'s kernel, for one
+    instance from Python (its scalar results come back without boxing new arrays)."""
+    work = workspace(cbf_b.shape[0], u_p.shape[0])
+    return solve_instance(
+        u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
+    )
+
+
 # ----------------------------------------------------------------------------- Python entry points
 _TRANSFORMS: dict[bytes, np.ndarray] = {}
 
@@ -835,6 +846,20 @@ def _identity(m: int) -> tuple[np.ndarray, bool]:
     eye = np.eye(m)
     eye.setflags(write=False)
     return eye, True
+
+
+@functools.lru_cache(maxsize=16)
+def _no_clf_row(m: int) -> np.ndarray:
+    zeros = np.zeros(m)  # read by the kernel only when use_clf is set
+    zeros.setflags(write=False)
+    return zeros
+
+
+@functools.lru_cache(maxsize=64)
+def _all_present(k: int) -> np.ndarray:
+    present = np.ones(k, dtype=np.bool_)
+    present.setflags(write=False)
+    return present
 
 
 @functools.lru_cache(maxsize=256)
@@ -866,45 +891,37 @@ def _raise_for(status: int, where: str, parts: dict) -> None:
 
 
 def solve(problem: QPProblem) -> QPResult:
-    """Exact solution of ``problem`` (module docstring).  Never raises on finite data.  It is
-    :func:`solve_many` on a batch of one, so it gives the bits of :func:`solve_batch`."""
+    """Exact solution of ``problem`` (module docstring).  Never raises on finite data."""
     u_p = np.ascontiguousarray(problem.u_proposed, dtype=float)
     m = u_p.shape[0]
-    cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(1, -1, m)
-    k = cbf_a.shape[1]
-    cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float).reshape(1, k)
+    cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(-1, m)
+    cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float)
     use_clf = problem.clf_a is not None
-    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float).reshape(1, m) if use_clf else np.zeros((1, m))
-    limit = input_bounds(problem.limit, m).reshape(1, m)
+    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float) if use_clf else _no_clf_row(m)
     T, identity = metric_arrays(problem.H, m)
-    labels = _labels(k, m, use_clf, problem.cbf_labels)
-    u = np.empty((1, m))
-    active = np.empty((1, len(labels)), dtype=np.bool_)
-    status, slack, residual, iterations = solve_many(
-        u_p.reshape(1, m),
+    u = np.empty(m)
+    labels = _labels(len(cbf_b), m, use_clf, problem.cbf_labels)
+    active = np.empty(len(labels), dtype=np.bool_)
+    status, slack, residual, iterations = solve_alone(
+        u_p,
         cbf_a,
         cbf_b,
-        np.ones((1, k), dtype=np.bool_),
-        limit,
+        _all_present(len(cbf_b)),
+        input_bounds(problem.limit, m),
         use_clf,
         clf_a,
-        np.full(1, float(problem.clf_b)),
+        float(problem.clf_b),
         T,
         identity,
         float(problem.slack_weight),
         u,
         active,
     )
-    if status[0] < 0:
-        parts = {"u_proposed": u_p, "cbf_a": cbf_a[0], "cbf_b": cbf_b[0], "limit": problem.limit}
-        _raise_for(int(status[0]), "", parts | ({"clf_a": clf_a[0], "clf_b": problem.clf_b} if use_clf else {}))
+    if status < 0:
+        parts = {"u_proposed": u_p, "cbf_a": cbf_a, "cbf_b": cbf_b, "limit": problem.limit}
+        _raise_for(status, "", parts | ({"clf_a": clf_a, "clf_b": problem.clf_b} if use_clf else {}))
     result = QPResult(
-        u[0],
-        slack.item(0),
-        status.item(0) == 1,
-        tuple(label for label, on in zip(labels, active[0].tolist()) if on),
-        residual.item(0),
-        iterations.item(0),
+        u, slack, status == 1, tuple(label for label, on in zip(labels, active) if on), residual, iterations
     )
     for hook in problem_hooks:
         hook(problem, result)
