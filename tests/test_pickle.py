@@ -54,3 +54,20 @@ def test_a_pickled_env_continues_bit_for_bit(env_id, make, shielded, pickler):
         action = rng.uniform(-1, 1, env.action_space.shape)
         _same(env.step(action), copy.step(action))
     env.close()
+
+
+def test_an_unpickled_shield_runs_the_kernels_already_compiled():
+    # The shield's settings hold the library's cached read-only constants (the metric, T); an
+    # unpickled shield holds writable copies.  Both reach the kernels as read-only views, so the
+    # copy runs the compiled kernels instead of compiling them again (18-54 s per env before).
+    from geocbf_gym.control import safety_filter
+    from geocbf_gym.systems import kernels
+
+    env = CBFShield(gym.make("geocbf/PointMass3D-v0"))
+    env.reset(seed=0)
+    env.step(np.full(3, 0.5))
+    compiled = {kernel: set(kernel.signatures) for kernel in (safety_filter.shielded_step, kernels.step)}
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy._core.filter.system.metric_diagonal.flags.writeable  # the copy's constants are writable
+    copy.step(np.full(3, 0.5))
+    assert {kernel: set(kernel.signatures) for kernel in compiled} == compiled

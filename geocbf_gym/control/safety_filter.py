@@ -534,18 +534,21 @@ class SafetyFilter:
         if batch.arrays is not None and batch.call_filter is self:
             return batch.arrays
         T, identity = self._metric
+        # The kernel only reads its settings and inputs: as read-only views they have one type
+        # whether they are the batch's own arrays (a controller's), an env's (a shield's), the
+        # library's cached read-only constants or their writable copies in an unpickled shield
+        # (which otherwise compiled every shield kernel again: 18-54 s per env, cache filled).
+        read_only = kernels.read_only
         settings = FilterSettings(
-            self.system.parameters,
-            self.system.metric_diagonal,
-            self.system.energy_metric_diagonal,
-            self.settings,
+            read_only(self.system.parameters),
+            read_only(self.system.metric_diagonal),
+            read_only(self.system.energy_metric_diagonal),
+            read_only(self.settings),
             self.use_clf,
             self.energy_limit is not None,
-            T,
+            read_only(T),
             identity,
         )
-        # The kernel only reads its inputs: as read-only views they have one type whether they
-        # are the batch's own arrays (a controller's) or an env's (a shield's).
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))
         batch.arrays = kernels.pack(ShieldArrays(settings, inputs, outputs, batch.scratch, batch.qp_work))
