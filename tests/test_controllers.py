@@ -67,3 +67,62 @@ def test_every_baseline_runs_in_the_rollout_loop_as_it_is(policy):
     env.reset(seed=3)
     assert episode.steps == 20
     np.testing.assert_array_equal(policy(env, env.observation_space.sample()), policy(env))
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+@pytest.mark.parametrize("shielded", [False, True], ids=["plain", "shielded"])
+def test_a_vector_rollout_gives_each_sub_env_the_single_envs_episode_exactly(env_id, shielded):
+    # The QP controllers on a vector env solve every sub-env's QP in one call; sub-env i's episode is the single
+    # env's with its seed, bit for bit (Episode equality: returns, min g, tracking, interventions, active rows).
+    # Full force on every input makes the shield intervene, so its counts are compared too.
+    from geocbf_gym.shields import CBFShield, VectorCBFShield
+    from geocbf_gym.train.rollout import rollouts
+
+    def full_force(env, obs):
+        return np.ones(np.shape(obs)[:-1] + env.unwrapped.kernels.A.shape[1:])
+
+    seeds = [10_000, 10_001, 10_002]
+    interventions = 0
+    for policy in (CLFMinNorm, CBFCLFQP, lambda: full_force):
+        envs = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point", scenario="random")
+        envs = VectorCBFShield(envs) if shielded else envs
+        batched = rollouts(envs, policy(), seeds, max_steps=150)
+        single = []
+        for seed in seeds:
+            env = gym.make(env_id, scenario="random")
+            single.append(rollout(CBFShield(env) if shielded else env, policy(), seed, max_steps=150))
+        assert batched == single, policy
+        assert all(episode.steps == 150 for episode in batched)
+        interventions += sum(episode.interventions for episode in single)
+    assert (interventions > 0) == shielded
+
+
+def test_a_qp_controller_on_a_vector_env_returns_every_sub_envs_single_env_action():
+    envs = gym.make_vec("geocbf/Pendulum3D-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    envs.reset(seed=5)
+    singles = [gym.make("geocbf/Pendulum3D-v0") for _ in range(4)]
+    for i, env in enumerate(singles):
+        env.reset(seed=5 + i)
+    for policy_type in (CLFMinNorm, CBFCLFQP):
+        batched, alone = policy_type(), policy_type()
+        actions = batched(envs)
+        assert actions.shape == (4, 3) and batched.last_result is None
+        for i, env in enumerate(singles):
+            np.testing.assert_array_equal(actions[i], alone(env))
+            assert alone.last_result.qp.feasible
+
+
+def test_rollouts_refuses_a_seed_list_of_another_length_and_another_autoreset_mode():
+    from geocbf_gym.train.rollout import rollouts
+
+    envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    with pytest.raises(ValueError, match="one seed per sub-env"):
+        rollouts(envs, CLFMinNorm(), [1, 2, 3])
+    same_step = gym.make_vec(
+        "geocbf/PointMass3D-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    with pytest.raises(ValueError, match="NEXT_STEP"):
+        rollouts(same_step, CLFMinNorm(), [1, 2])

@@ -198,6 +198,11 @@ def test_the_fast_deterministic_actor_gives_sb3_predicts_actions_exactly(run):
             expected = model.predict(obs, deterministic=True)[0]
             action = act(obs)
             assert action.dtype == expected.dtype and np.array_equal(action, expected), (run, scale)
+        # A batch (the evaluation's episodes at once): SB3's batched predict, exactly.
+        batch = rng.normal(size=(30, model.observation_space.shape[0])) * scale
+        expected = model.predict(batch, deterministic=True)[0]
+        actions = act(batch)
+        assert actions.shape == (30, *model.action_space.shape) and np.array_equal(actions, expected), (run, scale)
 
 
 def test_evaluation_is_reproducible_for_a_fixed_seed(tmp_path):

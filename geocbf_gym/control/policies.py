@@ -7,6 +7,12 @@ observation is accepted and not needed (these policies read the model), and the 
 [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
 
+The QP controllers also act on a native vector env (``gym.make_vec(...,
+vectorization_mode="vector_entry_point")``, shielded or not): ``policy(envs)`` is then the
+(N, m) actions of its N sub-envs, solved in one compiled call.  A single env is the batch of one
+of the same kernel on the env's own arrays (``EnvKernels``), so sub-env i's action is the single
+env's, bit for bit (``tests/test_controllers.py``).
+
 * :class:`GeometricPD` — u = u_ff − k_p d₁Ψ − k_d e_v (the paper's "traditional" controller;
   the generalised force k_p d₁Ψ + k_d e_v reaches the inputs through the system's
   ``force_input``: the free flyer's thrust is in the body frame).
@@ -18,6 +24,9 @@ Gains default to the scenario's (docs/theory/scenarios.md).
 
 from __future__ import annotations
 
+import dataclasses
+
+import gymnasium as gym
 import numpy as np
 
 from geocbf_gym.control.certificates import barrier_rows
@@ -79,21 +88,48 @@ class _QPPolicy:
     def __init__(self, **filter_options) -> None:
         self.filter_options = filter_options
         self._filter: SafetyFilter | None = None
-        self._scenario = None
-        self.last_result = None
+        self._gains = self._envs = self._batch = None
+        self.last_result = None  # a single env's last FilterResult (None after a vector env's step)
 
     def __call__(self, env, obs=None) -> np.ndarray:
         model = _model(env)
-        if self._filter is None or self._scenario is not model.scenario:  # gains follow the scenario
-            self._filter = filter_for(model, use_clf=self.use_clf, **self.filter_options)
-            self._scenario = model.scenario
-        regions = model.scenario.regions if self.with_barriers else ()
-        scenario = model.scenario
-        result = self._filter.solve_flat(
-            model.state_flat, model.time, regions, scenario.reference, None, model.action_limit
-        )
-        self.last_result = result
-        return _to_action(result.qp.u, model.action_limit)
+        vector = isinstance(model, gym.vector.VectorEnv)
+        envs = model.kernels  # the env's arrays, N = 1 for a single env
+        gains = _vector_gains(model) if vector else model.scenario.gains
+        if self._filter is None or gains != self._gains:  # gains follow the scenario
+            self._filter = SafetyFilter(
+                model.system, use_clf=self.use_clf, **(gain_options(gains) | self.filter_options)
+            )
+            self._gains, self._envs = gains, None
+        if self._envs is not envs:  # a new env: a batch on its arrays, bound to the kernel once
+            slots = envs.regions.shape[1] if self.with_barriers else 0
+            self._batch = self._filter.batch(envs.X.shape[0], slots)
+            self._batch.replace(X=envs.X, references=envs.references, times=envs.times, limit=envs.limit)
+            if slots:
+                self._batch.replace(regions=envs.regions)
+            self._batch.proposed[:] = False  # u_ff is the proposal: eq. 20
+            self._envs = envs
+        batch = self._batch
+        elapsed = self._filter.run(batch)
+        actions = np.minimum(np.maximum(batch.u / batch.limit, -1.0), 1.0)
+        if vector:
+            self.last_result = None
+            return actions
+        result = self._filter.result_of(batch, 0, elapsed)
+        regions = len(model.scenario.regions) if self.with_barriers else 0
+        self.last_result = dataclasses.replace(result, h=result.h[:regions])  # the scenario's regions' h
+        return actions[0]
+
+
+def _vector_gains(model):
+    """The gains of every sub-env's scenario of the vector env ``model`` (one set: the QP is
+    solved for all of them at once); a ValueError if they differ."""
+    scenarios = model.scenarios
+    gains = scenarios[0].gains
+    # A family's scenarios share one Gains object: the identity test spares a dataclass comparison per sub-env.
+    if any(scenario.gains is not gains and scenario.gains != gains for scenario in scenarios):
+        raise ValueError("a QP controller on a vector env needs the same gains in every sub-env's scenario")
+    return gains
 
 
 class CLFMinNorm(_QPPolicy):

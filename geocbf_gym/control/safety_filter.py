@@ -627,12 +627,16 @@ class SafetyFilter:
         if u_proposed is not None:
             batch.u_proposed[0] = u_proposed
         batch.limit[0] = qp.input_bounds(limit, self.system.input_dim)
-        elapsed = self.run(batch)
-        needs_reference = self.use_clf or u_proposed is None
+        return self.result_of(batch, 0, self.run(batch))
+
+    def result_of(self, batch: FilterBatch, i: int, elapsed: float) -> FilterResult:
+        """State i's answer in ``batch`` after :meth:`run` (which took ``elapsed`` seconds); V and
+        u_ff are in it where the kernel computed them (the CLF row, or u_ff as the proposal)."""
+        needs_reference = self.use_clf or not batch.proposed[i]
         return FilterResult(
-            qp=batch.result(0),
-            h=batch.h[0].copy(),
-            V=float(batch.V[0]) if needs_reference else None,
-            feedforward=batch.feedforward[0].copy() if needs_reference else None,
+            qp=batch.result(i),
+            h=batch.h[i].copy(),
+            V=float(batch.V[i]) if needs_reference else None,
+            feedforward=batch.feedforward[i].copy() if needs_reference else None,
             solve_seconds=elapsed,
         )

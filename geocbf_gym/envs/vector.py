@@ -29,8 +29,9 @@ time and its RNG as they were.
 
 The model a batched shield needs is public: :attr:`system`, :attr:`scenarios`, :attr:`time`
 (N,), :attr:`state` (and :attr:`state_flat`), :attr:`action_limit` (N,) or (N, m),
-:attr:`autoreset_pending`, and the env's compiled step :attr:`kernels` (``envs/base.py``'s
-``EnvKernels``: the arrays ``VectorCBFShield`` solves on and steps through).  The kernels' rows
+:attr:`tracking_error` (N,), :attr:`autoreset_pending`, and the env's compiled step
+:attr:`kernels` (``envs/base.py``'s ``EnvKernels``: the arrays ``VectorCBFShield`` solves on and
+steps through, and the QP controllers of ``control/policies.py`` solve on).  The kernels' rows
 of the regions and references are also readable as :attr:`region_rows` and
 :attr:`reference_rows`.
 Vector envs do not render; render a single env (``gym.make(id, render_mode=...)``).
@@ -143,6 +144,12 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """The flat states (N, state_size) (``systems/base.py``), a copy."""
         self._require_reset()
         return self._core.X.copy()
+
+    @property
+    def tracking_error(self) -> np.ndarray:
+        """Ψ(q, q_d(t)) of every sub-env (N,) at its current state (the single env's ``tracking_error``)."""
+        self._require_reset()
+        return self._core.tracking[:, 0].copy()
 
     @property
     def region_rows(self) -> np.ndarray:

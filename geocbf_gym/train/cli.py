@@ -65,10 +65,16 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reproduce(args: argparse.Namespace) -> int:
-    from geocbf_gym.train import reproduce
+def _reproduce(args: argparse.Namespace, pool=None) -> int:
+    """``geocbf reproduce``, in its own worker processes (``--workers``) or in the main job's ``pool``."""
+    from geocbf_gym.train import evaluate, reproduce
 
-    summary = reproduce.main(Path(args.output), progress=_progress)
+    own = evaluate.evaluation_pool(args.workers or os.cpu_count()) if pool is None else None
+    try:
+        summary = reproduce.main(Path(args.output), progress=_progress, pool=pool or own)
+    finally:
+        if own is not None:
+            own.shutdown(cancel_futures=True)
     print(summary)
     print(f"\nwrote {Path(args.output) / 'README.md'} and the figures")
     return 0
@@ -166,11 +172,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _evaluate(args: argparse.Namespace) -> int:
+def _evaluate(args: argparse.Namespace, pool=None) -> int:
     from geocbf_gym.train import evaluate
 
     workers = args.workers or os.cpu_count()
-    evaluate.main(Path(args.agents), Path(args.output), episodes=args.episodes, progress=_progress, workers=workers)
+    evaluate.main(
+        Path(args.agents), Path(args.output), episodes=args.episodes, progress=_progress, workers=workers, pool=pool
+    )
     print(f"wrote {Path(args.output) / 'README.md'}")
     return 0
 
@@ -206,10 +214,20 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _main_job(results: Path, args: argparse.Namespace) -> int:
-    """The paper's scenarios into ``results/paper``, the committed agents evaluated into ``results/agents``."""
-    _reproduce(argparse.Namespace(output=str(results / "paper")))
-    committed = argparse.Namespace(agents="results/agents", output=str(results / "agents"))
-    return _evaluate(argparse.Namespace(**vars(committed), episodes=args.episodes, workers=args.workers))
+    """The paper's scenarios into ``results/paper``, the committed agents evaluated into
+    ``results/agents``: both in one pool of worker processes (one per core unless ``--workers``),
+    so that the agents' episodes start as soon as a worker is free and the workers compile
+    different systems' kernels at once."""
+    from geocbf_gym.train import evaluate
+
+    pool = evaluate.evaluation_pool(args.workers or os.cpu_count())
+    try:
+        _reproduce(argparse.Namespace(output=str(results / "paper"), workers=args.workers), pool)
+        committed = argparse.Namespace(agents="results/agents", output=str(results / "agents"))
+        return _evaluate(argparse.Namespace(**vars(committed), episodes=args.episodes, workers=args.workers), pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -248,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce", help="the paper's six scenarios with the three controllers: figures and a table"
     )
     reproduce.add_argument("--output", default="results/paper", help="folder for README.md and the figures")
+    reproduce.add_argument(
+        "--workers", type=_positive_int, default=None, help="processes for the scenarios (default: one per core)"
+    )
     reproduce.set_defaults(run=_reproduce)
     safety = commands.add_parser(
         "safety", help="the shield against random and adversarial policies; min g against the control period"

@@ -32,6 +32,7 @@ from __future__ import annotations
 import concurrent.futures
 import csv
 import dataclasses
+import itertools
 import json
 import multiprocessing
 import os
@@ -45,9 +46,9 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import CLFMinNorm
-from geocbf_gym.shields import CBFShield
+from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.train.rl import TrainConfig
-from geocbf_gym.train.rollout import Episode, Policy, rollout
+from geocbf_gym.train.rollout import Episode, Policy, rollout, rollouts
 
 __all__ = ["EVAL_SEED_OFFSET", "Approach", "evaluate_system", "find_approaches", "main", "run_episode"]
 
@@ -196,17 +197,34 @@ def load_policies(approaches: list[Approach]) -> dict[Path, Policy]:
     return policies
 
 
+def batch_episodes(env_id: str, scenario: str, seeds: list[int], act: Policy, shielded: bool) -> list[Episode]:
+    """The episodes of ``act(envs, obs) -> actions`` from ``seeds``, all at once in one native
+    vector env (under ``VectorCBFShield`` if ``shielded``; ``rollout.rollouts``)."""
+    envs = gym.make_vec(env_id, num_envs=len(seeds), vectorization_mode="vector_entry_point", scenario=scenario)
+    if shielded:
+        envs = VectorCBFShield(envs)
+    try:
+        return rollouts(envs, act, seeds)
+    finally:
+        envs.close()
+
+
 def actor_episodes(
     env_id: str, run: Path | None, shielded: bool, episodes: list[tuple[str, int]], act: Policy | None = None
 ) -> list[Episode]:
-    """The episodes ``(scenario, seed)`` of one actor: the agent of ``run`` (loaded here unless
-    ``act`` is given), or the CLF controller for ``run`` None; shielded or not.  A worker process
-    of :func:`evaluate_system` runs this with picklable arguments only."""
+    """The episodes ``(scenario, seed)`` of one actor, in that order: the agent of ``run`` (loaded
+    here unless ``act`` is given), or the CLF controller for ``run`` None; shielded or not.  The
+    episodes of each scenario run as one batch (:func:`batch_episodes`).  A worker process of
+    :func:`evaluate_system` runs this with picklable arguments only."""
     if act is None:
         from geocbf_gym.train.rl import agent_policy
 
         act = agent_policy(run) if run is not None else _clf_actor()
-    return [run_episode(env_id, scenario, seed, act, shielded) for scenario, seed in episodes]
+    seeds: dict[str, list[int]] = {}
+    for scenario, seed in episodes:
+        seeds.setdefault(scenario, []).append(seed)
+    batches = {scenario: iter(batch_episodes(env_id, scenario, s, act, shielded)) for scenario, s in seeds.items()}
+    return [next(batches[scenario]) for scenario, _ in episodes]
 
 
 def evaluation_pool(workers: int) -> concurrent.futures.Executor | None:
@@ -232,17 +250,16 @@ def evaluate_system(
     progress=None,
     policies: dict[Path, Policy] | None = None,
     pool: concurrent.futures.Executor | None = None,
+    futures: list[concurrent.futures.Future] | None = None,
 ) -> dict:
     """``{label: {seed: {scenario set: [Episode]}}}`` for the approaches and the two baselines
     (seed 0), over ``episodes`` held-out random scenarios and each named scenario.  One actor
     (an agent seed, or a baseline) at a time, with the agents of ``policies``
     (:func:`load_policies`, loaded here if not given); or, given a ``pool``
-    (:func:`evaluation_pool`), the actors in its worker processes, each loading its agent once.
-    Every episode is seeded, so both give the same results."""
-    actors = [
-        (approach.label, seed, run, approach.shielded) for approach in approaches for seed, run in approach.runs.items()
-    ]
-    actors += [("CLF min-norm", 0, None, False), (BASELINE, 0, None, True)]
+    (:func:`evaluation_pool`), the actors in its worker processes, each loading its agent once
+    (``futures``: their tasks, if :func:`submit_actors` submitted them already).  Every episode
+    is seeded, so both give the same results."""
+    actors = _actors(approaches)
     runs = _episode_runs(env_id, episodes)
 
     def shown(items):
@@ -256,13 +273,36 @@ def evaluate_system(
             for _, _, run, shielded in shown(actors)
         )
     else:
-        futures = [pool.submit(actor_episodes, env_id, run, shielded, runs) for _, _, run, shielded in actors]
+        if futures is None:
+            futures = [pool.submit(actor_episodes, env_id, run, shielded, runs) for _, _, run, shielded in actors]
         outcomes = (future.result() for future in shown(futures))
     results: dict = {}
     for (label, seed, _, _), episodes_of_actor in zip(actors, outcomes):
         for (scenario, _), result in zip(runs, episodes_of_actor):
             results.setdefault(label, {}).setdefault(seed, {}).setdefault(scenario, []).append(result)
     return results
+
+
+def _actors(approaches: list[Approach]) -> list[tuple[str, int, Path | None, bool]]:
+    """(label, seed, run folder, shielded) of every agent seed of ``approaches``, then the baselines'."""
+    actors = [
+        (approach.label, seed, run, approach.shielded) for approach in approaches for seed, run in approach.runs.items()
+    ]
+    return [*actors, ("CLF min-norm", 0, None, False), (BASELINE, 0, None, True)]
+
+
+def submit_actors(pool: concurrent.futures.Executor, found: dict[str, list[Approach]], episodes: int) -> dict:
+    """Every actor of every system (``found``: env id → approaches) submitted to ``pool``, the
+    systems taking turns (one actor of each, then the next of each): the two workers start on
+    different systems, so each compiles another system's kernels instead of both the same one.
+    The futures by env id, in :func:`evaluate_system`'s order."""
+    queues = {env_id: [(env_id, *actor) for actor in _actors(approaches)] for env_id, approaches in found.items()}
+    futures: dict[str, list] = {env_id: [] for env_id in found}
+    for turn in itertools.zip_longest(*queues.values()):
+        for env_id, _, _, run, shielded in filter(None, turn):
+            runs = _episode_runs(env_id, episodes)
+            futures[env_id].append(pool.submit(actor_episodes, env_id, run, shielded, runs))
+    return futures
 
 
 def _t975(n: int) -> float:
@@ -432,7 +472,14 @@ def learning_curves(approaches: list[Approach], system: str, path: Path) -> None
     plt.close(fig)
 
 
-def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None, workers: int = 1) -> str:
+def main(
+    agents_dir: Path,
+    output: Path,
+    episodes: int = 30,
+    progress=None,
+    workers: int = 1,
+    pool: concurrent.futures.Executor | None = None,
+) -> str:
     """Evaluate the agents of every system; write ``output/README.md`` and figures.
 
     Nothing is written before everything is read: every run folder is checked
@@ -442,7 +489,8 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None, work
     ``output`` untouched.  The report and its figures are written into a temporary folder
     beside ``output`` and moved in at the end: a failed evaluation leaves ``output`` as it was.
     ``workers`` > 1 runs the episodes in that many processes (:func:`evaluation_pool`), with the
-    same results."""
+    same results; a ``pool`` given (the main job's, shared with the reproduction) is used
+    instead, and left running."""
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if not agents_dir.is_dir():
@@ -454,7 +502,8 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None, work
         raise ValueError(f"no agent runs under {agents_dir} (expected {expected})")
     policies = {system: load_policies(approaches) for system, approaches in found.items()}
     output.parent.mkdir(parents=True, exist_ok=True)
-    pool = evaluation_pool(workers)
+    own_pool = pool is None
+    pool = evaluation_pool(workers) if own_pool else pool
     try:
         with tempfile.TemporaryDirectory(prefix=f".{output.name}.partial-", dir=output.parent) as staging:
             text = _write_report(Path(staging), agents_dir, found, policies, episodes, progress, pool)
@@ -462,7 +511,7 @@ def main(agents_dir: Path, output: Path, episodes: int = 30, progress=None, work
             for written in Path(staging).iterdir():
                 os.replace(written, output / written.name)
     finally:
-        if pool is not None:
+        if own_pool and pool is not None:
             pool.shutdown(cancel_futures=True)
     return text
 
@@ -471,6 +520,8 @@ def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, 
     """Evaluate every system's approaches and write the report and its figures into ``staging``."""
     import matplotlib.image
 
+    by_env = {f"geocbf/{system}-v0": approaches for system, approaches in found.items() if approaches}
+    submitted = submit_actors(pool, by_env, episodes) if pool is not None else {}
     sections = []
     for env_id in geocbf_gym.ENV_IDS:
         system = env_id.split("/")[1].removesuffix("-v0")
@@ -478,7 +529,7 @@ def _write_report(staging: Path, agents_dir: Path, found: dict, policies: dict, 
         if not approaches:
             sections.append(f"## {system}\n\nNo agent runs under `{agents_dir}`.\n")
             continue
-        results = evaluate_system(env_id, approaches, episodes, progress, policies[system], pool)
+        results = evaluate_system(env_id, approaches, episodes, progress, policies[system], pool, submitted.get(env_id))
         learning_curves(approaches, system, staging / f"{system}-learning-curves.png")
         shown = next((a for a in approaches if a.shielded), approaches[0])
         run = next(iter(shown.runs.values()))

@@ -17,6 +17,8 @@ RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
 
 from __future__ import annotations
 
+import concurrent.futures
+import itertools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -168,8 +170,19 @@ def trajectory_figure(env_id: str, scenario: str, traces: list[Trace], title: st
 
 
 # ----------------------------------------------------------------------------- report
-def main(output: Path, progress=None) -> str:
-    """Run the named scenarios, write ``output/README.md`` and the figures; return the summary table."""
+def simulate_case(env_id: str, scenario: str) -> tuple[list[Trace], float]:
+    """The traces of every controller in one named scenario and the seconds they took (a task of
+    :func:`main`'s worker processes)."""
+    start = time.perf_counter()
+    traces = [simulate(env_id, scenario, name) for name in CONTROLLERS]
+    return traces, time.perf_counter() - start
+
+
+def main(output: Path, progress=None, pool: concurrent.futures.Executor | None = None) -> str:
+    """Run the named scenarios, write ``output/README.md`` and the figures; return the summary
+    table.  Given a ``pool`` (``evaluate.evaluation_pool``), the scenarios run in its worker
+    processes, the systems taking turns so that the workers compile different systems' kernels
+    at once; the traces, and so the tables, are the same."""
     output.mkdir(parents=True, exist_ok=True)
     rows = [
         "| scenario | controller | min g_i over all substeps | final Ψ | max \\|u\\| | infeasible QPs "
@@ -177,10 +190,15 @@ def main(output: Path, progress=None) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     checks = []
-    cases = [(env_id, name) for env_id in geocbf_gym.ENV_IDS for name in geocbf_gym.scenario_names(env_id)[:-1]]
-    for env_id, scenario in progress(cases) if progress else cases:
-        start = time.perf_counter()
-        traces = [simulate(env_id, scenario, name) for name in CONTROLLERS]
+    named = {env_id: geocbf_gym.scenario_names(env_id)[:-1] for env_id in geocbf_gym.ENV_IDS}
+    cases = [(env_id, name) for env_id, names in named.items() for name in names]
+    futures = {}
+    if pool is not None:  # submitted system by system in turn (the first scenario of each, then the second)
+        turns = [case for turn in itertools.zip_longest(*named.values()) for case in zip(named, turn) if case[1]]
+        futures = {case: pool.submit(simulate_case, *case) for case in turns}
+    for case in progress(cases) if progress else cases:
+        env_id, scenario = case
+        traces, seconds = futures[case].result() if futures else simulate_case(env_id, scenario)
         env = gym.make(env_id).unwrapped
         manifold = env.system.manifold
         name = f"{manifold}-{scenario.removeprefix('paper-')}"
@@ -199,7 +217,7 @@ def main(output: Path, progress=None) -> str:
         checks.append(
             f"| {title} | {env.scenario_family.baseline_min_g[scenario]} "
             f"| {traces[0].g_min.min():+.3f} / {traces[1].g_min.min():+.3f} | {traces[2].g_min.min():+.3f} "
-            f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {time.perf_counter() - start:.1f} |"
+            f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {seconds:.1f} |"
         )
     table = "\n".join(rows)
     summary = "\n".join(

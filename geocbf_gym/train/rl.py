@@ -492,7 +492,9 @@ def agent_policy(run_dir: Path):
 
 def deterministic_actor(model):
     """``obs -> action``: what ``model.predict(obs, deterministic=True)[0]`` returns for one
-    observation, the same numbers (tests/test_train.py), at a fraction of its cost: SB3's predict
+    observation (m,), or for a batch (N, m) of them, the same numbers (tests/test_train.py;
+    a batch's float32 rounding is torch's for that batch size, as in SB3's own batched predict,
+    and may differ from one observation's in the last bit), at a fraction of its cost: SB3's predict
     sets the training mode, builds an action distribution and converts types on every call, and
     each layer's ``nn.Module`` call costs more than its arithmetic; together they took more time
     than the env and the shield in an evaluation episode.  PPO's action is its Gaussian's mean,
@@ -522,14 +524,18 @@ def deterministic_actor(model):
     if layers is None:
         return lambda obs: model.predict(obs, deterministic=True)[0]
 
+    size = model.observation_space.shape[0]
+
     def act(obs):
+        batched = np.ndim(obs) == 2
         with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)  # as predict's preprocessing
+            x = torch.as_tensor(obs, dtype=torch.float32).reshape(-1, size)  # as predict's preprocessing
             for layer in layers:
                 x = layer(x)
+        out_shape = (x.shape[0], *shape) if batched else shape
         if ppo:
-            return np.clip(x.numpy().reshape(shape), low, high)
-        return policy.unscale_action(torch.tanh(x).numpy().reshape(shape))  # the squashed mean
+            return np.clip(x.numpy().reshape(out_shape), low, high)
+        return policy.unscale_action(torch.tanh(x).numpy().reshape(out_shape))  # the squashed mean
 
     return act
 
