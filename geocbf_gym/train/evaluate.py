@@ -14,17 +14,20 @@ action projected by the shield (**CLF min-norm + shield**).
 
 Every approach runs the same episodes: held-out seeds of the random scenario (from
 ``EVAL_SEED_OFFSET`` on; training never draws them) and the named scenarios (the paper's two;
-the free flyer's inspection).  Per approach: violating steps (any g_i < 0 at any substep),
-episode return, mean tracking error Ψ(q, q_d), intervention rate (the share of steps in which
-the shield changed the action), the active rows (the share of steps in which each QP row was at
-its bound: ``cbf:i`` region i's barrier, ``energy`` the kinetic-energy cap,
-``u_max:k``/``u_min:k`` input k's bounds; rows are often active together, and a row can be
-active where the proposal already met it, so the shares neither add up to the intervention rate
-nor are bounded by it) and infeasible QPs.  The spread that matters for a learner is the one
-over training seeds, so an agent's figure is the mean over its seeds of each seed's mean over
-the episodes, with a 95% Student-t interval over the seeds; a baseline (one deterministic
-controller) gets the interval over the episodes.  Against **CLF min-norm + shield** each agent's
-return is also compared pairwise, episode by episode, with the interval over seeds.
+the free flyer's inspection).  An actor's episodes of one scenario run at once in one native
+vector env (``batch_episodes``: sub-env i is the single env with its seed, and an agent acts on
+the batch as SB3's batched ``predict`` does, docs/guides/training.md).  Per approach: violating
+steps (any g_i < 0 at any substep), episode return, mean tracking error Ψ(q, q_d), intervention
+rate (the share of steps in which the shield changed the action), the active rows (the share of
+steps in which each QP row was at its bound: ``cbf:i`` region i's barrier, ``energy`` the
+kinetic-energy cap, ``u_max:k``/``u_min:k`` input k's bounds; rows are often active together,
+and a row can be active where the proposal already met it, so the shares neither add up to the
+intervention rate nor are bounded by it) and infeasible QPs.  The spread that matters for a
+learner is the one over training seeds, so an agent's figure is the mean over its seeds of each
+seed's mean over the episodes, with a 95% Student-t interval over the seeds; a baseline (one
+deterministic controller) gets the interval over the episodes.  Against **CLF min-norm +
+shield** each agent's return is also compared pairwise, episode by episode, with the interval
+over seeds.
 """
 
 from __future__ import annotations
@@ -50,7 +53,16 @@ from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.train.rl import TrainConfig
 from geocbf_gym.train.rollout import Episode, Policy, rollout, rollouts
 
-__all__ = ["EVAL_SEED_OFFSET", "Approach", "evaluate_system", "find_approaches", "main", "run_episode"]
+__all__ = [
+    "EVAL_SEED_OFFSET",
+    "Approach",
+    "batch_episodes",
+    "evaluate_system",
+    "find_approaches",
+    "main",
+    "run_episode",
+    "submit_actors",
+]
 
 EVAL_SEED_OFFSET = 10_000  # evaluation seeds start here; training never draws these scenarios
 BASELINE = "CLF min-norm + shield"  # what the agents' returns are compared with, pairwise
