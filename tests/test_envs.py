@@ -1,5 +1,6 @@
 """The Gymnasium contract of every env id × scenario (its documented observation, info and reward)."""
 
+import re
 import warnings
 
 import gymnasium as gym
@@ -294,6 +295,74 @@ def test_random_scenarios_are_strictly_safe_with_nonempty_free_space(env_id):
             h = sc.gains.gamma * g + region.sign * (b.rate - kin.psi_dot)
             assert g >= 0.1 * b.value and h > 0
     assert counts == {1, 2, 3}
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_every_named_and_random_scenario_passes_the_scenario_check(env_id):
+    from geocbf_gym.envs.scenarios import check_scenario
+
+    env = make(env_id, "random").unwrapped
+    family, system = env.scenario_family, env.system
+    for name in family.names[:-1]:
+        check_scenario(system, family.make(system, name, None))
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        check_scenario(system, family.make(system, "random", rng))
+
+
+def test_a_custom_scenario_the_shield_cannot_keep_safe_is_refused_naming_the_region():
+    # Each of these was accepted before, and the shield then allowed violations or read misaligned data.
+    import dataclasses
+
+    from geocbf_gym.envs.free_flyer import FreeFlyerEnv
+    from geocbf_gym.systems import FreeFlyer, HarmonicPoint, RotationCurve, SafetyRegion, ScalarCurve
+
+    inspection = make("geocbf/FreeFlyer-v0", "inspection").unwrapped.scenario
+    target, keep_in, debris, sun = inspection.regions
+    R0 = inspection.initial_configuration[:3, :3]
+    cases = {
+        # the start inside the target (the centre of a keep-out ball)
+        "not strictly inside region 0 (keep-out)": dict(initial_configuration=FreeFlyer.pose(R0, np.zeros(3))),
+        # the start outside the keep-in ball (|p| = 4.5 > 4)
+        "not strictly inside region 1 (keep-in)": dict(
+            initial_configuration=FreeFlyer.pose(R0, np.array([4.5, 0.0, 0.0]))
+        ),
+        # a keep-out ball around the origin that grows past the keep-in ball (Ψ = |p|² ≥ 16 from t = 7.5 s)
+        "keep-out region 0 swallows keep-in region 1 at t = 7.50 s": dict(
+            regions=(dataclasses.replace(target, radius=ScalarCurve(offset=1.0, slope=2.0)), keep_in, debris, sun)
+        ),
+        # a position region whose centre is a rotation, an attitude region whose centre is a point
+        "region 2 (keep-out, error kind 1: position)'s centre must be a curve of position values": dict(
+            regions=(target, keep_in, dataclasses.replace(debris, centre=RotationCurve.constant(np.eye(3))), sun)
+        ),
+        "region 3 (keep-out, error kind 2: attitude)'s centre must be a curve of attitude values": dict(
+            regions=(target, keep_in, debris, dataclasses.replace(sun, centre=HarmonicPoint.constant([1.0, 0, 0])))
+        ),
+        # the reference of a pose env given as a point curve
+        "the reference must be a curve of SE3 values of shape": dict(reference=HarmonicPoint.constant([1.0, 0, 0])),
+    }
+    for message, changes in cases.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            FreeFlyerEnv(scenario=dataclasses.replace(inspection, **changes))
+    # A radius that turns negative within the horizon is refused when the scenario is made.
+    shrinking = SafetyRegion(HarmonicPoint.constant([0.0, 0, 0]), ScalarCurve(offset=1.0, slope=-0.1), keep_out=True)
+    with pytest.raises(ValueError, match=re.escape("region 0 (keep-out) has a radius that reaches")):
+        dataclasses.replace(inspection, regions=(dataclasses.replace(shrinking, error=1), keep_in))
+    FreeFlyerEnv(scenario=inspection)  # the scenario itself is accepted
+
+
+def test_a_centre_off_the_manifold_is_refused():
+    import dataclasses
+
+    from geocbf_gym.envs.spherical_pendulum import SphericalPendulumEnv
+    from geocbf_gym.systems import HarmonicPoint
+
+    env = make("geocbf/SphericalPendulum-v0", "paper-static").unwrapped
+    region = env.scenario.regions[1]
+    off = dataclasses.replace(region, centre=HarmonicPoint.constant([0.0, 0.0, 2.0]))  # |c| = 2: not on S²
+    message = "region 1 (keep-out, error kind 0: S2)'s centre leaves the S2 manifold"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        SphericalPendulumEnv(scenario=dataclasses.replace(env.scenario, regions=(env.scenario.regions[0], off)))
 
 
 # ----------------------------------------------------------------------------- rendering

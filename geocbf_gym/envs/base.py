@@ -65,7 +65,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from geocbf_gym.envs import rendering  # matplotlib itself is imported only when drawing
-from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily
+from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily, check_scenario
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem, kernels
 from geocbf_gym.systems.regions import region_rows
 
@@ -295,8 +295,10 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def validate_scenario(self, scenario: Scenario) -> None:
         """ValueError unless this env can run ``scenario``: its system, at most ``max_regions``
-        regions, error kinds the system offers, a start on the manifold and one action bound per
-        input if it gives several."""
+        regions, error kinds the system offers, a start on the manifold, one action bound per
+        input if it gives several, and what ``scenarios.check_scenario`` asks (curves of the
+        kinds the regions measure, a start strictly inside the safe set, no keep-in region
+        swallowed by a keep-out one)."""
         if scenario.manifold != self.system.manifold:
             raise ValueError(f"scenario is for {scenario.manifold}, this env is {self.system.manifold}")
         if len(scenario.regions) > self.max_regions:
@@ -311,6 +313,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"action_limit must be one number or one per input ({self.system.input_dim},), got shape {limit_shape}"
             )
         self.system.validate_state(scenario.initial_configuration, scenario.initial_velocity)
+        check_scenario(self.system, scenario)
 
     def _observation_space(self, q_size: int) -> spaces.Box:
         """Bounds per component: ±1 for points of S² and entries of rotations, [0, 1] for the

@@ -53,6 +53,7 @@ __all__ = [
     "RandomParts",
     "Scenario",
     "ScenarioFamily",
+    "check_scenario",
     "random_direction",
     "random_rotation",
     "validated_action_limit",
@@ -117,6 +118,93 @@ class Scenario:
         if not (np.isfinite(self.horizon) and self.horizon > 0):
             raise ValueError(f"horizon must be positive and finite, got {self.horizon}")
         object.__setattr__(self, "action_limit", validated_action_limit(self.action_limit))
+        for i, region in enumerate(self.regions):
+            smallest = _smallest_radius(region.radius, self.horizon)
+            if not smallest > 0:
+                raise ValueError(
+                    f"region {i} ({_side(region)}) has a radius that reaches {smallest:.3g} within the horizon "
+                    f"{self.horizon:g} s; a region's radius must stay positive"
+                )
+
+
+def _side(region: SafetyRegion) -> str:
+    return "keep-out" if region.keep_out else "keep-in"
+
+
+# Grid of the checks of a scenario's curves over its horizon (check_scenario), in seconds.
+_GRID_STEP = 0.01
+
+
+def _smallest_radius(radius, horizon: float) -> float:
+    """A lower bound of the radius curve on [0, horizon] that is positive iff the curve is
+    (up to the grid's resolution): its exact bound where it has no slope, else the least value on
+    a grid less the most the curve can fall between grid points."""
+    low, _ = radius.bounds(horizon)
+    if low > 0 or radius.slope == 0.0:
+        return low
+    times = np.arange(0.0, horizon + _GRID_STEP, _GRID_STEP)
+    fall = (abs(radius.slope) + abs(radius.amplitude) * abs(radius.frequency)) * _GRID_STEP
+    return float(np.min(radius.values(times))) - fall
+
+
+def check_scenario(system: ManifoldSystem, scenario: Scenario) -> None:
+    """ValueError, naming the region, unless ``scenario`` is one the shield can keep safe on
+    ``system``: every region's centre, and the reference, a curve of the kind its error kind
+    measures (a rotation for an attitude region, a point for a position region, a configuration
+    of the system's manifold for its own error), on the manifold over the horizon (checked every
+    10 ms); the start strictly inside the safe set (every g_i > 0, and h_i = γ g_i + ġ_i > 0
+    with the scenario's γ, so that the shield's own safe set holds it); and no keep-in region that
+    a keep-out region of its error kind swallows at some time of the horizon (the safe set
+    would be empty)."""
+    times = np.arange(0.0, scenario.horizon + _GRID_STEP, _GRID_STEP)
+    still = np.zeros(system.velocity_dim)
+    own = system.error_kind(0)
+
+    def on_manifold(curve, kind, what: str) -> None:
+        shape = np.shape(curve.sample(0.0).value)
+        if shape != kind.centre_shape:
+            raise ValueError(
+                f"{what} must be a curve of {kind.name} values of shape {kind.centre_shape}, "
+                f"got values of shape {shape}"
+            )
+        values = curve.values(times)
+        configurations = values if kind.embed is None else kind.embed(values)
+        drift = float(np.max(system.manifold_drift(configurations, np.broadcast_to(still, (len(times), len(still))))))
+        if not drift <= 1e-9:
+            raise ValueError(f"{what} leaves the {kind.name} manifold (by {drift:.3g}) within the horizon")
+
+    on_manifold(scenario.reference, own, "the reference")
+    for i, region in enumerate(scenario.regions):
+        kind = system.error_kind(region.error)
+        named = f"region {i} ({_side(region)}, error kind {region.error}: {kind.name})'s centre"
+        on_manifold(region.centre, kind, named)
+    tracks = [_RegionTrack(system, region, times) for region in scenario.regions]
+    for i, (keep_in, inner) in enumerate(zip(scenario.regions, tracks)):
+        if keep_in.keep_out:
+            continue
+        for j, (keep_out, outer) in enumerate(zip(scenario.regions, tracks)):
+            if not keep_out.keep_out or keep_out.error != keep_in.error:
+                continue
+            apart = system.error_kind(keep_in.error).distance(
+                _centre_psi(system, keep_in.error, inner.centres, outer.centres)
+            )
+            swallowed = apart + inner.radii <= outer.radii
+            if np.any(swallowed):
+                t = times[np.argmax(swallowed)]
+                raise ValueError(
+                    f"keep-out region {j} swallows keep-in region {i} at t = {t:.2f} s: no state is safe then"
+                )
+    q, v, gamma = scenario.initial_configuration, scenario.initial_velocity, scenario.gains.gamma
+    for i, region in enumerate(scenario.regions):
+        c, b = region.centre.sample(0.0), region.radius.sample(0.0)
+        kin = system.error_kinematics(q, v, c, region.error)
+        g = region.sign * (b.value - kin.psi)
+        h = gamma * g + region.sign * (b.rate - kin.psi_dot)
+        if not (g > 0 and h > 0):
+            raise ValueError(
+                f"the start is not strictly inside region {i} ({_side(region)}): g = {float(g):.3g}, "
+                f"h = gamma*g + dg/dt = {float(h):.3g}; both must be positive"
+            )
 
 
 class RandomParts(NamedTuple):
