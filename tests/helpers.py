@@ -30,7 +30,7 @@ def moving_scenario(env_id: str) -> str:
 
 
 #: What every shield report carries (single and vector).
-SHIELD_KEYS = {"u_proposed", "u_safe", "intervened", "correction", "slack", "feasible", "active", "h"}
+SHIELD_KEYS = {"u_proposed", "u_safe", "intervened", "correction", "slack", "feasible", "active", "h", "guaranteed"}
 
 
 def static_scenario(env_id: str) -> str:

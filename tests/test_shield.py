@@ -79,6 +79,7 @@ def test_shield_with_clf_and_proposal_uff_is_the_papers_qp():
         margin=0.0,
         energy_limit=math.inf,
         linear_rate=0.0,
+        unsafe_ok=True,
     )
     env.reset(seed=0)
     policy = CBFCLFQP()
@@ -89,6 +90,34 @@ def test_shield_with_clf_and_proposal_uff_is_the_papers_qp():
         safe, _ = env.shield(u_ff / model.action_limit)
         np.testing.assert_allclose(safe, action, atol=1e-9)
         env.step(action)
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_options_weaker_than_the_measured_ones_are_refused_and_do_void_the_guarantee(env_id):
+    # A margin of 0 is refused by name; accepted with unsafe_ok=True, every report says guaranteed=False, and the
+    # adversarial policy then violates in the same episode in which the default shield does not.
+    from geocbf_gym.shields import VectorCBFShield
+    from geocbf_gym.train.rollout import rollout
+
+    with pytest.raises(ValueError, match=r"margin=0\.0 \(below the measured .*unsafe_ok=True"):
+        CBFShield(gym.make(env_id, scenario="random"), margin=0.0)
+    envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    with pytest.raises(ValueError, match=r"energy_limit=inf \(above the measured"):
+        VectorCBFShield(envs, energy_limit=math.inf)
+    with pytest.raises(ValueError, match=r"linear_rate=0\.0 \(below the measured"):
+        CBFShield(gym.make(env_id, scenario="random"), linear_rate=0.0)
+    stricter = CBFShield(gym.make(env_id, scenario="random"), margin=0.05, linear_rate=30.0)
+    stricter.reset(seed=1)
+    assert stricter.step(stricter.action_space.sample())[4]["shield"]["guaranteed"] is True
+
+    violations = {}
+    for unsafe in (False, True):
+        env = CBFShield(gym.make(env_id, scenario="random"), margin=0.0 if unsafe else None, unsafe_ok=unsafe)
+        reports = []
+        episode = rollout(env, Adversarial(1), 1, observe=lambda env, info, reports=reports: reports.append(info))
+        assert {info["shield"]["guaranteed"] for info in reports[1:]} == {not unsafe}
+        violations[unsafe] = episode.violations
+    assert violations == {False: 0, True: violations[True]} and violations[True] > 100, violations
 
 
 def test_cvxpy_backend_agrees_with_the_exact_solver():

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import gymnasium as gym
 import numpy as np
 
 from geocbf_gym.control.certificates import barrier_rows
@@ -93,7 +92,7 @@ class _QPPolicy:
 
     def __call__(self, env, obs=None) -> np.ndarray:
         model = _model(env)
-        vector = isinstance(model, gym.vector.VectorEnv)
+        vector = hasattr(model, "num_envs")  # a vector env (this layer does not import gymnasium)
         envs = model.kernels  # the env's arrays, N = 1 for a single env
         gains = _vector_gains(model) if vector else model.scenario.gains
         if self._filter is None or gains != self._gains:  # gains follow the scenario

@@ -17,6 +17,15 @@ documented choices make that safe in practice (``control/safety_filter.py``):
 * a *kinetic-energy cap* (``energy_limit``): without it, a policy can slide the body fast along a
   curved boundary until the bounded input cannot hold it and the QP turns infeasible.
 
+Weaker options void that: a smaller margin, a smaller κ, a higher or no energy cap than the
+system declares (``shield_margin``, ``shield_energy_limit``; κ = ``DEFAULT_LINEAR_RATE``) are a
+ValueError naming them, unless ``unsafe_ok=True`` (for experiments), and every report of such a
+shield has ``guaranteed`` False.  Measured under the adversarial policy in 4 random scenarios
+per env, 1,000 steps each: with the defaults no violating step; with ``margin=0`` 400–905
+violating steps in 15 of the 16 episodes, every QP feasible; with ``linear_rate=0`` up to 857 on
+S², SO(3) and SE(3); with no energy cap up to 943, with infeasible QPs (``tests/test_shield.py``).
+Stricter options are accepted.
+
 The defaults were chosen by measurement: at Δ = 20 ms they give zero violations at substep
 resolution and zero infeasible QPs under random and adversarial policies in every paper
 scenario and 50 random ones per env (``geocbf safety``, results/shield/; ``tests/test_shield.py``
@@ -47,7 +56,8 @@ counter ``infeasible`` grows; the proposed action is never passed through silent
 ``info["shield"]`` holds ``u_proposed`` and ``u_safe`` (physical inputs), ``intervened``,
 ``correction`` (|u_safe − u_proposed|), ``slack`` (the CLF slack δ), ``feasible``, ``active``
 (labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
-sample, one per region slot as ``info["g"]``) and ``kkt_residual``.  The report is a function of
+sample, one per region slot as ``info["g"]``), ``kkt_residual`` and ``guaranteed`` (whether the
+sampled-data options are the measured ones or stricter).  The report is a function of
 the state and the action alone (gymnasium's and SB3's ``check_env`` compare infos of identical
 steps): wall-clock time is kept on the wrapper instead, in ``total_solve_seconds`` (the shield's
 compiled calls: in a step, the QP with the env's integration under its answer).
@@ -95,6 +105,9 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         linear_rate: κ of the linear class-K term κh added to μh³ (default
             ``DEFAULT_LINEAR_RATE``; 0 gives the paper's condition).
         backend: "active-set" (exact, default) or "cvxpy" (Clarabel reference).
+        unsafe_ok: accept a margin, energy cap or linear rate weaker than the measured ones
+            (module docstring); without it they are a ValueError.  The report's ``guaranteed``
+            is then False.
     """
 
     #: Longest control period the shield accepts (``MAX_CONTROL_PERIOD``); a subclass may raise
@@ -117,6 +130,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         energy_limit: float | None = None,
         linear_rate: float | None = None,
         backend: str = "active-set",
+        unsafe_ok: bool = False,
     ) -> None:
         options = dict(
             gamma=gamma,
@@ -129,6 +143,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             margin=margin,
             energy_limit=energy_limit,
             linear_rate=linear_rate,
+            unsafe_ok=unsafe_ok,
         )
         gym.utils.RecordConstructorArgs.__init__(self, use_clf=use_clf, backend=backend, **options)
         gym.Wrapper.__init__(self, env)

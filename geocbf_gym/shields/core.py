@@ -21,7 +21,8 @@ the SB3 adapter splits a vector step into (``train/sb3_vector.py``).
 
 Report keys (``shields/cbf_shield.py``): ``u_proposed``, ``u_safe`` (physical inputs),
 ``intervened``, ``correction`` = |u_safe − u_proposed|, ``slack``, ``feasible``, ``active``,
-``h``, ``kkt_residual``; batched, ``active`` is an (N, rows) bool array over ``labels``, the
+``h``, ``kkt_residual``, ``guaranteed`` (the sampled-data options are those the system's
+guarantee rests on, ``weakened_options``); batched, ``active`` is an (N, rows) bool array over ``labels``, the
 row names as an (N, rows) string array (the same row in every env: every entry of a vector
 env's info is batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib require).
 """
@@ -49,6 +50,7 @@ __all__ = [
     "require_no_action_wrappers",
     "require_supported_period",
     "require_unit_box",
+    "weakened_options",
 ]
 
 # κ of the linear class-K term added to μh³ (control/safety_filter.py), in 1/s.
@@ -56,6 +58,12 @@ DEFAULT_LINEAR_RATE = 20.0
 # Longest control period (s) at which the defaults are measured to keep every episode safe
 # (``shields/cbf_shield.py``); the shields refuse longer ones.
 MAX_CONTROL_PERIOD = 0.02
+
+
+# The system constants a shield's guarantee rests on (``weakened_options``).
+_DECLARED = ("shield_margin", "shield_energy_limit")
+# The report's entries that never change: shared, not copied, by ``ShieldCore.report``.
+_SHARED = ("labels", "guaranteed")
 
 
 class ShieldBypassError(RuntimeError):
@@ -84,6 +92,29 @@ def filter_overrides(system, *, H, margin, energy_limit, linear_rate, **gains) -
         "energy_limit": default("shield_energy_limit", energy_limit),
         "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
     }
+
+
+def weakened_options(system, overrides: dict) -> list[str]:
+    """The sampled-data options of ``overrides`` (:func:`filter_overrides`) that are weaker than
+    the constants the system declares, on which the shield's guarantee rests (module docstring
+    of ``shields/cbf_shield.py``): a margin below ``shield_margin``, an energy cap above
+    ``shield_energy_limit`` (or none), a linear rate below ``DEFAULT_LINEAR_RATE``; each as
+    ``"name=value (below/above the measured ...)"``."""
+
+    def number(value) -> bool:  # anything else is SafetyFilter's to refuse, with its own message
+        return isinstance(value, (int, float, np.number)) and not isinstance(value, (bool, np.bool_))
+
+    weaker = []
+    margin, given = getattr(system, "shield_margin", None), overrides["margin"]
+    if margin is not None and number(given) and given < margin:
+        weaker.append(f"margin={given!r} (below the measured {margin!r})")
+    cap, given = getattr(system, "shield_energy_limit", None), overrides["energy_limit"]
+    if cap is not None and (given is None or (number(given) and given > cap)):
+        weaker.append(f"energy_limit={given!r} (above the measured {cap!r})")
+    given = overrides["linear_rate"]
+    if number(given) and given < DEFAULT_LINEAR_RATE:
+        weaker.append(f"linear_rate={given!r} (below the measured {DEFAULT_LINEAR_RATE!r})")
+    return weaker
 
 
 def require_supported_period(control_period: float, shield: str, limit: float = MAX_CONTROL_PERIOD) -> None:
@@ -136,7 +167,21 @@ class ShieldCore:
         self.n, self.slots = envs.X.shape[0], envs.regions.shape[1]
         self.name = name
         self.use_clf = validated_flag("use_clf", use_clf)
+        options = dict(options)
+        unsafe_ok = validated_flag("unsafe_ok", options.pop("unsafe_ok", False))
         self.overrides = filter_overrides(system, **options) | {"backend": backend}
+        weaker = weakened_options(system, self.overrides)
+        if weaker and not unsafe_ok:
+            raise ValueError(
+                f"{name}: {', '.join(weaker)} would void the shield's guarantee, which rests on the constants "
+                f"{type(system).__name__} declares (measured to keep every episode safe); pass unsafe_ok=True to "
+                "run with them anyway (the report's 'guaranteed' is then False)"
+            )
+        # Whether the sampled-data constants are the measured ones (or more conservative): every
+        # report says so.  A system that declares none has nothing measured to rest on.
+        declared = all(getattr(system, attribute, None) is not None for attribute in _DECLARED)
+        self.guaranteed = declared and not weaker
+        self._guaranteed = np.broadcast_to(np.array(self.guaranteed), (envs.X.shape[0],))
         self.margin, self.energy_limit = self.overrides["margin"], self.overrides["energy_limit"]
         self.gains = None
         self.use_gains(gains)
@@ -226,11 +271,13 @@ class ShieldCore:
             "labels": self.labels,
             "h": batch.h,
             "kkt_residual": batch.residual,
+            "guaranteed": self._guaranteed,
         }
 
     def report(self) -> dict[str, Any]:
-        """:meth:`live_report` on arrays of its own (the labels, read-only and never changed, are shared)."""
-        return {key: value if key == "labels" else value.copy() for key, value in self.live_report().items()}
+        """:meth:`live_report` on arrays of its own (the labels and the guarantee flags, read-only
+        and never changed, are shared)."""
+        return {key: value if key in _SHARED else value.copy() for key, value in self.live_report().items()}
 
     def count(self, report: dict[str, Any], shielded: np.ndarray | None = None) -> None:
         """Add a step's report to the counters, for the envs ``shielded`` (N,) bool whose action
@@ -300,4 +347,5 @@ def report_row(report: dict[str, Any], i: int, labels: tuple[str, ...] | None = 
         "active": active,
         "h": report["h"][i].copy(),
         "kkt_residual": report["kkt_residual"].item(i),
+        "guaranteed": report["guaranteed"].item(i),
     }

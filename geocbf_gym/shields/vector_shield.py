@@ -69,6 +69,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         margin: float | None = None,
         energy_limit: float | None = None,
         linear_rate: float | None = None,
+        unsafe_ok: bool = False,
     ) -> None:
         super().__init__(env)
         model = env.unwrapped
@@ -82,7 +83,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         require_unit_box(env.single_action_space, "VectorCBFShield", model.system.input_dim)
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
         options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
-        options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate)
+        options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate, unsafe_ok=unsafe_ok)
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,
