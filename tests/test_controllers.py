@@ -35,7 +35,7 @@ def test_clf_min_norm_matches_its_closed_form_when_the_bounds_are_inactive():
     checked = 0
     for _ in range(50):
         q, v = random_state(env.system, rng, speed=0.5)
-        env.reset(options={"state": (q, v)})
+        env.reset(options={"state": (q, v), "allow_unsafe": True})  # the CLF ignores the regions
         action = policy(env)
         ref = env.scenario.reference.sample(0.0)
         row = lyapunov_rows(env.system, q, v, 0.0, env.scenario.reference, gains.alpha, gains.epsilon)

@@ -1,5 +1,6 @@
 """The Gymnasium contract of every env id × scenario (its documented observation, info and reward)."""
 
+import copy
 import re
 import warnings
 
@@ -194,6 +195,34 @@ def test_reset_from_a_given_state_is_validated():
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"start": q})
     np.testing.assert_allclose(env.state[0], q)  # the rejected resets changed nothing
+
+
+@pytest.mark.parametrize("vector", [False, True], ids=["single", "vector"])
+def test_a_start_on_the_unsafe_side_of_a_region_is_refused_unless_allowed(vector):
+    # PointMass3D's random scenarios: the keep-in ball is centred at the origin, a start far outside it is unsafe.
+    outside = (np.array([40.0, 0.0, 0.0]), np.zeros(3))
+    if vector:
+        env = gym.make_vec("geocbf/PointMass3D-v0", 2, vectorization_mode="vector_entry_point", scenario="random")
+        start = tuple(np.stack([part, part]) for part in outside)
+        model = env.unwrapped
+    else:
+        env = make("geocbf/PointMass3D-v0", "random")
+        start = outside
+        model = env.unwrapped
+    env.reset(seed=3)
+    before = model.state_flat
+    # The refused reset draws no scenario: the next reset without a seed draws what it would have drawn.
+    twin = copy.deepcopy(env)
+    with pytest.raises(ValueError, match=r"unsafe side of region 0 \(keep-in, g = -.*allow_unsafe"):
+        env.reset(options={"state": start})
+    np.testing.assert_array_equal(model.state_flat, before)
+    np.testing.assert_array_equal(env.reset()[0], twin.reset()[0])
+    # Allowed, it starts there, and the reset's g says it is unsafe.
+    _obs, info = env.reset(options={"state": start, "allow_unsafe": True})
+    assert np.all(np.min(info["g"], axis=-1) < 0)
+    np.testing.assert_array_equal(np.reshape(model.state_flat, (-1, 6))[:, :3], np.reshape(start[0], (-1, 3)))
+    with pytest.raises(TypeError, match="allow_unsafe"):
+        env.reset(options={"state": start, "allow_unsafe": "yes"})
 
 
 # ----------------------------------------------------------------------------- scenario data (docs/theory/scenarios.md)

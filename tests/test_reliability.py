@@ -165,7 +165,8 @@ def test_a_state_beyond_the_state_bound_is_refused_and_every_observation_before_
         env.reset(seed=0, options={"state": (np.zeros(3), np.array([1e30, 0.0, 0.0]))})
     # Half the bound: accepted, and it runs away at 1e16 m per period until a step would leave
     # the bound; that step is refused and every observation until then is finite.
-    obs, _ = env.reset(seed=0, options={"state": (np.zeros(3), np.array([0.5 * STATE_BOUND, 0.0, 0.0]))})
+    start = (np.zeros(3), np.array([0.5 * STATE_BOUND, 0.0, 0.0]))  # in the obstacle: allowed, it runs away
+    obs, _ = env.reset(seed=0, options={"state": start, "allow_unsafe": True})
     steps = 0
     with pytest.raises(IntegrationError, match="STATE_BOUND"):
         while True:
@@ -180,7 +181,7 @@ def test_a_state_beyond_the_state_bound_is_refused_and_every_observation_before_
     envs = gym.make_vec("geocbf/PointMass3D-v0", num_envs=2, vectorization_mode="vector_entry_point")
     q, v = np.zeros((2, 3)), np.zeros((2, 3))
     q[1, 0], v[1, 0] = 0.999 * STATE_BOUND, 0.5 * STATE_BOUND
-    envs.reset(seed=0, options={"state": (q, v)})
+    envs.reset(seed=0, options={"state": (q, v), "allow_unsafe": True})
     before = envs.unwrapped.state_flat
     with pytest.raises(IntegrationError, match=r"sub-envs \[1\]: one control period leaves STATE_BOUND"):
         envs.step(np.zeros((2, 3)))

@@ -19,7 +19,9 @@ and so does a step whose state or constraint values come out non-finite, or whos
 is finite); the state, time and RNG are then those before the call.
 ``reset(options={"state": ...})`` rejects a state beyond that bound and one that a period under
 the largest input could not integrate (on SO(3) |Ω| must stay below about 5000 rad/s at
-Δ = 20 ms; R³ steps exactly at any speed).  Every rejected call (bad action,
+Δ = 20 ms; R³ steps exactly at any speed), and a state on the unsafe side of a region of the
+episode's scenario (some g_i < 0 at t = 0) unless ``options["allow_unsafe"]`` is True (the
+reset's ``info["g"]`` then shows the negative values).  Every rejected call (bad action,
 seed, option or state) leaves the env exactly as it was.  Stepping after the episode ended
 (``terminated`` or ``truncated``) raises :class:`gymnasium.error.ResetNeeded`.
 
@@ -125,6 +127,10 @@ def validated_action_array(action, shape: tuple[int, ...], what: str = "action")
             raise ValueError(f"{what} must be finite; sub-envs {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}")
         raise ValueError(f"{what} must be finite, got {a}")
     return a
+
+
+# gymnasium.Env's generator and its seed (instance attributes once set): what a refused reset puts back.
+_GENERATOR_ATTRIBUTES = ("_np_random", "_np_random_seed")
 
 
 class EnvKernels:
@@ -401,18 +407,33 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode.
 
-        ``options={"state": (q, v)}`` starts from a given state (validated; it need not be safe,
-        but it must lie on the manifold and be slow enough to integrate, module docstring).
-        Everything is validated before anything changes: a rejected call leaves the state, the
-        scenario and the RNG as they were.
+        ``options={"state": (q, v)}`` starts from a given state (validated: on the manifold, slow
+        enough to integrate, module docstring, and on the safe side of every region unless
+        ``options["allow_unsafe"]`` is True).  Everything is validated before anything changes: a
+        rejected call leaves the state, the scenario and the RNG as they were.
         """
-        state = self._validated_reset_options(options)
+        state, allow_unsafe = self._validated_reset_options(options)
         if isinstance(seed, (bool, np.bool_)):  # an int to Python, never a seed (the vector env agrees)
             raise ValueError(f"seed must be None or a non-negative int, got {seed!r}")
         if isinstance(seed, np.integer):
             seed = int(seed)  # numpy's ints, as the vector env takes them (gymnasium takes Python's only)
+        # The scenario is drawn before the start is checked against it: a refused start puts back
+        # the generator as it was (a new one if seeded, the same one advanced by the draw otherwise).
+        saved = {name: self.__dict__[name] for name in _GENERATOR_ATTRIBUTES if name in self.__dict__}
+        generator = saved.get("_np_random")
+        generator_state = None if generator is None else generator.bit_generator.state
         super().reset(seed=seed)  # gymnasium validates the seed before replacing the generator
         scenario = self.episode_scenario(self.np_random)
+        if state is not None and not allow_unsafe:
+            try:
+                self.require_safe_start(scenario, state[0])
+            except ValueError:
+                for name in _GENERATOR_ATTRIBUTES:
+                    self.__dict__.pop(name, None)
+                self.__dict__.update(saved)
+                if generator is not None:
+                    generator.bit_generator.state = generator_state
+                raise
         q, v = state if state is not None else (scenario.initial_configuration.copy(), scenario.initial_velocity.copy())
         self.scenario = scenario
         core = self._core
@@ -427,22 +448,39 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             self.render()
         return core.obs[0].copy(), {"g": core.g[0].copy(), "t": 0.0}
 
-    def _validated_reset_options(self, options) -> tuple[np.ndarray, np.ndarray] | None:
-        """The start state of ``options`` (None without one), or a ValueError naming the problem."""
+    def _validated_reset_options(self, options) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
+        """The start state of ``options`` (None without one) and its ``allow_unsafe`` flag, or a
+        ValueError naming the problem."""
         if options is None:
-            return None
+            return None, False
         if not isinstance(options, dict):
             raise TypeError(f"reset options must be a dict or None, got {type(options).__name__}")
-        unknown = set(options) - {"state"}
+        unknown = set(options) - {"state", "allow_unsafe"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}, expected only 'state'")
+            raise ValueError(f"unknown reset options {sorted(unknown)}, expected 'state' and 'allow_unsafe'")
+        allow_unsafe = validated_flag("options['allow_unsafe']", options.get("allow_unsafe", False))
         if "state" not in options:
-            return None
+            return None, allow_unsafe
         try:
             q, v = options["state"]
         except (TypeError, ValueError):
             raise ValueError("options['state'] must be a pair (q, v) of arrays") from None
-        return self.validated_start_state(q, v)
+        return self.validated_start_state(q, v), allow_unsafe
+
+    def require_safe_start(self, scenario: Scenario, q: np.ndarray) -> None:
+        """ValueError, naming the regions, if the configuration ``q`` is on the unsafe side of a
+        region of ``scenario`` at t = 0 (some g_i < 0): a start the shield cannot vouch for."""
+        unsafe = [(i, float(region.g(self.system, q, 0.0))) for i, region in enumerate(scenario.regions)]
+        unsafe = [(i, g) for i, g in unsafe if not g >= 0.0]
+        if unsafe:
+            where = ", ".join(
+                f"region {i} ({'keep-out' if scenario.regions[i].keep_out else 'keep-in'}, g = {g:.3g})"
+                for i, g in unsafe
+            )
+            raise ValueError(
+                f"options['state'] is on the unsafe side of {where} at t = 0; pass options['allow_unsafe']=True "
+                "to start there anyway (the reset's info['g'] then shows it)"
+            )
 
     def validated_start_state(self, q, v) -> tuple[np.ndarray, np.ndarray]:
         """``(q, v)`` as float copies if an episode may start there: on the manifold, within

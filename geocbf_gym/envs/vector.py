@@ -39,6 +39,7 @@ Vector envs do not render; render a single env (``gym.make(id, render_mode=...)`
 
 from __future__ import annotations
 
+import copy
 from typing import Any, ClassVar
 
 import numpy as np
@@ -47,7 +48,13 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from geocbf_gym.envs.base import TRACKING_WEIGHTS, EnvKernels, ManifoldSafetyEnv, validated_action_array
+from geocbf_gym.envs.base import (
+    TRACKING_WEIGHTS,
+    EnvKernels,
+    ManifoldSafetyEnv,
+    validated_action_array,
+    validated_flag,
+)
 from geocbf_gym.envs.scenarios import Scenario
 from geocbf_gym.systems import IntegrationError, kernels
 
@@ -192,15 +199,20 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         """Reset every sub-env, or those in ``options["reset_mask"]`` (a bool array (N,)).
 
         ``seed``: None, an int s (sub-env i gets s + i) or a list of N seeds.
-        ``options["state"] = (q, v)`` with leading axis N starts the reset sub-envs there.
+        ``options["state"] = (q, v)`` with leading axis N starts the reset sub-envs there; a
+        state on the unsafe side of a region of its sub-env's scenario is refused unless
+        ``options["allow_unsafe"]`` is True (the single env's rule).
         """
         # Everything is validated before any sub-env changes (a rejected call changes nothing).
         if options is not None and not isinstance(options, dict):
             raise TypeError(f"reset options must be a dict or None, got {type(options).__name__}")
         options = dict(options or {})
-        unknown = set(options) - {"reset_mask", "state"}
+        unknown = set(options) - {"reset_mask", "state", "allow_unsafe"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}, expected 'reset_mask' and/or 'state'")
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}, expected 'reset_mask', 'state' and/or 'allow_unsafe'"
+            )
+        allow_unsafe = validated_flag("options['allow_unsafe']", options.get("allow_unsafe", False))
         n = self.num_envs
         if seed is None:
             seeds = [None] * n
@@ -225,9 +237,17 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         elif not self._was_reset and not mask.all():
             raise ResetNeeded("the first reset() must reset every sub-env (no reset_mask)")
         states = self._validated_states(options.get("state"), mask)
-        indices = np.flatnonzero(mask)
-        for i in indices:
-            self._reset_one(int(i), seeds[i], None if states is None else states[i])
+        # Every reset sub-env's scenario is drawn (on its generator's copy) and its start checked
+        # before any sub-env changes.
+        starts = {int(i): self._draw(int(i), seeds[i]) for i in np.flatnonzero(mask)}
+        if states is not None and not allow_unsafe:
+            for i, (_, scenario) in starts.items():
+                try:
+                    self._template.require_safe_start(scenario, states[i][0])
+                except ValueError as exc:
+                    raise ValueError(f"sub-env {i}: {exc}") from None
+        for i, (rng, scenario) in starts.items():
+            self._start(i, rng, scenario, None if states is None else states[i])
         self._was_reset = True
         self._ended[mask] = False
         obs, g = self._observe()
@@ -333,9 +353,20 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
     def _reset_one(self, i: int, seed: int | None, state) -> None:
         """Sub-env i starts an episode: the single env's reset, on row i of the batch."""
+        self._start(i, *self._draw(i, seed), state)
+
+    def _draw(self, i: int, seed: int | None) -> tuple[np.random.Generator, Scenario]:
+        """Sub-env i's generator for its next episode (a new one if seeded, else a copy of its
+        own, so that nothing changes until :meth:`_start`) and the scenario drawn from it."""
         if seed is not None or self._rngs[i] is None:
-            self._rngs[i], _ = seeding.np_random(seed)
-        scenario = self._template.episode_scenario(self._rngs[i])
+            rng, _ = seeding.np_random(seed)
+        else:
+            rng = copy.deepcopy(self._rngs[i])
+        return rng, self._template.episode_scenario(rng)
+
+    def _start(self, i: int, rng: np.random.Generator, scenario: Scenario, state) -> None:
+        """Sub-env i starts an episode of ``scenario`` (drawn from ``rng``, now its generator)."""
+        self._rngs[i] = rng
         q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
         self._core.load(i, scenario, q, v)
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
