@@ -4,6 +4,7 @@
 import numpy as np
 import pytest
 
+import geocbf_gym
 from geocbf_gym.geometry import s2, so3
 
 from . import oracles
@@ -181,3 +182,16 @@ def test_the_batched_interface_is_each_state_alone(system):
         alone = system.error_kinematics(q[i], v[i], points[i])
         for name in ("psi", "e_q", "e_v", "e_q_dot", "drift", "feedforward", "input_matrix"):
             np.testing.assert_array_equal(getattr(batch, name)[i], getattr(alone, name))
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_every_shipped_system_passes_check_system(env_id):
+    # The probe a user runs on a new system (control/checks.py), on the four systems with their default scenario's
+    # reference and regions: no kernel reads or writes past its arrays, and every identity holds to 1e-8.
+    import gymnasium as gym
+
+    from geocbf_gym.control import check_system
+
+    env = gym.make(env_id).unwrapped
+    worst = check_system(env.system, env.scenario.reference, env.scenario.regions)
+    assert len(worst) == 8 and max(worst.values()) < 1e-8, worst

@@ -5,7 +5,8 @@ The system is its six kernels (docs: adding a system) and a :class:`ManifoldSyst
 the env is a :class:`ManifoldSafetyEnv` subclass given a :class:`Scenario`.  The generic kernels
 (integrator, observation, CBF/CLF/energy rows, QP) are the library's, compiled for these
 functions.  The properties checked are the ones the three systems have: the error interface
-against finite differences, zero violations under an adversarial policy shielded (and many
+against finite differences (through the library's ``check_system``, which also finds the
+planted errors below), zero violations under an adversarial policy shielded (and many
 without the shield), and a vector env that is N single envs bit for bit.
 """
 
@@ -16,13 +17,11 @@ import numba
 import numpy as np
 import pytest
 
-from geocbf_gym.control import Adversarial
+from geocbf_gym.control import Adversarial, SystemCheckError, check_system
 from geocbf_gym.envs import ManifoldSafetyEnv, ManifoldSafetyVectorEnv
 from geocbf_gym.envs.scenarios import Gains, Scenario
 from geocbf_gym.shields import CBFShield, VectorCBFShield
 from geocbf_gym.systems import HarmonicPoint, ManifoldSystem, SafetyRegion, ScalarCurve, SystemKernels
-
-from .helpers import derivatives, rel_err
 
 
 # Kinetic energy ½ vᵀ diag(p) v, q̈ = u / p: Ψ = |q − c|², e_q = 2(q − c), e_v = q̇ − ċ,
@@ -128,24 +127,55 @@ class AnisotropicVectorEnv(ManifoldSafetyVectorEnv):
     single_env_class = AnisotropicEnv
 
 
-def test_the_error_interface_matches_finite_differences():
-    system = AnisotropicMass()
-    curve = scenario().reference
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        q, v, u, t = rng.normal(size=3), rng.normal(size=3), 5 * rng.normal(size=3), float(rng.uniform(0, 5))
-        kin = system.error_kinematics(q, v, curve.sample(t))
+def test_the_system_passes_check_system():
+    # The library's probe of a new system (control/checks.py): its kernels' memory, and the interface identities by
+    # finite differences (Ψ̇, ė_q, ė_v = B u + drift, B u_ff + drift = 0, the CLF, energy and barrier rows).
+    worst = check_system(AnisotropicMass(), scenario().reference, scenario().regions)
+    assert len(worst) == 8 and max(worst.values()) < 1e-8, worst
 
-        def along(dt, q=q, v=v, u=u, t=t):
-            q1, v1 = system.step(q, v, u, dt)
-            moved = system.error_kinematics(q1, v1, curve.sample(t + dt))
-            return moved.psi, moved.e_q, moved.e_v
 
-        psi_dot, eq_dot, ev_dot = derivatives(along)
-        assert rel_err(psi_dot, kin.psi_dot) < 1e-6
-        assert rel_err(eq_dot, kin.e_q_dot) < 1e-6
-        assert rel_err(ev_dot, kin.input_matrix @ u + kin.drift) < 1e-6
-        np.testing.assert_allclose(kin.input_matrix @ kin.feedforward + kin.drift, 0.0, atol=1e-12)
+# Planted errors, each a kernel of the system above with one mistake.
+@numba.njit
+def derivative_writing_past_out(x, u, p, out):
+    derivative(x, u, p, out)
+    out[6] = 0.0  # out has 6 entries
+
+
+@numba.njit
+def psi_reading_past_c(x, c, p):
+    return psi(x, c, p) + 0.0 * c[3]  # c has 3 entries
+
+
+@numba.njit
+def errors_with_the_drift_sign_flipped(x, c, c_rate, c_accel, p, out):
+    errors(x, c, c_rate, c_accel, p, out)
+    for k in range(3):
+        out[10 + k] = c_accel[k]
+
+
+def _with(name, **kernels):
+    planted = AnisotropicMass.kernels._replace(**kernels)
+    return type(name, (AnisotropicMass,), {"kernels": planted})()
+
+
+def test_check_system_finds_a_kernel_writing_or_reading_past_its_arrays():
+    broken = _with("Overrunning", derivative=derivative_writing_past_out, psi=psi_reading_past_c)
+    with pytest.raises(SystemCheckError) as caught:
+        check_system(broken, scenario().reference, scenario().regions)
+    failures = caught.value.failures
+    assert "derivative writes past the end of an argument of 6 entries (out)" in failures, failures
+    assert any(f.startswith("psi reads past the end of an input") for f in failures), failures
+    assert not any(f.startswith(("errors", "project", "input_transpose")) for f in failures), failures
+
+
+def test_check_system_finds_a_wrong_sign_in_the_error_interface():
+    broken = _with("FlippedDrift", errors=errors_with_the_drift_sign_flipped)
+    with pytest.raises(SystemCheckError, match=r"ė_v = B u \+ drift: relative error") as caught:
+        check_system(broken, scenario().reference, scenario().regions)
+    failed = {failure.split(":")[0] for failure in caught.value.failures}
+    # Ψ̇ and ė_q do not read the drift; the acceleration-level identities do.
+    assert "Ψ̇ = e_q·e_v" not in failed and "ė_q" not in failed, failed
+    assert {"ė_v = B u + drift", "V̇ = ψ0·u + ψ1 (CLF)", "ḣ = φ0·u + φ1 of the regions"} <= failed, failed
 
 
 def _violations(env, steps=1000):
