@@ -70,7 +70,8 @@ class AnisotropicMass(ManifoldSystem):
     configuration_shape = (3,)
     kernels = SystemKernels(derivative, project, rate_bound, psi, errors, input_transpose)
     shield_margin = 0.02
-    shield_energy_limit = 20.0  # about 3 m/s along the heaviest axis
+    # Measured with geocbf safety --env (docs: adding a system): 20 J let the shielded random policy violate.
+    shield_energy_limit = 5.0
 
     def __init__(self, masses=(1.0, 2.5, 6.0)) -> None:
         self.parameters = np.array(masses, dtype=float)
@@ -244,3 +245,36 @@ def test_a_system_without_shield_defaults_must_be_given_them():
     with pytest.raises(ValueError, match="declares no shield_margin; give the shield margin="):
         CBFShield(env_class(scenario()))
     CBFShield(env_class(scenario()), margin=0.02)  # given explicitly, it is accepted
+
+
+def make_env():
+    """The env of this file with its scenario: what ``geocbf safety --env`` takes."""
+    return AnisotropicEnv(scenario())
+
+
+@pytest.mark.slow
+def test_geocbf_safety_evaluates_an_env_of_ones_own(tmp_path, capsys):
+    from geocbf_gym.train import cli
+
+    # Seeds 0-9 hold the episodes (4 and 9) in which the shielded random policy violated with the 20 J energy cap
+    # the guide had before it was measured with this command.
+    assert cli.main(["safety", "--env", "tests.test_fourth_system:make_env", "--random-seeds", "10", "--output",
+                     str(tmp_path)]) == 0  # fmt: skip
+    rows = [line for line in (tmp_path / "README.md").read_text().splitlines() if line.startswith("| `tests.")]
+    assert [row.split("|")[2].strip() for row in rows] == ["random", "adversarial"], rows
+    for row in rows:  # env | policy | episodes | shielded: violating steps | min g | interventions | infeasible | raw
+        cells = [cell.strip() for cell in row.strip("|").split("|")]
+        assert cells[2:4] == ["10", "0"] and cells[6] == "0" and cells[7] == "10 / 10", row  # the raw env violates
+
+
+def test_geocbf_safety_names_a_bad_env_spec(capsys):
+    from geocbf_gym.train import cli
+
+    for spec, message in [
+        ("no_colon", "must be 'module:attribute'"),
+        ("tests.no_such_module:make", "cannot import 'tests.no_such_module'"),
+        ("tests.test_fourth_system:nothing", "has no callable 'nothing'"),
+        ("tests.test_fourth_system:AnisotropicMass", "not a geocbf env"),
+    ]:
+        assert cli.main(["safety", "--env", spec]) == 2
+        assert message in capsys.readouterr().err, spec

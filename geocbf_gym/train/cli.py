@@ -83,8 +83,17 @@ def _reproduce(args: argparse.Namespace, pool=None) -> int:
 def _safety(args: argparse.Namespace) -> int:
     from geocbf_gym.train import safety_eval
 
-    print(safety_eval.main(Path(args.output), random_seeds=args.random_seeds, progress=_progress))
-    print(f"\nwrote {Path(args.output) / 'README.md'}")
+    if args.env is not None:
+        output = Path(args.output or "safety")
+        try:
+            print(safety_eval.env_report(args.env, output, episodes=args.random_seeds, progress=_progress))
+        except ValueError as exc:
+            print(f"geocbf safety: {exc}", file=sys.stderr)
+            return 2
+    else:
+        output = Path(args.output or "results/shield")
+        print(safety_eval.main(output, random_seeds=args.random_seeds, progress=_progress))
+    print(f"\nwrote {output / 'README.md'}")
     return 0
 
 
@@ -273,8 +282,22 @@ def build_parser() -> argparse.ArgumentParser:
     safety = commands.add_parser(
         "safety", help="the shield against random and adversarial policies; min g against the control period"
     )
-    safety.add_argument("--output", default="results/shield", help="folder for README.md")
-    safety.add_argument("--random-seeds", type=_positive_int, default=50, help="random scenarios per env and policy")
+    safety.add_argument(
+        "--output", default=None, help="folder for README.md (default: results/shield; with --env, safety)"
+    )
+    safety.add_argument(
+        "--random-seeds",
+        type=_positive_int,
+        default=50,
+        help="random scenarios per env and policy (with --env: episodes per policy, seeds 0, 1, ...)",
+    )
+    safety.add_argument(
+        "--env",
+        metavar="MODULE:ATTRIBUTE",
+        default=None,
+        help="an env of your own instead of the registered ids: an env class, or a function returning an "
+        "unshielded geocbf env, importable from the current folder (e.g. my_envs:make_env)",
+    )
     safety.set_defaults(run=_safety)
 
     train = commands.add_parser(

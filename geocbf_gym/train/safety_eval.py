@@ -4,6 +4,10 @@
 :class:`~geocbf_gym.control.Adversarial`, full force at the nearest unsafe region) with or without
 the shield and returns what a safety claim needs: violating steps (any g_i < 0 at any substep),
 min g over all substeps, interventions and infeasible QPs.
+
+``geocbf safety --env module:attribute`` runs the same hostile table for an env of one's own
+(:func:`load_env`: an env class or a function that returns a geocbf env, e.g. one of the
+adding-a-system guide): its episodes from seeds 0, 1, ..., shielded and not.
 """
 
 from __future__ import annotations
@@ -43,14 +47,47 @@ def run_episode(
     env_id: str, scenario: str, seed: int, policy: str, shielded: bool, beyond_limit: bool = False, **env_kwargs
 ) -> Episode:
     """One episode; ``beyond_limit=True`` shields past ``MAX_CONTROL_PERIOD`` (measurement only)."""
-    act = hostile_policy(policy, seed)
     env = gym.make(env_id, scenario=scenario, **env_kwargs)
+    return hostile_episode(env, seed, policy, shielded, beyond_limit)
+
+
+def hostile_episode(env: gym.Env, seed: int, policy: str, shielded: bool, beyond_limit: bool = False) -> Episode:
+    """One episode of the hostile ``policy`` in the unshielded geocbf env ``env`` (closed after),
+    under the shield if ``shielded``."""
+    act = hostile_policy(policy, seed)
     if shielded:
         env = (_UnverifiedPeriodShield if beyond_limit else CBFShield)(env)
     try:
         return rollout(env, act, seed)
     finally:
         env.close()
+
+
+def load_env(spec: str):
+    """The env factory named by ``spec`` = ``"module:attribute"`` (the module importable from the
+    current folder or the path): an env class or a function that returns an unshielded geocbf env
+    when called without arguments.  A ValueError names what is wrong."""
+    import importlib
+    import sys
+
+    module_name, _, attribute = spec.partition(":")
+    if not module_name or not attribute:
+        raise ValueError(f"--env must be 'module:attribute' (e.g. my_envs:make_env), got {spec!r}")
+    if "" not in sys.path and "." not in sys.path:  # a console script does not put the current folder there
+        sys.path.insert(0, "")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"--env {spec!r}: cannot import {module_name!r} ({exc})") from None
+    factory = getattr(module, attribute, None)
+    if not callable(factory):
+        raise ValueError(f"--env {spec!r}: {module_name} has no callable {attribute!r}")
+    probe = factory()
+    model = getattr(probe, "unwrapped", probe)
+    if not (isinstance(probe, gym.Env) and hasattr(model, "kernels") and hasattr(model, "scenario_gains")):
+        raise ValueError(f"--env {spec!r} made a {type(model).__name__}, not a geocbf env (ManifoldSafetyEnv)")
+    probe.close()
+    return factory
 
 
 def scenario_runs(random_seeds: int, env_id: str = geocbf_gym.PAPER_ENV_IDS[0]) -> list[tuple[str, int]]:
@@ -83,25 +120,57 @@ def _aggregate(results: list[Episode]) -> dict:
     }
 
 
+_HOSTILE_HEADER = [
+    "| env | policy | episodes | shielded: violating steps | shielded: min g | intervention rate "
+    "| infeasible QPs | unshielded: violating episodes | unshielded: min g |",
+    "|---|---|---|---|---|---|---|---|---|",
+]
+
+
+def _hostile_row(label: str, policy: str, shielded: list[Episode], unshielded: list[Episode]) -> str:
+    shielded, unshielded = _aggregate(shielded), _aggregate(unshielded)
+    return (
+        f"| {label} | {policy} | {shielded['episodes']} | {shielded['violating_steps']} "
+        f"| {shielded['g_min']:+.4f} | {shielded['intervention_rate']:.2f} | {shielded['infeasible']} "
+        f"| {unshielded['violating_episodes']} / {unshielded['episodes']} | {unshielded['g_min']:+.3g} |"
+    )
+
+
+def env_report(spec: str, output: Path, episodes: int = 50, progress=None) -> str:
+    """Write ``output/README.md``: the hostile table of the env of ``spec`` (:func:`load_env`),
+    ``episodes`` episodes per policy (seeds 0, 1, ...), shielded and not; return the table."""
+    factory = load_env(spec)
+    output.mkdir(parents=True, exist_ok=True)
+    rows = list(_HOSTILE_HEADER)
+    for policy in progress(POLICIES) if progress else POLICIES:
+        runs = {shielded: [hostile_episode(factory(), seed, policy, shielded) for seed in range(episodes)]
+                for shielded in (True, False)}  # fmt: skip
+        rows.append(_hostile_row(f"`{spec}`", policy, runs[True], runs[False]))
+    table = "\n".join(rows)
+    text = f"""# The shield against hostile policies: `{spec}`
+
+`geocbf safety --env {spec}` — {episodes} episodes per policy (seeds 0–{episodes - 1}), full
+episodes, the env's own control period.  Policies: `random` (seeded uniform actions) and
+`adversarial` (full force toward the region of least g).  A violation is g_i < 0 at any physics
+substep.  The shield runs with its defaults, the constants the system declares.
+
+{table}
+"""
+    (output / "README.md").write_text(text)
+    return table
+
+
 def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=None) -> str:
     """Write ``output/README.md``: hostile policies with and without the shield, and min g
     against the control period."""
     output.mkdir(parents=True, exist_ok=True)
-    rows = [
-        "| env | policy | episodes | shielded: violating steps | shielded: min g | intervention rate "
-        "| infeasible QPs | unshielded: violating episodes | unshielded: min g |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    rows = list(_HOSTILE_HEADER)
     cases = [(env_id, policy) for env_id in geocbf_gym.ENV_IDS for policy in POLICIES]
     for env_id, policy in progress(cases) if progress else cases:
         runs = scenario_runs(random_seeds, env_id)
-        shielded = _aggregate([run_episode(env_id, sc, seed, policy, True) for sc, seed in runs])
-        unshielded = _aggregate([run_episode(env_id, sc, seed, policy, False) for sc, seed in runs])
-        rows.append(
-            f"| {env_id} | {policy} | {shielded['episodes']} | {shielded['violating_steps']} "
-            f"| {shielded['g_min']:+.4f} | {shielded['intervention_rate']:.2f} | {shielded['infeasible']} "
-            f"| {unshielded['violating_episodes']} / {unshielded['episodes']} | {unshielded['g_min']:+.3g} |"
-        )
+        shielded = [run_episode(env_id, sc, seed, policy, True) for sc, seed in runs]
+        unshielded = [run_episode(env_id, sc, seed, policy, False) for sc, seed in runs]
+        rows.append(_hostile_row(env_id, policy, shielded, unshielded))
     period_rows = [
         "| env | control period (ms) | accepted | policy | episodes | violating steps | min g | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|",
