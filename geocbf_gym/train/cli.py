@@ -255,7 +255,7 @@ def _benchmark(args: argparse.Namespace) -> int:
 def _compile(args: argparse.Namespace) -> int:
     from geocbf_gym.train import precompile
 
-    precompile.compile_envs(args.env or geocbf_gym.ENV_IDS)
+    precompile.compile_envs(args.env or geocbf_gym.ENV_IDS, workers=args.workers)
     return 0
 
 
@@ -364,6 +364,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     compile_.add_argument(
         "--env", action="append", choices=geocbf_gym.ENV_IDS, help="an env id (repeatable; default: all four)"
+    )
+    compile_.add_argument(
+        "--workers", type=_positive_int, default=None, help="processes compiling envs at once (default: one per core)"
     )
     compile_.set_defaults(run=_compile)
 
