@@ -2,7 +2,8 @@
 
 A policy is called as ``policy(env, obs=None) -> action``, the convention of every loop of the
 library (``train/rollout.py``): ``env`` is any object with the model that ``env.unwrapped`` of a
-geocbf env exposes (``system``, ``scenario``, ``state``, ``state_flat``, ``time``, ``action_limit``), the
+geocbf env exposes (``system``, ``scenario``, ``state``, ``state_flat``, ``time``,
+``action_limit``, and for the QP controllers ``kernels``, the env's arrays they solve on), the
 observation is accepted and not needed (these policies read the model), and the action lies in
 [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
@@ -95,7 +96,7 @@ class _QPPolicy:
         vector = hasattr(model, "num_envs")  # a vector env (this layer does not import gymnasium)
         envs = model.kernels  # the env's arrays, N = 1 for a single env
         gains = _vector_gains(model) if vector else model.scenario.gains
-        if self._filter is None or gains != self._gains:  # gains follow the scenario
+        if self._filter is None or (gains is not self._gains and gains != self._gains):  # gains follow the scenario
             self._filter = SafetyFilter(
                 model.system, use_clf=self.use_clf, **(gain_options(gains) | self.filter_options)
             )
