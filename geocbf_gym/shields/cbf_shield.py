@@ -208,6 +208,12 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         safe_actions = self._core.solve(np.minimum(np.maximum(a, -1.0), 1.0)[None])
         return safe_actions[0], report_row(self._core.live_report(), 0, self._core.batch.labels)
 
+    def jacobian(self) -> np.ndarray:
+        """∂a_safe/∂a_proposed (m, m) at the last :meth:`shield` or :meth:`step` (action units;
+        ``ShieldCore.jacobian``): how the safe action moves with the proposal."""
+        self._require_reset()
+        return self._core.jacobian()[0]
+
     def step(self, action):
         """Step the env with the safe action for ``action`` (the module docstring: one compiled
         call solves the QP and integrates); ``info["shield"]`` holds the report."""

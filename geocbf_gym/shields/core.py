@@ -36,7 +36,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from geocbf_gym.control import BACKENDS, SafetyFilter
+from geocbf_gym.control import BACKENDS, SafetyFilter, qp
 from geocbf_gym.control.policies import gain_options
 from geocbf_gym.envs.base import validated_flag
 
@@ -273,6 +273,37 @@ class ShieldCore:
             "kkt_residual": batch.residual,
             "guaranteed": self._guaranteed,
         }
+
+    def jacobian(self) -> np.ndarray:
+        """∂a_safe/∂a_proposed (N, m, m) of the last solve or step, in action units: the QP's
+        answer is a projection of the proposal, affine on each piece of fixed active rows
+        (``qp.projection_jacobian``; with the CLF row, a projection of (u_p, 0) over (u, δ)).
+        The proposal's clip to [−1, 1] makes a clipped entry's column 0; where the active set
+        changes (a kink), this is the derivative of the piece the answer is on.  A learner can
+        pass gradients through the shield with it (``train/differentiable.py``)."""
+        batch, settings = self.batch, self.filter
+        n, m = batch.u.shape
+        slots = self.slots
+        offset = 1 if self.use_clf else 0
+        H = np.eye(m) if settings.H is None else settings.H
+        size = m + offset  # the slack δ joins u in the CLF's projection
+        metric = np.zeros((size, size))
+        metric[:m, :m] = H
+        if self.use_clf:
+            metric[m, m] = settings.slack_weight
+        jacobian = np.empty((n, m, m))
+        for i in range(n):
+            active = batch.active[i]
+            rows = [np.r_[batch.cbf_a[i, r], [0.0] * offset] for r in range(slots + 1) if active[offset + r]]
+            bounds = active[offset + slots + 1 :].reshape(m, 2).any(axis=1)
+            rows += [np.eye(size)[j] for j in np.flatnonzero(bounds)]
+            if self.use_clf and active[0]:
+                rows.append(np.r_[batch.clf_a[i], -1.0])
+            projector = qp.projection_jacobian(np.array(rows).reshape(-1, size), metric)[:m, :m]
+            limit = batch.limit[i]
+            unclipped = np.abs(batch.u_p[i]) < limit  # a proposal entry at the bound was clipped there
+            jacobian[i] = projector * (limit[None, :] / limit[:, None]) * unclipped[None, :]
+        return jacobian
 
     def report(self) -> dict[str, Any]:
         """:meth:`live_report` on arrays of its own (the labels and the guarantee flags, read-only

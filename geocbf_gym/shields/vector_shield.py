@@ -134,6 +134,12 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         safe_actions = self._core.solve(np.clip(a, -1.0, 1.0))
         return safe_actions, self._core.report()
 
+    def jacobian(self) -> np.ndarray:
+        """∂a_safe/∂a_proposed (N, m, m) of every sub-env at the last :meth:`shield` or :meth:`step`
+        (action units; ``ShieldCore.jacobian``)."""
+        self._require_reset()
+        return self._core.jacobian()
+
     def step(self, actions):
         """Step the vector env with the safe actions for ``actions`` (N, m) (module docstring)."""
         self._require_reset()

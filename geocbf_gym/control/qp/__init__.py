@@ -19,6 +19,7 @@ from geocbf_gym.control.qp.problem import (
     batch_input_bounds,
     box_labels,
     input_bounds,
+    projection_jacobian,
 )
 from geocbf_gym.control.qp.reference import quadprog_arrays, solve_cvxpy, solve_quadprog
 
@@ -35,6 +36,7 @@ __all__ = [
     "input_bounds",
     "metric_arrays",
     "problem_hooks",
+    "projection_jacobian",
     "quadprog_arrays",
     "solve",
     "solve_batch",

@@ -21,12 +21,37 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BatchQPResult", "QPBatch", "QPProblem", "QPResult", "batch_input_bounds", "box_labels", "input_bounds"]
+__all__ = [
+    "BatchQPResult",
+    "QPBatch",
+    "QPProblem",
+    "QPResult",
+    "batch_input_bounds",
+    "box_labels",
+    "input_bounds",
+    "projection_jacobian",
+]
 
 
 def box_labels(m: int) -> tuple[str, ...]:
     """Names of the 2m bound rows, in the solver's order (u_max:0, u_min:0, u_max:1, ...)."""
     return tuple(label for j in range(m) for label in (f"u_max:{j}", f"u_min:{j}"))
+
+
+def projection_jacobian(rows: np.ndarray, metric: np.ndarray) -> np.ndarray:
+    """∂z/∂z_p of z = argmin ½(z − z_p)ᵀG(z − z_p) over a polyhedron, on the piece of z_p where
+    the constraints ``rows`` (k, n) bind: I − G⁻¹Aᵀ(AG⁻¹Aᵀ)⁺A, the G-orthogonal projector onto
+    their null space (G = ``metric``, (n, n) symmetric positive definite).  The pseudo-inverse
+    takes dependent rows (a row twice, a row that is a bound).  The answer is piecewise affine in
+    z_p; where the active set changes (a kink) this is the derivative of the piece whose rows are
+    given.  The shield's QP is such a projection of (u_p, 0) with z = (u, δ) and G = diag(H, λ)
+    (module docstring), and so is the least-violation rule's second stage, with the rows it
+    relaxed."""
+    n = metric.shape[0]
+    if len(rows) == 0:
+        return np.eye(n)
+    inverse_rows = np.linalg.solve(metric, rows.T)  # G⁻¹Aᵀ (n, k)
+    return np.eye(n) - inverse_rows @ np.linalg.pinv(rows @ inverse_rows, hermitian=True) @ rows
 
 
 def input_bounds(limit, m: int) -> np.ndarray:
