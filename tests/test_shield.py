@@ -99,12 +99,12 @@ def test_options_weaker_than_the_measured_ones_are_refused_and_do_void_the_guara
     from geocbf_gym.shields import VectorCBFShield
     from geocbf_gym.train.rollout import rollout
 
-    with pytest.raises(ValueError, match=r"margin=0\.0 \(below the measured .*unsafe_ok=True"):
+    with pytest.raises(ValueError, match=r"margin=0\.0 \(below the declared .*unsafe_ok=True"):
         CBFShield(gym.make(env_id, scenario="random"), margin=0.0)
     envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
-    with pytest.raises(ValueError, match=r"energy_limit=inf \(above the measured"):
+    with pytest.raises(ValueError, match=r"energy_limit=inf \(above the declared"):
         VectorCBFShield(envs, energy_limit=math.inf)
-    with pytest.raises(ValueError, match=r"linear_rate=0\.0 \(below the measured"):
+    with pytest.raises(ValueError, match=r"linear_rate=0\.0 \(below the default"):
         CBFShield(gym.make(env_id, scenario="random"), linear_rate=0.0)
     stricter = CBFShield(gym.make(env_id, scenario="random"), margin=0.05, linear_rate=30.0)
     stricter.reset(seed=1)

@@ -99,7 +99,7 @@ def weakened_options(system, overrides: dict) -> list[str]:
     the constants the system declares, on which the shield's guarantee rests (module docstring
     of ``shields/cbf_shield.py``): a margin below ``shield_margin``, an energy cap above
     ``shield_energy_limit`` (or none), a linear rate below ``DEFAULT_LINEAR_RATE``; each as
-    ``"name=value (below/above the measured ...)"``."""
+    ``"name=value (below/above the declared ...)"``."""
 
     def number(value) -> bool:  # anything else is SafetyFilter's to refuse, with its own message
         return isinstance(value, (int, float, np.number)) and not isinstance(value, (bool, np.bool_))
@@ -107,13 +107,13 @@ def weakened_options(system, overrides: dict) -> list[str]:
     weaker = []
     margin, given = getattr(system, "shield_margin", None), overrides["margin"]
     if margin is not None and number(given) and given < margin:
-        weaker.append(f"margin={given!r} (below the measured {margin!r})")
+        weaker.append(f"margin={given!r} (below the declared {margin!r})")
     cap, given = getattr(system, "shield_energy_limit", None), overrides["energy_limit"]
     if cap is not None and (given is None or (number(given) and given > cap)):
-        weaker.append(f"energy_limit={given!r} (above the measured {cap!r})")
+        weaker.append(f"energy_limit={given!r} (above the declared {cap!r})")
     given = overrides["linear_rate"]
     if number(given) and given < DEFAULT_LINEAR_RATE:
-        weaker.append(f"linear_rate={given!r} (below the measured {DEFAULT_LINEAR_RATE!r})")
+        weaker.append(f"linear_rate={given!r} (below the default {DEFAULT_LINEAR_RATE!r})")
     return weaker
 
 
@@ -174,8 +174,8 @@ class ShieldCore:
         if weaker and not unsafe_ok:
             raise ValueError(
                 f"{name}: {', '.join(weaker)} would void the shield's guarantee, which rests on the constants "
-                f"{type(system).__name__} declares (measured to keep every episode safe); pass unsafe_ok=True to "
-                "run with them anyway (the report's 'guaranteed' is then False)"
+                f"{type(system).__name__} declares (for the shipped systems, measured to keep every episode safe); "
+                "pass unsafe_ok=True to run with them anyway (the report's 'guaranteed' is then False)"
             )
         # Whether the sampled-data constants are the measured ones (or more conservative): every
         # report says so.  A system that declares none has nothing measured to rest on.

@@ -286,7 +286,7 @@ def evaluate_system(
         )
     else:
         if futures is None:
-            futures = [pool.submit(actor_episodes, env_id, run, shielded, runs) for _, _, run, shielded in actors]
+            futures = submit_actors(pool, {env_id: approaches}, episodes)[env_id]
         outcomes = (future.result() for future in shown(futures))
     results: dict = {}
     for (label, seed, _, _), episodes_of_actor in zip(actors, outcomes):
