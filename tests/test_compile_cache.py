@@ -180,6 +180,117 @@ def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():
     assert HeavyPointMass.token().key != RigidBodyPendulum.token().key
 
 
+# ----------------------------------------------------------------------------- separate kernels
+SEPARATE = """
+from geocbf_gym.systems.compilation import jit
+
+
+@jit(separate=True)
+def inner(x):
+    return 3.0 * x
+
+
+@jit
+def outer(x):
+    return inner(x) + 1.0
+"""
+
+SEPARATE_RUN = """
+import json, numba
+import separate_kernels as module
+value = module.outer(2.0)
+signature = (numba.types.float64,)
+linked = module.outer.overloads[signature].library._get_module_for_linking()
+print(json.dumps({
+    "value": value,
+    "defined": [f.name for f in linked.functions if not f.is_declaration],
+    "inner": module.inner.overloads[signature].fndesc.mangled_name,
+    "outer": [sum(module.outer.stats.cache_misses.values()), sum(module.outer.stats.cache_hits.values())],
+    "inner_stats": [sum(module.inner.stats.cache_misses.values()), sum(module.inner.stats.cache_hits.values())],
+}))
+"""
+
+
+def test_a_separate_kernel_is_called_not_compiled_into_its_callers_and_its_cache_follows_its_code(tmp_path):
+    # A separate kernel's machine code is its own, and its callers call it by a symbol named by
+    # its code: they do not hold a copy, so it is compiled once, not again inside each caller.
+    modules = tmp_path / "modules"
+    modules.mkdir()
+    source = modules / "separate_kernels.py"
+    source.write_text(SEPARATE)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(modules)}
+
+    def run() -> dict:
+        result = _python(SEPARATE_RUN, env, tmp_path)
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["value"] == 7.0
+    assert first["outer"] == [1, 0] and first["inner_stats"] == [1, 0]
+    assert first["inner"] not in first["defined"] and not any("inner" in name for name in first["defined"])
+    # A new process loads the caller, the callee loaded first (its symbol defined before the
+    # caller's machine code is linked).
+    assert run() | {"defined": None} == first | {"defined": None, "outer": [0, 1], "inner_stats": [0, 1]}
+    # The callee's entry gone (a cleaned cache): it is compiled again, and the cached caller
+    # calls the new machine code.
+    for path in (tmp_path / "cache").rglob("*inner*"):
+        path.unlink()
+    again = run()
+    assert again["value"] == 7.0 and again["outer"] == [0, 1] and again["inner_stats"] == [1, 0]
+    # An edit to the callee: the caller's key holds the callee's code, so both compile again.
+    source.write_text(SEPARATE.replace("3.0 * x", "4.0 * x"))
+    edited = run()
+    assert edited["value"] == 9.0 and edited["outer"] == [1, 0] and edited["inner_stats"] == [1, 0]
+
+
+def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy():
+    # The QP solver, the shield's per-state kernels and the env's step parts are compiled once
+    # (the solver once for every system) and called; a caller's machine code holds no copy.
+    import gymnasium as gym
+
+    from geocbf_gym.control import safety_filter
+    from geocbf_gym.control.qp import exact
+    from geocbf_gym.shields import CBFShield
+
+    env = CBFShield(gym.make("geocbf/PointMass3D-v0"))
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+
+    def defined(kernel) -> list[str]:
+        """The functions the machine code of the kernel's first signature in this process defines."""
+        result = next(iter(kernel.overloads.values()))
+        return [f.name for f in result.library._get_module_for_linking().functions if not f.is_declaration]
+
+    for caller, callees in (
+        (safety_filter.shielded_step, ("_rows", "_solve", "solve_instance", "advance", "observe")),
+        (kernels.step, ("advance", "observe")),
+        (safety_filter._solve, ("solve_instance", "_min_norm_point", "_least_violation")),
+        (exact.solve_instance, ("_min_norm_point", "_least_violation")),
+    ):
+        names = defined(caller)
+        assert names and not [n for n in names for callee in callees if callee in n], (caller, names)
+    for kernel in (
+        exact.solve_instance,
+        exact._least_violation,
+        exact._min_norm_point,
+        safety_filter._rows,
+        safety_filter._solve,
+        kernels.advance,
+        kernels.observe,
+        kernels.step,
+    ):
+        assert kernel.separate, kernel
+    # Called by symbol or compiled into each caller is part of the machine code: in the key.
+    digest = compilation.code_digest
+    assert digest([compilation.jit(separate=True)(_add)]) != digest([compilation.jit(_add)])
+    assert digest([_caller(compilation.jit(separate=True)(_add))]) != digest([_caller(compilation.jit(_add))])
+
+
+def _add(x):
+    return x + 1.0
+
+
 # ----------------------------------------------------------------------------- no cache, damaged cache
 SMALL = """
 import json, warnings

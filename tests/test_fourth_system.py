@@ -154,6 +154,12 @@ def errors_with_the_drift_sign_flipped(x, c, c_rate, c_accel, p, out):
         out[10 + k] = c_accel[k]
 
 
+@numba.njit
+def errors_writing_into_its_state(x, c, c_rate, c_accel, p, out):
+    errors(x, c, c_rate, c_accel, p, out)
+    x[0] = x[0]  # unchanged, but a write into an input all the same
+
+
 def _with(name, **kernels):
     planted = AnisotropicMass.kernels._replace(**kernels)
     return type(name, (AnisotropicMass,), {"kernels": planted})()
@@ -167,6 +173,16 @@ def test_check_system_finds_a_kernel_writing_or_reading_past_its_arrays():
     assert "derivative writes past the end of an argument of 6 entries (out)" in failures, failures
     assert any(f.startswith("psi reads past the end of an input") for f in failures), failures
     assert not any(f.startswith(("errors", "project", "input_transpose")) for f in failures), failures
+
+
+def test_check_system_finds_a_kernel_writing_into_an_input():
+    # The library passes a system kernel's inputs read-only (kernels.READ_ARGUMENTS), so such a
+    # kernel would not compile inside the env's kernels; check_system says which one it is.
+    broken = _with("StateWriting", errors=errors_writing_into_its_state)
+    with pytest.raises(SystemCheckError) as caught:
+        check_system(broken, scenario().reference, scenario().regions)
+    assert caught.value.failures[0].startswith("errors writes into an input"), caught.value.failures
+    assert len(caught.value.failures) == 2  # and the note that the identities wait for the memory checks
 
 
 def test_check_system_finds_a_wrong_sign_in_the_error_interface():

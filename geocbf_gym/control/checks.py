@@ -11,7 +11,9 @@ finds both before a system is used:
   given uses) runs on arrays of exactly the size it is owed, each followed in memory by a guard
   band, twice: once with the guards NaN, once with them a large finite number.  A guard changed
   is a write past an array's end; results that differ between the two runs are reads past an
-  input's end; a non-finite result at a valid state is reported too.
+  input's end; a non-finite result at a valid state is reported too.  The inputs are
+  read-only views, as the library's kernels pass them (``kernels.READ_ARGUMENTS``), so a kernel
+  that writes into one does not compile, and is reported.
 * **Identities**, by Richardson-extrapolated central differences along the motion under a held
   random input from valid states (random configurations moved for half a second), against
   the interface's own values (docs: the configuration-error interface): Ψ̇ = e_q·e_v, the
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 
 from geocbf_gym.control.certificates import barrier_rows, energy_rows, lyapunov_rows
@@ -143,8 +146,14 @@ def _probe(name: str, kernel, arguments) -> list[str]:
             buffer = np.full(size + _GUARD, fill)
             buffer[:size] = 0.0 if role == "out" else value
             buffers.append(buffer)
-            call.append(buffer[:size])
-        returned = kernel(*call)
+            # An input reaches the kernel read-only, as the library's kernels pass it.
+            call.append(kernels.read_only(buffer[:size]) if role == "in" else buffer[:size])
+        try:
+            returned = kernel(*call)
+        except numba.core.errors.TypingError as error:
+            if "readonly" not in str(error):
+                raise
+            return [f"{name} writes into an input (an argument it must only read; numba: Cannot modify readonly array)"]
         results = [np.atleast_1d(np.asarray(() if returned is None else returned, dtype=float))]
         results += [buffer[:size].copy() for (role, size), buffer in zip(arrays, buffers) if role != "in"]
         runs.append((fill, [buffer[size:] for (_, size), buffer in zip(arrays, buffers)], results))

@@ -129,7 +129,7 @@ class ShieldArrays(NamedTuple):
     qp: QPWork  #: the QP solver's work arrays, shared by the states (solved one after another)
 
 
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def _rows(system, settings, inputs, outputs, scratch, i, need_reference):
     """The QP data of state i (the bundles of :class:`ShieldArrays`): the CBF rows of its K
     region slots (inactive slots are absent), the energy row (``use_energy``), and, with
@@ -191,7 +191,7 @@ def _rows(system, settings, inputs, outputs, scratch, i, need_reference):
         clf_b[i] = 0.0
 
 
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def _solve(settings, inputs, outputs, work, i):
     """The QP of state i from its data and the proposal ``u_p[i]`` (``qp.exact.solve_instance``),
     its distance |u − u_p| from the proposal and whether that is an intervention (more than

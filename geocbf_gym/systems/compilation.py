@@ -27,22 +27,42 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   configured, else to standard error): what is compiled, that it happens once, and where the
   cache lives.  ``geocbf compile`` fills the cache ahead of time.
 * **Its file names do not hold a line number** (numba's do), so a moved kernel keeps its entry.
+
+**Large kernels are compiled once, and called** (``jit(separate=True)``).  numba compiles a
+call from one kernel to another by linking the callee's whole module into the caller's, where
+LLVM optimises it and emits its machine code again: the QP solver was compiled again inside
+the shield's per-state kernel, then inside the shielded step, once per system, and the env's
+``advance`` and ``observe`` inside ``step`` and the shielded step.  A *separate* kernel's
+machine code is published under a symbol named by its code digest and argument types, and its
+callers call that symbol: nothing is linked into them.  A caller loaded from the cache
+declares the symbol; numba's ``reload_init`` hook compiles (or loads) the callee before the
+caller's machine code is linked, so the symbol is defined.  The callee's digest is in the
+caller's, as any callee's is, so an edit to it compiles both again.  The price is a call that
+LLVM cannot inline, a few nanoseconds: only kernels that run for a microsecond or more per call
+are separate (the QP solver, its two stages, the shield's per-state kernels, the env's step
+parts).  Measured on an empty cache, back to back: the point mass's first shielded step
+48.9 → 31.8 s, LLVM's part of it 30.0 → 15.1 s (the start-up guide has the table).
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import importlib
 import logging
 import os
 import sys
 import types
 import warnings
 import weakref
+from typing import NamedTuple
 
+import llvmlite.binding
 import numba
 import numpy as np
+from numba.core import cgutils
 from numba.core.caching import FunctionCache, IndexDataCacheFile, NullCache
+from numba.core.imputils import impl_ret_new_ref
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["CacheWarning", "cache_directory", "code_digest", "jit"]
@@ -73,10 +93,13 @@ def _hash_value(value, digest, names: tuple) -> None:
     function = getattr(value, "py_func", value)  # a kernel's Python function, or a plain one
     if isinstance(function, types.FunctionType) and not _external(function.__module__ or ""):
         digest.update(_function_digest(function))
-        # How a kernel is compiled is part of its machine code (``jit``'s ``borrows``).
+        # How a kernel is compiled is part of its machine code, and of its callers' (``jit``'s
+        # ``borrows``; ``separate``: called by symbol, or compiled into each caller).
         options = getattr(value, "targetoptions", {})
         if options.get("_nrt") is False:
             digest.update(b"borrows")
+        if getattr(value, "separate", False):
+            digest.update(b"separate")
     elif isinstance(value, np.ndarray):
         digest.update(f"{value.dtype.str}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
     elif isinstance(value, (tuple, list)):
@@ -250,6 +273,43 @@ def _cache_for(kernel):
         return NullCache()
 
 
+class _SymbolLink(NamedTuple):
+    """What a kernel that calls a separate kernel (``jit(separate=True)``) needs before its
+    machine code is loaded from the cache: that kernel compiled (or loaded) for ``signature``,
+    so that its symbol is defined.  numba runs it before loading the caller (a compile result's
+    ``reload_init``)."""
+
+    module: str
+    qualname: str
+    signature: tuple
+
+    def __call__(self) -> None:
+        kernel = importlib.import_module(self.module)
+        for name in self.qualname.split("."):
+            kernel = getattr(kernel, name)
+        kernel.compile(self.signature)
+
+
+def _symbol_call(symbol: str, fndesc, link: _SymbolLink):
+    """The lowering (numba's) of a call to the compiled kernel ``fndesc`` by the process-wide
+    ``symbol``, with nothing linked into the caller (numba's own lowering of a call links the
+    callee's whole module into the caller's, to be optimised and compiled again there)."""
+
+    def call(context, builder, sig, args):
+        function_type = context.call_conv.get_function_type(fndesc.restype, fndesc.argtypes)
+        function = cgutils.get_or_insert_function(builder.module, function_type, symbol)
+        context.call_conv.decorate_function(function, fndesc.args, fndesc.argtypes, noalias=fndesc.noalias)
+        context.active_code_library._reload_init.add(link)
+        status, value = context.call_conv.call_function(builder, function, fndesc.restype, fndesc.argtypes, args)
+        with cgutils.if_unlikely(builder, status.is_error):
+            context.call_conv.return_status_propagate(builder, status)
+        return impl_ret_new_ref(context, builder, fndesc.restype, value)
+
+    call.signature = fndesc.argtypes
+    call.libs = ()
+    return call
+
+
 class _Kernel(CPUDispatcher):
     """numba's dispatcher, with one change: a call from another kernel compiles the kernel for
     the plain types of its arguments, never for the value of a constant one.  numba otherwise
@@ -264,8 +324,26 @@ class _Kernel(CPUDispatcher):
         plain = tuple(numba.types.unliteral(arg) for arg in args)
         return super().get_call_template(plain, {name: numba.types.unliteral(t) for name, t in kws.items()})
 
+    def add_overload(self, cres) -> None:
+        """numba's, and for a separate kernel (``jit(separate=True)``) its machine code published
+        under a symbol named by its code and types, which calls from other kernels reach."""
+        super().add_overload(cres)
+        if not getattr(self, "separate", False):
+            return
+        args = tuple(cres.signature.args)
+        function = self.py_func
+        key = f"{function.__module__}.{function.__qualname__}:{code_digest([self])}:{args}"
+        symbol = "geocbf_gym." + hashlib.sha256(key.encode()).hexdigest()[:32]
+        address = cres.library.get_pointer_to_function(cres.fndesc.mangled_name)
+        if not address:
+            raise RuntimeError(f"the compiled {function.__qualname__} for {args} has no machine code to call")
+        llvmlite.binding.add_symbol(symbol, address)
+        call = _symbol_call(symbol, cres.fndesc, _SymbolLink(function.__module__, function.__qualname__, args))
+        self.targetctx.remove_user_function(cres.entry_point)
+        self.targetctx.insert_func_defn([(call, cres.entry_point, call.signature)])
 
-def jit(function=None, *, always_inline: bool = False, borrows: bool = False):
+
+def jit(function=None, *, always_inline: bool = False, borrows: bool = False, separate: bool = False):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
     ``@jit``, ``@jit(always_inline=True)``, ``@jit(borrows=True)``.
@@ -289,15 +367,22 @@ def jit(function=None, *, always_inline: bool = False, borrows: bool = False):
     N = 1024, 10–15 % off a vector env's step for 1 s more compile time.  numba's C-callable twin
     of every kernel (``no_cfunc_wrapper``: used only to pass a kernel as a C function pointer,
     which the library never does) is not built: 45 → 39 s to the point mass's first shielded step
-    on an empty cache, 143 → 103 s for all four envs."""
+    on an empty cache, 143 → 103 s for all four envs.
+
+    ``separate``: the kernel is compiled once and its callers call it by symbol, not holding a
+    copy of its machine code (module docstring); for a kernel at a module's top level whose
+    call takes a microsecond or more."""
     if function is None:
-        return functools.partial(jit, always_inline=always_inline, borrows=borrows)
+        return functools.partial(jit, always_inline=always_inline, borrows=borrows, separate=separate)
     if numba.config.DISABLE_JIT:
         return function
     options = {"nopython": True, "fastmath": False, "no_cfunc_wrapper": True, "forceinline": always_inline}
     if borrows:
         options["_nrt"] = False  # numba's switch for its reference counting (its own tests use it)
+    if separate and "<locals>" in function.__qualname__:
+        raise ValueError(f"a separate kernel is defined at a module's top level, not {function.__qualname__}")
     dispatcher = _Kernel(function, locals={}, targetoptions=options)
+    dispatcher.separate = separate
     dispatcher._cache = _cache_for(dispatcher)
     return dispatcher
 

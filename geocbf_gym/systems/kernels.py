@@ -22,7 +22,10 @@ out)``                                 ``out = [Ψ, e_q, e_v, ė_q, drift, u_ff]
 with e_q = d₁Ψ, e_v the velocity error, ė_v = B u + drift, and u_ff the input that makes the
 point an exact trajectory (docs: the configuration-error interface, ``systems/base.py``).
 Nothing assumes 3 inputs or 3 velocity components: the sizes come from the arrays (``nv``
-velocities, ``m`` inputs).
+velocities, ``m`` inputs).  The arguments a kernel only reads (:data:`READ_ARGUMENTS`: all but
+``out``, and ``project``'s x) reach it typed read-only, from every generic kernel: so it is
+compiled once per system, not once for the env's writable state and again for the shield's
+read-only view of it, and a kernel that writes into an input does not compile.
 
 **Generic kernels reach a system through a token.**  They take a first argument ``system``, a
 :class:`SystemToken`, and call its kernels as methods: ``system.derivative(x, u, p, out)``,
@@ -78,6 +81,7 @@ __all__ = [
     "MAX_TURN_PER_SUBSTEP",
     "MODULATED",
     "POSE",
+    "READ_ARGUMENTS",
     "REGION_ACTIVE",
     "REGION_CENTRE",
     "REGION_KIND",
@@ -262,13 +266,57 @@ def _kind_choice(choices: tuple):
     return compiled(choose)
 
 
+#: The arguments each system kernel only reads, by position (it writes the others): they reach it
+#: typed read-only.  So a kernel is compiled once, whether its caller's state is an env's own
+#: array or the shield's read-only view of it (numba types the two apart), and a kernel that
+#: writes what it should only read does not compile.
+READ_ARGUMENTS = {
+    "derivative": (0, 1, 2),
+    "project": (1,),
+    "rate_bound": (0, 1, 3),
+    "psi": (0, 1, 2),
+    "errors": (0, 1, 2, 3, 4),
+    "input_transpose": (0, 1, 2),
+}
+
+
+@numba.extending.intrinsic
+def _reading(typingctx, array):
+    """``array`` itself, typed read-only (its data, not a copy)."""
+    if not isinstance(array, numba.types.Array):
+        return None
+    result = array.copy(readonly=True)
+
+    def codegen(context, builder, signature, args):
+        return numba.core.imputils.impl_ret_borrowed(context, builder, result, args[0])
+
+    return result(array), codegen
+
+
+def _reading_call(kernel, reads: tuple, count: int, leading: tuple = ()):
+    """``lambda system, *leading, *args: kernel(*leading, *args)`` for ``count`` arguments, those
+    at positions ``reads`` passed through :func:`_reading`."""
+    passed = [f"_reading(args[{j}])" if j in reads else f"args[{j}]" for j in range(count)]
+    source = f"def call(system, {''.join(f'{a}, ' for a in leading)}*args):\n"
+    source += f"    return kernel({', '.join([*leading, *passed])})\n"
+    scope = {"kernel": kernel, "_reading": _reading}
+    exec(source, scope)
+    return scope["call"]
+
+
+def _count(args: tuple) -> int:
+    """How many arguments an overload's ``*args`` holds (numba may pass them as one star tuple)."""
+    if len(args) == 1 and isinstance(args[0], (numba.types.StarArgTuple, numba.types.StarArgUniTuple)):
+        return len(args[0])
+    return len(args)
+
+
 def _system_method(name: str):
     """The overload of method ``name`` of a :class:`SystemType`: the system's kernel ``name``."""
 
     def method(system, *args):
-        system_kernels = _REGISTRY[system.system_key]
-        kernel = getattr(system_kernels, name)
-        return lambda system, *args: kernel(*args)
+        kernel = getattr(_REGISTRY[system.system_key], name)
+        return _reading_call(kernel, READ_ARGUMENTS[name], _count(args))
 
     return method
 
@@ -285,7 +333,7 @@ def _region_method(index: int):
 
     def method(system, kind, *args):
         choose = _kind_dispatch(system.system_key, index)
-        return lambda system, kind, *args: choose(kind, *args)
+        return _reading_call(choose, READ_ARGUMENTS[("psi", "errors")[index]], _count(args), leading=("kind",))
 
     return method
 
@@ -518,7 +566,7 @@ class EnvArrays(NamedTuple):
     scratch: Scratch  #: the kernels' work arrays
 
 
-@jit
+@jit(separate=True)
 def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i], g_min[i] the least g of each region over the
@@ -586,7 +634,7 @@ def _write_point(row, at, value, rate, sizes, nc, nv):
     return at + nc + nv
 
 
-@jit
+@jit(separate=True)
 def observe(system, env):
     """The observation of every env (``envs/base.py``) at its time ``env.times[i]``
     (:class:`EnvArrays`), its g (+inf in unused slots) and its tracking errors
@@ -649,7 +697,7 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@jit
+@jit(separate=True)
 def step(system, env, period, minimum):
     """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
     :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed

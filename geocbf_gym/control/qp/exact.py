@@ -228,7 +228,7 @@ def _direction(A, p, active, n_active, nz, G, rhs, r, d, M):
     return _dot(d, d, nz)
 
 
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def _min_norm_point(A, b, R, n_equal, nz, z, y, in_set, active, G, rhs, r, d, violations, M):
     """Goldfarb–Idnani for min ½|z|² s.t. A[:n_equal] z = b[:n_equal] and A[n_equal:R] z ≤
     b[n_equal:R] (unit rows), in place on z, y (the multipliers), in_set and active (the active
@@ -418,7 +418,7 @@ def _free_least_squares(E, rhs, free, n_free, rows, Q, R, z):
     return True
 
 
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_star):
     """Stage 1 of the least-violation rule (module docstring): writes σ* into ``work.row_data[0]`` (k,;
     0 for absent and constant rows, and for violations within ``ROW_TOL`` of the scale
@@ -609,7 +609,7 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_sta
 
 
 # ----------------------------------------------------------------------------- one instance
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def solve_instance(
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
 ):
