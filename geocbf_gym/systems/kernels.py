@@ -293,32 +293,36 @@ def _reading(typingctx, array):
     return result(array), codegen
 
 
-def _reading_call(kernel, reads: tuple, count: int, leading: tuple = ()):
-    """``lambda system, *leading, *args: kernel(*leading, *args)`` for ``count`` arguments, those
-    at positions ``reads`` passed through :func:`_reading`."""
-    passed = [f"_reading(args[{j}])" if j in reads else f"args[{j}]" for j in range(count)]
-    source = f"def call(system, {''.join(f'{a}, ' for a in leading)}*args):\n"
-    source += f"    return kernel({', '.join([*leading, *passed])})\n"
-    scope = {"kernel": kernel, "_reading": _reading}
+#: The arguments of each system kernel (the module docstring's table).
+_ARGUMENTS = {
+    "derivative": ("x", "u", "p", "out"),
+    "project": ("x", "p"),
+    "rate_bound": ("x", "u", "duration", "p"),
+    "psi": ("x", "c", "p"),
+    "errors": ("x", "c", "c_rate", "c_accel", "p", "out"),
+    "input_transpose": ("x", "w", "p", "out"),
+}
+
+
+def _method(name: str, kernel_of, leading: tuple = ()):
+    """The overload of a :class:`SystemType` method that calls ``kernel_of(system type)`` with
+    the arguments of the system kernel ``name`` (after ``leading`` ones), those it only reads
+    passed through :func:`_reading`.  It is inlined at numba's IR level (``inline="always"``):
+    it is one call, and compiled as a function of its own it would hold a copy of the system
+    kernel's machine code for every argument types it is called with."""
+    arguments = _ARGUMENTS[name]
+    passed = [f"_reading({a})" if j in READ_ARGUMENTS[name] else a for j, a in enumerate(arguments)]
+    parameters = ", ".join([*leading, *arguments])
+    source = (
+        f"def method(system, {parameters}):\n"
+        f"    kernel = kernel_of(system)\n"
+        f"    def call(system, {parameters}):\n"
+        f"        return kernel({', '.join([*leading, *passed])})\n"
+        f"    return call\n"
+    )
+    scope = {"kernel_of": kernel_of, "_reading": _reading}
     exec(source, scope)
-    return scope["call"]
-
-
-def _count(args: tuple) -> int:
-    """How many arguments an overload's ``*args`` holds (numba may pass them as one star tuple)."""
-    if len(args) == 1 and isinstance(args[0], (numba.types.StarArgTuple, numba.types.StarArgUniTuple)):
-        return len(args[0])
-    return len(args)
-
-
-def _system_method(name: str):
-    """The overload of method ``name`` of a :class:`SystemType`: the system's kernel ``name``."""
-
-    def method(system, *args):
-        kernel = getattr(_REGISTRY[system.system_key], name)
-        return _reading_call(kernel, READ_ARGUMENTS[name], _count(args))
-
-    return method
+    return scope["method"]
 
 
 @functools.cache
@@ -328,20 +332,14 @@ def _kind_dispatch(system_key: str, index: int):
     return _kind_choice(_kind_kernels(_REGISTRY[system_key], index))
 
 
-def _region_method(index: int):
-    """The overload of ``region_psi`` (index 0) or ``region_errors`` (1): the kernel of the kind."""
-
-    def method(system, kind, *args):
-        choose = _kind_dispatch(system.system_key, index)
-        return _reading_call(choose, READ_ARGUMENTS[("psi", "errors")[index]], _count(args), leading=("kind",))
-
-    return method
-
-
 for _name in SYSTEM_KERNELS:
-    numba.extending.overload_method(SystemType, _name)(_system_method(_name))
-numba.extending.overload_method(SystemType, "region_psi")(_region_method(0))
-numba.extending.overload_method(SystemType, "region_errors")(_region_method(1))
+    _kernel_of = functools.partial(lambda name, system: getattr(_REGISTRY[system.system_key], name), _name)
+    numba.extending.overload_method(SystemType, _name, inline="always")(_method(_name, _kernel_of))
+for _index, _name in enumerate(("psi", "errors")):
+    _kernel_of = functools.partial(lambda index, system: _kind_dispatch(system.system_key, index), _index)
+    numba.extending.overload_method(SystemType, f"region_{_name}", inline="always")(
+        _method(_name, _kernel_of, leading=("kind",))
+    )
 
 
 @jit
