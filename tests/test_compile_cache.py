@@ -249,7 +249,7 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
     # (the solver once for every system) and called; a caller's machine code holds no copy.
     import gymnasium as gym
 
-    from geocbf_gym.control import safety_filter
+    from geocbf_gym.control import qp, safety_filter
     from geocbf_gym.control.qp import exact
     from geocbf_gym.shields import CBFShield
 
@@ -281,10 +281,15 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
         kernels.step,
     ):
         assert kernel.separate, kernel
+    # The shield (writable rows, read-only bounds) and qp.solve (the other way round) share one
+    # compiled solver: its inputs are typed read-only whoever calls it (jit's reads).
+    qp.solve(qp.QPProblem(u_proposed=np.ones(3), cbf_a=np.eye(3)[:1], cbf_b=np.array([-5.0]), limit=np.full(3, 2.0)))
+    assert len(exact.solve_instance.overloads) == 1, list(exact.solve_instance.overloads)
     # Called by symbol or compiled into each caller is part of the machine code: in the key.
     digest = compilation.code_digest
     assert digest([compilation.jit(separate=True)(_add)]) != digest([compilation.jit(_add)])
     assert digest([_caller(compilation.jit(separate=True)(_add))]) != digest([_caller(compilation.jit(_add))])
+    assert digest([_caller(compilation.jit(reads=(0,))(_add))]) != digest([_caller(compilation.jit(_add))])
 
 
 def _add(x):

@@ -100,6 +100,8 @@ def _hash_value(value, digest, names: tuple) -> None:
             digest.update(b"borrows")
         if getattr(value, "separate", False):
             digest.update(b"separate")
+        if getattr(value, "reads", ()):
+            digest.update(f"reads{value.reads}".encode())
     elif isinstance(value, np.ndarray):
         digest.update(f"{value.dtype.str}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
     elif isinstance(value, (tuple, list)):
@@ -311,8 +313,9 @@ def _symbol_call(symbol: str, fndesc, link: _SymbolLink):
 
 
 class _Kernel(CPUDispatcher):
-    """numba's dispatcher, with one change: a call from another kernel compiles the kernel for
-    the plain types of its arguments, never for the value of a constant one.  numba otherwise
+    """numba's dispatcher, with two changes to a call from another kernel: it compiles the kernel
+    for the plain types of its arguments, never for the value of a constant one, and with the
+    arguments the kernel only reads (``jit``'s ``reads``) read-only.  numba otherwise
     compiles a kernel once per integer constant it is called with (a ``Literal[int]`` type): the
     attitude errors three times in the free flyer, once per set of offsets.  No kernel of the
     library depends on an argument's value at compile time.  With the region-kind dispatch
@@ -322,6 +325,12 @@ class _Kernel(CPUDispatcher):
     def get_call_template(self, args, kws):
         """The call template for the given argument types, made plain (the class docstring)."""
         plain = tuple(numba.types.unliteral(arg) for arg in args)
+        # The arguments it only reads, typed read-only (``jit``'s ``reads``): numba converts a
+        # caller's writable array to them, and one compile serves every caller.
+        plain = tuple(
+            arg.copy(readonly=True) if j in getattr(self, "reads", ()) and isinstance(arg, numba.types.Array) else arg
+            for j, arg in enumerate(plain)
+        )
         return super().get_call_template(plain, {name: numba.types.unliteral(t) for name, t in kws.items()})
 
     def add_overload(self, cres) -> None:
@@ -343,7 +352,9 @@ class _Kernel(CPUDispatcher):
         self.targetctx.insert_func_defn([(call, cres.entry_point, call.signature)])
 
 
-def jit(function=None, *, always_inline: bool = False, borrows: bool = False, separate: bool = False):
+def jit(
+    function=None, *, always_inline: bool = False, borrows: bool = False, separate: bool = False, reads: tuple = ()
+):
     """Compile ``function`` as a kernel of the library (module docstring): ``numba.njit`` with
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
     ``@jit``, ``@jit(always_inline=True)``, ``@jit(borrows=True)``.
@@ -371,9 +382,14 @@ def jit(function=None, *, always_inline: bool = False, borrows: bool = False, se
 
     ``separate``: the kernel is compiled once and its callers call it by symbol, not holding a
     copy of its machine code (module docstring); for a kernel at a module's top level whose
-    call takes a microsecond or more."""
+    call takes a microsecond or more.
+
+    ``reads``: the positions of the arguments the kernel only reads.  A call from another
+    kernel passes them read-only (numba converts a writable array), so callers that hold
+    writable arrays and callers that hold read-only views share one compiled kernel (numba
+    otherwise types the two apart and compiles the kernel once for each)."""
     if function is None:
-        return functools.partial(jit, always_inline=always_inline, borrows=borrows, separate=separate)
+        return functools.partial(jit, always_inline=always_inline, borrows=borrows, separate=separate, reads=reads)
     if numba.config.DISABLE_JIT:
         return function
     options = {"nopython": True, "fastmath": False, "no_cfunc_wrapper": True, "forceinline": always_inline}
@@ -383,6 +399,7 @@ def jit(function=None, *, always_inline: bool = False, borrows: bool = False, se
         raise ValueError(f"a separate kernel is defined at a module's top level, not {function.__qualname__}")
     dispatcher = _Kernel(function, locals={}, targetoptions=options)
     dispatcher.separate = separate
+    dispatcher.reads = tuple(reads)
     dispatcher._cache = _cache_for(dispatcher)
     return dispatcher
 

@@ -609,7 +609,7 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_sta
 
 
 # ----------------------------------------------------------------------------- one instance
-@jit(borrows=True, separate=True)
+@jit(borrows=True, separate=True, reads=(0, 1, 2, 3, 4, 6, 8))
 def solve_instance(
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
 ):
