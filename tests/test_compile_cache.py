@@ -540,8 +540,8 @@ def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies(monkeypa
 
 @pytest.mark.slow
 def test_geocbf_compile_fills_the_cache_in_worker_processes():
-    # The envs are compiled (here, on the suite's cache, mostly loaded) in one spawned worker process per env, each
-    # reporting as it is ready; the parent names the cache folder.
+    # The envs are compiled (here, on the suite's cache, mostly loaded) in spawned worker processes, each env
+    # reported once its unshielded and shielded parts are ready; the parent names the cache folder.
     result = subprocess.run(
         [sys.executable, "-m", "geocbf_gym.train.cli", "compile", "--workers", "2", "--env", "geocbf/PointMass3D-v0",
          "--env", "geocbf/FreeFlyer-v0"],
@@ -550,5 +550,5 @@ def test_geocbf_compile_fills_the_cache_in_worker_processes():
     assert result.returncode == 0, result.stderr
     ready = [line for line in result.stdout.splitlines() if "ready in" in line]
     assert sorted(line.split(":")[0] for line in ready) == ["geocbf/FreeFlyer-v0", "geocbf/PointMass3D-v0"], ready
-    assert all(line.endswith("(in a worker process)") for line in ready), ready
+    assert all(line.endswith("(in worker processes)") for line in ready), ready
     assert result.stdout.splitlines()[-1].startswith("kernel cache: ")
