@@ -41,7 +41,8 @@ caller's, as any callee's is, so an edit to it compiles both again.  The price i
 LLVM cannot inline, a few nanoseconds: only kernels that run for a microsecond or more per call
 are separate (the QP solver, its two stages, the shield's per-state kernels, the env's step
 parts).  Measured on an empty cache, back to back: the point mass's first shielded step
-48.9 → 31.8 s, LLVM's part of it 30.0 → 15.1 s (the start-up guide has the table).
+48.9 → 31.8 s, and in another pair 59.2 → 42.5 s, of which LLVM's part 30.0 → 15.1 s (the
+start-up guide has the table).
 """
 
 from __future__ import annotations
