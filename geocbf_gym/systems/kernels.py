@@ -266,20 +266,6 @@ def _kind_choice(choices: tuple):
     return compiled(choose)
 
 
-#: The arguments each system kernel only reads, by position (it writes the others): they reach it
-#: typed read-only.  So a kernel is compiled once, whether its caller's state is an env's own
-#: array or the shield's read-only view of it (numba types the two apart), and a kernel that
-#: writes what it should only read does not compile.
-READ_ARGUMENTS = {
-    "derivative": (0, 1, 2),
-    "project": (1,),
-    "rate_bound": (0, 1, 3),
-    "psi": (0, 1, 2),
-    "errors": (0, 1, 2, 3, 4),
-    "input_transpose": (0, 1, 2),
-}
-
-
 @numba.extending.intrinsic
 def _reading(typingctx, array):
     """``array`` itself, typed read-only (its data, not a copy)."""
@@ -301,6 +287,15 @@ _ARGUMENTS = {
     "psi": ("x", "c", "p"),
     "errors": ("x", "c", "c_rate", "c_accel", "p", "out"),
     "input_transpose": ("x", "w", "p", "out"),
+}
+#: The arrays each system kernel only reads, by position: all but ``out`` and ``project``'s x
+#: (which it writes) and ``rate_bound``'s duration (a number).  They reach it typed read-only,
+#: so a kernel is compiled once, whether its caller's state is an env's own array or the
+#: shield's read-only view of it (numba types the two apart), and a kernel that writes what it
+#: should only read does not compile.
+READ_ARGUMENTS = {
+    name: tuple(j for j, a in enumerate(arguments) if a not in ("out", "duration") and (name, a) != ("project", "x"))
+    for name, arguments in _ARGUMENTS.items()
 }
 
 

@@ -7,9 +7,9 @@ the native vector env through their shields, and the baseline and adversarial po
 
 numba compiles in one thread per process, so the work runs in worker processes, one per core
 (``workers``), in an order that keeps every core busy and compiles nothing twice: first the
-system-independent kernels (the QP solver and the shield's per-state QP kernel) beside each
-env's unshielded kernels (its env step, vector env and the baselines that need no QP), then
-each env's shielded kernels, which load the solver from the cache by then.
+system-independent QP solver beside each env's unshielded kernels (its env step, vector env and
+the baselines that need no QP), then each env's shielded kernels, which load the solver from
+the cache by then.
 """
 
 from __future__ import annotations
