@@ -140,19 +140,27 @@ def test_native_vector_env_through_the_sb3_adapter_equals_dummy_vec_env_of_singl
         np.testing.assert_allclose(rew_n, rew_d, rtol=1e-6)
         np.testing.assert_array_equal(done_n, done_d)
         for info_n, info_d in zip(infos_n, infos_d):
-            assert info_n["violation"] == info_d["violation"]
-            np.testing.assert_allclose(info_n["g_min"], info_d["g_min"], atol=1e-12)
-            np.testing.assert_allclose(info_n["shield"]["u_safe"], info_d["shield"]["u_safe"], atol=1e-9)
-            assert set(info_n["shield"]["active"]) == set(info_d["shield"]["active"])
+            # Every entry, at every level, of the same type and value (the monitor's episode
+            # return and time apart: float32 rewards summed, and wall-clock time).
+            assert _entry_types(info_n) == _entry_types(info_d)
+            for key in info_d.keys() - {"episode", "terminal_observation", "shield"}:
+                np.testing.assert_allclose(info_n[key], info_d[key], rtol=0, atol=1e-12, err_msg=key)
+            for key, value in info_d["shield"].items():
+                if key == "active":
+                    assert set(info_n["shield"][key]) == set(value)
+                else:
+                    np.testing.assert_allclose(info_n["shield"][key], value, rtol=0, atol=1e-9, err_msg=key)
             if "terminal_observation" in info_d:
                 np.testing.assert_allclose(info_n["terminal_observation"], info_d["terminal_observation"], atol=1e-6)
-                assert info_n["TimeLimit.truncated"] == info_d["TimeLimit.truncated"]
-                for key in ("episode_cost", "episode_interventions", "episode_infeasible", "episode_g_min"):
-                    assert info_n[key] == pytest.approx(info_d[key], abs=1e-12), key
                 assert info_n["episode"]["l"] == info_d["episode"]["l"]
                 assert info_n["episode"]["r"] == pytest.approx(info_d["episode"]["r"], rel=1e-5)
                 ends += 1
     assert ends == 2 * n
+
+
+def _entry_types(info: dict) -> dict:
+    """The type of every entry of an info dict, nested dicts as dicts of their entries' types."""
+    return {key: _entry_types(value) if isinstance(value, dict) else type(value) for key, value in info.items()}
 
 
 def test_the_adapter_needs_same_step_autoreset():

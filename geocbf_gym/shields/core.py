@@ -47,6 +47,7 @@ __all__ = [
     "ShieldCore",
     "filter_overrides",
     "report_row",
+    "report_rows",
     "require_no_action_wrappers",
     "require_supported_period",
     "require_unit_box",
@@ -364,19 +365,58 @@ def report_row(report: dict[str, Any], i: int, labels: tuple[str, ...] | None = 
     arrays and numbers of its own (``item`` gives Python's numbers without numpy's scalars).
     ``labels``: the row names as a tuple, if the caller has them (the report's are an array)."""
     flags = report["active"][i].tolist()
-    if True in flags:  # most steps have no active row: the names are looked up only when one is
-        active = tuple(compress(report["labels"][i].tolist() if labels is None else labels, flags))
-    else:
-        active = ()
+    return _report(
+        report["u_proposed"][i].copy(),
+        report["u_safe"][i].copy(),
+        report["intervened"].item(i),
+        report["correction"].item(i),
+        report["slack"].item(i),
+        report["feasible"].item(i),
+        _active_names(flags, report, labels),
+        report["h"][i].copy(),
+        report["kkt_residual"].item(i),
+        report["guaranteed"].item(i),
+    )
+
+
+def report_rows(report: dict[str, Any], labels: tuple[str, ...] | None = None) -> list[dict[str, Any]]:
+    """Every env's part of a batched report: ``[report_row(report, i) for i in range(N)]``,
+    built column by column (one copy or ``tolist`` per entry for all the envs; 1.1 µs per env
+    against 2.8 row by row at N = 64, which is what SB3's adapter splits at every step).  Each
+    env's arrays are its rows of those copies: numbers no other env's dict shares."""
+    columns = zip(
+        report["u_proposed"].copy(),
+        report["u_safe"].copy(),
+        report["intervened"].tolist(),
+        report["correction"].tolist(),
+        report["slack"].tolist(),
+        report["feasible"].tolist(),
+        [_active_names(flags, report, labels) for flags in report["active"].tolist()],
+        report["h"].copy(),
+        report["kkt_residual"].tolist(),
+        report["guaranteed"].tolist(),
+    )
+    return [_report(*entries) for entries in columns]
+
+
+def _active_names(flags: list[bool], report: dict[str, Any], labels: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The names of the rows ``flags`` marks active (most steps have none: no look-up then)."""
+    if True not in flags:
+        return ()
+    return tuple(compress(report["labels"][0].tolist() if labels is None else labels, flags))
+
+
+def _report(u_proposed, u_safe, intervened, correction, slack, feasible, active, h, kkt_residual, guaranteed):
+    """One env's report in the single shield's form (module docstring): its keys, in their order."""
     return {
-        "u_proposed": report["u_proposed"][i].copy(),
-        "u_safe": report["u_safe"][i].copy(),
-        "intervened": report["intervened"].item(i),
-        "correction": report["correction"].item(i),
-        "slack": report["slack"].item(i),
-        "feasible": report["feasible"].item(i),
+        "u_proposed": u_proposed,
+        "u_safe": u_safe,
+        "intervened": intervened,
+        "correction": correction,
+        "slack": slack,
+        "feasible": feasible,
         "active": active,
-        "h": report["h"][i].copy(),
-        "kkt_residual": report["kkt_residual"].item(i),
-        "guaranteed": report["guaranteed"].item(i),
+        "h": h,
+        "kkt_residual": kkt_residual,
+        "guaranteed": guaranteed,
     }

@@ -19,6 +19,7 @@ optional intervention penalty, over any SB3 ``VecEnv`` of geocbf envs: this adap
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -27,36 +28,43 @@ from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from typing_extensions import override
 
-from geocbf_gym.shields.core import report_row
+from geocbf_gym.shields.core import report_rows
 
 __all__ = ["GymnasiumVecEnv", "VecSafetyStatistics"]
 
 _PER_ENV_SKIP = ("final_obs", "final_info")
 
 
-def _split_info(info: dict[str, Any], i: int, n: int) -> dict[str, Any]:
-    """Sub-env i's entries of a batched Gymnasium info dict (those its ``_key`` mask allows).
+def _split_info(info: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """A batched Gymnasium info dict as one dict per sub-env (each with the entries its ``_key``
+    masks allow).
 
-    Arrays with a leading axis of length n give their row i; a nested dict is split the same
-    way, except the shield's report, which becomes the single shield's report of sub-env i
-    (``shields/core.py::report_row``)."""
-    out: dict[str, Any] = {}
+    Arrays with a leading axis of length n give their rows (Python's numbers for one number per
+    sub-env); a nested dict is split the same way, except the shield's report, which becomes the
+    single shield's report of each sub-env (``shields/core.py::report_rows``).  It works entry by
+    entry for all the sub-envs at once (one ``tolist`` per entry, not one look-up per sub-env and
+    entry): at N = 64 the split was most of an SB3 step's cost outside the policy."""
+    infos: list[dict[str, Any]] = [{} for _ in range(n)]
     for key, value in info.items():
         if key.startswith("_") or key in _PER_ENV_SKIP:
             continue
-        mask = info.get(f"_{key}")
-        if mask is not None and not mask[i]:
-            continue
         if key == "shield":
-            out[key] = report_row(value, i)
+            rows = report_rows(value)
         elif isinstance(value, dict):
-            out[key] = _split_info(value, i, n)
+            rows = _split_info(value, n)
         elif isinstance(value, np.ndarray) and value.ndim >= 1 and len(value) == n:
-            row = value[i]
-            out[key] = row.item() if np.ndim(row) == 0 else row
+            rows = value.tolist() if value.ndim == 1 else list(value)  # numbers, or row views
         else:
-            out[key] = value
-    return out
+            rows = [value] * n
+        mask = info.get(f"_{key}")
+        if mask is None:
+            for out, row in zip(infos, rows):
+                out[key] = row
+        else:
+            for out, row, reported in zip(infos, rows, mask.tolist()):
+                if reported:
+                    out[key] = row
+    return infos
 
 
 class GymnasiumVecEnv(VecEnv):
@@ -81,7 +89,7 @@ class GymnasiumVecEnv(VecEnv):
         seeds = self._seeds if any(seed is not None for seed in self._seeds) else None
         obs, info = self.envs.reset(seed=seeds)
         self._reset_seeds()
-        self.reset_infos = [_split_info(info, i, self.num_envs) for i in range(self.num_envs)]
+        self.reset_infos = _split_info(info, self.num_envs)
         return obs
 
     @override
@@ -92,12 +100,16 @@ class GymnasiumVecEnv(VecEnv):
     def step_wait(self):
         obs, reward, terminated, truncated, info = self.envs.step(self._actions)
         n = self.num_envs
-        infos = [_split_info(info, i, n) for i in range(n)]
-        for i in np.flatnonzero(terminated | truncated):
+        infos = _split_info(info, n)
+        # As SB3's DummyVecEnv: every info says whether its episode was cut off by the time limit.
+        for out, cut in zip(infos, (truncated & ~terminated).tolist()):
+            out["TimeLimit.truncated"] = cut
+        ended = np.flatnonzero(terminated | truncated)
+        finals = _split_info(info["final_info"], n) if len(ended) else ()
+        for i in ended:
             # The ended episode's last step: its info (the top level holds the reset's g and t).
-            infos[i].update(_split_info(info["final_info"], i, n))
+            infos[i].update(finals[i])
             infos[i]["terminal_observation"] = info["final_obs"][i]
-            infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         return obs, reward.astype(np.float32), terminated | truncated, infos
 
     @override
@@ -143,8 +155,10 @@ class VecSafetyStatistics(VecEnvWrapper):
         self.intervention_penalty = float(intervention_penalty)
         n = self.num_envs
         self._limits = np.full(n, np.nan)  # read at reset: a random scenario's limit exists only then
-        self._cost, self._interventions, self._infeasible = (np.zeros(n, dtype=np.int64) for _ in range(3))
-        self._g_min = np.full(n, np.inf)
+        # The episodes' running counts as Python lists: they change by one env's number at a
+        # time, which costs a list a few nanoseconds and a numpy array a scalar conversion.
+        self._cost, self._interventions, self._infeasible = [0] * n, [0] * n, [0] * n
+        self._g_min = [math.inf] * n
 
     @property
     def spec(self):
@@ -152,25 +166,29 @@ class VecSafetyStatistics(VecEnvWrapper):
         monitor file's header)."""
         return self.venv.get_attr("spec", [0])[0]
 
-    def _clear(self, mask: np.ndarray) -> None:
-        for counts in (self._cost, self._interventions, self._infeasible):
-            counts[mask] = 0
-        self._g_min[mask] = np.inf
+    def _clear(self, envs) -> None:
+        for i in envs:
+            self._cost[i] = self._interventions[i] = self._infeasible[i] = 0
+            self._g_min[i] = math.inf
+
+    def _read_limits(self) -> None:
+        self._limits = np.array(self.venv.get_attr("action_limit"), dtype=float)
 
     @override
     def reset(self):
         obs = self.venv.reset()
-        self._clear(np.ones(self.num_envs, dtype=bool))
-        self._limits = np.array(self.venv.get_attr("action_limit"), dtype=float)
+        self._clear(range(self.num_envs))
+        self._read_limits()
         return obs
 
     @override
     def step_wait(self):
         obs, reward, dones, infos = self.venv.step_wait()
         reward = reward.copy()
+        cost, g_min = self._cost, self._g_min
         for i, info in enumerate(infos):
-            self._cost[i] += info["violation"]
-            self._g_min[i] = min(self._g_min[i], float(np.min(info["g_min"])))
+            cost[i] += info["violation"]
+            g_min[i] = min(g_min[i], *info["g_min"].tolist())
             shield = info.get("shield")
             if shield is not None:
                 self._interventions[i] += shield["intervened"]
@@ -179,13 +197,15 @@ class VecSafetyStatistics(VecEnvWrapper):
                     # |(u_safe − u_proposed)/ū|², input by input (ū one number, or one per input).
                     relative = (shield["u_safe"] - shield["u_proposed"]) / self._limits[i]
                     reward[i] -= self.intervention_penalty * float(np.dot(relative, relative))
-            if dones[i]:
-                info.update(
-                    episode_cost=int(self._cost[i]),
-                    episode_interventions=int(self._interventions[i]),
-                    episode_infeasible=int(self._infeasible[i]),
-                    episode_g_min=float(self._g_min[i]),
-                )
-        self._clear(np.asarray(dones, dtype=bool))
-        self._limits = np.array(self.venv.get_attr("action_limit"), dtype=float)  # new episodes may differ
+        ended = np.flatnonzero(dones).tolist()
+        for i in ended:
+            infos[i].update(
+                episode_cost=int(cost[i]),
+                episode_interventions=int(self._interventions[i]),
+                episode_infeasible=int(self._infeasible[i]),
+                episode_g_min=float(g_min[i]),
+            )
+        if ended:
+            self._clear(ended)
+            self._read_limits()  # the new episodes' (a random scenario's limit may differ)
         return obs, reward, dones, infos
