@@ -212,6 +212,22 @@ class ShieldCore:
         )
         # The report's labels: a read-only (N, rows) view of one row of names (module docstring).
         self.labels = np.broadcast_to(np.array(self.batch.labels), (self.n, len(self.batch.labels)))
+        batch = self.batch
+        # The batched report on the batch's own arrays: they are the kernel's outputs, never
+        # replaced, so one dict serves every step (:meth:`live_report`).
+        self._live = {
+            "u_proposed": batch.u_p,
+            "u_safe": batch.u,
+            "intervened": batch.intervened,
+            "correction": batch.correction,
+            "slack": batch.slack,
+            "feasible": batch.feasible,
+            "active": batch.active,
+            "labels": self.labels,
+            "h": batch.h,
+            "kkt_residual": batch.residual,
+            "guaranteed": self._guaranteed,
+        }
         self.gains = gains
         return True
 
@@ -259,21 +275,9 @@ class ShieldCore:
     def live_report(self) -> dict[str, Any]:
         """The report of the last solve or step (module docstring), batched, on the batch's own
         arrays: valid until the next one (``report_row`` copies what it takes; the vector
-        shield copies it whole, :meth:`report`)."""
-        batch = self.batch
-        return {
-            "u_proposed": batch.u_p,
-            "u_safe": batch.u,
-            "intervened": batch.intervened,
-            "correction": batch.correction,
-            "slack": batch.slack,
-            "feasible": batch.feasible,
-            "active": batch.active,
-            "labels": self.labels,
-            "h": batch.h,
-            "kkt_residual": batch.residual,
-            "guaranteed": self._guaranteed,
-        }
+        shield copies it whole, :meth:`report`).  The same dict at every call: read it, never
+        change it."""
+        return self._live
 
     def jacobian(self) -> np.ndarray:
         """∂a_safe/∂a_proposed (N, m, m) of the last solve or step, in action units: the QP's
