@@ -16,8 +16,9 @@ Both count with :meth:`ShieldCore.count`: steps, interventions, infeasible QPs, 
 which each QP row was active (``total_active``, by row label).  The report is built once,
 batched (:meth:`ShieldCore.live_report`; ``info["shield"]`` of the vector shield);
 :func:`report_row` gives env i's part of it in the single shield's form (Python scalars,
-``active`` as the labels of the active rows), which is what the single shield reports and what
-the SB3 adapter splits a vector step into (``train/sb3_vector.py``).
+``active`` as the labels of the active rows), which is what the single shield reports, and
+:func:`report_rows` every env's, column by column, which is what the SB3 adapter splits a vector
+step into (``train/sb3_vector.py``).
 
 Report keys (``shields/cbf_shield.py``): ``u_proposed``, ``u_safe`` (physical inputs),
 ``intervened``, ``correction`` = |u_safe − u_proposed|, ``slack``, ``feasible``, ``active``,
