@@ -180,6 +180,76 @@ def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():
     assert HeavyPointMass.token().key != RigidBodyPendulum.token().key
 
 
+def test_the_code_that_makes_system_kernels_methods_is_in_every_token_key(monkeypatch):
+    # The method overloads and the region-kind dispatch are compiled into every generic kernel,
+    # though no kernel names them (``system`` is an argument): an edit to any of them must give
+    # every system a new key, or the generic kernels would load stale machine code.
+    from geocbf_gym.systems import PointMass
+
+    key = kernels.SystemToken(PointMass.kernels).key
+    assert key == PointMass.token().key
+    original = kernels._METHOD_CODE
+    for i, function in enumerate(original):
+        monkeypatch.setattr(kernels, "_METHOD_CODE", (*original[:i], _add, *original[i + 1 :]))
+        assert kernels.SystemToken(PointMass.kernels).key != key, function
+    # This module's lowering of a call between kernels (by symbol, read-only arguments) shapes
+    # every kernel's machine code: it is in every kernel's digest.
+    lowering = compilation._compiler_digest()
+    monkeypatch.setattr(compilation, "_symbol_call", _add)
+    assert compilation._compiler_digest.__wrapped__() != lowering
+    before = compilation.code_digest([_add])
+    monkeypatch.setattr(compilation, "_compiler_digest", lambda: b"another lowering")
+    assert compilation.code_digest([_add]) != before
+
+
+def _mutually_recursive(step: int):
+    """``even`` and ``odd`` calling each other, ``odd`` stepping by ``step``: fresh functions."""
+    scope = {"__name__": "mutually_recursive"}
+    source = (
+        "def even(n):\n    return True if n == 0 else odd(n - 1)\n"
+        f"def odd(n):\n    return False if n == 0 else even(n - {step})\n"
+    )
+    exec(source, scope)
+    return scope["even"], scope["odd"]
+
+
+def test_recursive_code_has_one_digest_whichever_function_is_hashed_first(tmp_path):
+    digest = compilation.code_digest
+    even, odd = _mutually_recursive(1)
+    first = digest([even]), digest([odd])
+    even, odd = _mutually_recursive(1)  # the same code, hashed the other way round
+    odd_digest = digest([odd])
+    assert (digest([even]), odd_digest) == first
+    assert digest([_mutually_recursive(2)[0]]) != first[0]  # an edit to odd is an edit to even
+    # A recursive kernel compiles, and a second process loads it from the cache (hashing it
+    # recursed without end before).
+    modules = tmp_path / "modules"
+    modules.mkdir()
+    (modules / "recursive_kernel.py").write_text(RECURSIVE)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(modules)}
+    runs = [_python(RECURSIVE_RUN, env, tmp_path) for _ in range(2)]
+    assert all(run.returncode == 0 for run in runs), [run.stderr for run in runs]
+    results = [json.loads(run.stdout.strip().splitlines()[-1]) for run in runs]
+    assert results == [{"value": 120, "hits": 0}, {"value": 120, "hits": 1}]
+
+
+RECURSIVE = """
+from geocbf_gym.systems.compilation import jit
+
+
+@jit
+def factorial(n):
+    return 1 if n <= 1 else n * factorial(n - 1)
+"""
+
+RECURSIVE_RUN = """
+import json
+import recursive_kernel
+value = recursive_kernel.factorial(5)
+print(json.dumps({"value": value, "hits": sum(recursive_kernel.factorial.stats.cache_hits.values())}))
+"""
+
+
 # ----------------------------------------------------------------------------- separate kernels
 SEPARATE = """
 from geocbf_gym.systems.compilation import jit

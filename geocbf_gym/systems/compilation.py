@@ -12,7 +12,9 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   in any file, recursively, with the constants they read.  An edit to any code a kernel
   contains recompiles it; a docstring, a comment or a moved line recompiles nothing.  A generic
   kernel compiled for a system is further keyed by the system's token, whose key is the
-  digest of the system's own kernels (``kernels.SystemToken``).
+  digest of the system's own kernels and of the code that makes them methods
+  (``kernels.SystemToken``); this module's lowering of calls between kernels is in every
+  digest (:func:`_compiler_digest`), and recursion is hashed by name (:func:`_function_digest`).
 * **It never fails, and never loads the wrong code.**  Where no cache folder can be written
   (numba tries ``NUMBA_CACHE_DIR``, then ``__pycache__`` beside the sources, then the user's
   cache folder, e.g. ``~/.cache/numba``), the kernels are compiled in memory for the process, with one
@@ -78,6 +80,10 @@ class CacheWarning(UserWarning):
 # The digest of each function (a kernel's covers its callees', module docstring), dropped with
 # the function: a function made later may reuse the address of one collected.
 _digests: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# The functions whose digests are being computed, outermost first, and those found on a cycle
+# of calls among them (:func:`_function_digest`).
+_hashing: list = []
+_cyclic: set = set()
 
 
 def _external(module: str) -> bool:
@@ -136,18 +142,37 @@ def _hash_code(code: types.CodeType, digest, skip_first_constant: bool) -> None:
 
 
 def _function_digest(function: types.FunctionType) -> bytes:
+    """The digest of ``function``'s code and of what it reads (:func:`code_digest`).
+
+    A function that calls back into one being hashed (a recursive kernel, or the code that
+    builds the system methods' kind dispatch) stands there for itself by its name, since its
+    code is already in the digest being computed.  What such a cycle's functions digest to then
+    depends on which of them was entered first, so none of them is remembered: each is hashed
+    afresh from its own entry, and two processes agree on every digest."""
     known = _digests.get(function)
     if known is not None:
         return known
+    if function in _hashing:
+        for member in _hashing[_hashing.index(function) :]:
+            _cyclic.add(member)
+        return f"recursion into {function.__module__}.{function.__qualname__}".encode()
     digest = hashlib.sha256()
     code = function.__code__
-    _hash_code(code, digest, skip_first_constant=function.__doc__ is not None)
-    for cell in function.__closure__ or ():
-        _hash_value(cell.cell_contents, digest, code.co_names)
-    for name in code.co_names:
-        if name in function.__globals__:
-            _hash_value(function.__globals__[name], digest, code.co_names)
-    _digests[function] = result = digest.digest()
+    _hashing.append(function)
+    try:
+        _hash_code(code, digest, skip_first_constant=function.__doc__ is not None)
+        for cell in function.__closure__ or ():
+            _hash_value(cell.cell_contents, digest, code.co_names)
+        for name in code.co_names:
+            if name in function.__globals__:
+                _hash_value(function.__globals__[name], digest, code.co_names)
+    finally:
+        _hashing.pop()
+    result = digest.digest()
+    if function not in _cyclic:
+        _digests[function] = result
+    if not _hashing:  # the outermost call: every cycle found below it is closed
+        _cyclic.clear()
     return result
 
 
@@ -158,9 +183,21 @@ def code_digest(functions) -> str:
     with numba's and numpy's versions.  Docstrings, comments and line numbers do not enter.
     Two kernels with the same digest compile to the same machine code."""
     digest = hashlib.sha256(f"numba {numba.__version__} numpy {np.__version__}".encode())
+    digest.update(_compiler_digest())
     for function in functions:
         _hash_value(function, digest, ())
     return digest.hexdigest()[:20]
+
+
+@functools.cache
+def _compiler_digest() -> bytes:
+    """The digest of this module's changes to how numba compiles a call from one kernel to
+    another (:class:`_Kernel`, :func:`_symbol_call`): they shape every kernel's machine code, as
+    numba's own version does, so they are in every kernel's digest."""
+    digest = hashlib.sha256()
+    for function in (_symbol_call, _SymbolLink.__call__, _Kernel.get_call_template, _Kernel.add_overload):
+        _hash_value(function, digest, ())
+    return digest.digest()
 
 
 # ----------------------------------------------------------------------------- the cache

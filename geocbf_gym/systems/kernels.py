@@ -209,15 +209,16 @@ class SystemToken:
     when the generic kernel is compiled for the token's type; in plain Python
     (``NUMBA_DISABLE_JIT=1``) the same calls run the kernels directly.
 
-    ``key`` is :func:`~geocbf_gym.systems.compilation.code_digest` of the system's kernels: it
-    changes whenever their compiled code could (an edit to them or to anything they call, in
-    any file, or a constant they read from a closure or a global), and two systems with the
-    same kernels share one key, so their generic kernels are compiled once."""
+    ``key`` is :func:`~geocbf_gym.systems.compilation.code_digest` of the system's kernels and
+    of the code that makes them methods (``_METHOD_CODE``): it changes whenever their compiled
+    code could (an edit to them or to anything they call, in any file, or a constant they read
+    from a closure or a global), and two systems with the same kernels share one key, so their
+    generic kernels are compiled once."""
 
     def __init__(self, system_kernels) -> None:
         functions = system_kernels.compiled()
         module = getattr(functions[0], "py_func", functions[0]).__module__.rsplit(".", 1)[-1]
-        key = f"{module}:{code_digest(functions)}"
+        key = f"{module}:{code_digest((*functions, *_METHOD_CODE))}"
         # The same key is the same machine code: the kernels first registered under it serve.
         self.kernels = _REGISTRY.setdefault(key, system_kernels)
         self.key = key
@@ -327,14 +328,38 @@ def _kind_dispatch(system_key: str, index: int):
     return _kind_choice(_kind_kernels(_REGISTRY[system_key], index))
 
 
+def _system_kernel(name: str, system: SystemType):
+    """The kernel ``name`` of the system that ``system`` (a :class:`SystemType`) names."""
+    return getattr(_REGISTRY[system.system_key], name)
+
+
+def _region_kernel(index: int, system: SystemType):
+    """The kind dispatch of entry ``index`` (0: Ψ, 1: errors) of the system ``system`` names."""
+    return _kind_dispatch(system.system_key, index)
+
+
 for _name in SYSTEM_KERNELS:
-    _kernel_of = functools.partial(lambda name, system: getattr(_REGISTRY[system.system_key], name), _name)
+    _kernel_of = functools.partial(_system_kernel, _name)
     numba.extending.overload_method(SystemType, _name, inline="always")(_method(_name, _kernel_of))
 for _index, _name in enumerate(("psi", "errors")):
-    _kernel_of = functools.partial(lambda index, system: _kind_dispatch(system.system_key, index), _index)
+    _kernel_of = functools.partial(_region_kernel, _index)
     numba.extending.overload_method(SystemType, f"region_{_name}", inline="always")(
         _method(_name, _kernel_of, leading=("kind",))
     )
+
+#: The code that makes a system's kernels the methods generic kernels call (the overloads
+#: above): it is compiled into every generic kernel for every system, but no kernel names it
+#: (``system`` is an argument), so the system tokens' key digests it with the system's kernels.
+_METHOD_CODE = (
+    _method,
+    _reading._defn,
+    _kind_choice,
+    _kind_kernels,
+    _kind_dispatch.__wrapped__,
+    _system_kernel,
+    _region_kernel,
+    _unbox_system,
+)
 
 
 @jit
