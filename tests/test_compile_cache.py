@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import sys
+import weakref
 from pathlib import Path
 from typing import NamedTuple
 
@@ -195,11 +196,28 @@ def test_the_code_that_makes_system_kernels_methods_is_in_every_token_key(monkey
     # This module's lowering of a call between kernels (by symbol, read-only arguments) shapes
     # every kernel's machine code: it is in every kernel's digest.
     lowering = compilation._compiler_digest()
+    monkeypatch.setattr(compilation, "_digests", weakref.WeakKeyDictionary())  # no digest of the edit kept
     monkeypatch.setattr(compilation, "_symbol_call", _add)
     assert compilation._compiler_digest.__wrapped__() != lowering
     before = compilation.code_digest([_add])
     monkeypatch.setattr(compilation, "_compiler_digest", lambda: b"another lowering")
     assert compilation.code_digest([_add]) != before
+
+
+def _reading_dunders(module_doc: str, module_file: str):
+    """A function whose code reads ``__doc__`` and ``__file__`` attributes, defined in a module
+    with the given docstring and path."""
+    scope = {"__name__": "reading_dunders", "__doc__": module_doc, "__file__": module_file}
+    exec("def names(f):\n    return f.__doc__, f.__file__\n", scope)
+    return scope["names"]
+
+
+def test_a_module_s_docstring_and_path_are_not_in_its_functions_digests():
+    # An attribute ``f.__doc__`` shares its name with the module's global ``__doc__``: that is
+    # not something the code reads, so neither a module docstring edit nor another install
+    # folder compiles anything again.
+    digest = compilation.code_digest
+    assert digest([_reading_dunders("one", "/a/module.py")]) == digest([_reading_dunders("two", "/b/module.py")])
 
 
 def _mutually_recursive(step: int):

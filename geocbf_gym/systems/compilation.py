@@ -92,6 +92,10 @@ def _external(module: str) -> bool:
     return module.split(".")[0] in ("numpy", "numba", "math", "cmath", "builtins")
 
 
+def _dunder(name: str) -> bool:
+    return name.startswith("__") and name.endswith("__")
+
+
 def _hash_value(value, digest, names: tuple) -> None:
     """Feed what compiled code can depend on in ``value`` (a global or closure constant of a
     kernel) into ``digest``: the code of kernels (recursively), the value of numbers,
@@ -122,7 +126,7 @@ def _hash_value(value, digest, names: tuple) -> None:
         digest.update(value.__name__.encode())
         if not _external(value.__name__):
             for name in names:
-                if name in value.__dict__:
+                if name in value.__dict__ and not _dunder(name):
                     digest.update(name.encode())
                     _hash_value(value.__dict__[name], digest, ())
     else:  # numba and numpy functions, overload stubs: their versions are in the digest
@@ -164,7 +168,9 @@ def _function_digest(function: types.FunctionType) -> bytes:
         for cell in function.__closure__ or ():
             _hash_value(cell.cell_contents, digest, code.co_names)
         for name in code.co_names:
-            if name in function.__globals__:
+            # co_names holds attribute names too: ``f.__doc__`` would read the module's
+            # docstring (and ``__file__`` its path) as if a global.  No kernel reads a dunder.
+            if name in function.__globals__ and not _dunder(name):
                 _hash_value(function.__globals__[name], digest, code.co_names)
     finally:
         _hashing.pop()
