@@ -626,17 +626,38 @@ def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies(monkeypa
         kernels.pack((source, target))
 
 
+USER = """
+import gymnasium as gym
+import geocbf_gym
+from geocbf_gym.shields import CBFShield, VectorCBFShield
+for env_id in ("geocbf/PointMass3D-v0", "geocbf/FreeFlyer-v0"):
+    for scenario in geocbf_gym.scenario_names(env_id):
+        for env in (gym.make(env_id, scenario=scenario), CBFShield(gym.make(env_id, scenario=scenario))):
+            env.reset(seed=1)
+            env.step(env.action_space.sample())
+        vector = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point", scenario=scenario)
+        envs = VectorCBFShield(vector)
+        envs.reset(seed=1)
+        envs.step(envs.action_space.sample())
+"""
+
+
 @pytest.mark.slow
-def test_geocbf_compile_fills_the_cache_in_worker_processes():
-    # The envs are compiled (here, on the suite's cache, mostly loaded) in spawned worker processes, each env
-    # reported once its unshielded and shielded parts are ready; the parent names the cache folder.
-    result = subprocess.run(
-        [sys.executable, "-m", "geocbf_gym.train.cli", "compile", "--workers", "2", "--env", "geocbf/PointMass3D-v0",
-         "--env", "geocbf/FreeFlyer-v0"],
-        capture_output=True, text=True, cwd=Path(__file__).parents[1],
-    )  # fmt: skip
+def test_geocbf_compile_fills_the_cache_in_worker_processes(tmp_path):
+    # The envs are compiled on an empty cache in spawned worker processes, each env reported once
+    # its unshielded and shielded parts are ready; the parent names the cache folder.  Then a
+    # user's process compiles nothing: every named scenario, single and vector, with and
+    # without the shield (a random scenario's draw needed kernels `compile` did not reach).
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    arguments = ["compile", "--workers", "2", "--env", "geocbf/PointMass3D-v0", "--env", "geocbf/FreeFlyer-v0"]
+    command = f"from geocbf_gym.train.cli import main; main({arguments!r})"
+    result = _python(command, env, tmp_path)
     assert result.returncode == 0, result.stderr
     ready = [line for line in result.stdout.splitlines() if "ready in" in line]
     assert sorted(line.split(":")[0] for line in ready) == ["geocbf/FreeFlyer-v0", "geocbf/PointMass3D-v0"], ready
+    assert result.stdout.splitlines()[-1].startswith(f"kernel cache: {tmp_path / 'cache'}")
+    user = _python(USER, env, tmp_path)
+    assert user.returncode == 0, user.stderr
+    assert "geocbf_gym: compiling" not in user.stderr, user.stderr
     assert all(line.endswith("(in worker processes)") for line in ready), ready
     assert result.stdout.splitlines()[-1].startswith("kernel cache: ")

@@ -38,8 +38,11 @@ def _system_independent() -> None:
 
 
 def _unshielded(env_id: str) -> None:
-    """One reset and step of the env and its native vector env, and a step of the baselines that
-    solve no QP."""
+    """One reset and step of the env and its native vector env, a step of the baselines that
+    solve no QP, and a reset in each of the env's named scenarios (drawing a random one checks
+    its regions and start with kernels of its own)."""
+    for scenario in geocbf_gym.scenario_names(env_id):
+        gym.make(env_id, scenario=scenario).reset(seed=0)
     env = gym.make(env_id)
     env.reset(seed=0)
     env.step(env.action_space.sample())
