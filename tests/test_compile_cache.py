@@ -378,6 +378,8 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
     assert digest([compilation.jit(separate=True)(_add)]) != digest([compilation.jit(_add)])
     assert digest([_caller(compilation.jit(separate=True)(_add))]) != digest([_caller(compilation.jit(_add))])
     assert digest([_caller(compilation.jit(reads=(0,))(_add))]) != digest([_caller(compilation.jit(_add))])
+    # So is being inlined into each caller by LLVM (always_inline), which the key missed.
+    assert digest([_caller(compilation.jit(always_inline=True)(_add))]) != digest([_caller(compilation.jit(_add))])
 
 
 def _add(x):

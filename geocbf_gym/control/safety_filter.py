@@ -130,7 +130,23 @@ class ShieldArrays(NamedTuple):
 
 
 @jit(borrows=True, separate=True)
-def _rows(system, settings, inputs, outputs, scratch, i, need_reference):
+def _rows(system, settings, inputs, outputs, scratch, feedforward_proposals):
+    """The QP data of every state (:func:`_state_rows`), with the reference's CLF row and u_ff
+    where they are needed: every state with ``use_clf``, and with ``feedforward_proposals`` the
+    states without a proposal (``proposed[i]`` False), which propose u_ff.
+
+    The loop over the states is here, not in the caller, because a call of a separate kernel
+    passes every array of the bundles it is given (about forty, each numba's struct of a pointer,
+    shape and strides): called once per state, that was 0.55 µs of a state's 0.85 µs of rows
+    and QP when no row was active (the point mass, N = 1024)."""
+    use_clf, proposed = settings.use_clf, inputs.proposed
+    for i in range(outputs.u.shape[0]):
+        need_reference = use_clf or (feedforward_proposals and not proposed[i])
+        _state_rows(system, settings, inputs, outputs, scratch, i, need_reference)
+
+
+@jit(always_inline=True, borrows=True)
+def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
     """The QP data of state i (the bundles of :class:`ShieldArrays`): the CBF rows of its K
     region slots (inactive slots are absent), the energy row (``use_energy``), and, with
     ``need_reference``, the reference's CLF row, V and u_ff (NaN otherwise)."""
@@ -192,7 +208,19 @@ def _rows(system, settings, inputs, outputs, scratch, i, need_reference):
 
 
 @jit(borrows=True, separate=True)
-def _solve(settings, inputs, outputs, work, i):
+def _solve(settings, inputs, outputs, work):
+    """The QP of every state (:func:`_solve_state`), one after another on the one workspace
+    ``work``; whether every QP had an answer (no status < 0).  The loop is here for the reason
+    given at :func:`_rows`."""
+    answered = True
+    for i in range(outputs.u.shape[0]):
+        _solve_state(settings, inputs, outputs, work, i)
+        answered = answered and outputs.status[i] >= 0
+    return answered
+
+
+@jit(always_inline=True, borrows=True)
+def _solve_state(settings, inputs, outputs, work, i):
     """The QP of state i from its data and the proposal ``u_p[i]`` (``qp.exact.solve_instance``),
     its distance |u − u_p| from the proposal and whether that is an intervention (more than
     ``INTERVENTION_TOLERANCE`` times the largest input bound)."""
@@ -236,23 +264,13 @@ def shield_kernel(system, arrays):
 
     The bundles are taken from the pack once, here: a kernel reading a packed bundle counts a
     reference to every array it takes from it, which per state cost more than the QP, so the
-    per-state kernels are given the bundles and borrow them."""
+    batch kernels :func:`_rows` and :func:`_solve` are given the bundles and borrow them."""
     settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
-    u_proposed, proposed, feedforward, u_p, status = (
-        inputs.u_proposed,
-        inputs.proposed,
-        outputs.feedforward,
-        outputs.u_p,
-        outputs.status,
-    )
-    use_clf = settings.use_clf
-    answered = True
+    u_proposed, proposed, feedforward, u_p = inputs.u_proposed, inputs.proposed, outputs.feedforward, outputs.u_p
+    _rows(system, settings, inputs, outputs, scratch, True)
     for i in range(u_p.shape[0]):
-        _rows(system, settings, inputs, outputs, scratch, i, use_clf or not proposed[i])
         kernels.copy_into(u_proposed[i] if proposed[i] else feedforward[i], u_p[i])
-        _solve(settings, inputs, outputs, work, i)
-        answered = answered and status[i] >= 0
-    return answered
+    return _solve(settings, inputs, outputs, work)
 
 
 @jit
@@ -266,18 +284,15 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
 
     Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
     settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
-    limit, u, u_p, status, U, A = inputs.limit, outputs.u, outputs.u_p, outputs.status, env.U, env.A
-    use_clf = settings.use_clf
+    limit, u, u_p, U, A = inputs.limit, outputs.u, outputs.u_p, env.U, env.A
     n, m = u.shape
     if solve:
+        _rows(system, settings, inputs, outputs, scratch, False)
         for i in range(n):
-            _rows(system, settings, inputs, outputs, scratch, i, use_clf)
             for j in range(m):
                 u_p[i, j] = A[i, j] * limit[i, j]
-            _solve(settings, inputs, outputs, work, i)
-        for i in range(n):
-            if status[i] < 0:
-                return False
+        if not _solve(settings, inputs, outputs, work):
+            return False
     for i in range(n):
         for j in range(m):
             U[i, j] = u[i, j]

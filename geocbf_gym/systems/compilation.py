@@ -41,7 +41,7 @@ declares the symbol; numba's ``reload_init`` hook compiles (or loads) the callee
 caller's machine code is linked, so the symbol is defined.  The callee's digest is in the
 caller's, as any callee's is, so an edit to it compiles both again.  The price is a call that
 LLVM cannot inline, a few nanoseconds: only kernels that run for a microsecond or more per call
-are separate (the QP solver, its two stages, the shield's per-state kernels, the env's step
+are separate (the QP solver, its two stages, the shield's row and QP loops, the env's step
 parts).  Measured on an empty cache, back to back: the point mass's first shielded step
 48.9 → 31.8 s, and in another pair 59.2 → 42.5 s, of which LLVM's part 30.0 → 15.1 s (the
 start-up guide has the table).
@@ -109,6 +109,8 @@ def _hash_value(value, digest, names: tuple) -> None:
         options = getattr(value, "targetoptions", {})
         if options.get("_nrt") is False:
             digest.update(b"borrows")
+        if options.get("forceinline"):  # ``always_inline``: inlined into its callers by LLVM
+            digest.update(b"always_inline")
         if getattr(value, "separate", False):
             digest.update(b"separate")
         if getattr(value, "reads", ()):
