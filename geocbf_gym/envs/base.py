@@ -288,7 +288,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
 
         self.action_space = spaces.Box(-1.0, 1.0, (self.system.input_dim,), np.float32)
-        q_size = int(np.prod(self.system.configuration_shape))
+        q_size = math.prod(self.system.configuration_shape)
         self.observation_space = self._observation_space(q_size)
 
         self.scenario: Scenario = self._fixed_scenario  # type: ignore[assignment]  # set at reset for random

@@ -331,7 +331,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
 
     def _validated_actions(self, actions) -> np.ndarray:
         a = validated_action_array(actions, self.action_space.shape, "actions")
-        return np.clip(a, -1.0, 1.0)  # as the single env: finite actions outside [-1, 1] are clipped
+        return np.minimum(np.maximum(a, -1.0), 1.0)  # as the single env: finite actions outside [-1, 1] are clipped
 
     def _validated_states(self, state, mask):
         if state is None:

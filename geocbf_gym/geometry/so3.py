@@ -82,7 +82,7 @@ def log(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     v = vee(R)  # = sin θ · n
     sin_theta = np.sqrt(dot(v, v))
-    cos_theta = np.clip(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
+    cos_theta = np.minimum(np.maximum(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0), 1.0)
     theta = np.arctan2(sin_theta, cos_theta)
 
     small = theta < _SMALL_ANGLE

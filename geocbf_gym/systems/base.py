@@ -34,6 +34,7 @@ array (N, state_size).  Closed-form numpy statements of the same formulas live i
 from __future__ import annotations
 
 import abc
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
@@ -217,7 +218,7 @@ class ManifoldSystem(abc.ABC):
     @property
     def configuration_size(self) -> int:
         """Entries of one configuration (3, or 9 for a rotation): also a curve value's length."""
-        return int(np.prod(self.configuration_shape))
+        return math.prod(self.configuration_shape)
 
     @property
     def state_size(self) -> int:
@@ -318,9 +319,9 @@ class ManifoldSystem(abc.ABC):
             q.shape[: q.ndim - len(self.configuration_shape)], c.shape[: c.ndim - len(centre_shape)]
         )
         n = self.configuration_size
-        X = np.zeros((int(np.prod(batch)), self.state_size))
+        X = np.zeros((math.prod(batch), self.state_size))
         X[:, :n] = np.broadcast_to(q, (*batch, *self.configuration_shape)).reshape(-1, n)
-        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), int(np.prod(centre_shape)))
+        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), math.prod(centre_shape))
         out = np.empty(len(X))
         self.bound(_psi_rows, kind, X, C, self.parameters, out)(kind, X, C, self.parameters, out)
         return out.reshape(batch)
@@ -342,7 +343,7 @@ class ManifoldSystem(abc.ABC):
         )
         q = np.broadcast_to(q, (*batch, *self.configuration_shape))
         X = _rows(self.flatten_state(q, np.broadcast_to(v, (*batch, nv))), self.state_size)
-        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), int(np.prod(centre_shape)))
+        C = _rows(np.broadcast_to(c, (*batch, *centre_shape)), math.prod(centre_shape))
         C_rate = _rows(np.broadcast_to(c_rate, (*batch, c_rate.shape[-1])), c_rate.shape[-1])
         C_accel = _rows(np.broadcast_to(c_accel, (*batch, c_accel.shape[-1])), c_accel.shape[-1])
         out = np.empty((len(X), kernels.errors_size(nv, m)))

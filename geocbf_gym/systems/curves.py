@@ -94,7 +94,7 @@ class _Curve:
     @property
     def value_size(self) -> int:
         """Entries of the value."""
-        return int(np.prod(self.value_shape))
+        return math.prod(self.value_shape)
 
     @property
     def rate_size(self) -> int:

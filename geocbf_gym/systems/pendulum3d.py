@@ -104,12 +104,13 @@ class RigidBodyPendulum(ManifoldSystem):
 
     @override
     def psi_to_distance(self, psi):
-        return np.arccos(np.clip(1.0 - np.asarray(psi), -1.0, 1.0))  # Ψ = 1 − cos(rotation angle of R_cᵀR)
+        # Ψ = 1 − cos(rotation angle of R_cᵀR); the clip as minimum/maximum (np.clip's wrapper costs more)
+        return np.arccos(np.minimum(np.maximum(1.0 - np.asarray(psi), -1.0), 1.0))
 
     @override
     def region_measure(self, b: float) -> float:
         # Ψ = 1 − cos θ (θ the angle of R̃); the Haar measure of {angle ≤ θ} is (θ − sin θ)/π.
-        theta = np.arccos(np.clip(1.0 - b, -1.0, 1.0))
+        theta = np.arccos(np.minimum(np.maximum(1.0 - b, -1.0), 1.0))
         return float((theta - np.sin(theta)) / np.pi)
 
     @override
