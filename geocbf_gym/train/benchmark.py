@@ -416,6 +416,21 @@ def time_step_parts(env_id: str, repeats: int) -> dict[str, float]:
     }
 
 
+def time_random_reset(env_id: str, n: int) -> tuple[float, int]:
+    """Seconds per sub-env of a reset of ``n`` sub-envs of the native vector env in the random
+    scenario (each draws its regions, reference and start and checks them), the best of three
+    seeds; and the steps of that scenario's episode."""
+    envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", scenario="random")
+    envs.reset(seed=0)
+    best = np.inf
+    for seed in (1, 2, 3):
+        start = time.perf_counter()
+        envs.reset(seed=seed)
+        best = min(best, (time.perf_counter() - start) / n)
+    model = envs.unwrapped
+    return best, round(model.scenarios[0].horizon / model.control_period)
+
+
 def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[str, float]]:
     pendulum = time_env("Pendulum-v1", sizes.env_steps)
     env_lines = [
@@ -501,6 +516,19 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
             f"| {env_id} | {parts['step']:.1f} | {parts['shielded_step']:.1f} | {parts['kernel']:.1f} "
             f"| {parts['shielded_kernel']:.1f} | {qp_share:.1f} | {parts['report']:.1f} | {python:.1f} |"
         )
+    vector_lines += [
+        "",
+        "Starting an episode of a random scenario: the reset draws the regions, the reference and the "
+        "start and checks them (in Python), per sub-env, the best of three resets of "
+        f"{sizes.vector_envs // 16} sub-envs; spread over the episode's steps it is what each sub-env step "
+        "of a long run pays for its episode starts, beside the step columns above, which have none.",
+        "",
+        "| env | ms per sub-env reset | steps per episode | µs per sub-env step, spread |",
+        "|---|---|---|---|",
+    ]
+    for env_id in geocbf_gym.ENV_IDS:
+        reset, steps = time_random_reset(env_id, max(4, sizes.vector_envs // 16))
+        vector_lines.append(f"| {env_id} | {reset * 1e3:.2f} | {steps} | {reset / steps * 1e6:.2f} |")
     again = time_env("Pendulum-v1", sizes.env_steps)
     env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
     numbers = {
