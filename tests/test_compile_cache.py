@@ -204,6 +204,29 @@ def test_the_code_that_makes_system_kernels_methods_is_in_every_token_key(monkey
     assert compilation.code_digest([_add]) != before
 
 
+def test_a_digest_does_not_depend_on_the_process_s_state(monkeypatch):
+    # The standard library's code is not hashed: hashing it read its state (the lowering's
+    # importlib reaches sys.meta_path, where pytest adds its import hook), so every kernel's key
+    # differed between a test run and the processes it starts, and each compiled every kernel again.
+    def afresh(digest):
+        monkeypatch.setattr(compilation, "_digests", weakref.WeakKeyDictionary())  # nothing remembered
+        return digest()
+
+    lowering = afresh(compilation._compiler_digest.__wrapped__)
+    kernel = afresh(lambda: compilation.code_digest([kernels.observe]))
+    monkeypatch.setattr(sys, "path", ["/somewhere/else", *sys.path])
+    monkeypatch.setattr(sys, "meta_path", [_NoFinder(), *sys.meta_path])
+    assert afresh(compilation._compiler_digest.__wrapped__) == lowering
+    assert afresh(lambda: compilation.code_digest([kernels.observe])) == kernel
+
+
+class _NoFinder:
+    """An import hook that finds nothing (as another process's own hooks would be)."""
+
+    def find_spec(self, *arguments):
+        return None
+
+
 def _reading_dunders(module_doc: str, module_file: str):
     """A function whose code reads ``__doc__`` and ``__file__`` attributes, defined in a module
     with the given docstring and path."""

@@ -86,10 +86,18 @@ _hashing: list = []
 _cyclic: set = set()
 
 
+# Packages whose code is not hashed: numpy's and numba's versions (and with numba's, llvmlite's)
+# are in the digest instead, and the standard library's changes only with Python's version,
+# which the cache's file names hold.  Hashing them would also read their state: the lowering's
+# ``importlib`` reaches ``sys.path``, which differs between a test run and a plain process, and
+# every kernel was compiled again in each.
+_EXTERNAL = frozenset(sys.stdlib_module_names) | {"numpy", "numba", "llvmlite"}
+
+
 def _external(module: str) -> bool:
-    """Whether ``module`` belongs to numpy, numba or the standard maths (their versions are in
-    the digest instead of their code)."""
-    return module.split(".")[0] in ("numpy", "numba", "math", "cmath", "builtins")
+    """Whether ``module`` belongs to numpy, numba, llvmlite or the standard library (module
+    comment above: their code is not hashed)."""
+    return module.split(".")[0] in _EXTERNAL
 
 
 def _dunder(name: str) -> bool:
