@@ -40,11 +40,12 @@ callers call that symbol: nothing is linked into them.  A caller loaded from the
 declares the symbol; numba's ``reload_init`` hook compiles (or loads) the callee before the
 caller's machine code is linked, so the symbol is defined.  The callee's digest is in the
 caller's, as any callee's is, so an edit to it compiles both again.  The price is a call that
-LLVM cannot inline, a few nanoseconds: only kernels that run for a microsecond or more per call
-are separate (the QP solver, its two stages, the shield's row and QP loops, the env's step
-parts).  Measured on an empty cache, back to back: the point mass's first shielded step
-48.9 → 31.8 s, and in another pair 59.2 → 42.5 s, of which LLVM's part 30.0 → 15.1 s (the
-start-up guide has the table).
+LLVM cannot inline: a few nanoseconds plus the copying of its arguments, every array of the
+bundles it is given.  So only kernels that run for a microsecond or more per call are separate
+(the QP solver, its two stages, the env's step parts), and the shield's row and QP kernels take
+the whole batch, so that their call is paid once per step, not once per state.  Measured on an
+empty cache, back to back: the point mass's first shielded step 48.9 → 31.8 s, and in another
+pair 59.2 → 42.5 s, of which LLVM's part 30.0 → 15.1 s (the start-up guide has the table).
 """
 
 from __future__ import annotations
@@ -89,8 +90,8 @@ _cyclic: set = set()
 # Packages whose code is not hashed: numpy's and numba's versions (and with numba's, llvmlite's)
 # are in the digest instead, and the standard library's changes only with Python's version,
 # which the cache's file names hold.  Hashing them would also read their state: the lowering's
-# ``importlib`` reaches ``sys.path``, which differs between a test run and a plain process, and
-# every kernel was compiled again in each.
+# ``importlib`` reaches ``sys.meta_path``, where pytest adds its import hook, so a test run and the
+# processes it starts had different keys and each compiled every kernel again.
 _EXTERNAL = frozenset(sys.stdlib_module_names) | {"numpy", "numba", "llvmlite"}
 
 
@@ -101,6 +102,7 @@ def _external(module: str) -> bool:
 
 
 def _dunder(name: str) -> bool:
+    """Whether ``name`` is a dunder (``__doc__``, ``__file__``): in ``co_names`` an attribute."""
     return name.startswith("__") and name.endswith("__")
 
 
