@@ -14,6 +14,7 @@ and saying when it compiles.
 
 import json
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -355,6 +356,58 @@ def test_a_separate_kernel_is_called_not_compiled_into_its_callers_and_its_cache
     assert edited["value"] == 9.0 and edited["outer"] == [1, 0] and edited["inner_stats"] == [1, 0]
 
 
+CHAIN = SEPARATE + "\n\n@jit\ndef top(x):\n    return outer(x) * 2.0\n"
+
+CHAIN_RUN = """
+import json, sys
+import chain_kernels as module
+kernel = getattr(module, sys.argv[1])
+print(json.dumps({"value": kernel(2.0), "compiled": [
+    k.__name__ for k in (module.inner, module.outer, module.top) if sum(k.stats.cache_misses.values())
+]}))
+"""
+
+
+def test_a_caller_compiled_beside_a_cached_kernel_keeps_that_kernel_s_link_to_its_separate_callee(
+    tmp_path, monkeypatch
+):
+    # `outer` calls the separate `inner`.  A process that loads `outer` from the cache and
+    # compiles `top` (which calls `outer`) must cache `top` with the link to `inner`: numba
+    # restores a loaded kernel's links to its compile result only, so `top` was cached without
+    # it and the next process loading `top` crashed (`inner`'s symbol undefined).
+    modules = tmp_path / "modules"
+    modules.mkdir()
+    (modules / "chain_kernels.py").write_text(CHAIN)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(modules)}
+
+    def run(kernel: str) -> tuple[dict, str]:
+        result = subprocess.run(
+            [sys.executable, "-c", CHAIN_RUN, kernel],
+            env={k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "PYTHONPATH")} | env,
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+        )
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
+
+    assert run("outer")[0] == {"value": 7.0, "compiled": ["inner", "outer"]}
+    assert run("top")[0] == {"value": 14.0, "compiled": ["top"]}
+    assert run("top")[0] == {"value": 14.0, "compiled": []}
+    # An entry that lacks the link all the same (written by code that lost it): not loaded,
+    # since LLVM would abort the process linking it, but compiled again, with a warning.
+    (entry,) = (tmp_path / "cache").rglob("*_top.py*.nbc")
+    monkeypatch.syspath_prepend(str(modules))  # unpickling the entry imports its module,
+    payload = pickle.loads(entry.read_bytes())
+    del sys.modules["chain_kernels"]  # not kept for other tests
+    assert [link.qualname for link in payload[7]] == ["inner"]  # numba's reload_init
+    entry.write_bytes(numba.core.serialize.dumps((*payload[:7], (), *payload[8:])))
+    unlinked, stderr = run("top")
+    assert unlinked == {"value": 14.0, "compiled": ["top"]}
+    assert "CacheWarning" in stderr and "top" in stderr and "compiled again" in stderr
+    assert run("top")[0] == {"value": 14.0, "compiled": []}  # the entry written again, with its link
+
+
 def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy():
     # The QP solver, the shield's per-state kernels and the env's step parts are compiled once
     # (the solver once for every system) and called; a caller's machine code holds no copy.
@@ -609,6 +662,22 @@ def test_a_second_process_loads_every_generic_kernel_from_the_cache(tmp_path):
     assert all(hits >= 1 and misses == 0 for hits, misses in loaded.values()), loaded
     assert sorted(p.name for p in tmp_path.rglob("*.nbc")) == files  # nothing new written
     assert "geocbf_gym: compiling" in first.stderr and "geocbf_gym: compiling" not in second.stderr
+    assert _entries_missing_a_link(tmp_path) == []
+
+
+def _entries_missing_a_link(cache: Path) -> list[str]:
+    """The cache entries under ``cache`` whose machine code calls a separate kernel (by its
+    symbol) that the entry's links (numba's ``reload_init``) do not compile first: loading one
+    in a process that has not compiled that kernel would crash it (or, since the check at
+    loading, compile it again)."""
+    missing = []
+    for entry in sorted(cache.rglob("*.nbc")):
+        payload = pickle.loads(entry.read_bytes())
+        called = {symbol.decode() for symbol in compilation._SYMBOL.findall(payload[0][2][0])}
+        linked = {link.symbol for link in payload[7] if isinstance(link, compilation._SymbolLink)}
+        if called - linked:
+            missing.append(entry.name)
+    return missing
 
 
 def test_a_token_runs_its_systems_kernels_from_python_as_well():
@@ -684,5 +753,8 @@ def test_geocbf_compile_fills_the_cache_in_worker_processes(tmp_path):
     user = _python(USER, env, tmp_path)
     assert user.returncode == 0, user.stderr
     assert "geocbf_gym: compiling" not in user.stderr, user.stderr
+    # Workers loaded kernels that others compiled and compiled their callers: each caller's
+    # entry still compiles every separate kernel it calls before it is loaded.
+    assert _entries_missing_a_link(tmp_path / "cache") == []
     assert all(line.endswith("(in worker processes)") for line in ready), ready
     assert result.stdout.splitlines()[-1].startswith("kernel cache: ")

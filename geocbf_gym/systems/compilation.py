@@ -38,7 +38,12 @@ the shield's per-state kernel, then inside the shielded step, once per system, a
 machine code is published under a symbol named by its code digest and argument types, and its
 callers call that symbol: nothing is linked into them.  A caller loaded from the cache
 declares the symbol; numba's ``reload_init`` hook compiles (or loads) the callee before the
-caller's machine code is linked, so the symbol is defined.  The callee's digest is in the
+caller's machine code is linked, so the symbol is defined.  Those links pass to every kernel
+that calls the caller, including one compiled in a process that loaded the caller from the
+cache (numba keeps a loaded kernel's links on its compile result only, so such a kernel was
+cached without them, and a later process loading it crashed).  An entry whose machine code
+calls a separate kernel that loading it did not compile is refused and compiled again, with a
+warning: LLVM would abort the process linking it.  The callee's digest is in the
 caller's, as any callee's is, so an edit to it compiles both again.  The price is a call that
 LLVM cannot inline: a few nanoseconds plus the copying of its arguments, every array of the
 bundles it is given.  So only kernels that run for a microsecond or more per call are separate
@@ -55,6 +60,7 @@ import hashlib
 import importlib
 import logging
 import os
+import re
 import sys
 import types
 import warnings
@@ -65,7 +71,7 @@ import llvmlite.binding
 import numba
 import numpy as np
 from numba.core import cgutils
-from numba.core.caching import FunctionCache, IndexDataCacheFile, NullCache
+from numba.core.caching import CompileResultCacheImpl, FunctionCache, IndexDataCacheFile, NullCache
 from numba.core.imputils import impl_ret_new_ref
 from numba.core.registry import CPUDispatcher
 
@@ -210,10 +216,12 @@ def code_digest(functions) -> str:
 @functools.cache
 def _compiler_digest() -> bytes:
     """The digest of this module's changes to how numba compiles a call from one kernel to
-    another (:class:`_Kernel`, :func:`_symbol_call`): they shape every kernel's machine code, as
-    numba's own version does, so they are in every kernel's digest."""
+    another (:class:`_Kernel`, :func:`_symbol_call`) and loads a kernel that makes such calls
+    (:class:`_LinkedResultCache`): they shape every kernel's machine code and what its cache entry
+    holds, as numba's own version does, so they are in every kernel's digest."""
     digest = hashlib.sha256()
-    for function in (_symbol_call, _SymbolLink.__call__, _Kernel.get_call_template, _Kernel.add_overload):
+    changes = (_symbol, _symbol_call, _SymbolLink.__call__, _Kernel.get_call_template, _Kernel.add_overload)
+    for function in (*changes, _LinkedResultCache.rebuild):
         _hash_value(function, digest, ())
     return digest.digest()
 
@@ -265,8 +273,31 @@ class _CodeStampedFile(IndexDataCacheFile):
             return {}
 
 
+class _UnlinkedEntry(RuntimeError):
+    """A cache entry whose machine code calls a separate kernel that loading it did not compile."""
+
+
+class _LinkedResultCache(CompileResultCacheImpl):
+    """numba's loading of a compiled kernel from its cache entry, checked first: every separate
+    kernel its machine code calls (``geocbf_gym.<digest>`` symbols) must be defined once the
+    entry's ``reload_init`` has run, or LLVM aborts the process while linking it.  Such an entry
+    is refused (:class:`_UnlinkedEntry`) and the kernel compiled again."""
+
+    def rebuild(self, target_context, payload):
+        libdata, reload_init = payload[0], payload[7]
+        for compile_callee in reload_init or ():
+            compile_callee()  # numba runs them again below: each then finds its callee compiled
+        object_code = libdata[2][0]  # (name, "object", (object code, bitcode for linking))
+        for symbol in sorted(set(_SYMBOL.findall(object_code))):
+            if not llvmlite.binding.address_of_symbol(symbol.decode()):
+                raise _UnlinkedEntry(f"its machine code calls {symbol.decode()}, which loading it did not compile")
+        return super().rebuild(target_context, payload)
+
+
 class _KernelCache(FunctionCache):
     """numba's per-kernel disk cache with the changes of the module docstring."""
+
+    _impl_class = _LinkedResultCache
 
     def __init__(self, kernel) -> None:
         py_func = kernel.py_func
@@ -279,6 +310,13 @@ class _KernelCache(FunctionCache):
     def load_overload(self, sig, target_context):
         try:
             result = super().load_overload(sig, target_context)
+        except _UnlinkedEntry as error:  # written by code that lost a link (the class's docstring)
+            _warn_once(
+                f"unlinked {self._cache_file._index_path}",
+                f"the numba cache entry of {self._py_func.__qualname__} for {sig} is not used ({error}); "
+                "it is compiled again",
+            )
+            result = None
         except Exception as error:  # a damaged entry of any kind: unpickling, truncation, rebuild
             index = self._cache_file._index_path
             _warn_once(
@@ -331,6 +369,11 @@ def _cache_for(kernel):
         return NullCache()
 
 
+# A separate kernel's symbol: the prefix and 32 hex digits of its code and types.
+_SYMBOL_PREFIX = "geocbf_gym."
+_SYMBOL = re.compile(re.escape(_SYMBOL_PREFIX).encode() + rb"[0-9a-f]{32}")
+
+
 class _SymbolLink(NamedTuple):
     """What a kernel that calls a separate kernel (``jit(separate=True)``) needs before its
     machine code is loaded from the cache: that kernel compiled (or loaded) for ``signature``,
@@ -342,10 +385,27 @@ class _SymbolLink(NamedTuple):
     signature: tuple
 
     def __call__(self) -> None:
+        self.kernel().compile(self.signature)
+
+    def kernel(self):
+        """The separate kernel."""
         kernel = importlib.import_module(self.module)
         for name in self.qualname.split("."):
             kernel = getattr(kernel, name)
-        kernel.compile(self.signature)
+        return kernel
+
+    @property
+    def symbol(self) -> str:
+        """The symbol by which callers call the kernel compiled for ``signature``."""
+        return _symbol(self.kernel(), self.signature)
+
+
+def _symbol(kernel, args: tuple) -> str:
+    """The symbol of the separate ``kernel`` compiled for the argument types ``args``: named by
+    its code and the types, so that callers compiled in any process call the same code."""
+    function = kernel.py_func
+    key = f"{function.__module__}.{function.__qualname__}:{code_digest([kernel])}:{args}"
+    return _SYMBOL_PREFIX + hashlib.sha256(key.encode()).hexdigest()[:32]
 
 
 def _symbol_call(symbol: str, fndesc, link: _SymbolLink):
@@ -392,13 +452,18 @@ class _Kernel(CPUDispatcher):
     def add_overload(self, cres) -> None:
         """numba's, and for a separate kernel (``jit(separate=True)``) its machine code published
         under a symbol named by its code and types, which calls from other kernels reach."""
+        # The links to the separate kernels its machine code calls, which a caller compiled later
+        # inherits from its library: numba restores them to a loaded kernel's compile result
+        # only, so a caller compiled in a process that loaded this kernel from the cache was
+        # cached without them, and a later process loading that caller crashed (the callee's
+        # symbol undefined).
+        cres.library._reload_init.update(cres.reload_init or ())
         super().add_overload(cres)
         if not getattr(self, "separate", False):
             return
         args = tuple(cres.signature.args)
         function = self.py_func
-        key = f"{function.__module__}.{function.__qualname__}:{code_digest([self])}:{args}"
-        symbol = "geocbf_gym." + hashlib.sha256(key.encode()).hexdigest()[:32]
+        symbol = _symbol(self, args)
         address = cres.library.get_pointer_to_function(cres.fndesc.mangled_name)
         if not address:
             raise RuntimeError(f"the compiled {function.__qualname__} for {args} has no machine code to call")
