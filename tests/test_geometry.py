@@ -78,7 +78,9 @@ def test_batched_exp_log_match_single_calls():
 
 @given(arrays(np.float64, (3, 3), elements=st.floats(-3, 3, allow_nan=False)))
 def test_project_returns_the_closest_rotation(A):
-    if abs(np.linalg.det(A)) < 1e-3 or np.linalg.cond(A) > 1e6:
+    with np.errstate(all="ignore"):  # a matrix of subnormal entries overflows det's and cond's arithmetic
+        singular = abs(np.linalg.det(A)) < 1e-3 or np.linalg.cond(A) > 1e6
+    if singular:
         return  # the polar factor is ill-defined for (nearly) singular matrices
     R = so3.project(A)
     assert so3.orthogonality_error(R) < 1e-12 and abs(np.linalg.det(R) - 1) < 1e-12
