@@ -164,12 +164,14 @@ def test_a_borrowing_kernel_is_keyed_apart_and_cannot_allocate():
     for function in (_allocate, _calls_allocating):
         with pytest.raises(numba.core.errors.TypingError):
             compilation.jit(borrows=True)(function)(3)
-    # What the env's step kernels call in their loops borrows; the step kernels themselves read
-    # the packed arrays, which needs the counting.
-    for work in (kernels.rk4_step, kernels.substep_count, kernels.sample_curve, kernels.rewards, kernels.copy_into):
-        assert work.targetoptions["_nrt"] is False, work
-    for entry in (kernels.step, kernels.advance, kernels.observe):
-        assert "_nrt" not in entry.targetoptions, entry
+    # The env's step kernels and the shield's borrow, down to their loops: what they take from
+    # their packed arrays is borrowed too (``compilation.BundleType``).
+    from geocbf_gym.control import safety_filter
+
+    loops = (kernels.rk4_step, kernels.substep_count, kernels.sample_curve, kernels.rewards, kernels.copy_into)
+    entries = (kernels.step, kernels.advance, kernels.observe, safety_filter.shield_kernel, safety_filter.shielded_step)
+    for kernel in (*loops, *entries):
+        assert kernel.targetoptions["_nrt"] is False, kernel
 
 
 def test_systems_with_the_same_kernels_share_one_token_key_and_others_do_not():
@@ -698,24 +700,31 @@ class _Pair(NamedTuple):
     scale: float
 
 
-@compilation.jit
-def _scaled_copy(pair):
+def _scale_copy(pair):
     for j in range(pair.source.shape[0]):
         pair.target[j] = pair.scale * pair.source[j]
 
 
-def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies(monkeypatch):
+@pytest.mark.parametrize("borrows", [False, True], ids=["counting", "borrowing"])
+def test_a_packed_bundle_gives_kernels_the_arrays_themselves_not_copies(monkeypatch, borrows):
     # This test's NamedTuple lives under tests/: kept out of the shared cache, whose `_pack` index
     # a process that cannot import `tests` would otherwise find unreadable.
     monkeypatch.setattr(kernels._pack, "_cache", numba.core.caching.NullCache())
+    scaled_copy = compilation.jit(borrows=borrows)(_scale_copy)
+    scaled_copy._cache = numba.core.caching.NullCache()
     source, target = np.arange(4.0), np.zeros(4)
+    references = sys.getrefcount(source), sys.getrefcount(target)
     bundle = kernels.pack(_Pair(kernels.read_only(source), target, 2.0))
     assert isinstance(bundle, kernels.Bundle)
-    _scaled_copy(bundle)
+    scaled_copy(bundle)
     np.testing.assert_array_equal(target, 2.0 * source)
     source[:] = -1.0  # the bundle holds references: later writes are seen by the kernel
-    _scaled_copy(bundle)
+    for _ in range(100):
+        scaled_copy(bundle)
     np.testing.assert_array_equal(target, [-2.0] * 4)
+    assert bundle._meminfo.refcount == 1  # no call kept a reference to the bundle
+    del bundle  # its arrays are released with it (a reference leaked per call would keep them)
+    assert (sys.getrefcount(source), sys.getrefcount(target)) == references
     with pytest.raises(TypeError, match="NamedTuple"):
         kernels.pack((source, target))
 

@@ -251,7 +251,7 @@ def _solve_state(settings, inputs, outputs, work, i):
     outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
 
 
-@jit
+@jit(borrows=True)
 def shield_kernel(system, arrays):
     """For every state i: the QP data (:func:`_rows`; the CLF row and u_ff when needed:
     ``use_clf``, or no proposal: ``proposed[i]`` False proposes u_ff), then the QP
@@ -262,9 +262,8 @@ def shield_kernel(system, arrays):
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
     :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0).
 
-    The bundles are taken from the pack once, here: a kernel reading a packed bundle counts a
-    reference to every array it takes from it, which per state cost more than the QP, so the
-    batch kernels :func:`_rows` and :func:`_solve` are given the bundles and borrow them."""
+    The bundles are taken from the pack once, here, and given to the batch kernels :func:`_rows`
+    and :func:`_solve`: every kernel of the shield borrows its arrays (no reference counted)."""
     settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
     u_proposed, proposed, feedforward, u_p = inputs.u_proposed, inputs.proposed, outputs.feedforward, outputs.u_p
     _rows(system, settings, inputs, outputs, scratch, True)
@@ -273,7 +272,7 @@ def shield_kernel(system, arrays):
     return _solve(settings, inputs, outputs, work)
 
 
-@jit
+@jit(borrows=True)
 def shielded_step(system, arrays, env, period, minimum, observe, solve):
     """The shielded step of N envs in one call: the QP of every env at its state (``arrays``,
     :class:`ShieldArrays`, whose state, region, reference, time and bound inputs are the env's

@@ -68,14 +68,17 @@ import weakref
 from typing import NamedTuple
 
 import llvmlite.binding
+import llvmlite.ir
 import numba
+import numba.experimental.structref
 import numpy as np
 from numba.core import cgutils
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, IndexDataCacheFile, NullCache
-from numba.core.imputils import impl_ret_new_ref
+from numba.core.imputils import impl_ret_borrowed, impl_ret_new_ref
 from numba.core.registry import CPUDispatcher
+from numba.core.runtime.nrtdynmod import _meminfo_struct_type
 
-__all__ = ["CacheWarning", "cache_directory", "code_digest", "jit"]
+__all__ = ["Bundle", "BundleType", "CacheWarning", "cache_directory", "code_digest", "jit"]
 
 _log = logging.getLogger("geocbf_gym.compile")
 
@@ -216,12 +219,14 @@ def code_digest(functions) -> str:
 @functools.cache
 def _compiler_digest() -> bytes:
     """The digest of this module's changes to how numba compiles a call from one kernel to
-    another (:class:`_Kernel`, :func:`_symbol_call`) and loads a kernel that makes such calls
-    (:class:`_LinkedResultCache`): they shape every kernel's machine code and what its cache entry
-    holds, as numba's own version does, so they are in every kernel's digest."""
+    another (:class:`_Kernel`, :func:`_symbol_call`), passes and reads a bundle (:class:`BundleType`)
+    and loads a kernel that makes such calls (:class:`_LinkedResultCache`): they shape every
+    kernel's machine code and what its cache entry holds, as numba's own version does, so they
+    are in every kernel's digest."""
     digest = hashlib.sha256()
     changes = (_symbol, _symbol_call, _SymbolLink.__call__, _Kernel.get_call_template, _Kernel.add_overload)
-    for function in (*changes, _LinkedResultCache.rebuild):
+    bundles = (_box_bundle, _unbox_bundle, _bundle_fields, _bundle_getattr, _bundle_setattr)
+    for function in (*changes, *bundles, _LinkedResultCache.rebuild):
         _hash_value(function, digest, ())
     return digest.digest()
 
@@ -473,6 +478,104 @@ class _Kernel(CPUDispatcher):
         self.targetctx.insert_func_defn([(call, cres.entry_point, call.signature)])
 
 
+# ----------------------------------------------------------------------------- bundles
+class BundleType(numba.types.StructRef):
+    """numba's type of a :class:`Bundle`: the names and types of its fields (those of the
+    NamedTuple it was packed from).  A numba ``StructRef`` whose fields a kernel reads without
+    numba's reference counting (:func:`_bundle_getattr`)."""
+
+    def preprocess_fields(self, fields):
+        """The fields' types as numba holds them (literal types, e.g. of a constant, widened)."""
+        return tuple((name, numba.types.unliteral(typ)) for name, typ in fields)
+
+
+class Bundle(numba.experimental.structref.StructRefProxy):
+    """A NamedTuple of arrays and numbers packed by ``kernels.pack`` into one numba struct (a
+    ``StructRef`` holding references to the arrays, not copies).  Python keeps the NamedTuple
+    to read; kernels take the bundle and read its fields by the same names (``env.X``)."""
+
+    __slots__ = ()
+
+
+numba.extending.register_model(BundleType)(numba.core.datamodel.models.StructRefModel)
+
+
+@numba.extending.box(BundleType)
+def _box_bundle(typ, value, c):
+    """A bundle returned to Python (by ``kernels.pack``): a :class:`Bundle` holding its memory block."""
+    meminfo = cgutils.create_struct_proxy(typ)(c.context, c.builder, value=value).meminfo
+    boxed_meminfo = c.box(numba.types.MemInfoPointer(numba.types.voidptr), meminfo)
+    constructor = c.pyapi.unserialize(c.pyapi.serialize_object(Bundle._numba_box_))
+    boxed_type = c.pyapi.unserialize(c.pyapi.serialize_object(typ))
+    bundle = c.pyapi.call_function_objargs(constructor, [boxed_type, boxed_meminfo])
+    for reference in (constructor, boxed_type, boxed_meminfo):
+        c.pyapi.decref(reference)
+    return bundle
+
+
+@numba.extending.unbox(BundleType)
+def _unbox_bundle(typ, obj, c):
+    """A :class:`Bundle` passed from Python: its memory block, whose reference count numba raises
+    (and lowers after the call).  A borrowing kernel's call does not lower it, so the reference
+    is given back at once: the Python object keeps the block alive while the kernel runs
+    (numba's structref leaked one reference per such call, and with it the bundle's arrays)."""
+    info = c.pyapi.object_getattr_string(obj, "_meminfo")
+    meminfo = c.unbox(numba.types.MemInfoPointer(numba.types.voidptr), info)
+    c.pyapi.decref(info)
+    if not c.context.enable_nrt:
+        signature = llvmlite.ir.FunctionType(llvmlite.ir.VoidType(), [cgutils.voidptr_t])
+        release = cgutils.get_or_insert_function(c.builder.module, signature, "NRT_MemInfo_release")
+        with c.builder.if_then(c.builder.not_(meminfo.is_error)):
+            c.builder.call(release, [meminfo.value])
+    bundle = cgutils.create_struct_proxy(typ)(c.context, c.builder)
+    bundle.meminfo = meminfo.value
+    return numba.extending.NativeValue(bundle._getvalue(), is_error=meminfo.is_error)
+
+
+@numba.extending.infer_getattr
+class _BundleAttribute(numba.core.typing.templates.AttributeTemplate):
+    key = BundleType
+
+    def generic_resolve(self, typ, attr):
+        return typ.field_dict.get(attr)
+
+
+def _bundle_fields(context, builder, typ, value):
+    """The fields of the bundle ``value`` (numba's payload struct), reached from its memory
+    block's header (NRT_MemInfo, whose fourth member is the data pointer) directly: numba's
+    structref asks its runtime for the pointer, which a borrowing kernel does not have."""
+    meminfo = cgutils.create_struct_proxy(typ)(context, builder, value=value).meminfo
+    header = builder.bitcast(meminfo, _meminfo_struct_type.as_pointer())
+    payload = typ.get_data_type()
+    data = builder.load(cgutils.gep(builder, header, 0, 3))
+    data = builder.bitcast(data, context.get_value_type(payload).as_pointer())
+    return cgutils.create_struct_proxy(payload)(context, builder, ref=data)
+
+
+@numba.core.imputils.lower_getattr_generic(BundleType)
+def _bundle_getattr(context, builder, typ, value, attr):
+    """A field of a bundle, borrowed: the bundle holds a reference to it for as long as the
+    kernel runs.  In a borrowing kernel (``jit(borrows=True)``) no reference is counted; with
+    numba's structref one was counted for every array of every field read, an atomic increment
+    and decrement each (0.5 µs of a shielded step's call, for its forty arrays)."""
+    field = getattr(_bundle_fields(context, builder, typ, value), attr)
+    return impl_ret_borrowed(context, builder, typ.field_dict[attr], field)
+
+
+@numba.core.imputils.lower_setattr_generic(BundleType)
+def _bundle_setattr(context, builder, sig, args, attr):
+    """A field of a bundle set (by ``kernels.pack`` only, as it builds one): the new value's
+    reference counted, the old one's released, as numba's structref does."""
+    bundle_type, value_type = sig.args
+    bundle, value = args
+    fields = _bundle_fields(context, builder, bundle_type, bundle)
+    field_type = bundle_type.field_dict[attr]
+    value = context.cast(builder, value, value_type, field_type)
+    context.nrt.incref(builder, field_type, value)
+    context.nrt.decref(builder, field_type, getattr(fields, attr))
+    setattr(fields, attr, value)
+
+
 def jit(
     function=None, *, always_inline: bool = False, borrows: bool = False, separate: bool = False, reads: tuple = ()
 ):
@@ -480,14 +583,15 @@ def jit(
     IEEE semantics and the library's disk cache.  The plain function with ``NUMBA_DISABLE_JIT=1``.
     ``@jit``, ``@jit(always_inline=True)``, ``@jit(borrows=True)``.
 
-    ``borrows``: the kernel only reads and writes arrays it is given (it allocates none, calls
-    no kernel that returns a new array, and reads no packed bundle), so it is compiled without
-    numba's reference counting.  numba otherwise counts a reference to every array passed from
-    one kernel to another, an atomic increment and decrement around each call: profiled, 58 % of
-    a vector env's step kernel, and the single reason a compiled RK4 substep of the point mass
-    took 180 ns where its arithmetic takes 20.  Everything the env's step kernels call in their
-    loops borrows (``systems/kernels.py``), and so do the QP solver (its work arrays made once by
-    its caller, ``qp.exact.QPWork``) and the shield's per-state loop; kernels that allocate do not.
+    ``borrows``: the kernel only reads and writes arrays it is given (it allocates none and
+    calls no kernel that returns a new array; the fields of a bundle it is given are borrowed
+    too), so it is compiled without numba's reference counting.  numba otherwise counts a
+    reference to every array passed from one kernel to another, an atomic increment and
+    decrement around each call: profiled, 58 % of a vector env's step kernel, and the single
+    reason a compiled RK4 substep of the point mass took 180 ns where its arithmetic takes 20.
+    The env's step kernels and everything they call borrow (``systems/kernels.py``), and so do
+    the shield's kernels and the QP solver (its work arrays made once by its caller,
+    ``qp.exact.QPWork``); kernels that allocate do not.
     numba refuses to compile a borrowing kernel that allocates, or that calls a kernel that
     allocates (the callee is compiled without reference counting too), so none can leak.
 

@@ -52,13 +52,12 @@ position and the attitude of a rigid body, whose centres are a point and a rotat
 system's token and argument types and returns its native entry point, which costs a fraction
 of that.
 
-**What the env's step kernels call borrows its arrays** (``compilation.jit(borrows=True)``:
-compiled without numba's reference counting, which put an atomic increment and decrement
-around every array passed from kernel to kernel, 58 % of a vector step).  :func:`advance`,
-:func:`observe` and :func:`step` themselves read the env's packed arrays (:func:`pack`, which
-needs the counting) once, at the top; every kernel their loops call borrows.  (Wrapping
-borrowing copies of their loops in thin counting entry points ran as fast but cost 9 s more
-of cold compile: numba optimises every kernel with its whole call tree linked in.)
+**The env's step kernels borrow their arrays** (``compilation.jit(borrows=True)``: compiled
+without numba's reference counting, which put an atomic increment and decrement around every
+array passed from kernel to kernel, 58 % of a vector step).  :func:`advance`, :func:`observe`
+and :func:`step` read the env's packed arrays (:func:`pack`) once, at the top, borrowed too
+(``compilation.BundleType``: numba's own struct counted a reference to each array read from
+it, at every call); every kernel their loops call borrows.
 """
 
 from __future__ import annotations
@@ -71,7 +70,7 @@ import numba
 import numba.experimental.structref
 import numpy as np
 
-from geocbf_gym.systems.compilation import code_digest, jit
+from geocbf_gym.systems.compilation import Bundle, BundleType, code_digest, jit
 
 __all__ = [
     "CURVE_ROW",
@@ -584,7 +583,7 @@ class EnvArrays(NamedTuple):
     scratch: Scratch  #: the kernels' work arrays
 
 
-@jit(separate=True)
+@jit(borrows=True, separate=True)
 def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i], g_min[i] the least g of each region over the
@@ -652,7 +651,7 @@ def _write_point(row, at, value, rate, sizes, nc, nv):
     return at + nc + nv
 
 
-@jit(separate=True)
+@jit(borrows=True, separate=True)
 def observe(system, env):
     """The observation of every env (``envs/base.py``) at its time ``env.times[i]``
     (:class:`EnvArrays`), its g (+inf in unused slots) and its tracking errors
@@ -715,7 +714,7 @@ def rewards(tracking, A, weights, period, out):
         out[i] = -(weights[0] * tracking[i, 0] + weights[1] * tracking[i, 1] + weights[2] * a_sq) * period
 
 
-@jit(separate=True)
+@jit(borrows=True, separate=True)
 def step(system, env, period, minimum):
     """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
     :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
@@ -736,27 +735,6 @@ def read_only(array: np.ndarray) -> np.ndarray:
     view = array.view()
     view.setflags(write=False)
     return view
-
-
-@numba.experimental.structref.register
-class BundleType(numba.types.StructRef):
-    """numba's type of a :class:`Bundle`: the names and types of its fields (those of the
-    NamedTuple it was packed from)."""
-
-    def preprocess_fields(self, fields):
-        """The fields' types as numba holds them (literal types, e.g. of a constant, widened)."""
-        return tuple((name, numba.types.unliteral(typ)) for name, typ in fields)
-
-
-class Bundle(numba.experimental.structref.StructRefProxy):
-    """A NamedTuple of arrays and numbers packed by :func:`pack` into one numba struct (a
-    ``StructRef`` holding references to the arrays, not copies).  Python keeps the NamedTuple
-    to read; kernels take the bundle and read its fields by the same names (``env.X``)."""
-
-    __slots__ = ()
-
-
-numba.experimental.structref.define_boxing(BundleType, Bundle)
 
 
 def _struct_of(values):
