@@ -130,15 +130,18 @@ class ShieldArrays(NamedTuple):
 
 
 @jit(borrows=True, separate=True)
-def _rows(system, settings, inputs, outputs, scratch, feedforward_proposals):
-    """The QP data of every state (:func:`_state_rows`), with the reference's CLF row and u_ff
-    where they are needed: every state with ``use_clf``, and with ``feedforward_proposals`` the
-    states without a proposal (``proposed[i]`` False), which propose u_ff.
+def _rows(system, arrays, feedforward_proposals):
+    """The QP data of every state of ``arrays`` (the packed :class:`ShieldArrays`;
+    :func:`_state_rows`), with the reference's CLF row and u_ff where they are needed: every
+    state with ``use_clf``, and with ``feedforward_proposals`` the states without a proposal
+    (``proposed[i]`` False), which propose u_ff.
 
-    The loop over the states is here, not in the caller, because a call of a separate kernel
-    passes every array of the bundles it is given (about forty, each numba's struct of a pointer,
-    shape and strides): called once per state, that was 0.55 µs of a state's 0.85 µs of rows
-    and QP when no row was active (the point mass, N = 1024)."""
+    The loop over the states is here, and the bundles are taken from the pack here, because a
+    call of a separate kernel copies every array of the bundles it is given (about forty, each
+    numba's struct of a pointer, shape and strides): called once per state, that was 0.55 µs of
+    a state's 0.85 µs of rows and QP when no row was active (the point mass, N = 1024); given
+    the bundles once per call, 0.15 µs of a shield call's overhead."""
+    settings, inputs, outputs, scratch = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch
     use_clf, proposed = settings.use_clf, inputs.proposed
     for i in range(outputs.u.shape[0]):
         need_reference = use_clf or (feedforward_proposals and not proposed[i])
@@ -208,10 +211,12 @@ def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
 
 
 @jit(borrows=True, separate=True)
-def _solve(settings, inputs, outputs, work):
-    """The QP of every state (:func:`_solve_state`), one after another on the one workspace
-    ``work``; whether every QP had an answer (no status < 0).  The loop is here for the reason
-    given at :func:`_rows`."""
+def _solve(arrays):
+    """The QP of every state of ``arrays`` (the packed :class:`ShieldArrays`;
+    :func:`_solve_state`), one after another on its one workspace; whether every QP had an
+    answer (no status < 0).  The loop is here, and the bundles taken from the pack here, for
+    the reason given at :func:`_rows`."""
+    settings, inputs, outputs, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.qp
     answered = True
     for i in range(outputs.u.shape[0]):
         _solve_state(settings, inputs, outputs, work, i)
@@ -262,14 +267,13 @@ def shield_kernel(system, arrays):
     its distance |u − u_p| from the proposal (``correction``).  ``arrays``: the
     :class:`ShieldArrays`, packed.  Returns whether every QP had an answer (no status < 0).
 
-    The bundles are taken from the pack once, here, and given to the batch kernels :func:`_rows`
-    and :func:`_solve`: every kernel of the shield borrows its arrays (no reference counted)."""
-    settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
+    Every kernel of the shield borrows its arrays (no reference counted), and is given the pack."""
+    inputs, outputs = arrays.inputs, arrays.outputs
     u_proposed, proposed, feedforward, u_p = inputs.u_proposed, inputs.proposed, outputs.feedforward, outputs.u_p
-    _rows(system, settings, inputs, outputs, scratch, True)
+    _rows(system, arrays, True)
     for i in range(u_p.shape[0]):
         kernels.copy_into(u_proposed[i] if proposed[i] else feedforward[i], u_p[i])
-    return _solve(settings, inputs, outputs, work)
+    return _solve(arrays)
 
 
 @jit(borrows=True)
@@ -279,18 +283,17 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
     own arrays) for the proposal ``env.A[i] · limit[i]`` (with ``solve``; without, the answers
     already in ``arrays``), the answer held as the env's input U[i] (its action A[i] = U[i] / ū
     for the reward), then ``kernels.step`` of the envs (with ``observe``) or ``kernels.advance``.
-    The bundles are taken from the pack once, as in :func:`shield_kernel`.
+    Its kernels are given the packs, as in :func:`shield_kernel`.
 
     Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
-    settings, inputs, outputs, scratch, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch, arrays.qp
-    limit, u, u_p, U, A = inputs.limit, outputs.u, outputs.u_p, env.U, env.A
+    limit, u, u_p, U, A = arrays.inputs.limit, arrays.outputs.u, arrays.outputs.u_p, env.U, env.A
     n, m = u.shape
     if solve:
-        _rows(system, settings, inputs, outputs, scratch, False)
+        _rows(system, arrays, False)
         for i in range(n):
             for j in range(m):
                 u_p[i, j] = A[i, j] * limit[i, j]
-        if not _solve(settings, inputs, outputs, work):
+        if not _solve(arrays):
             return False
     for i in range(n):
         for j in range(m):
