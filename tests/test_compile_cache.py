@@ -562,8 +562,8 @@ print(json.dumps({"floats": floats.tolist(), "flags": flags.tolist(),
 
 
 def test_an_index_naming_another_signatures_code_is_compiled_again_not_run(tmp_path):
-    # What two processes saving different signatures of one kernel at once can leave: the index
-    # maps the float version to the data file of the bool version.  Running that would be wrong.
+    # An index that maps the float version to the data file of the bool version (edited, or left
+    # by numba's numbered data files, which two processes could reuse).  Running that would be wrong.
     import pickle
 
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
@@ -584,6 +584,33 @@ def test_an_index_naming_another_signatures_code_is_compiled_again_not_run(tmp_p
     report = json.loads(second.stdout.strip().splitlines()[-1])
     assert report["floats"] == [1.0, 2.0, 3.0] and report["flags"] == [True, False, True]
     assert report["hits"] == 0  # both compiled again
+
+
+def test_an_entry_s_data_file_is_written_before_the_index_names_it_and_other_code_s_files_go(tmp_path, monkeypatch):
+    # numba writes the index first and numbers the data files: between its two writes a reader
+    # could load the file of that number, which another version of the code sharing the folder
+    # may have written for the same signature.  Here the data file comes first, named by the
+    # code's stamp and the entry's key, and data files of other stamps are removed.
+    cache_file = compilation._CodeStampedFile(str(tmp_path), "copy_into.py311", kernels.copy_into)
+    stale = [tmp_path / "copy_into.py311.1.nbc", tmp_path / "copy_into.py311.0123456789abcdef0123-00.nbc"]
+    another_kernel = tmp_path / "copy_into_rows.py311.1.nbc"
+    for path in (*stale, another_kernel):
+        path.write_bytes(b"old")
+    save_index = cache_file._save_index
+
+    def checked_save_index(overloads):
+        assert all((tmp_path / name).exists() for name in overloads.values())  # written already
+        save_index(overloads)
+
+    monkeypatch.setattr(cache_file, "_save_index", checked_save_index)
+    cache_file.save(("float64",), b"machine code")
+    cache_file.save(("bool",), b"other machine code")
+    assert cache_file.load(("float64",)) == b"machine code"
+    assert cache_file.load(("bool",)) == b"other machine code"
+    assert not any(path.exists() for path in stale) and another_kernel.exists()
+    names = sorted(path.name for path in tmp_path.glob("copy_into.py311.*.nbc"))
+    stamp = cache_file._source_stamp
+    assert len(names) == 2 and all(name.startswith(f"copy_into.py311.{stamp}-") for name in names)
 
 
 class _Elsewhere:

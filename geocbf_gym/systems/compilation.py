@@ -22,13 +22,16 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   removed and compiled again, with a warning naming the file; an index that names a type this
   process cannot import (written by another version of the library) is stale, not damaged, and
   is replaced without a word.  An entry whose code was compiled
-  for other argument types than asked (processes writing one kernel's entries at once can
-  leave such an index) is compiled again, not run.
+  for other argument types than its index says (an index edited or damaged: the data files'
+  names hold their key) is compiled again, not run.
 * **It says when it compiles.**  The first compile of a system's kernels, and of the
   system-independent ones, writes one line (to the ``geocbf_gym`` logger where logging is
   configured, else to standard error): what is compiled, that it happens once, and where the
   cache lives.  ``geocbf compile`` fills the cache ahead of time.
-* **Its file names do not hold a line number** (numba's do), so a moved kernel keeps its entry.
+* **Its file names do not hold a line number** (numba's do), so a moved kernel keeps its entry,
+  and a data file's name holds the code's stamp: it is written before the index names it, so
+  no process can load another version's machine code from it (numba numbers the data files
+  and writes the index first).
 
 **Large kernels are compiled once, and called** (``jit(separate=True)``).  numba compiles a
 call from one kernel to another by linking the callee's whole module into the caller's, where
@@ -266,6 +269,29 @@ class _CodeStampedFile(IndexDataCacheFile):
     def _source_stamp(self, value) -> None:
         pass  # numba's stamp (the file's time) is replaced by the code's digest
 
+    def save(self, key, data) -> None:
+        """The save (numba's) of an entry, in the other order: the data file first, named by the code's
+        stamp and the entry's key, then the index that names it.  numba writes the index first
+        and numbers the data files, so between its two writes a reader could load the file of
+        that number, which another version of the code (sharing the cache folder) may have
+        written for the same signature: machine code of other code.  Data files of other stamps
+        that the index does not name (another version's, whose index is replaced too) are removed."""
+        stamp = self._source_stamp
+        base = self._index_name.removesuffix(".nbi")
+        data_name = f"{base}.{stamp}-{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}.nbc"
+        self._save_data(data_name, data)
+        overloads = self._load_index()
+        overloads[key] = data_name
+        self._save_index(overloads)
+        named = set(overloads.values())
+        for name in os.listdir(self._cache_path):
+            current = name.startswith(f"{base}.{stamp}-") or name in named
+            if name.startswith(f"{base}.") and name.endswith(".nbc") and not current:
+                try:
+                    os.remove(os.path.join(self._cache_path, name))
+                except OSError:  # removed by another process meanwhile
+                    pass
+
     def _load_index(self) -> dict:
         """The index (numba's) of this kernel's entries, or none when the index names a type this
         process cannot import: other code wrote it (another version of the library, whose
@@ -335,8 +361,8 @@ class _KernelCache(FunctionCache):
                 pass
             result = None
         if result is not None and tuple(result.signature.args) != tuple(sig):
-            # Two processes saving other signatures of one kernel at once can leave the index
-            # naming a data file the other wrote: never run code compiled for other types.
+            # An index naming another entry's data file (edited, or written by numba's own
+            # numbering, which reused files): never run code compiled for other types.
             result = None
         if result is None:
             self._announce(sig)
