@@ -140,7 +140,7 @@ def _rows(system, arrays, feedforward_proposals):
     call of a separate kernel copies every array of the bundles it is given (about forty, each
     numba's struct of a pointer, shape and strides): called once per state, that was 0.55 µs of
     a state's 0.85 µs of rows and QP when no row was active (the point mass, N = 1024); given
-    the bundles once per call, 0.15 µs of a shield call's overhead."""
+    the bundles once per call, with :func:`_solve`, 0.25 µs of a shield call's 0.6 µs overhead."""
     settings, inputs, outputs, scratch = arrays.settings, arrays.inputs, arrays.outputs, arrays.scratch
     use_clf, proposed = settings.use_clf, inputs.proposed
     for i in range(outputs.u.shape[0]):
