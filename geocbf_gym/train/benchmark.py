@@ -756,9 +756,9 @@ def _targets(numbers: dict[str, float]) -> list[str]:
         ),
         row(
             "shielded / unshielded step, vector env N = 1024 (worst)",
-            "≤ 1.25",
+            "≤ 1.15",
             numbers["vector_shield_ratio"],
-            numbers["vector_shield_ratio"] <= 1.25,
+            numbers["vector_shield_ratio"] <= 1.15,
             "{:.2f}",
         ),
         row(
@@ -769,7 +769,7 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             "{:.3f}",
         ),
         row(
-            "shielded / unshielded PPO throughput", "≥ 0.9", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.9, "{:.2f}"
+            "shielded / unshielded PPO throughput", "≥ 0.95", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.95, "{:.2f}"
         ),
         row(
             "a Python call of the shield kernel above its own work (worst env)",
