@@ -44,6 +44,20 @@ def test_quick_benchmark_writes_every_section_with_the_targets(tmp_path, capsys)
 
 def test_sizes_quick_is_smaller_everywhere():
     full, quick = benchmark.Sizes(), benchmark.Sizes.quick()
-    for field in ("record_steps", "env_steps", "vector_envs", "vector_steps", "ppo_steps", "drift_steps"):
+    fields = ("record_steps", "env_steps", "vector_envs", "vector_steps", "shield_rounds", "ppo_steps", "drift_steps")
+    for field in fields:
         assert getattr(quick, field) < getattr(full, field)
     assert full.batch_sizes == (1, 64, 1024, 8192)
+
+
+def test_an_interleaved_ratio_is_immune_to_the_machine_slowing_down_between_runs():
+    # The machine slows by 10 % per run (the k-th run of either kind takes 1.1^k times its
+    # work); the shielded run's work is 1.3x the plain one's.  Measured one kind after the
+    # other, the ratio would read 1.3 * 1.1^9 = 3.1; interleaved, each round's runs are one
+    # run apart, so the ratio is 1.3 * 1.1, and the medians are of the same rounds.
+    runs = iter(range(100))
+    plain = lambda: 1e-5 * 1.1 ** next(runs)  # noqa: E731
+    shielded = lambda: 1.3e-5 * 1.1 ** next(runs)  # noqa: E731
+    plain_time, shielded_time, ratio = benchmark.interleaved_ratio(plain, shielded, 9)
+    assert ratio == pytest.approx(1.3 * 1.1, rel=1e-12)
+    assert plain_time == pytest.approx(1e-5 * 1.1**8) and shielded_time == pytest.approx(1.3e-5 * 1.1**9)

@@ -15,8 +15,9 @@ machines are noisy; absolute times move with the load).  Sections:
    ``qp.solve_batch`` (the same kernel per instance); time per QP and agreement with ``qp.solve``.
 3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
    both, seeded random actions).
-4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024), and
-   what a Python call of the shield kernel costs above the kernel's own work.
+4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024), in
+   interleaved rounds (the ratio is the median of the rounds' ratios), and what a Python call
+   of the shield kernel costs above the kernel's own work.
 5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
 6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
    the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
@@ -41,6 +42,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -69,6 +71,7 @@ class Sizes:
     env_steps: int = 20_000  # steps per single-env timing
     vector_envs: int = 1024
     vector_steps: int = 60
+    shield_rounds: int = 10  # interleaved rounds of each shielded / unshielded pair (section 4)
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 8192)
     ppo_steps: int = 32_768
     drift_steps: int = 1_000_000
@@ -77,7 +80,7 @@ class Sizes:
     @classmethod
     def quick(cls) -> Sizes:
         """Small sizes for a smoke run (not the budget's numbers), and no cold start."""
-        return cls(20, 300, 64, 5, (1, 64), 1024, 2_000, cold_start=False)
+        return cls(20, 300, 64, 5, 3, (1, 64), 1024, 2_000, cold_start=False)
 
 
 def machine() -> str:
@@ -290,30 +293,40 @@ def batch_section(problems: list[qp.QPProblem], sizes: tuple[int, ...]) -> tuple
 
 
 # ----------------------------------------------------------------------------- 3–5: env steps
-def time_env(env_id: str, steps: int, shielded: bool = False, **kwargs) -> float:
-    """Median over 3 repeats of the mean seconds per step (seeded random actions; resets at
-    episode ends are included)."""
+def env_runner(env_id: str, steps: int, shielded: bool = False, **kwargs) -> Callable[[], float]:
+    """A function that resets a fresh env (``gym.make(env_id, **kwargs)``, with ``CBFShield`` if
+    ``shielded``) with seed 0 and runs ``steps`` seeded random actions through it; it returns the
+    mean seconds per step (resets at episode ends included, the first one not)."""
     env = gym.make(env_id, **kwargs)
     if shielded:
         env = CBFShield(env)
     env.action_space.seed(0)
     actions = [env.action_space.sample() for _ in range(steps)]
-    results = []
-    for _ in range(3):
+
+    def run() -> float:
         env.reset(seed=0)
         start = time.perf_counter()
         for a in actions:
             _, _, terminated, truncated, _ = env.step(a)
             if terminated or truncated:
                 env.reset()
-        results.append((time.perf_counter() - start) / steps)
-    return float(np.median(results))
+        return (time.perf_counter() - start) / steps
+
+    return run
 
 
-def time_vector_env(
+def time_env(env_id: str, steps: int, shielded: bool = False, **kwargs) -> float:
+    """Median over 3 repeats of :func:`env_runner`'s seconds per step."""
+    run = env_runner(env_id, steps, shielded, **kwargs)
+    return float(np.median([run() for _ in range(3)]))
+
+
+def vector_runner(
     env_id: str, n: int, steps: int, shielded: bool = False, zero_actions: bool = False, **kwargs
-) -> float:
-    """Seconds per sub-env step of the native vector env (seeded random actions, or zeros)."""
+) -> Callable[[], float]:
+    """A function that runs ``steps`` steps of a native vector env of ``n`` sub-envs (with
+    ``VectorCBFShield`` if ``shielded``; seeded random actions, or zeros, cycled through 10) and
+    returns the seconds per sub-env step (the env is reset once, and stepped twice, before)."""
     envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
     if shielded:
         envs = VectorCBFShield(envs)
@@ -324,13 +337,30 @@ def time_vector_env(
     actions = [scale * rng.uniform(-1, 1, size=shape).astype(np.float32) for _ in range(min(steps, 10))]
     for a in actions[:2]:
         envs.step(a)
-    results = []
-    for _ in range(3):
+
+    def run() -> float:
         start = time.perf_counter()
         for i in range(steps):
             envs.step(actions[i % len(actions)])
-        results.append((time.perf_counter() - start) / (steps * n))
-    return float(np.median(results))
+        return (time.perf_counter() - start) / (steps * n)
+
+    return run
+
+
+def time_vector_env(
+    env_id: str, n: int, steps: int, shielded: bool = False, zero_actions: bool = False, **kwargs
+) -> float:
+    """Median over 3 repeats of :func:`vector_runner`'s seconds per sub-env step."""
+    run = vector_runner(env_id, n, steps, shielded, zero_actions, **kwargs)
+    return float(np.median([run() for _ in range(3)]))
+
+
+def interleaved_ratio(plain: Callable[[], float], shielded: Callable[[], float], rounds: int) -> tuple[float, ...]:
+    """The medians of ``plain()`` and ``shielded()`` over ``rounds`` rounds that run one and then
+    the other, and the median of their per-round ratio: each ratio compares two runs a few
+    milliseconds apart, so the machine's drift (tens of percent within minutes here) cancels."""
+    times = np.array([(plain(), shielded()) for _ in range(rounds)])
+    return float(np.median(times[:, 0])), float(np.median(times[:, 1])), float(np.median(times[:, 1] / times[:, 0]))
 
 
 def time_shield_call(env_id: str, repeats: int) -> tuple[float, float]:
@@ -462,7 +492,10 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
                 f"| {t0 * 1e6:.2f} | {t0 / pendulum:.3f} |"
             )
     shield_lines = [
-        "Seeded random proposals, paper-moving (the free flyer: inspection) and random scenarios.",
+        "Seeded random proposals, paper-moving (the free flyer: inspection) and random scenarios.  "
+        f"Each pair is measured in {sizes.shield_rounds} interleaved rounds (unshielded, then shielded, "
+        "in turn): the times are medians over the rounds and the ratio is the median of the rounds' "
+        "ratios, so that the machine's drift between the two does not enter it.",
         "",
         "| env | scenario | single env: unshielded µs | shielded µs | ratio "
         f"| vector env (N = {sizes.vector_envs}): unshielded µs/sub-env | shielded | ratio |",
@@ -471,15 +504,21 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
     worst_shield = worst_vector_shield = 0.0
     for env_id in geocbf_gym.ENV_IDS:
         for scenario in geocbf_gym.scenario_names(env_id)[-2:]:  # the moving named one, random
-            plain = time_env(env_id, sizes.env_steps // 4, scenario=scenario)
-            shielded = time_env(env_id, sizes.env_steps // 4, shielded=True, scenario=scenario)
-            vplain = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)
-            vshielded = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, shielded=True, scenario=scenario)
-            worst_shield = max(worst_shield, shielded / plain)
-            worst_vector_shield = max(worst_vector_shield, vshielded / vplain)
+            steps = max(1, sizes.env_steps // (4 * sizes.shield_rounds))
+            plain, shielded, ratio = interleaved_ratio(
+                env_runner(env_id, steps, scenario=scenario),
+                env_runner(env_id, steps, shielded=True, scenario=scenario),
+                sizes.shield_rounds,
+            )
+            vector = [
+                vector_runner(env_id, sizes.vector_envs, max(1, sizes.vector_steps // 3), shielded, scenario=scenario)
+                for shielded in (False, True)
+            ]
+            vplain, vshielded, vratio = interleaved_ratio(*vector, sizes.shield_rounds)
+            worst_shield, worst_vector_shield = max(worst_shield, ratio), max(worst_vector_shield, vratio)
             shield_lines.append(
-                f"| {env_id} | {scenario} | {plain * 1e6:.1f} | {shielded * 1e6:.1f} | {shielded / plain:.2f} "
-                f"| {vplain * 1e6:.2f} | {vshielded * 1e6:.2f} | {vshielded / vplain:.2f} |"
+                f"| {env_id} | {scenario} | {plain * 1e6:.1f} | {shielded * 1e6:.1f} | {ratio:.2f} "
+                f"| {vplain * 1e6:.2f} | {vshielded * 1e6:.2f} | {vratio:.2f} |"
             )
     shield_lines += [
         "",
@@ -769,7 +808,11 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             "{:.3f}",
         ),
         row(
-            "shielded / unshielded PPO throughput", "≥ 0.95", numbers["ppo_ratio"], numbers["ppo_ratio"] >= 0.95, "{:.2f}"
+            "shielded / unshielded PPO throughput",
+            "≥ 0.95",
+            numbers["ppo_ratio"],
+            numbers["ppo_ratio"] >= 0.95,
+            "{:.2f}",
         ),
         row(
             "a Python call of the shield kernel above its own work (worst env)",
