@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from geocbf_gym.control.qp import QPProblem, solve, solve_cvxpy, solve_quadprog
+from geocbf_gym.control.qp import QPProblem, active_names, solve, solve_cvxpy, solve_quadprog
 
 from . import oracles
 from .helpers import FAMILIES, make_instance
@@ -188,6 +188,18 @@ def test_active_rows_are_reported_by_label():
     assert result.active == ("cbf:0",)
     bounded = solve(QPProblem(np.zeros(3), np.array([[1.0, 0, 0]]), np.array([-2.0]), 1.0))
     assert not bounded.feasible and "u_max:0" in bounded.active
+
+
+def test_active_names_are_the_labels_of_the_set_flags_in_order_and_the_result_is_immutable():
+    labels = ("clf", "cbf:0", "cbf:1", "u_max:0", "u_min:0")
+    rng = np.random.default_rng(0)
+    for flags in [np.zeros(5, dtype=bool), np.ones(5, dtype=bool), *(rng.random(5) < 0.4 for _ in range(20))]:
+        expected = tuple(label for label, on in zip(labels, flags) if on)
+        assert active_names(labels, flags) == expected == active_names(labels, flags.tolist())
+    result = solve(QPProblem(np.zeros(3), np.array([[1.0, 0, 0]]), np.array([-2.0]), 10.0))
+    with pytest.raises(AttributeError):
+        result.u = np.ones(3)
+    assert result._replace(slack=1.0).slack == 1.0 and result.slack == 0.0
 
 
 def test_agrees_with_cvxpy_clarabel_where_clarabel_solves():

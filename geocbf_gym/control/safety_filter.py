@@ -383,12 +383,11 @@ class FilterBatch:
 
     def result(self, i: int) -> qp.QPResult:
         """The QP answer of state i as a :class:`~geocbf_gym.control.qp.QPResult`."""
-        active = tuple(label for label, on in zip(self.labels, self.active[i].tolist()) if on)
         return qp.QPResult(
             self.u[i].copy(),
             self.slack.item(i),
             self.feasible.item(i),
-            active,
+            qp.active_names(self.labels, self.active[i]),
             self.residual.item(i),
             self.iterations.item(i),
         )

@@ -30,7 +30,6 @@ env's info is batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib re
 
 from __future__ import annotations
 
-from itertools import compress
 from typing import Any
 
 import gymnasium as gym
@@ -405,10 +404,11 @@ def report_rows(report: dict[str, Any], labels: tuple[str, ...] | None = None) -
 
 
 def _active_names(flags: list[bool], report: dict[str, Any], labels: tuple[str, ...] | None) -> tuple[str, ...]:
-    """The names of the rows ``flags`` marks active (most steps have none: no look-up then)."""
+    """The names of the rows ``flags`` marks active (``qp.active_names``; the row names read
+    from the report only when some row is active)."""
     if True not in flags:
         return ()
-    return tuple(compress(report["labels"][0].tolist() if labels is None else labels, flags))
+    return qp.active_names(report["labels"][0].tolist() if labels is None else labels, flags)
 
 
 def _report(u_proposed, u_safe, intervened, correction, slack, feasible, active, h, kkt_residual, guaranteed):

@@ -76,6 +76,7 @@ from geocbf_gym.control.qp.problem import (
     QPBatch,
     QPProblem,
     QPResult,
+    active_names,
     batch_input_bounds,
     box_labels,
     input_bounds,
@@ -920,9 +921,7 @@ def solve(problem: QPProblem) -> QPResult:
     if status < 0:
         parts = {"u_proposed": u_p, "cbf_a": cbf_a, "cbf_b": cbf_b, "limit": problem.limit}
         _raise_for(status, "", parts | ({"clf_a": clf_a, "clf_b": problem.clf_b} if use_clf else {}))
-    result = QPResult(
-        u, slack, status == 1, tuple(label for label, on in zip(labels, active) if on), residual, iterations
-    )
+    result = QPResult(u, slack, status == 1, active_names(labels, active), residual, iterations)
     for hook in problem_hooks:
         hook(problem, result)
     return result
