@@ -54,6 +54,11 @@ entries in every scenario (3; 4 for the free flyer), region i in slot i and +inf
 (a region that is not there cannot be violated; the observation's active flags say which), so
 that the infos of any scenarios batch into one array (gymnasium's SyncVectorEnv, the native
 vector envs) and their minimum is still the binding constraint.
+
+**A plant that differs from the model** (``envs/disturbances.py``): ``disturbance`` adds a
+bounded input disturbance, reported in ``info["disturbance"]``, and ``model_scale`` makes the
+plant's mass and inertia s times the model's; the kernels integrate the model under
+(u + d)/s (``kernels.advance``).  Both leave the env bit for bit as it was when nominal.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from geocbf_gym.envs import rendering  # matplotlib itself is imported only when drawing
+from geocbf_gym.envs.disturbances import DISTURBANCE_STREAM, Disturbance
 from geocbf_gym.envs.scenarios import SCENARIO_NAMES, Gains, Scenario, ScenarioFamily, check_scenario
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError, ManifoldSystem, kernels
 from geocbf_gym.systems.regions import region_rows
@@ -78,6 +84,7 @@ __all__ = [
     "validated_action_array",
     "validated_flag",
     "validated_period",
+    "validated_scale",
 ]
 
 #: Weights of Ψ, |e_v|² and |a|² in the reward (module docstring).
@@ -89,6 +96,15 @@ def validated_period(name: str, value) -> float:
     number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
     if not (number and np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number of seconds, got {value!r}")
+    return float(value)
+
+
+def validated_scale(value) -> float:
+    """``model_scale`` as a positive finite float, or a ValueError (``envs/disturbances.py``)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise ValueError(f"model_scale must be a positive finite number, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"model_scale must be a positive finite number, got {value!r}")
     return float(value)
 
 
@@ -151,6 +167,8 @@ class EnvKernels:
         nx, m = system.state_size, system.input_dim
         self.X = np.zeros((n, nx))
         self.U = np.zeros((n, m))
+        self.D = np.zeros((n, m))
+        self.gain = np.ones(n)
         self.A = np.zeros((n, m))
         self.regions = np.zeros((n, slots, kernels.REGION_ROW))
         self.references = np.zeros((n, kernels.CURVE_ROW))
@@ -175,7 +193,8 @@ class EnvKernels:
         the shield's are) and the kernels bound to this system, each at its first use (a kernel
         an env never runs is never compiled)."""
         self.arrays = kernels.pack(kernels.EnvArrays(
-            self.X, self.U, self.A, self.system.parameters, self.system.velocity_dim, kernels.read_only(self.regions),
+            self.X, self.U, self.D, self.gain, self.A, self.system.parameters, self.system.velocity_dim,
+            kernels.read_only(self.regions),
             kernels.read_only(self.references), self.steps, self.horizon, TRACKING_WEIGHTS, self.stepping,
             self.g_min, self.status, self.times, self.obs, self.g, self.tracking, self.reward, self.scratch,
         ))  # fmt: skip
@@ -246,6 +265,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         substeps: int | None = None,
         terminate_on_violation: bool = False,
         render_mode: str | None = None,
+        disturbance: Disturbance | None = None,
+        model_scale: float = 1.0,
     ) -> None:
         self.system: ManifoldSystem = self._make_system()
         names = SCENARIO_NAMES if self.scenario_family is None else self.scenario_family.names
@@ -281,6 +302,12 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             # This machine cannot show a window: the env offers the modes it can draw in.
             drawable = [mode for mode in self.metadata["render_modes"] if mode != "human"]
             self.metadata = {**self.metadata, "render_modes": drawable}
+        if disturbance is not None and not isinstance(disturbance, Disturbance):
+            raise ValueError(f"disturbance must be None or a Disturbance, got {disturbance!r}")
+        self.disturbance = disturbance
+        self._disturbance_bound = None if disturbance is None else disturbance.bounds(self.system.input_dim)
+        self._disturbance_rng = np.random.default_rng()  # reseeded from a reset's seed (envs/disturbances.py)
+        self.model_scale = validated_scale(model_scale)
         self.control_period = control_period
         self.substeps = int(substeps)
         self.dt = self.control_period / self.substeps
@@ -294,6 +321,7 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self.scenario: Scenario = self._fixed_scenario  # type: ignore[assignment]  # set at reset for random
         # The compiled step of a batch of one (systems/kernels.py): the vector env runs the same.
         self._core = EnvKernels(self.system, 1, self.max_regions, self.observation_space.shape[0])
+        self._core.gain[:] = 1.0 / self.model_scale
         self._was_reset = False
         self._episode_over = False  # terminated or truncated at the last step: only reset() may follow
         self._renderer = None
@@ -346,6 +374,11 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def time(self) -> float:
         """Current time t in seconds."""
         return int(self._core.steps[0]) * self.control_period
+
+    @property
+    def disturbance_bound(self) -> np.ndarray | None:
+        """The disturbance bound d̄ (m,) of the env's ``disturbance`` (None without one)."""
+        return None if self._disturbance_bound is None else self._disturbance_bound.copy()
 
     @property
     def kernels(self) -> EnvKernels:
@@ -438,6 +471,10 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
         self.scenario = scenario
         core = self._core
         core.load(0, scenario, q, v)
+        if seed is not None:
+            self._disturbance_rng = np.random.default_rng((seed, DISTURBANCE_STREAM))
+        if self.disturbance is not None:
+            core.D[0] = self.disturbance.at_reset(self._disturbance_bound, self._disturbance_rng)
         self._was_reset = True
         self._episode_over = False
         self._steps_per_episode = max(1, round(scenario.horizon / self.control_period))
@@ -512,21 +549,28 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ResetNeeded(f"the episode ended (terminated or truncated) at t = {self.time:g} s; call reset()")
         a = self._validated_action(action)
         core = self._core
+        held = self._draw_disturbance()
         core.A[0] = a
         # One kernel integrates the period (enough RK4 substeps that none turns the body by more
         # than MAX_TURN_PER_SUBSTEP, the constraints checked after each), observes and rewards.
         # It writes the state only if the whole period succeeded.  Under a shield's step, the
         # shield's kernel first replaces the action by the QP's answer (class EnvKernels).
-        if core.driver is None:
-            core.U[0] = self.scenario.action_limit * a
-            core.step(self.control_period, self.substeps)
-        else:
-            core.driver.step_envs(core, action, self.control_period, self.substeps, True)
-        u = core.U[0].copy()
+        try:
+            if core.driver is None:
+                core.U[0] = self.scenario.action_limit * a
+                core.step(self.control_period, self.substeps)
+            else:
+                core.driver.step_envs(core, action, self.control_period, self.substeps, True)
+        except Exception:  # the shield refused (data with no answer), or a wrapper's check: nothing moved
+            self._put_back_disturbance(held)
+            raise
         status = int(core.status[0])
+        u = core.U[0].copy()
         if status != kernels.STEP_OK:
+            applied = (u + core.D[0]) * core.gain[0]  # what the plant received (kernels.advance)
+            self._put_back_disturbance(held)
             if status == kernels.STEP_TOO_FAST:  # the same rule in Python raises, naming the speed
-                self.system.substeps_for(core.X[0], u, self.control_period, self.substeps)
+                self.system.substeps_for(core.X[0], applied, self.control_period, self.substeps)
             q, v = self.state
             if status == kernels.STEP_OUT_OF_RANGE:
                 raise IntegrationError(
@@ -554,6 +598,8 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
             "u": u,
             "t": t,
         }
+        if self.disturbance is not None:
+            info["disturbance"] = core.D[0].copy()
         if self.render_mode is not None:
             self._trace.append(t, self.state[0], info["g"].copy())
             if self.render_mode == "human":
@@ -583,6 +629,21 @@ class ManifoldSafetyEnv(gym.Env[np.ndarray, np.ndarray]):
     def _require_reset(self) -> None:
         if not self._was_reset:
             raise ResetNeeded("call reset() before step() or render()")
+
+    def _draw_disturbance(self):
+        """Set the coming period's disturbance (``envs/disturbances.py``); returns what
+        :meth:`_put_back_disturbance` needs if the step fails (None without a disturbance)."""
+        if self.disturbance is None:
+            return None
+        held, generator = self._core.D[0].copy(), self._disturbance_rng.bit_generator.state
+        self._core.D[0] = self.disturbance.at_step(self, self._disturbance_bound, self._disturbance_rng, held)
+        return held, generator
+
+    def _put_back_disturbance(self, held) -> None:
+        """The disturbance and its generator as before :meth:`_draw_disturbance` (a failed step
+        changes nothing)."""
+        if held is not None:
+            self._core.D[0], self._disturbance_rng.bit_generator.state = held
 
     def _validated_action(self, action) -> np.ndarray:
         a = validated_action_array(action, self.action_space.shape)

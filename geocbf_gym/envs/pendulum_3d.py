@@ -155,7 +155,9 @@ class Pendulum3DEnv(ManifoldSafetyEnv):
     env = gym.make("geocbf/Pendulum3D-v0", scenario="paper-static")
     ```
 
-    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`.
+    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`,
+    `disturbance` (a `Disturbance`) and `model_scale` (1.0): a plant that differs from the shield's
+    model ([sampled-data safety](../theory/sampled-data.md#disturbances-and-model-error)).
 
     ## Version History
 

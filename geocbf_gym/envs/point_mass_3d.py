@@ -71,7 +71,9 @@ class PointMass3DEnv(ManifoldSafetyEnv):
     ```
 
     `scenario` ("paper-static", "paper-moving", "random" or a `Scenario`), `control_period`
-    (0.02 s), `substeps` (4), `terminate_on_violation` (False), `render_mode`.
+    (0.02 s), `substeps` (4), `terminate_on_violation` (False), `render_mode`,
+    `disturbance` (a `Disturbance`) and `model_scale` (1.0): a plant that differs from the shield's
+    model ([sampled-data safety](../theory/sampled-data.md#disturbances-and-model-error)).
 
     ## Version History
 

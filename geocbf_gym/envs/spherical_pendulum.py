@@ -95,7 +95,9 @@ class SphericalPendulumEnv(ManifoldSafetyEnv):
     env = gym.make("geocbf/SphericalPendulum-v0", scenario="paper-moving")
     ```
 
-    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`.
+    `scenario`, `control_period` (0.02 s), `substeps` (2), `terminate_on_violation`, `render_mode`,
+    `disturbance` (a `Disturbance`) and `model_scale` (1.0): a plant that differs from the shield's
+    model ([sampled-data safety](../theory/sampled-data.md#disturbances-and-model-error)).
 
     ## Version History
 

@@ -55,6 +55,7 @@ from geocbf_gym.envs.base import (
     validated_action_array,
     validated_flag,
 )
+from geocbf_gym.envs.disturbances import DISTURBANCE_STREAM, Disturbance
 from geocbf_gym.envs.scenarios import Scenario
 from geocbf_gym.systems import IntegrationError, kernels
 
@@ -86,6 +87,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         terminate_on_violation: bool = False,
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        disturbance: Disturbance | None = None,
+        model_scale: float = 1.0,
     ) -> None:
         if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -101,8 +104,18 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         # One single env validates the arguments and defines the spaces, the system and the
         # fixed scenario: the sub-envs are that env, so the contract cannot drift apart.
         self._template = template = self.single_env_class(
-            scenario, control_period=control_period, substeps=substeps, terminate_on_violation=terminate_on_violation
+            scenario,
+            control_period=control_period,
+            substeps=substeps,
+            terminate_on_violation=terminate_on_violation,
+            disturbance=disturbance,
+            model_scale=model_scale,
         )
+        if disturbance is not None and callable(disturbance.mode):
+            raise ValueError(
+                "the vector env takes 'constant' and 'random' disturbances; a callable one reads a single env's "
+                "model at every sample (gym.make, or SyncVectorEnv over single envs)"
+            )
         self.num_envs = n = int(num_envs)
         self.system = template.system
         self.control_period = template.control_period
@@ -119,6 +132,12 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self.max_regions = template.max_regions
         self._slots = self.max_regions  # every scenario reports max_regions slots (envs/base.py)
         self._core = EnvKernels(self.system, n, self._slots, self.single_observation_space.shape[0])
+        self.model_scale = template.model_scale
+        self._core.gain[:] = 1.0 / self.model_scale  # the plant's mass scale (envs/disturbances.py)
+        # Each sub-env's disturbance draws from its own generator, as a single env's does.
+        self.disturbance = disturbance
+        self._disturbance_bound = template.disturbance_bound
+        self._disturbance_rngs = [np.random.default_rng() for _ in range(n)]
         self._episode_steps = np.ones(n, dtype=np.int64)
         # The family bounds every input alike (one number) or each input (the free flyer).
         self._limit_per_input = np.ndim(template.scenario_action_limit) > 0
@@ -247,6 +266,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 except ValueError as exc:
                     raise ValueError(f"sub-env {i}: {exc}") from None
         for i, (rng, scenario) in starts.items():
+            if seeds[i] is not None:
+                self._disturbance_rngs[i] = np.random.default_rng((seeds[i], DISTURBANCE_STREAM))
             self._start(i, rng, scenario, None if states is None else states[i])
         self._was_reset = True
         self._ended[mask] = False
@@ -286,6 +307,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 "cost": violation.astype(float),
                 "u": u,
             }
+            if self.disturbance is not None:
+                step_info["disturbance"] = core.D.copy()
             for key, value in step_info.items():
                 info[key] = value if all_stepping else np.where(_column(stepping, value), value, np.zeros_like(value))
                 info[f"_{key}"] = stepping.copy()
@@ -295,7 +318,9 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 info["final_obs"][i] = obs[i].copy()
             info["_final_obs"] = ended.copy()
             info["final_info"] = {}
-            for key in ("g", "g_min", "violation", "cost", "u", "t"):
+            for key in ("g", "g_min", "violation", "cost", "u", "t", "disturbance"):
+                if key not in info:
+                    continue
                 value = info[key]
                 info["final_info"][key] = np.where(_column(ended, value), value, np.zeros_like(value))
                 info["final_info"][f"_{key}"] = ended.copy()
@@ -305,7 +330,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             obs, g = self._observe()
             reset_info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
             info["g"], info["t"] = reset_info["g"], reset_info["t"]
-            for key in ("g_min", "violation", "cost", "u"):
+            for key in ("g_min", "violation", "cost", "u", "disturbance"):
                 if key not in info:
                     continue
                 reporting = info[f"_{key}"] & ~ended
@@ -372,6 +397,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
         self._active[i] = [slot < len(scenario.regions) for slot in range(self._slots)]
         self._scenarios[i] = scenario
+        if self.disturbance is not None:
+            self._core.D[i] = self.disturbance.at_reset(self._disturbance_bound, self._disturbance_rngs[i])
 
     def _integrate(self, actions, a: np.ndarray, stepping: np.ndarray) -> np.ndarray:
         """One control period for every stepping sub-env (the single env's kernel) under its
@@ -383,6 +410,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         then no sub-env changes (the rows of sub-envs about to be reset are not stepped)."""
         core = self._core
         before = core.X.copy()
+        held, generators = self._draw_disturbances(stepping)
         core.A[:] = a
         core.stepping[:] = stepping
         if core.driver is None:
@@ -393,6 +421,10 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         failed = np.flatnonzero(stepping & (core.status != kernels.STEP_OK))
         if len(failed):
             core.X[:] = before
+            if held is not None:  # the disturbances and their generators as they were
+                core.D[:] = held
+                for rng, state in zip(self._disturbance_rngs, generators):
+                    rng.bit_generator.state = state
             bad = failed.tolist()
             if np.any(core.status[failed] == kernels.STEP_TOO_FAST):
                 fast = failed[core.status[failed] == kernels.STEP_TOO_FAST]
@@ -413,6 +445,18 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             )
         core.steps[stepping] += 1
         return core.g_min.copy()
+
+    def _draw_disturbances(self, stepping: np.ndarray) -> tuple[np.ndarray | None, list | None]:
+        """Each stepping sub-env's disturbance for the coming period, from its own generator (the
+        single env's draw); returns what a failed step puts back (None without a disturbance)."""
+        if self.disturbance is None:
+            return None, None
+        core, bound = self._core, self._disturbance_bound
+        held = core.D.copy()
+        generators = [rng.bit_generator.state for rng in self._disturbance_rngs]
+        for i in np.flatnonzero(stepping):
+            core.D[i] = self.disturbance.at_step(None, bound, self._disturbance_rngs[i], core.D[i])
+        return held, generators
 
     def _observe(self):
         """The observation (a new array) and g (N, K) of every sub-env (the single env's kernel)."""

@@ -551,11 +551,12 @@ class Scratch(NamedTuple):
     errors: np.ndarray  #: a system's ``errors`` output (:func:`errors_size`)
     work: np.ndarray  #: (nv,) velocity-sized scratch
     stages: np.ndarray  #: (6, nx): RK4's k1, k2, k3, k4, its stage, and the state advanced
+    applied: np.ndarray  #: (m,) the plant's input over a period (:func:`advance`)
 
 
 def scratch(nx: int, nv: int, m: int) -> Scratch:
     """The :class:`Scratch` of a system with nx state entries, nv velocities and m inputs."""
-    return Scratch(*sample_buffers(), np.empty(errors_size(nv, m)), np.empty(nv), np.empty((6, nx)))
+    return Scratch(*sample_buffers(), np.empty(errors_size(nv, m)), np.empty(nv), np.empty((6, nx)), np.empty(m))
 
 
 class EnvArrays(NamedTuple):
@@ -564,6 +565,8 @@ class EnvArrays(NamedTuple):
 
     X: np.ndarray  #: (N, nx) flat states, advanced in place
     U: np.ndarray  #: (N, m) the inputs held over the period
+    D: np.ndarray  #: (N, m) the plant's input disturbance over the period (0 without one)
+    gain: np.ndarray  #: (N,) the plant's input gain 1/s, s its mass and inertia scale (1 for the model)
     A: np.ndarray  #: (N, m) the actions in [−1, 1]ᵐ (for the reward)
     p: np.ndarray  #: the system's parameters
     nv: int  #: velocity coordinates (the configuration has nx − nv entries)
@@ -586,7 +589,8 @@ class EnvArrays(NamedTuple):
 @jit(borrows=True, separate=True)
 def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
-    advanced in place under the held input U[i], g_min[i] the least g of each region over the
+    advanced in place under the held input U[i] (the plant receives (U[i] + D[i]) gain[i]: its
+    disturbance and its mass scale, ``envs/base.py``), g_min[i] the least g of each region over the
     substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, the state or g became
     non-finite, or a state entry passed ``STATE_BOUND``) keeps its row: X[i] is written only
     when the whole period succeeded.
@@ -598,13 +602,17 @@ def advance(system, env, period, minimum):
     nx = X.shape[1]
     stages = env.scratch.stages
     k1, k2, k3, k4, stage, x = stages[0], stages[1], stages[2], stages[3], stages[4], stages[5]
-    value, rate, accel = env.scratch.value, env.scratch.rate, env.scratch.accel
+    value, rate, accel, w = env.scratch.value, env.scratch.rate, env.scratch.accel, env.scratch.applied
+    D, gain = env.D, env.gain
     n_regions = regions.shape[1]
     for i in range(X.shape[0]):
         status[i] = STEP_OK
         if not stepping[i]:
             continue
-        n = substep_count(system, X[i], U[i], p, period, minimum)
+        for j in range(w.shape[0]):
+            # Exact for the model's plant (D = 0, gain = 1): u + 0 and u * 1 keep u's bits.
+            w[j] = (U[i, j] + D[i, j]) * gain[i]
+        n = substep_count(system, X[i], w, p, period, minimum)
         if n < 0:
             status[i] = STEP_TOO_FAST
             continue
@@ -615,7 +623,7 @@ def advance(system, env, period, minimum):
         for k in range(n_regions):
             g_min[i, k] = np.inf
         for j in range(1, n + 1):
-            rk4_step(system, x, U[i], p, dt, k1, k2, k3, k4, stage)
+            rk4_step(system, x, w, p, dt, k1, k2, k3, k4, stage)
             t = t0 + j * dt if j < n else t_next
             for k in range(n_regions):
                 g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel))
