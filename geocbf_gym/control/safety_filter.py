@@ -26,6 +26,16 @@ the bounded input can still satisfy the CBF rows.  The row is always feasible be
 (u = 0 gives Ė = vᵀM·drift = 0 for these systems), it is generic (E, Ė = (BᵀMv)·u + vᵀM f from
 the error interface at a point held still), and it only applies to the shield; the paper's
 CBF-CLF-QP has none.
+
+**Robust rows** (``disturbance_bound``, ``model_scale``; docs/theory/sampled-data.md).  The
+model's rows are affine in the input: a·u + b ≥ 0.  A plant that differs from the model by a
+bounded input disturbance d (|d_j| ≤ d̄_j, in the input's own coordinates) and by its mass and
+inertia scaled by s ∈ [s_min, s_max] moves, in the model's terms, under w = (u + d)/s (exactly so
+for the shipped systems, whose every force scales with the input: the docs page derives it).
+Since |u_j| ≤ ū_j, |w_j − u_j| ≤ c ū_j + d̄_j/s_min with c = max |1/s − 1| over the range, so
+a·w + b ≥ a·u + b − Σ_j |a_j|(c ū_j + d̄_j/s_min): the robust filter asks every hard row (the
+regions' and the energy row) for that much more, and its answer keeps the rows for every
+plant within the declared bounds.  With neither option the rows are the nominal ones, bit for bit.
 """
 
 from __future__ import annotations
@@ -67,7 +77,7 @@ BACKENDS = ("active-set", "cvxpy")
 INTERVENTION_TOLERANCE = 1e-12
 
 # Entries of the settings array the kernel reads.
-_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA = range(10)
+_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA, _GAIN_ERROR = range(11)
 
 
 class FilterSettings(NamedTuple):
@@ -76,7 +86,8 @@ class FilterSettings(NamedTuple):
     p: np.ndarray  #: the system's parameters
     metric: np.ndarray  #: (nv,) diagonal of the kinetic metric M
     energy_metric: np.ndarray  #: (nv,) the energy row's weights W
-    values: np.ndarray  #: γ, μ, κ, m, a_Ψ, a_c, η, E_max, κ_E, λ (the ``_GAMMA``, ... entries)
+    values: np.ndarray  #: γ, μ, κ, m, a_Ψ, a_c, η, E_max, κ_E, λ, c (the ``_GAMMA``, ... entries)
+    disturbance: np.ndarray  #: (m,) the bound d̄/s_min on the plant's input error beside c ū (robust rows)
     use_clf: bool
     use_energy: bool
     T: np.ndarray  #: (m, m) T = L⁻ᵀ for the QP's cost H = L Lᵀ, and whether H is the identity
@@ -172,14 +183,15 @@ def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
         _, _, h_i, phi1 = barrier_row(system, x, p, region, t, gamma, margin, out, work, row, value, rate, accel)
         present[i, slot] = True
         h[i, slot] = h_i
-        cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i
+        cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i - _robust_tightening(row, settings, inputs, i)
     present[i, k] = settings.use_energy
     if settings.use_energy:
         # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
         E, free = energy_row(system, x, p, settings.energy_metric, out, work, cbf_a[i, k], value, rate)
         for j in range(m):
             cbf_a[i, k, j] = -cbf_a[i, k, j]
-        cbf_b[i, k] = values[_E_RATE] * (values[_E_MAX] - E) - free
+        tightening = _robust_tightening(cbf_a[i, k], settings, inputs, i)
+        cbf_b[i, k] = values[_E_RATE] * (values[_E_MAX] - E) - free - tightening
     else:
         cbf_a[i, k] = 0.0
         cbf_b[i, k] = 0.0
@@ -208,6 +220,20 @@ def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
         feedforward[i] = np.nan
         clf_a[i] = 0.0
         clf_b[i] = 0.0
+
+
+@jit(always_inline=True, borrows=True)
+def _robust_tightening(row, settings, inputs, i):
+    """Σ_j |a_j| (c ū_ij + d_j) for the row a·u + b ≥ 0 of state i: the most the plant's input
+    w, with |w_j − u_j| ≤ c ū_ij + d_j (``SafetyFilter``'s ``disturbance_bound`` and
+    ``model_scale``), can take from a·u; 0 for the nominal filter (c = 0, d = 0)."""
+    c, disturbance, limit = settings.values[_GAIN_ERROR], settings.disturbance, inputs.limit[i]
+    tightening = 0.0
+    for j in range(row.shape[0]):
+        error = c * limit[j] + disturbance[j]
+        if error != 0.0:  # the nominal filter's rows keep their bits
+            tightening += abs(row[j]) * error
+    return tightening
 
 
 @jit(borrows=True, separate=True)
@@ -405,6 +431,33 @@ class FilterResult:
     solve_seconds: float
 
 
+def _input_vector(name: str, value, m: int) -> np.ndarray:
+    """``value`` (None, one number, or one per input) as a non-negative finite (m,) array, or a
+    ValueError naming ``name``."""
+    if value is None:
+        return np.zeros(m)
+    try:
+        vector = np.broadcast_to(np.asarray(value, dtype=float), (m,)).copy()
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or one number per input ({m},), got {value!r}") from None
+    if not np.all(np.isfinite(vector) & (vector >= 0)):
+        raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
+    return vector
+
+
+def _scale_range(value) -> tuple[float, float]:
+    """``model_scale`` (None, s, or (s_min, s_max)) as the range (s_min, s_max), or a ValueError."""
+    if value is None:
+        return 1.0, 1.0
+    pair = (value, value) if np.ndim(value) == 0 else tuple(value)
+    if len(pair) != 2:
+        raise ValueError(f"model_scale must be a number s or a range (s_min, s_max), got {value!r}")
+    low, high = (_positive("model_scale", entry) for entry in pair)
+    if low > high:
+        raise ValueError(f"model_scale must be a range (s_min, s_max) with s_min <= s_max, got {value!r}")
+    return low, high
+
+
 def _positive(name: str, value) -> float:
     if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
@@ -419,6 +472,11 @@ class SafetyFilter:
     ``use_clf`` and ``backend`` ("active-set" or "cvxpy": Clarabel's answer replaces the exact one
     where Clarabel solves; where it fails numerically the exact answer stands with its own
     verdict, ``backend_failures`` counts the QP and the first failure warns).
+
+    ``disturbance_bound`` d̄ (one number or one per input, ≥ 0, in the input's units) and
+    ``model_scale`` (s, or a range (s_min, s_max), s > 0) make the hard rows robust (module
+    docstring): they hold for the plant's input w = (u + d)/s for every |d_j| ≤ d̄_j and s in the
+    range, the model of an env with ``disturbance`` and ``model_scale`` (``envs/base.py``).
     """
 
     def __init__(
@@ -438,6 +496,8 @@ class SafetyFilter:
         energy_limit: float | None = None,
         energy_rate: float = 5.0,
         linear_rate: float = 0.0,
+        disturbance_bound=None,
+        model_scale=None,
     ) -> None:
         self.system = system
         self.gamma = _positive("gamma", gamma)
@@ -478,6 +538,14 @@ class SafetyFilter:
         if not (np.isfinite(linear_rate) and linear_rate >= 0):
             raise ValueError(f"linear_rate must be a non-negative finite number, got {linear_rate!r}")
         self.linear_rate = float(linear_rate)
+        m = system.input_dim
+        self.disturbance_bound = _input_vector("disturbance_bound", disturbance_bound, m)
+        self.model_scale = _scale_range(model_scale)
+        # The plant's input is w = (u + d)/s with |d| ≤ d̄ and s in [s_min, s_max]: the rows are
+        # kept for every such w (module docstring), |w − u| ≤ c ū + d̄/s_min.
+        s_min, s_max = self.model_scale
+        gain_error = max(abs(1.0 / s_min - 1.0), abs(1.0 / s_max - 1.0))
+        self.disturbance = self.disturbance_bound / s_min
 
         a_psi, a_c = system.clf_weights(self.alpha, self.epsilon)
         self.settings = np.array(
@@ -492,6 +560,7 @@ class SafetyFilter:
                 np.inf if self.energy_limit is None else self.energy_limit,
                 self.energy_rate,
                 self.slack_weight,
+                gain_error,
             ]
         )
         self._metric = qp.metric_arrays(self.H, system.input_dim)
@@ -560,6 +629,7 @@ class SafetyFilter:
             read_only(self.system.metric_diagonal),
             read_only(self.system.energy_metric_diagonal),
             read_only(self.settings),
+            read_only(self.disturbance),
             self.use_clf,
             self.energy_limit is not None,
             read_only(T),

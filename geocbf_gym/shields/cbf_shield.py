@@ -49,6 +49,14 @@ and a wrapper that changes the action otherwise, or does not pass the step on to
 alone may sit under it: gymnasium's ``TimeLimit``, ``OrderEnforcing``, ``PassiveEnvChecker``,
 ``RecordEpisodeStatistics``, observation and reward wrappers, SB3's ``Monitor``.
 
+**A plant that differs from the model.**  The shield's model is the env's system.  An env
+made with ``disturbance`` or ``model_scale`` (``envs/disturbances.py``) has a plant that is not:
+an input disturbance up to d̄, a mass and inertia s times the model's.  Given the bounds
+(``disturbance_bound=d̄``, ``model_scale=s`` or ``(s_min, s_max)``), every hard row asks for the
+most that such a plant can take from it (``control/safety_filter.py``, "Robust rows"), so the
+rows hold for the plant as they do for the model.  Measured in results/shield/disturbances.md:
+the nominal shield violates under the declared error where the robust one does not.
+
 **Infeasibility.**  If the input bounds cannot satisfy every CBF row, the QP's least-violation
 rule picks the action (``control/qp.py``), ``info["shield"]["feasible"]`` is False and the
 counter ``infeasible`` grows; the proposed action is never passed through silently.
@@ -108,6 +116,9 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         unsafe_ok: accept a margin, energy cap or linear rate weaker than the measured ones
             (module docstring); without it they are a ValueError.  The report's ``guaranteed``
             is then False.
+        disturbance_bound, model_scale: the plant error to be robust to (module docstring):
+            an input disturbance |d_j| ≤ d̄_j (one number or one per input, the input's units)
+            and a mass and inertia scale s, or a range (s_min, s_max); None: the nominal model.
     """
 
     #: Longest control period the shield accepts (``MAX_CONTROL_PERIOD``); a subclass may raise
@@ -131,6 +142,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         linear_rate: float | None = None,
         backend: str = "active-set",
         unsafe_ok: bool = False,
+        disturbance_bound=None,
+        model_scale=None,
     ) -> None:
         options = dict(
             gamma=gamma,
@@ -144,6 +157,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             energy_limit=energy_limit,
             linear_rate=linear_rate,
             unsafe_ok=unsafe_ok,
+            disturbance_bound=disturbance_bound,
+            model_scale=model_scale,
         )
         gym.utils.RecordConstructorArgs.__init__(self, use_clf=use_clf, backend=backend, **options)
         gym.Wrapper.__init__(self, env)

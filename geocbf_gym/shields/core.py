@@ -73,10 +73,13 @@ class ShieldBypassError(RuntimeError):
     describe what the env did."""
 
 
-def filter_overrides(system, *, H, margin, energy_limit, linear_rate, **gains) -> dict:
+def filter_overrides(
+    system, *, H, margin, energy_limit, linear_rate, disturbance_bound=None, model_scale=None, **gains
+) -> dict:
     """The :class:`~geocbf_gym.control.SafetyFilter` keywords a shield sets over the scenario's
-    gains: the gains given (not None), H, and the sampled-data choices, by default the system's
-    own (``shield_margin``, ``shield_energy_limit``; ``shields/cbf_shield.py``)."""
+    gains: the gains given (not None), H, the sampled-data choices, by default the system's
+    own (``shield_margin``, ``shield_energy_limit``; ``shields/cbf_shield.py``), and the
+    declared plant error the rows are made robust to (None: the nominal rows)."""
 
     def default(name: str, given):
         if given is not None:
@@ -92,6 +95,8 @@ def filter_overrides(system, *, H, margin, energy_limit, linear_rate, **gains) -
         "margin": default("shield_margin", margin),
         "energy_limit": default("shield_energy_limit", energy_limit),
         "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
+        "disturbance_bound": disturbance_bound,
+        "model_scale": model_scale,
     }
 
 

@@ -70,6 +70,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         energy_limit: float | None = None,
         linear_rate: float | None = None,
         unsafe_ok: bool = False,
+        disturbance_bound=None,
+        model_scale=None,
     ) -> None:
         super().__init__(env)
         model = env.unwrapped
@@ -84,6 +86,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
         options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
         options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate, unsafe_ok=unsafe_ok)
+        options |= dict(disturbance_bound=disturbance_bound, model_scale=model_scale)
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,

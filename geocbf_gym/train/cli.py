@@ -83,6 +83,14 @@ def _reproduce(args: argparse.Namespace, pool=None) -> int:
 def _safety(args: argparse.Namespace) -> int:
     from geocbf_gym.train import safety_eval
 
+    if args.disturbances:
+        if args.env is not None:
+            print("geocbf safety: --disturbances runs the registered ids; drop --env", file=sys.stderr)
+            return 2
+        output = Path(args.output or "results/shield")
+        print(safety_eval.disturbance_report(output, seeds=args.random_seeds, progress=_progress))
+        print(f"\nwrote {output / 'disturbances.md'}")
+        return 0
     if args.env is not None:
         output = Path(args.output or "safety")
         try:
@@ -297,6 +305,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="an env of your own instead of the registered ids: an env class, or a function returning an "
         "unshielded geocbf env, importable from the current folder (e.g. my_envs:make_env)",
+    )
+    safety.add_argument(
+        "--disturbances",
+        action="store_true",
+        help="instead: a plant that differs from the model (an input disturbance, a mass and inertia scale), "
+        "unshielded, with the nominal and with the robust shield, into disturbances.md (--random-seeds: "
+        "episodes per case)",
     )
     safety.set_defaults(run=_safety)
 

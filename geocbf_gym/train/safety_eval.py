@@ -16,9 +16,11 @@ import math
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import Adversarial
+from geocbf_gym.envs import Disturbance
 from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield
 from geocbf_gym.train.rollout import Episode, rollout
 
@@ -31,6 +33,17 @@ class _UnverifiedPeriodShield(CBFShield):
     ``MAX_CONTROL_PERIOD`` (the period table); it makes no safety claim there."""
 
     max_control_period = math.inf
+
+
+def adversarial_disturbance(seed: int = 0):
+    """A :class:`~geocbf_gym.envs.Disturbance` mode: at every sample, the disturbance at its
+    bound toward the region of least g (``control.Adversarial``'s direction, d = d̄ ⊙ direction)."""
+    push = Adversarial(seed)
+
+    def mode(env, rng):
+        return push(env) * env.disturbance_bound
+
+    return mode
 
 
 def hostile_policy(policy: str, seed: int):
@@ -222,3 +235,78 @@ periods would make most steps infeasible):
 """
     (output / "README.md").write_text(text)
     return "\n".join(rows) + "\n\n" + "\n".join(period_rows)
+
+
+#: The plant errors of the disturbance table: the disturbance as a fraction of the input bound
+#: ū, and the mass and inertia scales of the plant, within the range the robust shield declares.
+DISTURBANCE_FRACTION = 0.3
+MODEL_SCALES = (0.8, 1.25)
+
+
+def plant_errors(env_id: str) -> list[tuple[str, dict, dict]]:
+    """The disturbance table's plants for ``env_id``: (label, env options, the robust shield's
+    declared bounds), the disturbance a fraction ``DISTURBANCE_FRACTION`` of the env's input bound."""
+    bound = DISTURBANCE_FRACTION * np.asarray(gym.make(env_id).unwrapped.scenario_action_limit, dtype=float)
+    declared_disturbance = {"disturbance_bound": bound}
+    declared_scale = {"model_scale": MODEL_SCALES}
+    percent = f"{DISTURBANCE_FRACTION:.0%} of ū"
+    return [
+        (
+            f"disturbance {percent}, adversarial",
+            {"disturbance": Disturbance(bound, adversarial_disturbance(0))},
+            declared_disturbance,
+        ),
+        (f"disturbance {percent}, random", {"disturbance": Disturbance(bound, "random")}, declared_disturbance),
+        *((f"mass and inertia ×{scale:g}", {"model_scale": scale}, declared_scale) for scale in MODEL_SCALES),
+    ]
+
+
+def disturbance_report(output: Path, seeds: int = 8, max_steps: int = 500, progress=None) -> str:
+    """Write ``output/disturbances.md``: each env's plant errors (:func:`plant_errors`) under the
+    hostile policies, unshielded, with the nominal shield and with the robust one."""
+    rows = [
+        "| env | plant | policy | shield | episodes | violating steps | min g | infeasible QPs | intervention rate |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    cases = [
+        (env_id, plant, policy)
+        for env_id in geocbf_gym.ENV_IDS
+        for plant in plant_errors(env_id)
+        for policy in POLICIES
+    ]
+    for env_id, (label, env_options, declared), policy in progress(cases) if progress else cases:
+        for shield, options in (("none", None), ("nominal", {}), ("robust", declared)):
+            episodes = []
+            for seed in range(seeds):
+                env = gym.make(env_id, scenario="random", **env_options)
+                if options is not None:
+                    env = CBFShield(env, **options)
+                episodes.append(rollout(env, hostile_policy(policy, seed), seed, max_steps=max_steps))
+                env.close()
+            agg = _aggregate(episodes)
+            rate = "" if options is None else f"{agg['intervention_rate']:.2f}"
+            infeasible = "" if options is None else agg["infeasible"]
+            rows.append(
+                f"| {env_id} | {label} | {policy} | {shield} | {agg['episodes']} | {agg['violating_steps']} "
+                f"| {agg['g_min']:+.4f} | {infeasible} | {rate} |"
+            )
+    table = "\n".join(rows)
+    low, high = MODEL_SCALES
+    text = f"""# The shield on a plant that differs from its model
+
+`geocbf safety --disturbances` — every env, random scenarios (seeds 0–{seeds - 1}), the first
+{max_steps} steps (10 s at 20 ms), the hostile policies of the main table.  The plant differs from
+the shield's model (`geocbf_gym/envs/disturbances.py`): an input disturbance of up to
+{DISTURBANCE_FRACTION:.0%} of the input bound ū on every input (`adversarial`: at each sample, at its bound
+toward the region of least g; `random`: uniform in the box, drawn every period), or a mass and
+inertia {low:g} or {high:g} times the model's.  Shields: `nominal`, the defaults (the model's
+rows); `robust`, the same with the declared error (`disturbance_bound` = {DISTURBANCE_FRACTION:.0%} of ū, or
+`model_scale=({low:g}, {high:g})`), whose every hard row asks for the most such a plant can take
+from it (`geocbf_gym/control/safety_filter.py`, "Robust rows").  A violation is g_i < 0 at any
+physics substep.
+
+{table}
+"""
+    output.mkdir(parents=True, exist_ok=True)
+    (output / "disturbances.md").write_text(text)
+    return table
