@@ -849,24 +849,24 @@ def _identity(m: int) -> tuple[np.ndarray, bool]:
     return eye, True
 
 
-@functools.lru_cache(maxsize=16)
-def _no_clf_row(m: int) -> np.ndarray:
-    zeros = np.zeros(m)  # read by the kernel only when use_clf is set
-    zeros.setflags(write=False)
-    return zeros
+class _Layout(NamedTuple):
+    """What :func:`solve` passes for every problem of one shape: the row names, every row
+    present, and the CLF row's zeros where there is none (read-only, shared)."""
 
-
-@functools.lru_cache(maxsize=64)
-def _all_present(k: int) -> np.ndarray:
-    present = np.ones(k, dtype=np.bool_)
-    present.setflags(write=False)
-    return present
+    labels: tuple[str, ...]
+    present: np.ndarray
+    no_clf_row: np.ndarray
 
 
 @functools.lru_cache(maxsize=256)
-def _labels(k: int, m: int, use_clf: bool, cbf_labels: tuple[str, ...] | None) -> tuple[str, ...]:
+def _layout(k: int, m: int, use_clf: bool, cbf_labels: tuple[str, ...] | None) -> _Layout:
+    """The :class:`_Layout` of k CBF rows, m inputs, with or without the CLF row (one cached
+    look-up per call of :func:`solve`, where three cost 0.3 µs more)."""
     cbf = cbf_labels or tuple(f"cbf:{i}" for i in range(k))
-    return (("clf",) if use_clf else ()) + tuple(cbf) + box_labels(m)
+    present, zeros = np.ones(k, dtype=np.bool_), np.zeros(m)  # zeros: read only when use_clf is set
+    present.setflags(write=False)
+    zeros.setflags(write=False)
+    return _Layout((("clf",) if use_clf else ()) + tuple(cbf) + box_labels(m), present, zeros)
 
 
 def metric_arrays(H: np.ndarray | None, m: int) -> tuple[np.ndarray, bool]:
@@ -898,16 +898,17 @@ def solve(problem: QPProblem) -> QPResult:
     cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(-1, m)
     cbf_b = np.ascontiguousarray(problem.cbf_b, dtype=float)
     use_clf = problem.clf_a is not None
-    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float) if use_clf else _no_clf_row(m)
+    layout = _layout(len(cbf_b), m, use_clf, problem.cbf_labels)
+    clf_a = np.ascontiguousarray(problem.clf_a, dtype=float) if use_clf else layout.no_clf_row
     T, identity = metric_arrays(problem.H, m)
     u = np.empty(m)
-    labels = _labels(len(cbf_b), m, use_clf, problem.cbf_labels)
+    labels = layout.labels
     active = np.empty(len(labels), dtype=np.bool_)
     status, slack, residual, iterations = solve_alone(
         u_p,
         cbf_a,
         cbf_b,
-        _all_present(len(cbf_b)),
+        layout.present,
         input_bounds(problem.limit, m),
         use_clf,
         clf_a,
