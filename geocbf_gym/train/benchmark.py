@@ -14,13 +14,14 @@ machines are noisy; absolute times move with the load).  Sections:
 2. **Batched QP**: the same instances drawn N at a time (N = 1, 64, 1024, 8192) and solved by
    ``qp.solve_batch`` (the same kernel per instance); time per QP and agreement with ``qp.solve``.
 3. **Env step** of every env and scenario against gymnasium's Pendulum-v1 (``gym.make`` for
-   both, seeded random actions).
+   both, seeded random actions), in rounds interleaved with Pendulum-v1's (as section 4).
 4. **Shield cost**: shielded against unshielded step, single env and vector env (N = 1024), in
    interleaved rounds (the ratio is the median of the rounds' ratios), and what a Python call
    of the shield kernel costs above the kernel's own work.
-5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step.
+5. **Vector env**: time per sub-env step at N = 1024 against a Pendulum-v1 step, interleaved.
 6. **PPO throughput**: env steps per second of shielded against unshielded PPO training, through
-   the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default).
+   the native vector env (64 sub-envs) and through SB3's DummyVecEnv (8 envs, the default), in
+   interleaved rounds.
 7. **Manifold drift** after 10⁶ integrator steps (the compiled RK4 step the envs take).
 8. **Start-up**: a fresh Python process imports the package, makes a shielded env and takes its
    first step: each env alone with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty
@@ -68,7 +69,7 @@ class Sizes:
     """How much each section measures (the defaults are the budget's; ``quick`` for smoke runs)."""
 
     record_steps: int = 300  # shielded steps per env × scenario × policy when recording QPs
-    env_steps: int = 20_000  # steps per single-env timing
+    env_steps: int = 20_000  # steps per single-env timing, over all its rounds
     vector_envs: int = 1024
     vector_steps: int = 60
     shield_rounds: int = 10  # interleaved rounds of each shielded / unshielded pair (section 4)
@@ -315,12 +316,6 @@ def env_runner(env_id: str, steps: int, shielded: bool = False, **kwargs) -> Cal
     return run
 
 
-def time_env(env_id: str, steps: int, shielded: bool = False, **kwargs) -> float:
-    """Median over 3 repeats of :func:`env_runner`'s seconds per step."""
-    run = env_runner(env_id, steps, shielded, **kwargs)
-    return float(np.median([run() for _ in range(3)]))
-
-
 def vector_runner(
     env_id: str, n: int, steps: int, shielded: bool = False, zero_actions: bool = False, **kwargs
 ) -> Callable[[], float]:
@@ -347,19 +342,12 @@ def vector_runner(
     return run
 
 
-def time_vector_env(
-    env_id: str, n: int, steps: int, shielded: bool = False, zero_actions: bool = False, **kwargs
-) -> float:
-    """Median over 3 repeats of :func:`vector_runner`'s seconds per sub-env step."""
-    run = vector_runner(env_id, n, steps, shielded, zero_actions, **kwargs)
-    return float(np.median([run() for _ in range(3)]))
-
-
-def interleaved_ratio(plain: Callable[[], float], shielded: Callable[[], float], rounds: int) -> tuple[float, ...]:
-    """The medians of ``plain()`` and ``shielded()`` over ``rounds`` rounds that run one and then
-    the other, and the median of their per-round ratio: each ratio compares two runs a few
+def interleaved_ratio(reference: Callable[[], float], measured: Callable[[], float], rounds: int) -> tuple[float, ...]:
+    """The medians of ``reference()`` and ``measured()`` (an unshielded and a shielded run, or
+    Pendulum-v1 and an env) over ``rounds`` rounds that run one and then the other, and the
+    median of the rounds' ratios measured / reference: each ratio compares two runs a few
     milliseconds apart, so the machine's drift (tens of percent within minutes here) cancels."""
-    times = np.array([(plain(), shielded()) for _ in range(rounds)])
+    times = np.array([(reference(), measured()) for _ in range(rounds)])
     return float(np.median(times[:, 0])), float(np.median(times[:, 1])), float(np.median(times[:, 1] / times[:, 0]))
 
 
@@ -462,35 +450,49 @@ def time_random_reset(env_id: str, n: int) -> tuple[float, int]:
 
 
 def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[str, float]]:
-    pendulum = time_env("Pendulum-v1", sizes.env_steps)
-    env_lines = [
-        f"Pendulum-v1 (gym.make, same run): {pendulum * 1e6:.1f} µs/step.",
-        "",
-        "| env | scenario | µs/step | ratio to Pendulum-v1 |",
-        "|---|---|---|---|",
-    ]
+    rounds = sizes.shield_rounds
+    steps, vector_steps = max(1, sizes.env_steps // rounds), max(1, sizes.vector_steps // 3)
+    # Every ratio to Pendulum-v1 is measured in rounds interleaved with its own Pendulum-v1 runs
+    # (interleaved_ratio): the machine's speed moves by tens of percent within a run.
+    pendulum = env_runner("Pendulum-v1", steps)
+    pendulum_times, rows, vector_rows = [], [], []
+    worst_env, worst_vector = 0.0, 0.0
+    for env_id in geocbf_gym.ENV_IDS:
+        for scenario in geocbf_gym.scenario_names(env_id):
+            reference, t, ratio = interleaved_ratio(pendulum, env_runner(env_id, steps, scenario=scenario), rounds)
+            pendulum_times.append(reference)
+            worst_env = max(worst_env, ratio)
+            rows.append(f"| {env_id} | {scenario} | {t * 1e6:.1f} | {ratio:.2f} |")
+            random_actions, zero_actions = (
+                interleaved_ratio(
+                    pendulum,
+                    vector_runner(env_id, sizes.vector_envs, vector_steps, zero_actions=zero, scenario=scenario),
+                    rounds,
+                )
+                for zero in (False, True)
+            )
+            worst_vector = max(worst_vector, random_actions[2])
+            vector_rows.append(
+                f"| {env_id} | {scenario} | {random_actions[1] * 1e6:.2f} | {random_actions[2]:.3f} "
+                f"| {zero_actions[1] * 1e6:.2f} | {zero_actions[2]:.3f} |"
+            )
+    slowest, fastest = max(pendulum_times) * 1e6, min(pendulum_times) * 1e6
+    pendulum_line = (
+        f"Pendulum-v1 (gym.make, same run): {float(np.median(pendulum_times)) * 1e6:.1f} µs/step, the median over "
+        f"the rows (from {fastest:.1f} to {slowest:.1f}: the machine's drift during the run).  Each ratio is the "
+        f"median of {rounds} rounds' ratios, each round an env's run beside a Pendulum-v1 run."
+    )
+    env_lines = [pendulum_line, "", "| env | scenario | µs/step | ratio to Pendulum-v1 |", "|---|---|---|---|", *rows]
     vector_lines = [
-        f"N = {sizes.vector_envs} sub-envs; Pendulum-v1: {pendulum * 1e6:.1f} µs/step.  Random torques spin "
+        f"N = {sizes.vector_envs} sub-envs.  {pendulum_line}  Random torques spin "
         "the S² and SO(3) bodies up without bound (no friction), and above 5 rad/s every sub-env takes extra "
         "RK4 substeps (none turns more than 0.1 rad); the zero-action columns show the cost at the base "
         "substep count.",
         "",
         "| env | scenario | random actions: µs per sub-env step | ratio to Pendulum-v1 | zero actions: µs | ratio |",
         "|---|---|---|---|---|---|",
+        *vector_rows,
     ]
-    worst_env, worst_vector = 0.0, 0.0
-    for env_id in geocbf_gym.ENV_IDS:
-        for scenario in geocbf_gym.scenario_names(env_id):
-            t = time_env(env_id, sizes.env_steps, scenario=scenario)
-            worst_env = max(worst_env, t / pendulum)
-            env_lines.append(f"| {env_id} | {scenario} | {t * 1e6:.1f} | {t / pendulum:.2f} |")
-            tv = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, scenario=scenario)
-            t0 = time_vector_env(env_id, sizes.vector_envs, sizes.vector_steps, zero_actions=True, scenario=scenario)
-            worst_vector = max(worst_vector, tv / pendulum)
-            vector_lines.append(
-                f"| {env_id} | {scenario} | {tv * 1e6:.2f} | {tv / pendulum:.3f} "
-                f"| {t0 * 1e6:.2f} | {t0 / pendulum:.3f} |"
-            )
     shield_lines = [
         "Seeded random proposals, paper-moving (the free flyer: inspection) and random scenarios.  "
         f"Each pair is measured in {sizes.shield_rounds} interleaved rounds (unshielded, then shielded, "
@@ -568,8 +570,6 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
     for env_id in geocbf_gym.ENV_IDS:
         reset, steps = time_random_reset(env_id, max(4, sizes.vector_envs // 16))
         vector_lines.append(f"| {env_id} | {reset * 1e3:.2f} | {steps} | {reset / steps * 1e6:.2f} |")
-    again = time_env("Pendulum-v1", sizes.env_steps)
-    env_lines.append(f"\nPendulum-v1 re-measured after the tables: {again * 1e6:.1f} µs/step.")
     numbers = {
         "env_ratio": worst_env,
         "vector_ratio": worst_vector,
@@ -581,12 +581,14 @@ def env_sections(sizes: Sizes) -> tuple[list[str], list[str], list[str], dict[st
 
 
 # ----------------------------------------------------------------------------- 6: PPO
-def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
+def ppo_section(steps: int, rounds: int = 3) -> tuple[list[str], dict[str, float]]:
     from geocbf_gym.train.rl import TrainConfig, train
 
     lines = [
-        f"PPO, {steps:,} env steps on geocbf/SphericalPendulum-v0 random scenarios, the training defaults "
-        "otherwise (env steps and gradient updates both counted).",
+        f"PPO, {rounds} rounds of {steps // rounds:,} env steps unshielded then shielded, on "
+        "geocbf/SphericalPendulum-v0 random scenarios, the training defaults otherwise (env steps and "
+        "gradient updates both counted); the rates are medians over the rounds and the ratio is the median "
+        "of the rounds' ratios, as in section 4.  Violations are summed over the rounds.",
         "",
         "| envs | unshielded steps/s | shielded steps/s | shielded / unshielded | violations (shielded, unshielded) |",
         "|---|---|---|---|---|",
@@ -594,25 +596,29 @@ def ppo_section(steps: int) -> tuple[list[str], dict[str, float]]:
     ratio = None
     with tempfile.TemporaryDirectory() as folder:
         for vectorization, n_envs in (("native", 64), ("dummy", 8)):
-            rates, violations = {}, {}
-            for shielded in (False, True):
+
+            def trained(shielded: bool, round_: int, vectorization=vectorization, n_envs=n_envs) -> dict:
                 config = TrainConfig(
-                    total_timesteps=steps,
+                    total_timesteps=steps // rounds,
                     n_envs=n_envs,
                     shielded=shielded,
                     vectorization=vectorization,
                     checkpoint_every=0,
                     output=folder,
-                    name=f"{vectorization}-{shielded}",
+                    name=f"{vectorization}-{shielded}-{round_}",
                 )
-                summary = train(config, progress_bar=False)
-                rates[shielded], violations[shielded] = summary["steps_per_second"], summary["violations"]
+                return train(config, progress_bar=False)
+
+            runs = [(trained(False, r), trained(True, r)) for r in range(rounds)]
+            rates = np.array([[run["steps_per_second"] for run in pair] for pair in runs])
+            violations = [sum(pair[k]["violations"] for pair in runs) for k in (0, 1)]
+            median_ratio = float(np.median(rates[:, 1] / rates[:, 0]))
             lines.append(
-                f"| {vectorization}, {n_envs} envs | {rates[False]:,.0f} | {rates[True]:,.0f} "
-                f"| {rates[True] / rates[False]:.2f} | {violations[True]}, {violations[False]} |"
+                f"| {vectorization}, {n_envs} envs | {np.median(rates[:, 0]):,.0f} | {np.median(rates[:, 1]):,.0f} "
+                f"| {median_ratio:.2f} | {violations[1]}, {violations[0]} |"
             )
             if vectorization == "native":
-                ratio = rates[True] / rates[False]
+                ratio = median_ratio
     return lines, {"ppo_ratio": ratio}
 
 
