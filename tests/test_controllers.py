@@ -6,6 +6,7 @@ import pytest
 
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, lyapunov_rows
+from geocbf_gym.control.safety_filter import held_input_clf_limit
 from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 from geocbf_gym.train.reproduce import simulate
 from geocbf_gym.train.rollout import rollout
@@ -126,3 +127,31 @@ def test_rollouts_refuses_a_seed_list_of_another_length_and_another_autoreset_mo
     )
     with pytest.raises(ValueError, match="NEXT_STEP"):
         rollouts(same_step, CLFMinNorm(), [1, 2])
+
+
+def _inertias(system) -> np.ndarray:
+    """The masses and moments the inputs act on, one per velocity coordinate (unit for S²)."""
+    if hasattr(system, "mass") and hasattr(system, "inertia"):  # the free flyer: (f, τ)
+        return np.r_[np.full(3, system.mass), system.inertia]
+    if hasattr(system, "inertia"):
+        return np.asarray(system.inertia, dtype=float)
+    return np.full(3, getattr(system, "mass", 1.0))
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_the_held_input_cap_makes_the_stiffest_axis_deadbeat(env_id):
+    # With inputs acting on the velocity coordinates through a rotation, K = B H⁻¹ Bᵀ M has the
+    # eigenvalues 1/(h_j M_j) for a diagonal H: ρ = 1/(Δ max_j 1/(h_j M_j)); H = I gives the
+    # smallest mass or moment over Δ.  On S² B is the tangent projection, which mixes the
+    # inputs of an anisotropic H: there H is a multiple of I.
+    system = gym.make(env_id).unwrapped.system
+    inertias = _inertias(system)
+    h = np.full(3, 1.7) if system.manifold == "S2" else np.linspace(0.5, 2.0, system.input_dim)
+    for period in (0.005, 0.02, 0.05):
+        assert held_input_clf_limit(system, period) == pytest.approx(inertias.min() / period, rel=1e-12)
+        expected = 1.0 / (period * np.max(1.0 / (h * inertias[: system.input_dim])))
+        assert held_input_clf_limit(system, period, np.diag(h)) == pytest.approx(expected, rel=1e-12)
+    with pytest.raises(ValueError, match="period must be a positive"):
+        held_input_clf_limit(system, 0.0)
+    with pytest.raises(ValueError, match="must be a positive number, 'held-input' or None"):
+        CBFCLFQP(clf_multiplier_limit="tight")(gym.make(env_id))

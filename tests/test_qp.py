@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from geocbf_gym.control.qp import QPProblem, active_names, solve, solve_cvxpy, solve_quadprog
+from geocbf_gym.control.qp.problem import input_bounds
 
 from . import oracles
 from .helpers import FAMILIES, make_instance
@@ -332,3 +333,94 @@ def test_per_input_bounds_clip_each_input_to_its_own_bound():
         solve(QPProblem(u_p, np.zeros((0, 6)), np.zeros(0), limit[:3]))
     with pytest.raises(ValueError, match="input bound must be positive"):
         solve(QPProblem(u_p, np.zeros((0, 6)), np.zeros(0), np.r_[limit[:5], 0.0]))
+
+
+# ----------------------------------------------------------------------------- the CLF multiplier cap
+def _huber_objective(problem, u):
+    """½|u − u_p|²_H + Huber(δ(u)) with δ(u) = max(0, ψ0·u + c), the capped problem's cost
+    written out independently of both solvers."""
+    H = np.eye(len(u)) if problem.H is None else problem.H
+    lam, cap = problem.slack_weight, problem.clf_multiplier_limit
+    delta = max(0.0, problem.clf_a @ u + problem.clf_b)
+    knee = cap / lam
+    slack = 0.5 * lam * delta**2 if delta <= knee else cap * delta - 0.5 * cap**2 / lam
+    d = u - problem.u_proposed
+    return 0.5 * d @ H @ d + slack
+
+
+def _capped_instances():
+    """Feasible instances with a CLF row (3 and 6 inputs, with and without H), each with a cap
+    at 0.3 of its uncapped multiplier λδ (so that it binds) or at 3 times it (so that it does not)."""
+    for seed in range(160):
+        problem = make_instance(seed, FAMILIES[seed % 3]) if seed % 2 else make_six_input_instance(seed)
+        rng = np.random.default_rng(seed)
+        problem = dataclasses.replace(problem, clf_a=rng.normal(size=len(problem.u_proposed)), clf_b=5.0 + rng.random())
+        soft = solve(problem)
+        if not soft.feasible or soft.slack < 1e-6:  # rounding-sized slacks have no multiplier to cap
+            continue
+        factor = 0.3 if seed % 4 < 3 else 3.0
+        yield seed, soft, dataclasses.replace(problem, clf_multiplier_limit=factor * problem.slack_weight * soft.slack)
+
+
+def test_the_capped_clf_row_is_the_optimum_of_the_huber_cost():
+    # Against Clarabel on cvxpy's huber, and against the cost itself: no other point is cheaper.
+    binding = agreed = 0
+    for seed, soft, problem in _capped_instances():
+        result = solve(problem)
+        cap, lam = problem.clf_multiplier_limit, problem.slack_weight
+        assert result.feasible and np.all(np.abs(result.u) <= input_bounds(problem.limit, len(result.u)) * (1 + 1e-12))
+        assert result.slack == pytest.approx(max(0.0, problem.clf_a @ result.u + problem.clf_b), abs=1e-9)
+        if lam * soft.slack > cap:  # the cap binds: the row's multiplier is ρ, so δ ≥ ρ/λ
+            binding += 1
+            assert result.slack >= cap / lam * (1 - 1e-9) and "clf" not in result.active
+        else:  # it does not: the soft answer, bit for bit
+            np.testing.assert_array_equal(result.u, soft.u)
+        reference, _ = solve_cvxpy(problem)
+        if reference is not None:
+            agreed += 1
+            scale = max(1.0, float(np.max(input_bounds(problem.limit, len(result.u)))))
+            np.testing.assert_allclose(result.u, reference.u, rtol=0, atol=1e-5 * scale, err_msg=str(seed))
+        # Optimality by the cost: random feasible points nearby cost no less (within rounding).
+        rng = np.random.default_rng(seed)
+        best = _huber_objective(problem, result.u)
+        assert best <= _huber_objective(problem, soft.u) + 1e-9 * max(1.0, abs(best))
+        for _ in range(50):
+            trial = result.u + rng.normal(size=result.u.shape) * 1e-3 * (1 + np.abs(result.u))
+            trial = np.clip(trial, -input_bounds(problem.limit, len(trial)), input_bounds(problem.limit, len(trial)))
+            if np.all(problem.cbf_a @ trial + problem.cbf_b >= 0):
+                assert _huber_objective(problem, trial) >= best - 1e-9 * max(1.0, abs(best))
+    assert binding >= 40 and agreed >= 40, (binding, agreed)
+
+
+def test_the_batch_solver_caps_as_the_single_solver_does():
+    from geocbf_gym.control.qp import QPBatch, solve_batch
+
+    problems = [problem for _, _, problem in _capped_instances() if len(problem.u_proposed) == 6][:20]
+    cap = min(problem.clf_multiplier_limit for problem in problems)
+    problems = [
+        dataclasses.replace(problem, clf_multiplier_limit=cap, H=None, slack_weight=100.0) for problem in problems
+    ]
+    k = max(len(problem.cbf_b) for problem in problems)
+    mask = np.array([[i < len(p.cbf_b) for i in range(k)] for p in problems])
+    batch = QPBatch(
+        u_proposed=np.array([p.u_proposed for p in problems]),
+        cbf_a=np.array([np.vstack([p.cbf_a, np.zeros((k - len(p.cbf_b), 6))]) for p in problems]),
+        cbf_b=np.array([np.r_[p.cbf_b, np.zeros(k - len(p.cbf_b))] for p in problems]),
+        limit=np.array([input_bounds(p.limit, 6) for p in problems]),
+        cbf_mask=mask,
+        clf_a=np.array([p.clf_a for p in problems]),
+        clf_b=np.array([p.clf_b for p in problems]),
+        clf_multiplier_limit=cap,
+    )
+    results = solve_batch(batch)
+    for i, problem in enumerate(problems):
+        np.testing.assert_array_equal(results.u[i], solve(problem).u)
+
+
+@pytest.mark.parametrize("cap", [0.0, -1.0, float("nan")])
+def test_a_cap_that_is_not_positive_is_refused(cap):
+    problem = dataclasses.replace(make_six_input_instance(1), clf_a=np.ones(6), clf_multiplier_limit=cap)
+    with pytest.raises(ValueError, match="clf_multiplier_limit must be positive"):
+        solve(problem)
+    with pytest.raises(ValueError, match="quadprog cannot solve a capped CLF multiplier"):
+        solve_quadprog(dataclasses.replace(problem, clf_multiplier_limit=1.0))

@@ -139,11 +139,16 @@ def test_cvxpy_backend_agrees_with_the_exact_solver():
             env.step(safe[0])
 
 
-def test_cvxpy_backend_solves_the_free_flyers_qps_and_never_calls_a_failure_infeasible(monkeypatch):
-    # With the CLF row, Clarabel at 1e-12 raises SolverError on about a quarter of these QPs, and
-    # the shield flagged them infeasible; at the tolerances it can meet it solves them all.  Both
-    # envs take the exact answer, unshielded, so that they stay in the same state.
-    envs = [CBFShield(gym.make("geocbf/FreeFlyer-v0"), use_clf=True, backend=b) for b in ("active-set", "cvxpy")]
+@pytest.mark.parametrize("cap", [None, "held-input"], ids=["uncapped", "capped"])
+def test_cvxpy_backend_solves_the_free_flyers_qps_and_never_calls_a_failure_infeasible(monkeypatch, cap):
+    # With the paper's CLF row, Clarabel at 1e-12 raises SolverError on about a quarter of these
+    # QPs, and the shield flagged them infeasible; at the tolerances it can meet it solves them
+    # all.  With the capped row (Huber's cost) it agrees as well.  Both envs take the exact
+    # answer, unshielded, so that they stay in the same state.
+    envs = [
+        CBFShield(gym.make("geocbf/FreeFlyer-v0"), use_clf=True, backend=b, clf_multiplier_limit=cap)
+        for b in ("active-set", "cvxpy")
+    ]
     rng = np.random.default_rng(0)
     for env in envs:
         env.reset(seed=3)
@@ -162,9 +167,11 @@ def test_cvxpy_backend_solves_the_free_flyers_qps_and_never_calls_a_failure_infe
         assert report["feasible"] and reference_report["feasible"]
         np.testing.assert_allclose(reference, safe, atol=1e-4)
     assert envs[1].total_backend_failures == 0
-    # At the tightest tolerance alone Clarabel fails on some of these QPs: the retry is needed.
+    capped = [problem for problem in problems if problem.clf_multiplier_limit < np.inf]
+    assert len(capped) == (len(problems) if cap else 0)
+    # At the tightest tolerance alone Clarabel fails on some of the paper's QPs: the retry is needed.
     monkeypatch.setattr(reference_backend, "CVXPY_TOLERANCES", reference_backend.CVXPY_TOLERANCES[:1])
-    assert sum(qp.solve_cvxpy(problem)[0] is None for problem in problems) > 0
+    assert cap or sum(qp.solve_cvxpy(problem)[0] is None for problem in problems) > 0
     monkeypatch.undo()
     # A numerical failure of Clarabel (forced here) keeps the exact answer with its own verdict.
     monkeypatch.setattr(qp, "solve_cvxpy", lambda problem, **options: (None, "error: SolverError"))

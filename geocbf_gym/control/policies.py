@@ -3,7 +3,8 @@
 A policy is called as ``policy(env, obs=None) -> action``, the convention of every loop of the
 library (``train/rollout.py``): ``env`` is any object with the model that ``env.unwrapped`` of a
 geocbf env exposes (``system``, ``scenario``, ``state``, ``state_flat``, ``time``,
-``action_limit``, and for the QP controllers ``kernels``, the env's arrays they solve on), the
+``action_limit``, and for the QP controllers ``kernels``, the env's arrays they solve on, and
+``control_period``), the
 observation is accepted and not needed (these policies read the model), and the action lies in
 [-1, 1]^m (the physical input divided by the limit, input by input).
 Gains default to the scenario's (docs/theory/scenarios.md).
@@ -18,7 +19,10 @@ env's, bit for bit (``tests/test_controllers.py``).
   the generalised force k_p d₁Ψ + k_d e_v reaches the inputs through the system's
   ``force_input``: the free flyer's thrust is in the body frame).
 * :class:`CLFMinNorm` — the QP without CBF rows: the input nearest u_ff with V̇ + ηV ≤ δ.
-* :class:`CBFCLFQP` — the full QP of eq. 20 (u_ff proposed, CLF row on, CBF rows hard).
+* :class:`CBFCLFQP` — the full QP of eq. 20 (u_ff proposed, CLF row on, CBF rows hard), its
+  CLF multiplier capped for the env's control period (``clf_multiplier_limit="held-input"``,
+  :func:`~geocbf_gym.control.safety_filter.held_input_clf_limit`: the paper's uncapped row
+  makes the free flyer's attitude torque chatter at 20 ms; None restores it).
 * :class:`Adversarial` — full force into the nearest unsafe region (least g): the action that
   decreases ḣ fastest within the bounds, −sign(φ0); it exists to test the shield.
 """
@@ -30,7 +34,7 @@ import dataclasses
 import numpy as np
 
 from geocbf_gym.control.certificates import barrier_rows
-from geocbf_gym.control.safety_filter import SafetyFilter
+from geocbf_gym.control.safety_filter import SafetyFilter, clf_limit_for
 
 __all__ = ["CBFCLFQP", "Adversarial", "CLFMinNorm", "GeometricPD", "filter_for"]
 
@@ -82,13 +86,22 @@ class GeometricPD:
 
 
 class _QPPolicy:
+    """A QP controller; ``clf_multiplier_limit``: a cap ρ > 0 on the CLF row's multiplier,
+    ``"held-input"`` for :func:`~geocbf_gym.control.safety_filter.held_input_clf_limit` at the
+    env's control period, or None for none (``"default"``: the class's own); ``filter_options``
+    override the scenario's gains (:class:`SafetyFilter` keywords)."""
+
     use_clf = True
     with_barriers = True
+    default_clf_limit: float | str | None = None
 
-    def __init__(self, **filter_options) -> None:
+    def __init__(self, clf_multiplier_limit: float | str | None = "default", **filter_options) -> None:
+        self.clf_multiplier_limit = (
+            self.default_clf_limit if clf_multiplier_limit == "default" else clf_multiplier_limit
+        )
         self.filter_options = filter_options
         self._filter: SafetyFilter | None = None
-        self._gains = self._envs = self._batch = None
+        self._gains = self._envs = self._batch = self._period = None
         self.last_result = None  # a single env's last FilterResult (None after a vector env's step)
 
     def __call__(self, env, obs=None) -> np.ndarray:
@@ -96,11 +109,13 @@ class _QPPolicy:
         vector = hasattr(model, "num_envs")  # a vector env (this layer does not import gymnasium)
         envs = model.kernels  # the env's arrays, N = 1 for a single env
         gains = _vector_gains(model) if vector else model.scenario.gains
-        if self._filter is None or (gains is not self._gains and gains != self._gains):  # gains follow the scenario
-            self._filter = SafetyFilter(
-                model.system, use_clf=self.use_clf, **(gain_options(gains) | self.filter_options)
-            )
-            self._gains, self._envs = gains, None
+        period = model.control_period
+        # The gains follow the scenario, and a held-input cap the period.
+        if self._filter is None or (gains is not self._gains and gains != self._gains) or period != self._period:
+            options = gain_options(gains) | self.filter_options
+            cap = clf_limit_for(model.system, self.clf_multiplier_limit, period, options.get("H"))
+            self._filter = SafetyFilter(model.system, use_clf=self.use_clf, clf_multiplier_limit=cap, **options)
+            self._gains, self._envs, self._period = gains, None, period
         if self._envs is not envs:  # a new env: a batch on its arrays, bound to the kernel once
             slots = envs.regions.shape[1] if self.with_barriers else 0
             self._batch = self._filter.batch(envs.X.shape[0], slots)
@@ -139,7 +154,10 @@ class CLFMinNorm(_QPPolicy):
 
 
 class CBFCLFQP(_QPPolicy):
-    """The paper's CBF-CLF-QP (eq. 20): u_ff proposed, CLF row soft, CBF rows hard, bounds."""
+    """The paper's CBF-CLF-QP (eq. 20): u_ff proposed, CLF row soft, CBF rows hard, bounds; the
+    CLF multiplier capped for the held input by default (module docstring)."""
+
+    default_clf_limit = "held-input"
 
 
 class Adversarial:

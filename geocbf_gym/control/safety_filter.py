@@ -11,7 +11,8 @@ vector shield a batch of N, so the two give the same bits by construction:
   ``linear_rate``) is still a class-K function of h; it makes h return to the safe side at a
   rate proportional to its deficit, where h³ alone barely pushes back from small errors of the
   sampled-data hold, which then accumulate;
-* CLF row (``use_clf=True``): ψ0·u + ψ1 + η V ≤ δ (soft, cost ½λδ²);
+* CLF row (``use_clf=True``): ψ0·u + ψ1 + η V ≤ δ (soft, cost ½λδ², or its Huber form with
+  the multiplier cap ``clf_multiplier_limit`` ρ: below);
 * energy row (``energy_limit`` E_max): Ė ≤ κ (E_max − E) with E = ½ vᵀ W v (hard), W the
   system's energy weights (``ManifoldSystem.energy_metric_diagonal``): the kinetic metric M for
   the paper's systems, M scaled per block for the free flyer so that one row caps its speed
@@ -36,6 +37,15 @@ Since |u_j| ≤ ū_j, |w_j − u_j| ≤ c ū_j + d̄_j/s_min with c = max |1/s �
 a·w + b ≥ a·u + b − Σ_j |a_j|(c ū_j + d̄_j/s_min): the robust filter asks every hard row (the
 regions' and the energy row) for that much more, and its answer keeps the rows for every
 plant within the declared bounds.  With neither option the rows are the nominal ones, bit for bit.
+
+**The CLF row under a held input** (``clf_multiplier_limit``, :func:`held_input_clf_limit`;
+docs/theory/sampled-data.md).  Where the CLF row binds, its multiplier y pushes the input by
+−y H⁻¹ψ0 with ψ0 = Bᵀ(M e_v + a_c e_q), and over one period Δ of the held input e_v moves by
+Δ B Δu: the e_v loop is e_v⁺ = (I − yΔ K) e_v with K = B H⁻¹ Bᵀ M.  For y Δ λ_max(K) > 2 it is
+unstable, and the QP's answer flips from bound to bound every period (the inspection scenario's
+attitude torque at λ = 100 and 20 ms, where y reaches about 420).  The cap ρ = 1/(Δ λ_max(K))
+makes the stiffest direction deadbeat and every other one monotone: the QP then never pushes
+harder than one period can follow.
 """
 
 from __future__ import annotations
@@ -66,6 +76,8 @@ __all__ = [
     "FilterSettings",
     "SafetyFilter",
     "ShieldArrays",
+    "clf_limit_for",
+    "held_input_clf_limit",
     "shield_kernel",
     "shielded_step",
 ]
@@ -77,7 +89,7 @@ BACKENDS = ("active-set", "cvxpy")
 INTERVENTION_TOLERANCE = 1e-12
 
 # Entries of the settings array the kernel reads.
-_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA, _GAIN_ERROR = range(11)
+_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA, _GAIN_ERROR, _CLF_CAP = range(12)
 
 
 class FilterSettings(NamedTuple):
@@ -268,6 +280,7 @@ def _solve_state(settings, inputs, outputs, work, i):
         settings.T,
         settings.identity,
         settings.values[_LAMBDA],
+        settings.values[_CLF_CAP],
         u[i],
         outputs.active[i],
         work,
@@ -392,7 +405,7 @@ class FilterBatch:
             setattr(self, name, array)
         self.arrays = self.call = self.step_call = None
 
-    def problem(self, i: int, H, slack_weight: float, use_clf: bool) -> qp.QPProblem:
+    def problem(self, i: int, H, slack_weight: float, use_clf: bool, clf_cap: float = math.inf) -> qp.QPProblem:
         """The QP instance of state i of the last call (its present rows only)."""
         rows = self.present[i]
         return qp.QPProblem(
@@ -405,6 +418,7 @@ class FilterBatch:
             clf_b=float(self.clf_b[i]) if use_clf else 0.0,
             H=H,
             slack_weight=slack_weight,
+            clf_multiplier_limit=clf_cap,
         )
 
     def result(self, i: int) -> qp.QPResult:
@@ -464,6 +478,46 @@ def _positive(name: str, value) -> float:
     return float(value)
 
 
+def held_input_clf_limit(system: ManifoldSystem, period: float, H=None, samples: int = 16) -> float:
+    """The CLF multiplier cap ρ = 1/(Δ λ_max) for the control period Δ = ``period`` (module
+    docstring): λ_max the largest eigenvalue of K = B H⁻¹ Bᵀ M, the gain from the input's push
+    −H⁻¹ψ0 to the rate of e_v, over ``samples`` random configurations (seeded: the same value at
+    every call).  K is the same at every configuration for the shipped systems with H = I
+    (B rotates or projects with q, M and H do not), and the sample maximum is then exact; where
+    K varies with q (an anisotropic H on S², a user's system) it estimates the supremum from
+    below: the stiffest configurations' loop then overshoots, and goes unstable only where the
+    true λ_max exceeds twice the estimate."""
+    period = _positive("period", period)
+    m, metric = system.input_dim, system.metric_diagonal
+    H = np.eye(m) if H is None else np.asarray(H, dtype=float)
+    if H.shape != (m, m):
+        raise ValueError(f"H must be ({m}, {m}) for {type(system).__name__}, got shape {H.shape}")
+    root = np.sqrt(metric)
+    rng = np.random.default_rng(0)
+    largest = 0.0
+    for _ in range(samples):
+        B = system.input_matrix(system.random_configuration(rng))
+        # K is similar to the symmetric M^½ B H⁻¹ Bᵀ M^½, whose eigenvalues are real and ≥ 0.
+        scaled = root[:, None] * B
+        largest = max(largest, float(np.linalg.eigvalsh(scaled @ np.linalg.solve(H, scaled.T))[-1]))
+    if not largest > 0:
+        raise ValueError(f"{type(system).__name__}'s inputs do not move e_v (B H⁻¹ Bᵀ M = 0): no CLF cap exists")
+    return 1.0 / (period * largest)
+
+
+def clf_limit_for(system: ManifoldSystem, choice, period: float, H=None) -> float | None:
+    """The ``clf_multiplier_limit`` a controller or shield at the control period ``period`` passes
+    to :class:`SafetyFilter` for its option ``choice``: ``"held-input"`` gives
+    :func:`held_input_clf_limit`, None none, a positive number itself."""
+    if choice is None:
+        return None
+    if isinstance(choice, str):
+        if choice != "held-input":
+            raise ValueError(f"clf_multiplier_limit must be a positive number, 'held-input' or None, got {choice!r}")
+        return held_input_clf_limit(system, period, H)
+    return _positive("clf_multiplier_limit", choice)
+
+
 class SafetyFilter:
     """CBF-CLF-QP for one system (see module docstring); the gains are validated here.
 
@@ -477,6 +531,10 @@ class SafetyFilter:
     ``model_scale`` (s, or a range (s_min, s_max), s > 0) make the hard rows robust (module
     docstring): they hold for the plant's input w = (u + d)/s for every |d_j| ≤ d̄_j and s in the
     range, the model of an env with ``disturbance`` and ``model_scale`` (``envs/base.py``).
+
+    ``clf_multiplier_limit`` ρ > 0 caps the CLF row's multiplier (Huber slack cost; module
+    docstring): None for the paper's uncapped row, or :func:`held_input_clf_limit` for the
+    control period the filter runs at.
     """
 
     def __init__(
@@ -498,6 +556,7 @@ class SafetyFilter:
         linear_rate: float = 0.0,
         disturbance_bound=None,
         model_scale=None,
+        clf_multiplier_limit: float | None = None,
     ) -> None:
         self.system = system
         self.gamma = _positive("gamma", gamma)
@@ -506,6 +565,9 @@ class SafetyFilter:
         self.epsilon = _positive("epsilon", epsilon)
         self.eta = _positive("eta", eta)
         self.slack_weight = _positive("slack_weight (lambda)", slack_weight)
+        self.clf_multiplier_limit = (
+            None if clf_multiplier_limit is None else _positive("clf_multiplier_limit", clf_multiplier_limit)
+        )
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"margin must be a non-negative finite number, got {margin!r}")
         self.margin = float(margin)
@@ -561,6 +623,7 @@ class SafetyFilter:
                 self.energy_rate,
                 self.slack_weight,
                 gain_error,
+                math.inf if self.clf_multiplier_limit is None else self.clf_multiplier_limit,
             ]
         )
         self._metric = qp.metric_arrays(self.H, system.input_dim)
@@ -656,7 +719,7 @@ class SafetyFilter:
                 "(a lost state has no safe input)"
             )
         for i in range(len(batch.status)):
-            problem = batch.problem(i, self.H, self.slack_weight, self.use_clf)
+            problem = batch.problem(i, self.H, self.slack_weight, self.use_clf, float(self.settings[_CLF_CAP]))
             result = batch.result(i)
             if self.backend == "cvxpy":
                 reference, status = qp.solve_cvxpy(problem)

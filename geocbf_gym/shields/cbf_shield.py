@@ -119,6 +119,10 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         disturbance_bound, model_scale: the plant error to be robust to (module docstring):
             an input disturbance |d_j| ≤ d̄_j (one number or one per input, the input's units)
             and a mass and inertia scale s, or a range (s_min, s_max); None: the nominal model.
+        clf_multiplier_limit: with ``use_clf``, the cap ρ on the CLF row's multiplier:
+            ``"held-input"`` (default) derives it from the control period (so that the CLF row
+            does not make the held input chatter: ``control.held_input_clf_limit``), None
+            leaves the paper's uncapped row, a positive number is ρ itself.
     """
 
     #: Longest control period the shield accepts (``MAX_CONTROL_PERIOD``); a subclass may raise
@@ -144,6 +148,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         unsafe_ok: bool = False,
         disturbance_bound=None,
         model_scale=None,
+        clf_multiplier_limit: float | str | None = "held-input",
     ) -> None:
         options = dict(
             gamma=gamma,
@@ -159,6 +164,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             unsafe_ok=unsafe_ok,
             disturbance_bound=disturbance_bound,
             model_scale=model_scale,
+            clf_multiplier_limit=clf_multiplier_limit,
         )
         gym.utils.RecordConstructorArgs.__init__(self, use_clf=use_clf, backend=backend, **options)
         gym.Wrapper.__init__(self, env)
@@ -179,6 +185,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             use_clf=use_clf,
             backend=backend,
             options=options,
+            control_period=model.control_period,
             name="CBFShield",
         )
         self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit

@@ -38,6 +38,7 @@ from gymnasium import spaces
 
 from geocbf_gym.control import BACKENDS, SafetyFilter, qp
 from geocbf_gym.control.policies import gain_options
+from geocbf_gym.control.safety_filter import clf_limit_for
 from geocbf_gym.envs.base import validated_flag
 
 __all__ = [
@@ -162,10 +163,22 @@ class ShieldCore:
         use_clf: add the soft CLF row.
         backend: the QP backend (``control.BACKENDS``).
         options: the shield's gain and sampled-data options (None: the default).
+        control_period: the env's Δ (a held-input CLF multiplier cap is derived for it).
         name: the shield's name, for its errors.
     """
 
-    def __init__(self, system, gains, envs, *, use_clf: bool, backend: str, options: dict[str, Any], name: str) -> None:
+    def __init__(
+        self,
+        system,
+        gains,
+        envs,
+        *,
+        use_clf: bool,
+        backend: str,
+        options: dict[str, Any],
+        control_period: float,
+        name: str,
+    ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.system = system
@@ -175,7 +188,10 @@ class ShieldCore:
         self.use_clf = validated_flag("use_clf", use_clf)
         options = dict(options)
         unsafe_ok = validated_flag("unsafe_ok", options.pop("unsafe_ok", False))
+        cap = options.pop("clf_multiplier_limit", "held-input")
         self.overrides = filter_overrides(system, **options) | {"backend": backend}
+        if self.use_clf:  # the cap is the CLF row's: without the row there is nothing to cap
+            self.overrides["clf_multiplier_limit"] = clf_limit_for(system, cap, control_period, self.overrides["H"])
         weaker = weakened_options(system, self.overrides)
         if weaker and not unsafe_ok:
             raise ValueError(

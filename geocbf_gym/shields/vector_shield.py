@@ -72,6 +72,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         unsafe_ok: bool = False,
         disturbance_bound=None,
         model_scale=None,
+        clf_multiplier_limit: float | str | None = "held-input",
     ) -> None:
         super().__init__(env)
         model = env.unwrapped
@@ -87,6 +88,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
         options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate, unsafe_ok=unsafe_ok)
         options |= dict(disturbance_bound=disturbance_bound, model_scale=model_scale)
+        options["clf_multiplier_limit"] = clf_multiplier_limit
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,
@@ -94,6 +96,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             use_clf=use_clf,
             backend="active-set",
             options=options,
+            control_period=model.control_period,
             name="VectorCBFShield",
         )
         self.use_clf, self.margin, self.energy_limit = self._core.use_clf, self._core.margin, self._core.energy_limit

@@ -45,6 +45,15 @@ tolerance); the proposed action is never passed through silently, and :func:`sol
 raises on finite data.  Non-finite data raise ValueError: they come from a lost state and have
 no meaningful answer.
 
+**The CLF row's multiplier cap** ρ (``clf_multiplier_limit``): the slack's cost is Huber's,
+½λδ² up to δ = ρ/λ and linear (ρδ) beyond.  Its optimum is found with two solves of the QP
+above: the soft QP first; where its CLF multiplier λδ is at most ρ it is also the capped
+problem's optimum (the two costs agree there, and both problems are convex).  Otherwise the
+capped optimum's multiplier is ρ, so the row enters the cost as the constant force ρψ0·u:
+completing the square, it is the QP without the CLF row for the proposal u_p − ρH⁻¹ψ0.  The
+second solve is an answer of this same solver (with its own certificate and, for infeasible
+hard rows, its own least-violation rule), so the cap costs one more solve only where it binds.
+
 **One kernel.**  :func:`solve_instance` is the whole solver for one instance, on arrays; the
 batch kernel :func:`solve_many` calls it for every instance, and :func:`solve` calls it through
 :func:`solve_alone`, so :func:`solve` and :func:`solve_batch` give the same bits.  Nothing in it assumes three
@@ -131,7 +140,7 @@ class QPWork(NamedTuple):
     row_values: np.ndarray  #: (3, R) their right-hand sides b, the multipliers y, and a·z − b
     label: np.ndarray  #: (R,) int: each row's index in the answer's ``active``
     in_set: np.ndarray  #: (R,) bool: the row is active
-    point: np.ndarray  #: (5, nz) the point z, a row being built, and _direction's rhs, r and d
+    point: np.ndarray  #: (6, nz) the point z, a row being built, _direction's rhs, r and d, and the proposal
     order: np.ndarray  #: (nz,) int: the active rows in the order they were added
     gram: np.ndarray  #: (nz, nz) the active rows' Gram matrix
     elimination: np.ndarray  #: (nz, nz + 1) Gaussian elimination's augmented matrix
@@ -155,7 +164,7 @@ def workspace(k, m):
         np.zeros((3, rows)),
         np.zeros(rows, dtype=np.int64),
         np.zeros(rows, dtype=np.bool_),
-        np.zeros((5, nz)),
+        np.zeros((6, nz)),
         np.zeros(nz, dtype=np.int64),
         np.zeros((nz, nz)),
         np.zeros((nz, nz + 1)),
@@ -612,23 +621,87 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_sta
 # ----------------------------------------------------------------------------- one instance
 @jit(borrows=True, separate=True, reads=(0, 1, 2, 3, 4, 6, 8))
 def solve_instance(
-    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
+    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, clf_limit, u_out, active, work
 ):
     """Solve one QP (module docstring) on arrays: u_p (m,), cbf_a (k, m), cbf_b (k,), present (k,)
     bool (the rows the instance has), the bounds ū (m,), the CLF row (``use_clf``; clf_a (m,), clf_b),
-    T = L⁻ᵀ (m, m) for the cost H = L Lᵀ (``identity``: H = T = I), λ, and a :class:`QPWork` for
-    at least k rows and m inputs (:func:`workspace`).
+    T = L⁻ᵀ (m, m) for the cost H = L Lᵀ (``identity``: H = T = I), λ, the CLF row's multiplier
+    cap ρ (``clf_limit``, inf for none), and a :class:`QPWork` for at least k rows and m inputs
+    (:func:`workspace`).
 
     Writes the safe input into ``u_out`` (m,) and the active rows into ``active``
     (use_clf + k + 2m: "clf", the CBF rows, then u_max:j, u_min:j per input) and returns
     ``(status, slack, kkt_residual, iterations)``: status 1 feasible, 0 infeasible (the
     least-violation rule answered), ``STATUS_NONFINITE`` or ``STATUS_BAD_LIMIT`` for data with
-    no answer, ``STATUS_SMALL_WORKSPACE`` for a workspace made for fewer rows or inputs."""
+    no answer, ``STATUS_SMALL_WORKSPACE`` for a workspace made for fewer rows or inputs.
+
+    With a cap (module docstring, "The CLF row's multiplier cap"): where the answer's CLF
+    multiplier λδ exceeds ρ, the answer is that of the QP without the CLF row for the proposal
+    u_p − ρH⁻¹ψ0, and the slack is the CLF row's violation there; "clf" is then not active (the
+    row pushes with the constant force ρ, and no longer constrains)."""
+    m = u_p.shape[0]
+    if work.E.shape[0] < cbf_b.shape[0] or work.pinned.shape[0] < m:  # numba does not check indices
+        return STATUS_SMALL_WORKSPACE, 0.0, 0.0, 0
+    # Both solves read the proposal from the workspace: one argument type, so the body compiles once.
+    proposal = work.point[5, :m]
+    copy_into(u_p, proposal)
+    offset = 1 if use_clf else 0
+    status, slack, residual, iterations = _solve_rows(
+        proposal,
+        cbf_a,
+        cbf_b,
+        present,
+        limit,
+        use_clf,
+        offset,
+        clf_a,
+        clf_b,
+        T,
+        identity,
+        slack_weight,
+        u_out,
+        active,
+        work,
+    )
+    if use_clf and status >= 0 and slack_weight * slack > clf_limit:
+        # The CLF row at its cap adds ρ ψ0·u to the cost: completing the square moves the
+        # proposal by −ρH⁻¹ψ0 = −ρ T Tᵀψ0 (H⁻¹ = T Tᵀ), and the row leaves the QP.
+        w = work.point[4]
+        for col in range(m):
+            w[col] = clf_a[col] if identity else _column_dot(T, clf_a, col, m)
+        for j in range(m):
+            proposal[j] = u_p[j] - clf_limit * (w[j] if identity else _dot(T[j], w, m))
+        status, _, residual, more = _solve_rows(
+            proposal,
+            cbf_a,
+            cbf_b,
+            present,
+            limit,
+            False,
+            1,
+            clf_a,
+            clf_b,
+            T,
+            identity,
+            slack_weight,
+            u_out,
+            active,
+            work,
+        )
+        iterations += more
+        slack = max(0.0, _dot(clf_a, u_out, m) + clf_b)
+    return status, slack, residual, iterations
+
+
+@jit(borrows=True)
+def _solve_rows(
+    u_p, cbf_a, cbf_b, present, limit, use_clf, offset, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
+):
+    """:func:`solve_instance`'s QP with the soft CLF row (``use_clf``) or without it, its rows'
+    names in ``active`` from ``offset`` on (1 where the instance has a CLF row, in or out of
+    this QP); returns ``(status, slack, kkt_residual, iterations)``."""
     m = u_p.shape[0]
     k = cbf_b.shape[0]
-    offset = 1 if use_clf else 0
-    if work.E.shape[0] < k or work.pinned.shape[0] < m:  # numba does not check indices
-        return STATUS_SMALL_WORKSPACE, 0.0, 0.0, 0
     for i in range(active.shape[0]):
         active[i] = False
     # One sum finds any NaN or inf in the data.
@@ -661,7 +734,7 @@ def solve_instance(
         copy_into(u_p, u_out)
         return 1, 0.0, 0.0, 0
     # Unit rows in the scaled variables z = (w, δ'): min ½|z|² s.t. A z ≤ b.
-    nz = m + offset
+    nz = m + 1 if use_clf else m
     # The work arrays (QPWork): the unit rows, the point and multipliers, and the method's own.
     A, label, in_set, order, G, M = work.A, work.label, work.in_set, work.order, work.gram, work.elimination
     b, y, violations = work.row_values[0], work.row_values[1], work.row_values[2]
@@ -798,7 +871,9 @@ def _append_unit(A, b, label, R, row, nz, rhs, name, constant_ok):
 
 
 @jit
-def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u, active):
+def solve_many(
+    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, clf_limit, u, active
+):
     """:func:`solve_instance` for every instance of a batch (leading axis N on every array but
     T), with one :class:`QPWork` for all; returns status, slack, residual and iterations per
     instance."""
@@ -821,6 +896,7 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, iden
             T,
             identity,
             slack_weight,
+            clf_limit,
             u[i],
             active[i],
             work,
@@ -829,12 +905,28 @@ def solve_many(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, iden
 
 
 @jit
-def solve_alone(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active):
+def solve_alone(
+    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, clf_limit, u_out, active
+):
     """:func:`solve_instance` with a workspace of its own: :func:`solve`'s kernel, for one
     instance from Python (its scalar results come back without boxing new arrays)."""
     work = workspace(cbf_b.shape[0], u_p.shape[0])
     return solve_instance(
-        u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
+        u_p,
+        cbf_a,
+        cbf_b,
+        present,
+        limit,
+        use_clf,
+        clf_a,
+        clf_b,
+        T,
+        identity,
+        slack_weight,
+        clf_limit,
+        u_out,
+        active,
+        work,
     )
 
 
@@ -884,6 +976,11 @@ def metric_arrays(H: np.ndarray | None, m: int) -> tuple[np.ndarray, bool]:
     return T, False
 
 
+def _check_cap(cap) -> None:
+    if not cap > 0:  # also NaN
+        raise ValueError(f"clf_multiplier_limit must be positive (inf for no cap), got {cap!r}")
+
+
 def _raise_for(status: int, where: str, parts: dict) -> None:
     if status == STATUS_NONFINITE:
         bad = [name for name, value in parts.items() if value is not None and not np.all(np.isfinite(value))]
@@ -892,7 +989,9 @@ def _raise_for(status: int, where: str, parts: dict) -> None:
 
 
 def solve(problem: QPProblem) -> QPResult:
-    """Exact solution of ``problem`` (module docstring).  Never raises on finite data."""
+    """Exact solution of ``problem`` (module docstring).  Never raises on finite data (and a
+    positive ``clf_multiplier_limit``)."""
+    _check_cap(problem.clf_multiplier_limit)
     u_p = np.ascontiguousarray(problem.u_proposed, dtype=float)
     m = u_p.shape[0]
     cbf_a = np.ascontiguousarray(problem.cbf_a, dtype=float).reshape(-1, m)
@@ -916,6 +1015,7 @@ def solve(problem: QPProblem) -> QPResult:
         T,
         identity,
         float(problem.slack_weight),
+        float(problem.clf_multiplier_limit),
         u,
         active,
     )
@@ -943,11 +1043,13 @@ def batch_arrays(batch: QPBatch) -> tuple:
     clf_a = np.ascontiguousarray(batch.clf_a, dtype=float) if use_clf else np.zeros((n, m))
     clf_b = np.ascontiguousarray(batch.clf_b, dtype=float) if use_clf else np.zeros(n)
     T, identity = metric_arrays(batch.H, m)
-    return u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, float(batch.slack_weight)
+    weights = float(batch.slack_weight), float(batch.clf_multiplier_limit)
+    return u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, *weights
 
 
 def solve_batch(batch: QPBatch) -> BatchQPResult:
     """Every instance of ``batch`` by the one exact solver (the answers of :func:`solve`)."""
+    _check_cap(batch.clf_multiplier_limit)
     arrays = batch_arrays(batch)
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b = arrays[:8]
     n, m = u_p.shape

@@ -9,6 +9,10 @@ Problem, over the input u ∈ Rᵐ and the CLF slack δ::
                −ū_j ≤ u_j ≤ ū_j                     (input bounds, hard; one per input)
 
 With u_p = u_ff this is the paper's CBF-CLF-QP exactly; a shield puts the policy's action in u_p.
+
+A cap ρ on the CLF row's multiplier (``clf_multiplier_limit``; none by default) replaces ½λδ²
+by its Huber form: ½λδ² for δ ≤ ρ/λ and ρδ − ρ²/(2λ) beyond, so the row never pushes u harder
+than ρ H⁻¹ψ0 (a control period's bound on the CLF loop's gain: docs/theory/sampled-data.md).
 ``cbf_a``/``cbf_b`` hold the CBF rows as ``cbf_a @ u + cbf_b >= 0`` (φ1 + μh³ folded into b) and
 ``clf_a``/``clf_b`` the CLF row as ``clf_a @ u + clf_b <= δ``.  The solver is in
 :mod:`~geocbf_gym.control.qp.exact`; the rows are named in every answer: ``"clf"``, ``"cbf:i"``
@@ -17,6 +21,7 @@ With u_p = u_ff this is the paper's CBF-CLF-QP exactly; a shield puts the policy
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import compress
 from typing import NamedTuple
@@ -91,7 +96,8 @@ class QPProblem:
     ``clf_a=None`` without a CLF row; ``limit`` the bound ū, one number or one per input (m,)
     (a box in the input's own coordinates: the body frame for a free-flyer); ``H`` (m, m)
     symmetric positive definite, None for the identity; ``slack_weight`` λ; ``cbf_labels`` names
-    the CBF rows (default ``"cbf:i"``)."""
+    the CBF rows (default ``"cbf:i"``); ``clf_multiplier_limit`` ρ > 0 caps the CLF row's
+    multiplier (module docstring; inf: no cap)."""
 
     u_proposed: np.ndarray
     cbf_a: np.ndarray
@@ -102,6 +108,7 @@ class QPProblem:
     H: np.ndarray | None = None
     slack_weight: float = 100.0
     cbf_labels: tuple[str, ...] | None = None
+    clf_multiplier_limit: float = math.inf
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -146,7 +153,7 @@ class QPBatch:
     ``u_proposed`` (N, m); ``cbf_a`` (N, k, m) and ``cbf_b`` (N, k); ``cbf_mask`` (N, k) bool,
     the rows each instance has (None: all; a vector env's sub-envs may have fewer regions than
     slots); ``limit`` (N,) or (N, m) (per input); ``clf_a`` (N, m) and ``clf_b`` (N,), or None without a CLF row;
-    ``H`` and ``slack_weight`` are shared by all instances."""
+    ``H``, ``slack_weight`` and ``clf_multiplier_limit`` are shared by all instances."""
 
     u_proposed: np.ndarray
     cbf_a: np.ndarray
@@ -158,6 +165,7 @@ class QPBatch:
     H: np.ndarray | None = None
     slack_weight: float = 100.0
     cbf_labels: tuple[str, ...] | None = None
+    clf_multiplier_limit: float = math.inf
 
     def problem(self, i: int) -> QPProblem:
         """Instance i as a single :class:`QPProblem` (its present rows only)."""
@@ -174,6 +182,7 @@ class QPBatch:
             H=self.H,
             slack_weight=self.slack_weight,
             cbf_labels=tuple(label for label, present in zip(cbf, rows) if present),
+            clf_multiplier_limit=self.clf_multiplier_limit,
         )
 
     @property

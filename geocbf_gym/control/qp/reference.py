@@ -44,13 +44,19 @@ def solve_cvxpy(problem: QPProblem, **solver_options) -> tuple[QPResult | None, 
     m = len(problem.u_proposed)
     use_clf = problem.clf_a is not None
     H = np.eye(m) if problem.H is None else problem.H
-    key = (k, m, use_clf, H.tobytes(), problem.slack_weight)
+    cap = float(problem.clf_multiplier_limit)
+    key = (k, m, use_clf, H.tobytes(), problem.slack_weight, cap)
     if key not in _CVXPY_CACHE:
         u, delta = cp.Variable(m), cp.Variable()
         params = {"H_u_p": cp.Parameter(m), "limit": cp.Parameter(m, nonneg=True)}
         # ½(u − u_p)ᵀH(u − u_p) up to a constant, written so that the problem is DPP (reusable).
         objective = 0.5 * cp.quad_form(u, H, assume_PSD=True) - params["H_u_p"] @ u
-        objective += 0.5 * problem.slack_weight * cp.square(delta)
+        if np.isfinite(cap) and use_clf:
+            # Huber's cost: ½λδ² up to δ = ρ/λ, ρδ − ρ²/2λ beyond (cvxpy's huber(x, M) is x² for
+            # |x| ≤ M and 2M|x| − M² beyond).
+            objective += 0.5 * problem.slack_weight * cp.huber(delta, cap / problem.slack_weight)
+        else:
+            objective += 0.5 * problem.slack_weight * cp.square(delta)
         constraints = [u <= params["limit"], -u <= params["limit"]]
         if k:
             params["cbf_a"], params["cbf_b"] = cp.Parameter((k, m)), cp.Parameter(k)
@@ -146,8 +152,14 @@ def quadprog_arrays(problem: QPProblem):
 def solve_quadprog(problem: QPProblem):
     """The same QP through quadprog (Goldfarb–Idnani in Fortran; variables u and δ): ``(u, δ)``,
     or None when quadprog finds the constraints inconsistent.  An independent reference for the
-    tests and ``geocbf benchmark``; quadprog is an optional dependency (the ``dev`` extra)."""
+    tests and ``geocbf benchmark``; quadprog is an optional dependency (the ``dev`` extra).
+
+    Raises ValueError for a capped CLF multiplier: Huber's linear branch has no positive
+    definite quadratic form, which quadprog requires (:func:`solve_cvxpy` solves it)."""
     import quadprog
+
+    if problem.clf_a is not None and np.isfinite(problem.clf_multiplier_limit):
+        raise ValueError("solve_quadprog cannot solve a capped CLF multiplier (clf_multiplier_limit); use solve_cvxpy")
 
     arrays = quadprog_arrays(problem)
     if arrays is None:
