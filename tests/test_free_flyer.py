@@ -35,6 +35,7 @@ from geocbf_gym.systems import (
     kernels,
 )
 from geocbf_gym.systems.free_flyer import ATTITUDE, POSITION
+from geocbf_gym.train.reproduce import inspection_run
 
 from .helpers import derivatives, rel_err
 from .oracles import scalar_curve
@@ -328,45 +329,19 @@ def test_the_inspection_scenario_reproduces_the_expected_outcome():
     assert np.all(g_min > 0.05) and g_min[1] > 10.0 and infeasible == 0, g_min
 
 
-def _inspection_run(policy, rotation=None):
-    """The inspection episode under ``policy`` from the start turned by the rotation vector
-    ``rotation`` (body frame): min g per region, torque flips (consecutive steps at ≥ 95% of
-    the bound with opposite signs, summed over the three axes) and infeasible QPs."""
-    env = make()
-    env.reset(seed=0)
-    if rotation is not None:
-        q, v = env.unwrapped.state
-        q = q.copy()
-        q[:3, :3] = q[:3, :3] @ so3.exp(np.asarray(rotation, dtype=float))
-        env.reset(seed=0, options={"state": (q, v)})
-    g_min, torques, infeasible, truncated = np.full(4, np.inf), [], 0, False
-    while not truncated:
-        *_, truncated, info = env.step(policy(env))
-        g_min = np.minimum(g_min, info["g_min"])
-        torques.append(info["u"][3:] / 4.0)
-        infeasible += not policy.last_result.qp.feasible
-    torques = np.array(torques)
-    saturated = np.abs(torques) >= 0.95
-    flips = int(np.sum(saturated[1:] & saturated[:-1] & (np.sign(torques[1:]) != np.sign(torques[:-1]))))
-    return g_min, flips, infeasible
-
-
 def test_the_capped_clf_row_does_not_chatter_and_its_outcome_does_not_depend_on_rounding():
     # The paper's uncapped CLF row at 20 ms: its multiplier outgrows what one held period can
     # follow, the attitude torque flips between its bounds, and a 1e-12 rad turn of the start
     # moves min g by more than 1e-4.  Capped for the held input (the default), no flips, and
     # the same min g to 1e-9; still safe, never infeasible.
-    turns = [np.array([1e-12, 0, 0]), np.array([0, -1e-12, 0]), np.array([0, 0, 1e-12])]
-    runs = {
-        cap: [_inspection_run(CBFCLFQP(clf_multiplier_limit=cap), turn) for turn in [None, *turns]]
-        for cap in (None, "held-input")
-    }
+    turns = [None, np.array([1e-12, 0, 0]), np.array([0, -1e-12, 0]), np.array([0, 0, 1e-12])]
+    runs = {cap: [inspection_run(0.02, cap, turn) for turn in turns] for cap in (None, "held-input")}
     uncapped, capped = runs[None], runs["held-input"]
-    assert min(flips for _, flips, _ in uncapped) > 50
-    assert np.ptp([g for g, _, _ in uncapped], axis=0).max() > 1e-4
-    assert all(flips == 0 and infeasible == 0 for _, flips, infeasible in capped)
-    assert np.ptp([g for g, _, _ in capped], axis=0).max() < 1e-9
-    assert np.all(capped[0][0] > 0.05)
+    assert min(run.flips for run in uncapped) > 50
+    assert np.ptp([run.g_min for run in uncapped], axis=0).max() > 1e-4
+    assert all(run.flips == 0 and run.infeasible == 0 for run in capped)
+    assert np.ptp([run.g_min for run in capped], axis=0).max() < 1e-9
+    assert np.all(capped[0].g_min > 0.05)
 
 
 def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():

@@ -12,7 +12,10 @@ RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
   SE(3): in space with the balls, the body axes along the path and the sun cone);
 * ``README.md`` — the table: min g_i over all substeps, final tracking error Ψ(T), max |u|,
   infeasible QPs and the median QP solve time, next to the min g an independent implementation
-  found (docs/theory/paper.md).
+  found (docs/theory/paper.md); and the inspection's sensitivity (:func:`inspection_run`): the
+  CBF-CLF-QP with the paper's uncapped CLF row and with the held-input cap ρ, at 20 ms and 1 ms,
+  from the start and from starts turned by 1e-12 rad (docs/theory/sampled-data.md, "The CLF
+  row under a held input").
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, CLFMinNorm, GeometricPD, lyapunov_rows
+from geocbf_gym.control.safety_filter import held_input_clf_limit
+from geocbf_gym.geometry import so3
 from geocbf_gym.train.rollout import rollout
 
 CONTROLLERS = {"CLF min-norm": CLFMinNorm, "geometric PD": GeometricPD, "CBF-CLF-QP": CBFCLFQP}
@@ -99,6 +104,83 @@ def simulate(env_id: str, scenario: str, controller: str) -> Trace:
         infeasible,
         solves,
     )
+
+
+# ----------------------------------------------------------------------------- the inspection's sensitivity
+INSPECTION_ID = "geocbf/FreeFlyer-v0"
+SENSITIVITY_PERIODS = (0.02, 0.001)
+SENSITIVITY_TURNS = 8  # random start rotations of 1e-12 rad (seeded)
+
+
+@dataclass
+class InspectionRun:
+    """The CBF-CLF-QP's inspection episode: min g per region over all substeps, torque flips
+    (consecutive steps at ≥ 95% of the bound with opposite signs, summed over the three axes)
+    and infeasible QPs."""
+
+    g_min: np.ndarray
+    flips: int
+    infeasible: int
+
+
+def inspection_run(period: float, cap, rotation=None) -> InspectionRun:
+    """The inspection episode (seed 0) at the control period ``period`` under the CBF-CLF-QP with
+    ``clf_multiplier_limit=cap`` (None: the paper's uncapped row), from the start turned by the
+    body-frame rotation vector ``rotation``."""
+    env = gym.make(INSPECTION_ID, scenario="inspection", control_period=period)
+    policy = CBFCLFQP(clf_multiplier_limit=cap)
+    env.reset(seed=0)
+    if rotation is not None:
+        q, v = env.unwrapped.state
+        q = q.copy()
+        q[:3, :3] = q[:3, :3] @ so3.exp(np.asarray(rotation, dtype=float))
+        env.reset(seed=0, options={"state": (q, v)})
+    limit = env.unwrapped.action_limit[3:]
+    g_min, torques, infeasible, truncated = np.full(len(env.unwrapped.scenario.regions), np.inf), [], 0, False
+    while not truncated:
+        *_, truncated, info = env.step(policy(env))
+        g_min = np.minimum(g_min, info["g_min"][: g_min.shape[0]])
+        torques.append(info["u"][3:] / limit)
+        infeasible += not policy.last_result.qp.feasible
+    env.close()
+    torques = np.array(torques)
+    saturated = np.abs(torques) >= 0.95
+    flips = int(np.sum(saturated[1:] & saturated[:-1] & (np.sign(torques[1:]) != np.sign(torques[:-1]))))
+    return InspectionRun(g_min, flips, infeasible)
+
+
+def sensitivity_table() -> str:
+    """The inspection under the uncapped and the capped CLF row at each of
+    :data:`SENSITIVITY_PERIODS`: ρ, flips and min g from the start, and the range of min g over
+    :data:`SENSITIVITY_TURNS` starts turned by 1e-12 rad."""
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(SENSITIVITY_TURNS, 3))
+    turns = 1e-12 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    system = gym.make(INSPECTION_ID).unwrapped.system
+    rows = [
+        "| period | CLF row | ρ | torque flips | min g from the start | min g over the turned starts "
+        "| flips there | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for period in SENSITIVITY_PERIODS:
+        for cap in (None, "held-input"):
+            start = inspection_run(period, cap)
+            turned = [inspection_run(period, cap, turn) for turn in turns]
+            g = np.array([run.g_min for run in turned])
+            spread = ", ".join(
+                f"{low:+.4f}" if f"{low:+.4f}" == f"{high:+.4f}" else f"{low:+.4f} – {high:+.4f}"
+                for low, high in zip(g.min(axis=0), g.max(axis=0))
+            )
+            flips = sorted({run.flips for run in turned})
+            flips_turned = f"{flips[0]}" if len(flips) == 1 else f"{flips[0]}–{flips[-1]}"
+            infeasible = start.infeasible + sum(run.infeasible for run in turned)
+            rho = "∞ (paper)" if cap is None else f"{held_input_clf_limit(system, period):.4g}"
+            rows.append(
+                f"| {period * 1e3:g} ms | {'uncapped' if cap is None else 'held-input cap'} | {rho} "
+                f"| {start.flips} | {', '.join(f'{x:+.4f}' for x in start.g_min)} | {spread} "
+                f"| {flips_turned} | {infeasible} |"
+            )
+    return "\n".join(rows)
 
 
 # ----------------------------------------------------------------------------- figures
@@ -220,6 +302,7 @@ def main(output: Path, progress=None, pool: concurrent.futures.Executor | None =
             f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {seconds:.1f} |"
         )
     table = "\n".join(rows)
+    sensitivity = sensitivity_table()
     summary = "\n".join(
         [
             "| scenario | independent implementation: baselines' min g | here: min-norm / PD "
@@ -244,6 +327,16 @@ when the reference is safe.
 
 Figures: `*-constraints.png` (g_i(t) with the intervals where the reference itself is unsafe
 shaded, and V(t)) and `*-trajectory.png` for each scenario.
+
+## The inspection's sensitivity to rounding
+
+The CBF-CLF-QP on the free flyer's inspection, with the paper's uncapped CLF row and with the
+held-input cap ρ (the default: the CLF row's multiplier at most 1/(Δ λ_max(M^½ B H⁻¹ Bᵀ M^½)),
+the force that one held period can follow; docs/theory/sampled-data.md), from the start and
+from {SENSITIVITY_TURNS} starts turned by 1e-12 rad.  Torque flips: consecutive steps at ≥ 95% of the
+torque bound with opposite signs, summed over the three axes.
+
+{sensitivity}
 """
     (output / "README.md").write_text(text)
     return summary
