@@ -93,16 +93,31 @@ def test_runs_started_in_the_same_instant_get_their_own_folders(tmp_path, monkey
         ("name", "a/b", "name"),
         ("name", "..", "name"),
         ("name", "", "name"),
+        ("log_std_init", float("nan"), "log_std_init"),
+        ("algorithm", "sac", "log_std_init is PPO's"),
     ],
 )
 def test_train_refuses_bad_values_before_writing_anything(tmp_path, field, value, message):
     # --net-arch -1 failed inside torch after config.json and the monitor file were written;
     # --net-arch 0 and --checkpoint-every -1 were accepted; --name ../x wrote outside --output.
     output = tmp_path / "runs"
-    config = TrainConfig(env_id="geocbf/PointMass3D-v0", total_timesteps=64, output=str(output), **{field: value})
+    options = {"log_std_init": -1.0} if field == "algorithm" else {}  # SAC learns its own noise
+    config = TrainConfig(
+        env_id="geocbf/PointMass3D-v0", total_timesteps=64, output=str(output), **options, **{field: value}
+    )
     with pytest.raises(ValueError, match=message):
         train(config, progress_bar=False)
     assert not output.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_policy_starts_with_the_configured_action_noise(tmp_path):
+    # One rollout and its updates move PPO's state-independent log std by a few 1e-2 at most.
+    from stable_baselines3 import PPO
+
+    _tiny(tmp_path, log_std_init=-1.5)
+    log_std = PPO.load(tmp_path / "tiny" / "model.zip", device="cpu").policy.log_std.detach().numpy()
+    np.testing.assert_allclose(log_std, -1.5, atol=0.1)
+    assert json.loads((tmp_path / "tiny" / "config.json").read_text())["log_std_init"] == -1.5
 
 
 def test_the_same_policy_unshielded_does_violate(tmp_path):
@@ -384,6 +399,22 @@ def test_evaluate_checks_every_run_before_it_writes_anything(tmp_path, finished_
     assert [path.name for path in output.iterdir()] == ["README.md"]
     assert (output / "README.md").read_text() == "the committed report"
     assert [path.name for path in tmp_path.iterdir()] == ["agents", "report"]  # no staging folder left
+
+
+def test_two_variants_of_one_kind_are_two_approaches_with_labels_of_their_own(tmp_path, finished_run, capsys):
+    # Two folders of one kind (here the same run twice, as two settings of one learner would be)
+    # were both "PPO + shield": their episodes were pooled into one approach, and the report
+    # failed on arrays of two lengths.  Now each keeps its variant in its label.
+    import shutil
+
+    agents = tmp_path / "agents"
+    for variant in ("ppo-shielded-quiet", "ppo-shielded-loud"):
+        shutil.copytree(finished_run, agents / f"PointMass3D-{variant}-s0")
+    labels = sorted(approach.label for approach in evaluate.find_approaches(agents, "PointMass3D"))
+    assert labels == ["PPO + shield (ppo-shielded-loud)", "PPO + shield (ppo-shielded-quiet)"]
+    assert main(["evaluate", "--agents", str(agents), "--output", str(tmp_path / "report"), "--episodes", "1"]) == 0
+    report = (tmp_path / "report" / "README.md").read_text()
+    assert "PPO + shield (ppo-shielded-loud)" in report and "PPO + shield (ppo-shielded-quiet)" in report
 
 
 @pytest.mark.slow  # two fresh worker processes import torch, SB3 and the package

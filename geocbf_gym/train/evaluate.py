@@ -32,6 +32,7 @@ over seeds.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import csv
 import dataclasses
@@ -153,7 +154,8 @@ def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
     depth; each checked by :func:`read_run_config`) grouped by variant, shielded ones first and
     residual learners before plain ones.  Two runs of one variant and seed, or runs of one
     variant whose configurations differ in more than the seed, are a ValueError naming them
-    (they would be averaged as if they were one approach)."""
+    (they would be averaged as if they were one approach); two variants of one label (say two
+    residual scales) are labelled with their variants too."""
     env_id = f"geocbf/{system}-v0"
     groups: dict[str, dict[int, Path]] = {}
     for config_file in sorted(Path(agents_dir).glob("**/config.json")):
@@ -166,9 +168,13 @@ def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
         if seed in seeds:
             raise ValueError(f"two runs of {system}-{match['variant']} with seed {seed}: {seeds[seed]} and {run}")
         seeds[seed] = run
+    configs_of = {
+        variant: {seed: read_run_config(run, env_id) for seed, run in runs.items()} for variant, runs in groups.items()
+    }
+    labels = collections.Counter(_label(configs[min(configs)]) for configs in configs_of.values())
     approaches = []
-    for runs in groups.values():
-        configs = {seed: read_run_config(run, env_id) for seed, run in runs.items()}
+    for variant, runs in groups.items():
+        configs = configs_of[variant]
         first = configs[min(configs)]
         for seed, config in configs.items():
             differing = [
@@ -178,7 +184,9 @@ def find_approaches(agents_dir: Path, system: str) -> list[Approach]:
             ]
             if differing:
                 raise ValueError(f"{runs[seed]} differs from {runs[min(runs)]} in {differing}, not only in the seed")
-        approaches.append(Approach(_label(first), first.shielded, dict(sorted(runs.items())), first))
+        # Two variants of one kind (e.g. two residual scales) keep apart by their folder names.
+        label = _label(first) if labels[_label(first)] == 1 else f"{_label(first)} ({variant})"
+        approaches.append(Approach(label, first.shielded, dict(sorted(runs.items())), first))
     # Shielded first, then by algorithm, residual before plain: the report's frame shows the first.
     approaches.sort(
         key=lambda a: (not a.shielded, list(_ALGORITHM_LABELS).index(a.config.algorithm), not a.config.residual_scale)

@@ -105,6 +105,10 @@ class TrainConfig:
     """Hidden layers of the policy (and value / Q) networks."""
     learning_rate: float = 3e-4
     """Adam step size."""
+    log_std_init: float = 0.0
+    """PPO: the initial log standard deviation of the policy's Gaussian actions (0: std 1, SB3's
+    default).  A residual learner starts at the controller, and its first rollouts' noise is
+    s·std of the input bound: a negative value keeps them near the controller."""
     residual_scale: float = 0.0
     """s ≥ 0: 0 learns the action itself; s > 0 learns a residual on the CLF min-norm controller,
     proposing clip(a_CLF + s·a, −1, 1) (``train/residual.py``; single envs only, not ``native``)."""
@@ -140,6 +144,10 @@ class TrainConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate}")
+        if not math.isfinite(self.log_std_init):
+            raise ValueError(f"log_std_init must be a finite number, got {self.log_std_init}")
+        if self.log_std_init and self.algorithm not in ON_POLICY:
+            raise ValueError("log_std_init is PPO's: SAC's actor learns its standard deviation per state")
         if not (math.isfinite(self.residual_scale) and 0 <= self.residual_scale <= 2):
             raise ValueError(f"residual_scale must be a number in [0, 2], got {self.residual_scale}")
         if self.residual_scale and self.uses_native_vector_env:
@@ -354,6 +362,8 @@ def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = Fals
     # the tracking cost on R³ spans orders of magnitude).  Monitor, inside, records raw rewards.
     venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
     policy_kwargs = {"net_arch": list(config.net_arch)}
+    if config.algorithm in ON_POLICY:
+        policy_kwargs["log_std_init"] = config.log_std_init
     common = {
         "seed": config.seed,
         "verbose": 0,
