@@ -53,9 +53,9 @@ def test_committed_shielded_agents_do_not_violate_where_the_unshielded_ones_do(e
 
 @pytest.mark.slow
 def test_the_free_flyers_agents_are_safe_shielded_and_violate_without():
-    # Residual PPO on SE(3), 3 seeds each with and without the shield (make_agents.sh).
+    # Residual PPO on SE(3), 5 seeds with the shield and 3 without (make_agents.sh).
     approaches = {a.label: a for a in evaluate.find_approaches(AGENTS, "FreeFlyer")}
-    assert {label: len(a.runs) for label, a in approaches.items()} == {"PPO residual + shield": 3, "PPO residual": 3}
+    assert {label: len(a.runs) for label, a in approaches.items()} == {"PPO residual + shield": 5, "PPO residual": 3}
     env_id = "geocbf/FreeFlyer-v0"
     shielded = agent_policy(approaches["PPO residual + shield"].runs[0])
     for scenario, seed in [("random", evaluate.EVAL_SEED_OFFSET + 50), ("inspection", 0)]:

@@ -5,7 +5,7 @@
 # `geocbf evaluate` (or `geocbf report`), which writes results/agents/README.md.
 #
 # On this machine (2 cores, two trials at a time) the five sweeps of the paper's three systems
-# take about an hour and the free flyer's two about half an hour.  On a Ray
+# take about an hour and the free flyer's two about five minutes.  On a Ray
 # cluster, SWEEP_ADDRESS=auto (or ray://host:port) sends the same trials there, as many at once
 # as it has cores; SEEDS (the shielded residual PPO) and FEW_SEEDS (the rest) widen the grid.  A
 # sweep interrupted mid-way resumes when this script is run again (Tune restores its folder).
@@ -30,10 +30,12 @@ $geocbf sweep $paper --algorithms ppo-lagrangian --shield off $residual --seeds 
 $geocbf sweep $paper --algorithms ppo --shield on --seeds $few_seeds --steps 200000 $common --output "$out/ppo-shielded"
 # SAC under the shield, on the residual (SAC runs about 100 steps/s here, so 15k steps).
 $geocbf sweep $paper --algorithms sac --shield on $residual --seeds $few_seeds --steps 15000 $common --output "$out/sac-residual-shielded"
-# The free flyer on SE(3): residual PPO with and without the shield.
-flyer="--envs geocbf/FreeFlyer-v0"
-$geocbf sweep $flyer --algorithms ppo --shield on $residual --seeds $few_seeds --steps 300000 $common --output "$out/freeflyer-ppo-residual-shielded"
-$geocbf sweep $flyer --algorithms ppo --shield off $residual --seeds $few_seeds --steps 300000 $common --output "$out/freeflyer-ppo-residual-unshielded"
+# The free flyer on SE(3): residual PPO with and without the shield, on a smaller residual and
+# with less initial action noise (docs/guides/training.md: with the paper systems' s = 0.5 and
+# std 1 the learner ended far below the controller it corrects).
+flyer="--envs geocbf/FreeFlyer-v0 --residual-scale 0.1 --log-std-init -2"
+$geocbf sweep $flyer --algorithms ppo --shield on --seeds $seeds --steps 150000 $common --output "$out/freeflyer-ppo-residual-shielded"
+$geocbf sweep $flyer --algorithms ppo --shield off --seeds $few_seeds --steps 150000 $common --output "$out/freeflyer-ppo-residual-unshielded"
 
 mkdir -p results/agents/sweeps
 for sweep in "$out"/*/; do
