@@ -15,7 +15,7 @@ RK4 substeps, the scenario's input limit).  Written to ``<output>/``:
   found (docs/theory/paper.md); and the inspection's sensitivity (:func:`inspection_run`): the
   CBF-CLF-QP with the paper's uncapped CLF row and with the held-input cap ρ, at 20 ms and 1 ms,
   from the start and from starts turned by 1e-12 rad (docs/theory/sampled-data.md, "The CLF
-  row under a held input").
+  row under a held input"), with ``SE3-inspection-torque.png``, the torques of both at 20 ms.
 """
 
 from __future__ import annotations
@@ -115,12 +115,13 @@ SENSITIVITY_TURNS = 8  # random start rotations of 1e-12 rad (seeded)
 @dataclass
 class InspectionRun:
     """The CBF-CLF-QP's inspection episode: min g per region over all substeps, torque flips
-    (consecutive steps at ≥ 95% of the bound with opposite signs, summed over the three axes)
-    and infeasible QPs."""
+    (consecutive steps at ≥ 95% of the bound with opposite signs, summed over the three axes),
+    infeasible QPs, and the body torque at each step as a fraction of its bound, (n, 3)."""
 
     g_min: np.ndarray
     flips: int
     infeasible: int
+    torques: np.ndarray
 
 
 def inspection_run(period: float, cap, rotation=None) -> InspectionRun:
@@ -146,13 +147,37 @@ def inspection_run(period: float, cap, rotation=None) -> InspectionRun:
     torques = np.array(torques)
     saturated = np.abs(torques) >= 0.95
     flips = int(np.sum(saturated[1:] & saturated[:-1] & (np.sign(torques[1:]) != np.sign(torques[:-1]))))
-    return InspectionRun(g_min, flips, infeasible)
+    return InspectionRun(g_min, flips, infeasible, torques)
 
 
-def sensitivity_table() -> str:
+def torque_figure(runs: dict[str, InspectionRun], period: float, path: Path) -> None:
+    """The body torque of each of ``runs`` (label → run at the control period ``period``), one
+    panel per axis, as a fraction of its bound."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6.4), sharex=True, constrained_layout=True)
+    for (label, run), colour in zip(runs.items(), ("tab:red", "tab:green")):
+        t = period * np.arange(1, run.torques.shape[0] + 1)
+        for axis, ax in enumerate(axes):
+            ax.step(t, run.torques[:, axis], where="pre", color=colour, linewidth=0.9, label=label)
+    for axis, ax in enumerate(axes):
+        ax.set_ylabel(f"τ{'xyz'[axis]} / bound")
+        ax.set_ylim(-1.1, 1.1)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(f"SE3 inspection, CBF-CLF-QP at {period * 1e3:g} ms: body torque")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def sensitivity_table(figure: Path | None = None) -> str:
     """The inspection under the uncapped and the capped CLF row at each of
     :data:`SENSITIVITY_PERIODS`: ρ, flips and min g from the start, and the range of min g over
-    :data:`SENSITIVITY_TURNS` starts turned by 1e-12 rad."""
+    :data:`SENSITIVITY_TURNS` starts turned by 1e-12 rad; with ``figure``, the torques from the
+    start at the first period there (:func:`torque_figure`)."""
     rng = np.random.default_rng(0)
     directions = rng.normal(size=(SENSITIVITY_TURNS, 3))
     turns = 1e-12 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
@@ -162,9 +187,12 @@ def sensitivity_table() -> str:
         "| flips there | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    traces: dict[str, InspectionRun] = {}
     for period in SENSITIVITY_PERIODS:
         for cap in (None, "held-input"):
             start = inspection_run(period, cap)
+            if figure is not None and period == SENSITIVITY_PERIODS[0]:
+                traces[f"{'uncapped' if cap is None else 'held-input cap'}: {start.flips} flips"] = start
             turned = [inspection_run(period, cap, turn) for turn in turns]
             g = np.array([run.g_min for run in turned])
             spread = ", ".join(
@@ -180,6 +208,8 @@ def sensitivity_table() -> str:
                 f"| {start.flips} | {', '.join(f'{x:+.4f}' for x in start.g_min)} | {spread} "
                 f"| {flips_turned} | {infeasible} |"
             )
+    if figure is not None:
+        torque_figure(traces, SENSITIVITY_PERIODS[0], figure)
     return "\n".join(rows)
 
 
@@ -302,7 +332,7 @@ def main(output: Path, progress=None, pool: concurrent.futures.Executor | None =
             f"| {'yes' if baselines_violate and qp_safe else 'NO'} | {seconds:.1f} |"
         )
     table = "\n".join(rows)
-    sensitivity = sensitivity_table()
+    sensitivity = sensitivity_table(output / "SE3-inspection-torque.png")
     summary = "\n".join(
         [
             "| scenario | independent implementation: baselines' min g | here: min-norm / PD "
@@ -334,7 +364,8 @@ The CBF-CLF-QP on the free flyer's inspection, with the paper's uncapped CLF row
 held-input cap ρ (the default: the CLF row's multiplier at most 1/(Δ λ_max(M^½ B H⁻¹ Bᵀ M^½)),
 the force that one held period can follow; docs/theory/sampled-data.md), from the start and
 from {SENSITIVITY_TURNS} starts turned by 1e-12 rad.  Torque flips: consecutive steps at ≥ 95% of the
-torque bound with opposite signs, summed over the three axes.
+torque bound with opposite signs, summed over the three axes; `SE3-inspection-torque.png` shows
+the torques of both at 20 ms.
 
 {sensitivity}
 """
