@@ -693,7 +693,9 @@ def solve_instance(
     return status, slack, residual, iterations
 
 
-@jit(borrows=True)
+# Separate: solve_instance calls it twice, and LLVM inlined it at both calls (a fresh process's
+# QP compile 12.0 s against 10.4 s separate, for about 0.04 µs more per QP).
+@jit(borrows=True, separate=True, reads=(0, 1, 2, 3, 4, 7, 9))
 def _solve_rows(
     u_p, cbf_a, cbf_b, present, limit, use_clf, offset, clf_a, clf_b, T, identity, slack_weight, u_out, active, work
 ):
