@@ -5,7 +5,15 @@ import numpy as np
 import pytest
 
 import geocbf_gym
-from geocbf_gym.control import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, lyapunov_rows
+from geocbf_gym.control import (
+    CBFCLFQP,
+    Adversarial,
+    CLFMinNorm,
+    GeometricPD,
+    GreedyAdversarial,
+    barrier_rows,
+    lyapunov_rows,
+)
 from geocbf_gym.control.safety_filter import held_input_clf_limit
 from geocbf_gym.envs.scenarios import PAPER_SCENARIOS
 from geocbf_gym.train.reproduce import simulate
@@ -155,3 +163,35 @@ def test_the_held_input_cap_makes_the_stiffest_axis_deadbeat(env_id):
         held_input_clf_limit(system, 0.0)
     with pytest.raises(ValueError, match="must be a positive number, 'held-input' or None"):
         CBFCLFQP(clf_multiplier_limit="tight")(gym.make(env_id))
+
+
+def _predicted_g(model, rows, action) -> np.ndarray:
+    """g one control period ahead under the held ``action``, to second order (GreedyAdversarial's)."""
+    period, gamma = model.control_period, model.scenario.gains.gamma
+    u = action * model.action_limit
+    return rows.g + period * rows.g_dot + 0.5 * period**2 * (rows.phi0 @ u + rows.phi1 - gamma * rows.g_dot)
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_the_greedy_adversary_takes_the_input_that_brings_the_least_g_lowest_one_period_ahead(env_id):
+    # Its prediction g + Δġ + ½Δ²g̈ is the held input's motion to second order: one step of the
+    # env lands within O(Δ³) of it (the first-order g + Δġ misses that bound by 1.4–10x).  And
+    # no input in the box is predicted to do worse than its corner (the prediction is linear in
+    # u for each region).
+    env = gym.make(env_id, scenario="random")
+    env.reset(seed=2)
+    model = env.unwrapped
+    policy, rng = GreedyAdversarial(), np.random.default_rng(0)
+    k = len(model.scenario.regions)
+    for _ in range(40):
+        q, v = model.state
+        rows = barrier_rows(model.system, q, v, model.time, model.scenario.regions, model.scenario.gains.gamma)
+        action = policy(env)
+        assert set(np.abs(action)) == {1.0}
+        others = rng.uniform(-1, 1, size=(200, action.shape[0]))
+        least = _predicted_g(model, rows, action).min()
+        assert all(least <= _predicted_g(model, rows, other).min() + 1e-12 for other in others)
+        *_, info = env.step(action)
+        drift = np.abs(info["g"][:k] - _predicted_g(model, rows, action))
+        scale = max(1.0, np.abs(rows.phi0).max() * np.max(model.action_limit))
+        assert drift.max() <= 100 * model.control_period**3 * scale, drift

@@ -277,7 +277,7 @@ def test_geocbf_safety_evaluates_an_env_of_ones_own(tmp_path, capsys):
     assert cli.main(["safety", "--env", "tests.test_fourth_system:make_env", "--random-seeds", "10", "--output",
                      str(tmp_path)]) == 0  # fmt: skip
     rows = [line for line in (tmp_path / "README.md").read_text().splitlines() if line.startswith("| `tests.")]
-    assert [row.split("|")[2].strip() for row in rows] == ["random", "adversarial"], rows
+    assert [row.split("|")[2].strip() for row in rows] == ["random", "adversarial", "greedy"], rows
     for row in rows:  # env | policy | episodes | shielded: violating steps | min g | interventions | infeasible | raw
         cells = [cell.strip() for cell in row.strip("|").split("|")]
         assert cells[2:4] == ["10", "0"] and cells[6] == "0" and cells[7] == "10 / 10", row  # the raw env violates

@@ -33,14 +33,14 @@ def _check_hostile_runs(env_id: str, policy: str, random_seeds: int) -> None:
     assert sum(r.infeasible for r in shielded) <= 0.001 * sum(r.steps for r in shielded)
 
 
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("policy", ["random", "adversarial", "greedy"])
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_zero_violations_under_hostile_policies_where_unshielded_runs_violate(env_id, policy):
     _check_hostile_runs(env_id, policy, random_seeds=4)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("policy", ["random", "adversarial", "greedy"])
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_zero_violations_under_hostile_policies_over_fifty_random_scenarios(env_id, policy):
     _check_hostile_runs(env_id, policy, random_seeds=50)

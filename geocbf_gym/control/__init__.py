@@ -4,7 +4,7 @@ the safety filter that assembles them (``safety_filter``), the baseline policies
 
 from geocbf_gym.control.certificates import BarrierRows, LyapunovRow, barrier_rows, lyapunov_rows
 from geocbf_gym.control.checks import SystemCheckError, check_system
-from geocbf_gym.control.policies import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, filter_for
+from geocbf_gym.control.policies import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, GreedyAdversarial, filter_for
 from geocbf_gym.control.qp import QPProblem, QPResult
 from geocbf_gym.control.safety_filter import BACKENDS, FilterResult, SafetyFilter
 
@@ -16,6 +16,7 @@ __all__ = [
     "CLFMinNorm",
     "FilterResult",
     "GeometricPD",
+    "GreedyAdversarial",
     "LyapunovRow",
     "QPProblem",
     "QPResult",

@@ -25,18 +25,22 @@ env's, bit for bit (``tests/test_controllers.py``).
   makes the free flyer's attitude torque chatter at 20 ms; None restores it).
 * :class:`Adversarial` — full force into the nearest unsafe region (least g): the action that
   decreases ḣ fastest within the bounds, −sign(φ0); it exists to test the shield.
+* :class:`GreedyAdversarial` — the action that brings the least g lowest one control period
+  ahead, over every region (predicted to second order from the barrier rows); it also exists
+  to test the shield.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 
 from geocbf_gym.control.certificates import barrier_rows
 from geocbf_gym.control.safety_filter import SafetyFilter, clf_limit_for
 
-__all__ = ["CBFCLFQP", "Adversarial", "CLFMinNorm", "GeometricPD", "filter_for"]
+__all__ = ["CBFCLFQP", "Adversarial", "CLFMinNorm", "GeometricPD", "GreedyAdversarial", "filter_for"]
 
 
 def _model(env):
@@ -177,3 +181,33 @@ class Adversarial:
         if not np.any(direction):  # at a region's centre φ0 = 0: any direction is as bad
             direction = self._rng.choice([-1.0, 1.0], size=direction.shape)
         return direction.astype(float)
+
+
+class GreedyAdversarial:
+    """The action whose held input brings the least g lowest one control period Δ ahead.
+
+    Each region's g over the period is predicted to second order from its barrier row:
+    g⁺ = g + Δġ + ½Δ²g̈ with g̈ = ḣ − γġ = φ0·u + φ1 − γġ.  For each region that is linear in u,
+    so the least g⁺ over the box of inputs is reached at one of its 2ᵐ corners (every input at
+    a bound), and the policy takes the corner of least predicted min g (the first of equals).
+    :class:`Adversarial` pushes at the region of least g now; this one also turns on a region
+    that the current motion brings closer, and weighs every region by how close it gets."""
+
+    def __init__(self) -> None:
+        self._corners: dict[int, np.ndarray] = {}
+
+    def __call__(self, env, obs=None) -> np.ndarray:
+        """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
+        model = _model(env)
+        q, v = model.state
+        scenario = model.scenario
+        gamma = scenario.gains.gamma
+        rows = barrier_rows(model.system, q, v, model.time, scenario.regions, gamma)
+        m = rows.phi0.shape[1]
+        if m not in self._corners:
+            self._corners[m] = np.array(list(itertools.product((-1.0, 1.0), repeat=m)))
+        corners = self._corners[m]
+        period = model.control_period
+        acceleration = (corners * model.action_limit) @ rows.phi0.T + rows.phi1 - gamma * rows.g_dot  # (2ᵐ, k)
+        predicted = rows.g + period * rows.g_dot + 0.5 * period**2 * acceleration
+        return corners[int(np.argmin(predicted.min(axis=1)))].copy()

@@ -1,9 +1,11 @@
 """Hostile-policy evaluation of the shield: the runs behind tests/test_shield.py and results/shield/.
 
 ``run_episode`` plays one episode of a policy ("random": seeded uniform actions; "adversarial":
-:class:`~geocbf_gym.control.Adversarial`, full force at the nearest unsafe region) with or without
-the shield and returns what a safety claim needs: violating steps (any g_i < 0 at any substep),
-min g over all substeps, interventions and infeasible QPs.
+:class:`~geocbf_gym.control.Adversarial`, full force at the nearest unsafe region; "greedy":
+:class:`~geocbf_gym.control.GreedyAdversarial`, the corner of the input box that brings the least
+g lowest one period ahead) with or without the shield and returns what a safety claim needs:
+violating steps (any g_i < 0 at any substep), min g over all substeps, interventions and
+infeasible QPs.
 
 ``geocbf safety --env module:attribute`` runs the same hostile table for an env of one's own
 (:func:`load_env`: an env class or a function that returns a geocbf env, e.g. one of the
@@ -19,12 +21,12 @@ import gymnasium as gym
 import numpy as np
 
 import geocbf_gym
-from geocbf_gym.control import Adversarial
+from geocbf_gym.control import Adversarial, GreedyAdversarial
 from geocbf_gym.envs import Disturbance
 from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield
 from geocbf_gym.train.rollout import Episode, rollout
 
-POLICIES = ("random", "adversarial")
+POLICIES = ("random", "adversarial", "greedy")
 PERIODS = (0.005, 0.01, 0.02, 0.04, 0.05, 0.1)  # control periods of the period table (s)
 
 
@@ -48,12 +50,13 @@ def adversarial_disturbance(seed: int = 0):
 
 def hostile_policy(policy: str, seed: int):
     """The policy named ``policy`` as a rollout policy (``rollout.py``): "random" samples the
-    (seeded) action space, "adversarial" is :class:`~geocbf_gym.control.Adversarial` seeded."""
+    (seeded) action space, "adversarial" is :class:`~geocbf_gym.control.Adversarial` seeded,
+    "greedy" :class:`~geocbf_gym.control.GreedyAdversarial` (deterministic)."""
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy == "random":
         return lambda env, obs: env.action_space.sample()
-    return Adversarial(seed)
+    return Adversarial(seed) if policy == "adversarial" else GreedyAdversarial()
 
 
 def run_episode(
@@ -109,16 +112,6 @@ def scenario_runs(random_seeds: int, env_id: str = geocbf_gym.PAPER_ENV_IDS[0]) 
     return [(name, 0) for name in named] + [("random", seed) for seed in range(random_seeds)]
 
 
-def _periods(env_id: str) -> tuple[float, ...]:
-    """The control periods of the period table for ``env_id``: all of :data:`PERIODS` for the
-    paper's 3-input systems; the accepted ones for the 6-input free flyer, whose infeasible QPs
-    (at most steps of a refused period under a hostile policy) each cost the least-violation
-    rule's exact enumeration about a second (3⁶ bound patterns), hours for the table."""
-    if gym.make(env_id).unwrapped.system.input_dim > 3:
-        return tuple(period for period in PERIODS if period <= MAX_CONTROL_PERIOD)
-    return PERIODS
-
-
 # ----------------------------------------------------------------------------- report
 def _aggregate(results: list[Episode]) -> dict:
     steps = sum(r.steps for r in results)
@@ -163,8 +156,9 @@ def env_report(spec: str, output: Path, episodes: int = 50, progress=None) -> st
     text = f"""# The shield against hostile policies: `{spec}`
 
 `geocbf safety --env {spec}` — {episodes} episodes per policy (seeds 0–{episodes - 1}), full
-episodes, the env's own control period.  Policies: `random` (seeded uniform actions) and
-`adversarial` (full force toward the region of least g).  A violation is g_i < 0 at any physics
+episodes, the env's own control period.  Policies: `random` (seeded uniform actions),
+`adversarial` (full force toward the region of least g) and `greedy` (the corner of the input
+box that brings the least g lowest one period ahead).  A violation is g_i < 0 at any physics
 substep.  The shield runs with its defaults, the constants the system declares.
 
 {table}
@@ -189,7 +183,7 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
         "|---|---|---|---|---|---|---|---|",
     ]
     cases = [
-        (env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in _periods(env_id) for policy in POLICIES
+        (env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES
     ]
     for env_id, period, policy in progress(cases) if progress else cases:
         accepted = period <= MAX_CONTROL_PERIOD
@@ -214,8 +208,10 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
 
 `geocbf safety` — every env, its named scenarios (the paper's two; the free flyer's
 inspection) and {random_seeds} random scenarios (seeds 0–{random_seeds - 1}), full episodes,
-control period 20 ms.  Policies: `random` (seeded uniform actions) and `adversarial` (full force
-toward the region of least g, a = −sign(φ0)).  A violation is g_i < 0 at any physics substep.
+control period 20 ms.  Policies: `random` (seeded uniform actions), `adversarial` (full force
+toward the region of least g, a = −sign(φ0)) and `greedy` (of the 2ᵐ corners of the input box,
+the one whose held input brings the least g lowest one period ahead, predicted to second order:
+`control.GreedyAdversarial`).  A violation is g_i < 0 at any physics substep.
 Shield defaults: margin {margins}, energy cap {energy_limits} (on ½vᵀMv; the free flyer's on
 ½vᵀWv, which caps speed and spin apart), linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
 (how they achieve sampled-data safety: `geocbf_gym/shields/cbf_shield.py`).
@@ -225,11 +221,9 @@ Shield defaults: margin {margins}, energy cap {energy_limits} (on ½vᵀMv; the 
 ## Violations and min g against the control period
 
 The shield accepts control periods up to `MAX_CONTROL_PERIOD` = {MAX_CONTROL_PERIOD * 1e3:g} ms and
-refuses longer ones at construction.  Both policies, shielded with the same defaults, on the named
-scenarios and {period_seeds} random ones (seeds 0–{period_seeds - 1}); the rows marked *refused*
-were measured with the limit lifted, to show why it is there (not for the free flyer: there an
-infeasible 6-input QP costs the exact least-violation rule about a second, and the refused
-periods would make most steps infeasible):
+refuses longer ones at construction.  The three policies, shielded with the same defaults, on the
+named scenarios and {period_seeds} random ones (seeds 0–{period_seeds - 1}); the rows marked
+*refused* were measured with the limit lifted, to show why it is there:
 
 {chr(10).join(period_rows)}
 """
