@@ -30,9 +30,11 @@ def _replace_cell(text: str, table: int, row: int, column: int, value: str) -> s
 
 def test_the_committed_reports_have_tables_and_their_timing_columns_are_named():
     tables = markdown_tables(PAPER)
-    assert len(tables) == 2 and all(rows for _, rows in tables)
+    assert len(tables) == 3 and all(rows for _, rows in tables)
     timing = [column for header, _ in tables for column in header if is_timing_column(column)]
     assert timing == ["seconds", "median QP solve (µs)"]
+    # The inspection's sensitivity table holds results only: --check compares all of it.
+    assert "torque flips" in tables[2][0] and len(tables[2][1]) == 4
     agents = markdown_tables((RESULTS / "agents" / "README.md").read_text())
     timing = {column for header, _ in agents for column in header if is_timing_column(column)}
     assert {"wall per seed (s)", "steps/s"} <= timing
