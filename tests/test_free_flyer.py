@@ -342,6 +342,13 @@ def test_the_capped_clf_row_does_not_chatter_and_its_outcome_does_not_depend_on_
     assert all(run.flips == 0 and run.infeasible == 0 for run in capped)
     assert np.ptp([run.g_min for run in capped], axis=0).max() < 1e-9
     assert np.all(capped[0].g_min > 0.05)
+    # With the scenario's H = I the cap follows the smallest moment and the other axes lag: the
+    # return is more than 2 worse.  With H = M⁻¹ every axis has one time constant: no flips, and
+    # it tracks as the uncapped row does.
+    isotropic = inspection_run(0.02, "held-input", H=np.diag(1.0 / make().unwrapped.system.metric_diagonal))
+    assert capped[0].episode_return < uncapped[0].episode_return - 2.0
+    assert isotropic.flips == 0 and isotropic.infeasible == 0 and np.all(isotropic.g_min > 0.05)
+    assert isotropic.episode_return > uncapped[0].episode_return - 0.2
 
 
 def test_random_scenarios_are_strictly_safe_and_mix_region_kinds():

@@ -34,7 +34,7 @@ def test_the_committed_reports_have_tables_and_their_timing_columns_are_named():
     timing = [column for header, _ in tables for column in header if is_timing_column(column)]
     assert timing == ["seconds", "median QP solve (µs)"]
     # The inspection's sensitivity table holds results only: --check compares all of it.
-    assert "torque flips" in tables[2][0] and len(tables[2][1]) == 4
+    assert "torque flips" in tables[2][0] and len(tables[2][1]) == 6
     agents = markdown_tables((RESULTS / "agents" / "README.md").read_text())
     timing = {column for header, _ in agents for column in header if is_timing_column(column)}
     assert {"wall per seed (s)", "steps/s"} <= timing

@@ -116,20 +116,23 @@ SENSITIVITY_TURNS = 8  # random start rotations of 1e-12 rad (seeded)
 class InspectionRun:
     """The CBF-CLF-QP's inspection episode: min g per region over all substeps, torque flips
     (consecutive steps at ≥ 95% of the bound with opposite signs, summed over the three axes),
-    infeasible QPs, and the body torque at each step as a fraction of its bound, (n, 3)."""
+    infeasible QPs, the body torque at each step as a fraction of its bound, (n, 3), the
+    episode's return and its mean tracking error Ψ over the steps."""
 
     g_min: np.ndarray
     flips: int
     infeasible: int
     torques: np.ndarray
+    episode_return: float
+    psi_mean: float
 
 
-def inspection_run(period: float, cap, rotation=None) -> InspectionRun:
+def inspection_run(period: float, cap, rotation=None, H=None) -> InspectionRun:
     """The inspection episode (seed 0) at the control period ``period`` under the CBF-CLF-QP with
-    ``clf_multiplier_limit=cap`` (None: the paper's uncapped row), from the start turned by the
-    body-frame rotation vector ``rotation``."""
+    ``clf_multiplier_limit=cap`` (None: the paper's uncapped row) and the cost metric ``H``
+    (None: the scenario's), from the start turned by the body-frame rotation vector ``rotation``."""
     env = gym.make(INSPECTION_ID, scenario="inspection", control_period=period)
-    policy = CBFCLFQP(clf_multiplier_limit=cap)
+    policy = CBFCLFQP(clf_multiplier_limit=cap, **({} if H is None else {"H": H}))
     env.reset(seed=0)
     if rotation is not None:
         q, v = env.unwrapped.state
@@ -137,17 +140,22 @@ def inspection_run(period: float, cap, rotation=None) -> InspectionRun:
         q[:3, :3] = q[:3, :3] @ so3.exp(np.asarray(rotation, dtype=float))
         env.reset(seed=0, options={"state": (q, v)})
     limit = env.unwrapped.action_limit[3:]
-    g_min, torques, infeasible, truncated = np.full(len(env.unwrapped.scenario.regions), np.inf), [], 0, False
+    model = env.unwrapped
+    g_min, torques, infeasible, truncated = np.full(len(model.scenario.regions), np.inf), [], 0, False
+    episode_return, psi = 0.0, []
     while not truncated:
-        *_, truncated, info = env.step(policy(env))
+        _, reward, _, truncated, info = env.step(policy(env))
         g_min = np.minimum(g_min, info["g_min"][: g_min.shape[0]])
         torques.append(info["u"][3:] / limit)
         infeasible += not policy.last_result.qp.feasible
+        episode_return += float(reward)
+        q, _ = model.state
+        psi.append(float(model.system.psi(q, model.scenario.reference.sample(model.time).value)))
     env.close()
     torques = np.array(torques)
     saturated = np.abs(torques) >= 0.95
     flips = int(np.sum(saturated[1:] & saturated[:-1] & (np.sign(torques[1:]) != np.sign(torques[:-1]))))
-    return InspectionRun(g_min, flips, infeasible, torques)
+    return InspectionRun(g_min, flips, infeasible, torques, episode_return, float(np.mean(psi)))
 
 
 def torque_figure(runs: dict[str, InspectionRun], period: float, path: Path) -> None:
@@ -159,7 +167,7 @@ def torque_figure(runs: dict[str, InspectionRun], period: float, path: Path) -> 
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 6.4), sharex=True, constrained_layout=True)
-    for (label, run), colour in zip(runs.items(), ("tab:red", "tab:green")):
+    for (label, run), colour in zip(runs.items(), ("tab:red", "tab:green", "tab:blue")):
         t = period * np.arange(1, run.torques.shape[0] + 1)
         for axis, ax in enumerate(axes):
             ax.step(t, run.torques[:, axis], where="pre", color=colour, linewidth=0.9, label=label)
@@ -175,25 +183,30 @@ def torque_figure(runs: dict[str, InspectionRun], period: float, path: Path) -> 
 
 def sensitivity_table(figure: Path | None = None) -> str:
     """The inspection under the uncapped and the capped CLF row at each of
-    :data:`SENSITIVITY_PERIODS`: ρ, flips and min g from the start, and the range of min g over
-    :data:`SENSITIVITY_TURNS` starts turned by 1e-12 rad; with ``figure``, the torques from the
-    start at the first period there (:func:`torque_figure`)."""
+    :data:`SENSITIVITY_PERIODS` (and capped with the cost metric H = M⁻¹, the inverse of the
+    masses and moments the inputs act on, which makes K = B H⁻¹ Bᵀ M the identity: one time
+    constant for every axis): ρ, flips, min g, return and mean Ψ from the start, and the range of
+    min g over :data:`SENSITIVITY_TURNS` starts turned by 1e-12 rad; with ``figure``, the
+    torques from the start at the first period there (:func:`torque_figure`)."""
     rng = np.random.default_rng(0)
     directions = rng.normal(size=(SENSITIVITY_TURNS, 3))
     turns = 1e-12 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     system = gym.make(INSPECTION_ID).unwrapped.system
+    inverse_inertia = np.diag(1.0 / system.metric_diagonal)  # the free flyer's inputs act on every velocity
     rows = [
-        "| period | CLF row | ρ | torque flips | min g from the start | min g over the turned starts "
-        "| flips there | infeasible QPs |",
-        "|---|---|---|---|---|---|---|---|",
+        "| period | CLF row | ρ | torque flips | min g from the start | return | mean Ψ "
+        "| min g over the turned starts | flips there | infeasible QPs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    cases = [("uncapped", None, None), ("held-input cap", "held-input", None)]
+    cases.append(("held-input cap, H = M⁻¹", "held-input", inverse_inertia))
     traces: dict[str, InspectionRun] = {}
     for period in SENSITIVITY_PERIODS:
-        for cap in (None, "held-input"):
-            start = inspection_run(period, cap)
+        for name, cap, H in cases:
+            start = inspection_run(period, cap, H=H)
             if figure is not None and period == SENSITIVITY_PERIODS[0]:
-                traces[f"{'uncapped' if cap is None else 'held-input cap'}: {start.flips} flips"] = start
-            turned = [inspection_run(period, cap, turn) for turn in turns]
+                traces[f"{name}: {start.flips} flips"] = start
+            turned = [inspection_run(period, cap, turn, H) for turn in turns]
             g = np.array([run.g_min for run in turned])
             spread = ", ".join(
                 f"{low:+.4f}" if f"{low:+.4f}" == f"{high:+.4f}" else f"{low:+.4f} – {high:+.4f}"
@@ -202,11 +215,11 @@ def sensitivity_table(figure: Path | None = None) -> str:
             flips = sorted({run.flips for run in turned})
             flips_turned = f"{flips[0]}" if len(flips) == 1 else f"{flips[0]}–{flips[-1]}"
             infeasible = start.infeasible + sum(run.infeasible for run in turned)
-            rho = "∞ (paper)" if cap is None else f"{held_input_clf_limit(system, period):.4g}"
+            rho = "∞ (paper)" if cap is None else f"{held_input_clf_limit(system, period, H):.4g}"
             rows.append(
-                f"| {period * 1e3:g} ms | {'uncapped' if cap is None else 'held-input cap'} | {rho} "
-                f"| {start.flips} | {', '.join(f'{x:+.4f}' for x in start.g_min)} | {spread} "
-                f"| {flips_turned} | {infeasible} |"
+                f"| {period * 1e3:g} ms | {name} | {rho} | {start.flips} "
+                f"| {', '.join(f'{x:+.4f}' for x in start.g_min)} | {start.episode_return:.2f} | {start.psi_mean:.3f} "
+                f"| {spread} | {flips_turned} | {infeasible} |"
             )
     if figure is not None:
         torque_figure(traces, SENSITIVITY_PERIODS[0], figure)
@@ -364,8 +377,10 @@ The CBF-CLF-QP on the free flyer's inspection, with the paper's uncapped CLF row
 held-input cap ρ (the default: the CLF row's multiplier at most 1/(Δ λ_max(M^½ B H⁻¹ Bᵀ M^½)),
 the force that one held period can follow; docs/theory/sampled-data.md), from the start and
 from {SENSITIVITY_TURNS} starts turned by 1e-12 rad.  Torque flips: consecutive steps at ≥ 95% of the
-torque bound with opposite signs, summed over the three axes; `SE3-inspection-torque.png` shows
-the torques of both at 20 ms.
+torque bound with opposite signs, summed over the three axes.  With the scenario's H = I the cap
+is set by the smallest moment, and the other axes follow more slowly; with H = M⁻¹ (the inverse
+of the masses and moments the inputs act on) every axis has the same time constant and the cap
+is 1/Δ.  `SE3-inspection-torque.png` shows the torques at 20 ms.
 
 {sensitivity}
 """

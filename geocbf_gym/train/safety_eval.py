@@ -182,9 +182,7 @@ def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=
         "| env | control period (ms) | accepted | policy | episodes | violating steps | min g | infeasible QPs |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    cases = [
-        (env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES
-    ]
+    cases = [(env_id, period, policy) for env_id in geocbf_gym.ENV_IDS for period in PERIODS for policy in POLICIES]
     for env_id, period, policy in progress(cases) if progress else cases:
         accepted = period <= MAX_CONTROL_PERIOD
         period_runs = scenario_runs(period_seeds, env_id)
