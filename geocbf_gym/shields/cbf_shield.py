@@ -121,7 +121,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             and a mass and inertia scale s, or a range (s_min, s_max); None: the nominal model.
         clf_multiplier_limit: with ``use_clf``, the cap ρ on the CLF row's multiplier:
             ``"held-input"`` (default) derives it from the control period (so that the CLF row
-            does not make the held input chatter: ``control.held_input_clf_limit``), None
+            does not make the held input chatter: ``control.safety_filter.held_input_clf_limit``), None
             leaves the paper's uncapped row, a positive number is ρ itself.
     """
 
