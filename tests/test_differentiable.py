@@ -114,3 +114,59 @@ def test_the_differentiable_layer_passes_gradcheck_and_reaches_the_proposal():
     (safe**2).sum().backward()
     expected = np.einsum("nj,njk->nk", 2 * safe.detach().numpy(), envs.jacobian())
     np.testing.assert_allclose(proposals.grad.numpy(), expected, rtol=1e-12, atol=1e-15)
+
+
+def _random_batch(rng, n, m, use_clf, cap=np.inf):
+    """A batch of random QPs (3 CBF rows, bounds 1–3, and a CLF row where ``use_clf``)."""
+    from geocbf_gym.control import qp
+
+    return qp.QPBatch(
+        u_proposed=rng.normal(size=(n, m)),
+        cbf_a=rng.normal(size=(n, 3, m)),
+        cbf_b=rng.normal(size=(n, 3)),
+        limit=rng.uniform(1.0, 3.0, size=(n, m)),
+        clf_a=rng.normal(size=(n, m)) if use_clf else None,
+        clf_b=rng.normal(size=n) if use_clf else None,
+        H=np.diag(rng.uniform(0.5, 2.0, size=m)),
+        slack_weight=10.0,
+        clf_multiplier_limit=cap,
+    )
+
+
+@pytest.mark.parametrize("m", [3, 6])
+@pytest.mark.parametrize("clf", ["none", "soft", "capped"])
+def test_the_qp_layer_is_the_batch_solvers_derivative_off_the_kinks(m, clf):
+    from geocbf_gym.control import qp
+    from geocbf_gym.train.differentiable import qp_answers
+
+    rng = np.random.default_rng(m)
+    batch = _random_batch(rng, 200, m, clf != "none", cap=0.5 if clf == "capped" else np.inf)
+    proposals = torch.tensor(batch.u_proposed, requires_grad=True)
+    weights = torch.tensor(rng.normal(size=(200, m)))
+    (qp_answers(batch, proposals) * weights).sum().backward()
+    base = qp.solve_batch(batch)
+    np.testing.assert_array_equal(qp_answers(batch, proposals.detach()).numpy(), base.u)
+    # Central differences of the solver, on the instances whose active rows stay put.
+    fd, same = np.zeros((200, m)), np.ones(200, dtype=bool)
+    for k in range(m):
+        step = np.zeros(m)
+        step[k] = STEP
+        plus = qp.solve_batch(dataclasses.replace(batch, u_proposed=batch.u_proposed + step))
+        minus = qp.solve_batch(dataclasses.replace(batch, u_proposed=batch.u_proposed - step))
+        same &= (plus.active == base.active).all(axis=1) & (minus.active == base.active).all(axis=1)
+        fd[:, k] = (((plus.u - minus.u) / (2 * STEP)) * weights.numpy()).sum(axis=1)  # (wᵀ ∂u/∂u_p)_k
+    with_rows = same & base.active[:, : base.active.shape[1] - 2 * m].any(axis=1)  # a CLF or CBF row binds
+    assert same.sum() >= 150 and with_rows.sum() >= 30, (same.sum(), with_rows.sum())
+    np.testing.assert_allclose(proposals.grad.numpy()[same], fd[same], atol=1e-6)
+    if clf == "capped":  # some answers push at the cap (the CLF row is then not active)
+        assert (base.feasible & ~base.active[:, 0] & (base.slack > 0)).sum() > 0
+
+
+def test_the_qp_layer_passes_gradcheck_and_refuses_proposals_of_another_shape():
+    from geocbf_gym.train.differentiable import qp_answers
+
+    batch = _random_batch(np.random.default_rng(7), 6, 3, True)
+    proposals = torch.tensor(batch.u_proposed, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: qp_answers(batch, p), (proposals,), eps=1e-6, atol=1e-5)
+    with pytest.raises(ValueError, match=r"proposals must be \(6, 3\)"):
+        qp_answers(batch, torch.zeros(5, 3))

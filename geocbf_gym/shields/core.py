@@ -308,28 +308,12 @@ class ShieldCore:
         changes (a kink), this is the derivative of the piece the answer is on.  A learner can
         pass gradients through the shield with it (``train/differentiable.py``)."""
         batch, settings = self.batch, self.filter
-        n, m = batch.u.shape
-        slots = self.slots
-        offset = 1 if self.use_clf else 0
-        H = np.eye(m) if settings.H is None else settings.H
-        size = m + offset  # the slack δ joins u in the CLF's projection
-        metric = np.zeros((size, size))
-        metric[:m, :m] = H
-        if self.use_clf:
-            metric[m, m] = settings.slack_weight
-        jacobian = np.empty((n, m, m))
-        for i in range(n):
-            active = batch.active[i]
-            rows = [np.r_[batch.cbf_a[i, r], [0.0] * offset] for r in range(slots + 1) if active[offset + r]]
-            bounds = active[offset + slots + 1 :].reshape(m, 2).any(axis=1)
-            rows += [np.eye(size)[j] for j in np.flatnonzero(bounds)]
-            if self.use_clf and active[0]:
-                rows.append(np.r_[batch.clf_a[i], -1.0])
-            projector = qp.projection_jacobian(np.array(rows).reshape(-1, size), metric)[:m, :m]
-            limit = batch.limit[i]
-            unclipped = np.abs(batch.u_p[i]) < limit  # a proposal entry at the bound was clipped there
-            jacobian[i] = projector * (limit[None, :] / limit[:, None]) * unclipped[None, :]
-        return jacobian
+        projector = qp.answer_jacobians(
+            batch.active, batch.cbf_a, batch.clf_a if self.use_clf else None, settings.H, settings.slack_weight
+        )
+        limit = batch.limit
+        unclipped = np.abs(batch.u_p) < limit  # a proposal entry at the bound was clipped there
+        return projector * (limit[:, None, :] / limit[:, :, None]) * unclipped[:, None, :]
 
     def report(self) -> dict[str, Any]:
         """:meth:`live_report` on arrays of its own (the labels and the guarantee flags, read-only

@@ -34,6 +34,7 @@ __all__ = [
     "QPProblem",
     "QPResult",
     "active_names",
+    "answer_jacobians",
     "batch_input_bounds",
     "box_labels",
     "input_bounds",
@@ -60,6 +61,33 @@ def projection_jacobian(rows: np.ndarray, metric: np.ndarray) -> np.ndarray:
         return np.eye(n)
     inverse_rows = np.linalg.solve(metric, rows.T)  # G⁻¹Aᵀ (n, k)
     return np.eye(n) - inverse_rows @ np.linalg.pinv(rows @ inverse_rows, hermitian=True) @ rows
+
+
+def answer_jacobians(active: np.ndarray, cbf_a: np.ndarray, clf_a, H, slack_weight: float) -> np.ndarray:
+    """∂u/∂u_p (N, m, m) of a batch's answers, each on the piece of its active rows
+    (:func:`projection_jacobian`): ``active`` (N, rows) in the answers' layout ("clf" where
+    ``clf_a`` (N, m) is given, the k rows of ``cbf_a`` (N, k, m), then u_max:j, u_min:j per
+    input), ``H`` (m, m) or None for the identity, λ = ``slack_weight``.  With the CLF row the
+    answer projects (u_p, 0) over z = (u, δ) with G = diag(H, λ), where the row ψ0·u − δ ≤ −b
+    has the normal (ψ0, −1).  A capped CLF row that pushes at its cap is not active: the answer
+    is then the projection of the proposal moved by a constant, with the same derivative."""
+    n, k, m = cbf_a.shape
+    offset = 0 if clf_a is None else 1
+    size = m + offset  # the slack δ joins u in the CLF's projection
+    metric = np.zeros((size, size))
+    metric[:m, :m] = np.eye(m) if H is None else H
+    if offset:
+        metric[m, m] = slack_weight
+    unit = np.eye(size)
+    jacobians = np.empty((n, m, m))
+    for i in range(n):
+        flags = active[i]
+        rows = [np.r_[cbf_a[i, r], [0.0] * offset] for r in range(k) if flags[offset + r]]
+        rows += [unit[j] for j in np.flatnonzero(flags[offset + k :].reshape(m, 2).any(axis=1))]
+        if offset and flags[0]:
+            rows.append(np.r_[clf_a[i], -1.0])
+        jacobians[i] = projection_jacobian(np.array(rows).reshape(-1, size), metric)[:m, :m]
+    return jacobians
 
 
 def input_bounds(limit, m: int) -> np.ndarray:
