@@ -195,3 +195,19 @@ def test_the_greedy_adversary_takes_the_input_that_brings_the_least_g_lowest_one
         drift = np.abs(info["g"][:k] - _predicted_g(model, rows, action))
         scale = max(1.0, np.abs(rows.phi0).max() * np.max(model.action_limit))
         assert drift.max() <= 100 * model.control_period**3 * scale, drift
+
+
+@pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
+def test_the_greedy_adversary_acts_on_a_vector_env_as_on_its_sub_envs(env_id):
+    envs = gym.make_vec(env_id, 3, vectorization_mode="vector_entry_point", scenario="random")
+    envs.reset(seed=0)
+    singles = [gym.make(env_id, scenario="random") for _ in range(3)]
+    for i, env in enumerate(singles):
+        env.reset(seed=i)  # sub-env i of a vector env reset with seed s is the single env with seed s + i
+    policy = GreedyAdversarial()
+    for _ in range(20):
+        actions = policy(envs)
+        np.testing.assert_array_equal(actions, [policy(env) for env in singles])
+        envs.step(actions)
+        for env, action in zip(singles, actions):
+            env.step(action)

@@ -9,7 +9,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode
 
 import geocbf_gym
-from geocbf_gym.control import barrier_rows
+from geocbf_gym.control import GreedyAdversarial, barrier_rows
 from geocbf_gym.shields import CBFShield, ShieldBypassError, VectorCBFShield
 
 from .helpers import ENV_CASE_IDS, ENV_CASES, SHIELD_KEYS
@@ -66,20 +66,22 @@ def test_every_sub_env_gets_the_single_shields_safe_action(env_id, scenario):
 
 
 def _check_hostile_vector_runs(env_id: str, policy: str, n: int) -> None:
-    """n random scenarios run to their horizon (1000 steps each) under random or adversarial
-    proposals: shielded, no violating substep and no infeasible QP; unshielded, the same
+    """n random scenarios run to their horizon (1000 steps each) under random, adversarial or
+    greedy-adversarial proposals: shielded, no violating substep and no infeasible QP; unshielded, the same
     policies violate in most sub-envs."""
     results = {}
     for shielded in (True, False):
         envs = make_vec(env_id, n, shielded=shielded, scenario="random")
         envs.reset(seed=100)
-        rng = np.random.default_rng(1)
+        rng, greedy = np.random.default_rng(1), GreedyAdversarial()
         violating = np.zeros(n, dtype=bool)
         infeasible = 0
         g_min = np.inf
         for _ in range(1000):
             if policy == "random":
                 actions = rng.uniform(-1, 1, envs.action_space.shape)
+            elif policy == "greedy":
+                actions = greedy(envs)
             else:
                 actions = adversarial_actions(envs, rng)
             _, _, _, _, info = envs.step(actions)
@@ -93,14 +95,14 @@ def _check_hostile_vector_runs(env_id: str, policy: str, n: int) -> None:
     assert results[False][0].sum() >= 0.8 * n, results[False][0].sum()
 
 
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("policy", ["random", "adversarial", "greedy"])
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_zero_violations_in_random_scenarios_where_the_unshielded_vector_env_violates(env_id, policy):
     _check_hostile_vector_runs(env_id, policy, n=6)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("policy", ["random", "adversarial", "greedy"])
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_zero_violations_in_32_random_scenarios_of_the_vector_shield(env_id, policy):
     _check_hostile_vector_runs(env_id, policy, n=32)

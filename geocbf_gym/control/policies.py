@@ -191,23 +191,36 @@ class GreedyAdversarial:
     so the least g⁺ over the box of inputs is reached at one of its 2ᵐ corners (every input at
     a bound), and the policy takes the corner of least predicted min g (the first of equals).
     :class:`Adversarial` pushes at the region of least g now; this one also turns on a region
-    that the current motion brings closer, and weighs every region by how close it gets."""
+    that the current motion brings closer, and weighs every region by how close it gets.  On a
+    native vector env it acts on every sub-env, (N, m)."""
 
     def __init__(self) -> None:
         self._corners: dict[int, np.ndarray] = {}
 
     def __call__(self, env, obs=None) -> np.ndarray:
-        """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``)."""
+        """The action in [−1, 1]ᵐ for ``env``'s current state (its model on ``env.unwrapped``),
+        or the (N, m) actions of a vector env's sub-envs."""
         model = _model(env)
         q, v = model.state
-        scenario = model.scenario
+        if not hasattr(model, "num_envs"):  # a single env (this layer does not import gymnasium)
+            return self._corner(model, q, v, model.time, model.scenario, model.action_limit)
+        limits = np.asarray(model.action_limit, dtype=float).reshape(len(q), -1)  # (N, 1) or (N, m)
+        return np.array(
+            [
+                self._corner(model, q[i], v[i], float(t), scenario, limits[i])
+                for i, (scenario, t) in enumerate(zip(model.scenarios, model.time))
+            ]
+        )
+
+    def _corner(self, model, q, v, t: float, scenario, limit) -> np.ndarray:
+        """The corner for one state (class docstring)."""
         gamma = scenario.gains.gamma
-        rows = barrier_rows(model.system, q, v, model.time, scenario.regions, gamma)
+        rows = barrier_rows(model.system, q, v, t, scenario.regions, gamma)
         m = rows.phi0.shape[1]
         if m not in self._corners:
             self._corners[m] = np.array(list(itertools.product((-1.0, 1.0), repeat=m)))
         corners = self._corners[m]
         period = model.control_period
-        acceleration = (corners * model.action_limit) @ rows.phi0.T + rows.phi1 - gamma * rows.g_dot  # (2ᵐ, k)
+        acceleration = (corners * limit) @ rows.phi0.T + rows.phi1 - gamma * rows.g_dot  # (2ᵐ, k)
         predicted = rows.g + period * rows.g_dot + 0.5 * period**2 * acceleration
         return corners[int(np.argmin(predicted.min(axis=1)))].copy()
