@@ -33,9 +33,10 @@ PACKAGE = Path(geocbf_gym.__file__).resolve().parent
 
 
 def _python(code: str, env: dict, cwd: Path) -> subprocess.CompletedProcess:
-    """``code`` in a fresh interpreter with ``env`` added to this one's environment."""
+    """``code`` in a fresh interpreter with ``env`` added to this one's environment; its shields
+    start no helper process (``compilation.compile_beside``) unless ``env`` says so."""
     environment = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "PYTHONPATH")}
-    environment.update(env)
+    environment.update({compilation.HELPER_VARIABLE: "0"} | env)
     return subprocess.run([sys.executable, "-c", code], env=environment, cwd=cwd, capture_output=True, text=True)
 
 
@@ -464,6 +465,91 @@ def _add(x):
     return x + 1.0
 
 
+# ----------------------------------------------------------------------------- a helper process
+HELPED = """
+from geocbf_gym.systems.compilation import jit
+
+
+@jit(separate=True)
+def big(x):
+    return 3.0 * x
+
+
+@jit
+def small(x):
+    return x + 1.0
+
+
+def compile_all():
+    big(1.0)
+    small(1.0)
+
+
+def fails():
+    raise RuntimeError("this helper fails")
+"""
+
+CALLER = """
+from geocbf_gym.systems.compilation import jit
+from helped import kernels
+
+
+@jit
+def use(x):
+    return kernels.big(x) + kernels.small(x)
+"""
+
+HELPED_RUN = """
+import json, sys
+from geocbf_gym.systems import compilation
+from helped import kernels
+import caller
+started = compilation.compile_beside(sys.argv[1], kernels.big)
+again = compilation.compile_beside(sys.argv[1], kernels.big)
+helper = compilation._helpers.get("helped")
+value = caller.use(2.0)
+print(json.dumps({
+    "started": started, "again": again, "value": value, "waited": helper is not None and helper.returncode is not None,
+    "helper_rc": None if helper is None else helper.returncode,
+    "big": [sum(kernels.big.stats.cache_hits.values()), sum(kernels.big.stats.cache_misses.values())],
+}))
+"""
+
+
+def test_a_helper_process_compiles_a_package_s_large_kernels_and_this_process_loads_them(tmp_path, monkeypatch):
+    # compile_beside: a second process compiles the package's kernels into the cache while this
+    # one goes on; this one's first call of a large (separate) kernel of the package waits for
+    # it and loads what it wrote.  A failed helper costs nothing but the wait: the kernel is
+    # compiled here.  Nothing is started where the entry exists, twice, or with the variable "0".
+    modules = tmp_path / "modules"
+    (modules / "helped").mkdir(parents=True)
+    (modules / "helped" / "__init__.py").write_text("")
+    (modules / "helped" / "kernels.py").write_text(HELPED)
+    (modules / "caller.py").write_text(CALLER)
+
+    def run(entry: str, cache: str, **extra) -> dict:
+        env = {"NUMBA_CACHE_DIR": str(tmp_path / cache), "PYTHONPATH": str(modules), **extra}
+        code = HELPED_RUN.replace("sys.argv[1]", repr(entry))
+        result = _python(code, {compilation.HELPER_VARIABLE: "1"} | env, tmp_path)
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1]) | {"stderr": result.stderr}
+
+    helped = run("helped.kernels:compile_all", "cache")
+    assert helped["started"] and not helped["again"] and helped["value"] == 9.0
+    assert helped["waited"] and helped["helper_rc"] == 0
+    assert helped["big"] == [1, 0]  # loaded from the helper's entry, not compiled here
+    assert "helped's kernels in a helper process" in helped["stderr"]
+    monkeypatch.syspath_prepend(str(modules))  # the entries' types, to read them
+    assert _entries_missing_a_link(tmp_path / "cache") == []
+    filled = run("helped.kernels:compile_all", "cache")
+    assert not filled["started"] and filled["big"] == [1, 0] and "helper" not in filled["stderr"]
+    off = run("helped.kernels:compile_all", "cache-off", **{compilation.HELPER_VARIABLE: "0"})
+    assert not off["started"] and off["big"] == [0, 1] and off["value"] == 9.0
+    failed = run("helped.kernels:fails", "cache-failed")
+    assert failed["started"] and failed["waited"] and failed["helper_rc"] != 0
+    assert failed["big"] == [0, 1] and failed["value"] == 9.0  # compiled here after all
+
+
 # ----------------------------------------------------------------------------- no cache, damaged cache
 SMALL = """
 import json, warnings
@@ -673,22 +759,28 @@ generic = (
 )
 for name, kernel in generic:
     stats[name] = [sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.values())]
+solver = safety_filter.solve_instance  # compiled by the helper process on an empty cache
+stats["solver"] = [sum(solver.stats.cache_hits.values()), sum(solver.stats.cache_misses.values())]
 print(json.dumps(stats))
 """
 
 
 @pytest.mark.slow
 def test_a_second_process_loads_every_generic_kernel_from_the_cache(tmp_path):
-    env = {"NUMBA_CACHE_DIR": str(tmp_path)}
+    env = {"NUMBA_CACHE_DIR": str(tmp_path), compilation.HELPER_VARIABLE: "1"}
     first = _python(SHIELDED_STEPS, env, tmp_path)
     assert first.returncode == 0, first.stderr
     compiled = json.loads(first.stdout.strip().splitlines()[-1])
+    # The QP solver was compiled beside this process, by the helper process the shield started
+    # (compilation.compile_beside), and loaded from its entries; the rest was compiled here.
+    assert compiled.pop("solver") == [1, 0] and "in a helper process beside this one" in first.stderr
     assert all(misses >= 1 for _, misses in compiled.values()), compiled  # compiled (and cached) once
     files = sorted(p.name for p in tmp_path.rglob("*.nbc"))
     second = _python(SHIELDED_STEPS, env, tmp_path)
     assert second.returncode == 0, second.stderr
     loaded = json.loads(second.stdout.strip().splitlines()[-1])
     assert all(hits >= 1 and misses == 0 for hits, misses in loaded.values()), loaded
+    assert "helper process" not in second.stderr
     assert sorted(p.name for p in tmp_path.rglob("*.nbc")) == files  # nothing new written
     assert "geocbf_gym: compiling" in first.stderr and "geocbf_gym: compiling" not in second.stderr
     assert _entries_missing_a_link(tmp_path) == []

@@ -63,7 +63,7 @@ from geocbf_gym.control import qp
 from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_row
 from geocbf_gym.control.qp.exact import QPWork, solve_instance, workspace
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
-from geocbf_gym.systems.compilation import jit
+from geocbf_gym.systems.compilation import compile_beside, jit
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
@@ -627,6 +627,9 @@ class SafetyFilter:
             ]
         )
         self._metric = qp.metric_arrays(self.H, system.input_dim)
+        # On an empty cache, the QP solver compiles in a second process while this one compiles
+        # the system's kernels (its first solve loads it from the cache then): ``compile_beside``.
+        compile_beside("geocbf_gym.control.qp:compile_solver", solve_instance)
 
     def batch(self, n: int, slots: int) -> FilterBatch:
         """The arrays for :meth:`run` on n states with ``slots`` region slots each."""

@@ -28,6 +28,11 @@ an on-disk cache that differs from numba's ``cache=True`` in four ways:
   system-independent ones, writes one line (to the ``geocbf_gym`` logger where logging is
   configured, else to standard error): what is compiled, that it happens once, and where the
   cache lives.  ``geocbf compile`` fills the cache ahead of time.
+* **It compiles on two cores at once.**  numba compiles in one thread per process.  On an empty
+  cache the first shield of a process starts a helper process that compiles the QP solver
+  (the same for every system) while this one compiles the system's kernels; this process's
+  first call of the solver waits for the helper and loads what it wrote
+  (:func:`compile_beside`).
 * **Its file names do not hold a line number** (numba's do), so a moved kernel keeps its entry,
   and a data file's name holds the code's stamp: it is written before the index names it, so
   no process can load another version's machine code from it (numba numbers the data files
@@ -64,6 +69,7 @@ import importlib
 import logging
 import os
 import re
+import subprocess
 import sys
 import types
 import warnings
@@ -81,7 +87,16 @@ from numba.core.imputils import impl_ret_borrowed, impl_ret_new_ref
 from numba.core.registry import CPUDispatcher
 from numba.core.runtime.nrtdynmod import _meminfo_struct_type
 
-__all__ = ["Bundle", "BundleType", "CacheWarning", "cache_directory", "code_digest", "jit"]
+__all__ = [
+    "HELPER_VARIABLE",
+    "Bundle",
+    "BundleType",
+    "CacheWarning",
+    "cache_directory",
+    "code_digest",
+    "compile_beside",
+    "jit",
+]
 
 _log = logging.getLogger("geocbf_gym.compile")
 
@@ -339,6 +354,18 @@ class _KernelCache(FunctionCache):
         )
 
     def load_overload(self, sig, target_context):
+        result = self._load(sig, target_context)
+        # A large kernel that a helper process compiles is loaded from what it wrote
+        # (:func:`compile_beside`); a small one is compiled here rather than waited for.
+        large = getattr(self._cache_file._kernel, "separate", False)
+        if result is None and large and _wait_for_helper(self._py_func.__module__):
+            result = self._load(sig, target_context)
+        if result is None:
+            self._announce(sig)
+        return result
+
+    def _load(self, sig, target_context):
+        """The entry for ``sig`` as numba loads it, or None: none, damaged, or for other types."""
         try:
             result = super().load_overload(sig, target_context)
         except _UnlinkedEntry as error:  # written by code that lost a link (the class's docstring)
@@ -364,8 +391,6 @@ class _KernelCache(FunctionCache):
             # An index naming another entry's data file (edited, or written by numba's own
             # numbering, which reused files): never run code compiled for other types.
             result = None
-        if result is None:
-            self._announce(sig)
         return result
 
     def save_overload(self, sig, data) -> None:
@@ -661,3 +686,77 @@ def cache_directory() -> str | None:
 
     cache = getattr(kernels.step, "_cache", None)
     return None if cache is None or isinstance(cache, NullCache) else cache.cache_path
+
+
+# ----------------------------------------------------------------------------- compiling beside
+#: The environment variable that turns the helper processes of :func:`compile_beside` off ("0");
+#: the helpers themselves run with it, so that none starts another.
+HELPER_VARIABLE = "GEOCBF_COMPILE_HELPER"
+# The helper processes this process started and has not waited for, by the package whose
+# kernels each compiles; the packages already considered (one helper at most for each).
+_helpers: dict[str, subprocess.Popen] = {}
+_considered: set[str] = set()
+# How long a kernel waits for a helper before compiling itself (a helper compiles in 10-15 s).
+_HELPER_SECONDS = 300.0
+
+
+def compile_beside(entry: str, probe) -> bool:
+    """Start a helper process that compiles, into the cache, the kernels of ``probe``'s package
+    while this process compiles its own: numba compiles in one thread per process, so on a cold
+    cache the QP solver (10-15 s, the same for every system) can be compiled on a second core
+    while this process compiles a system's kernels.  ``entry`` ("module:function") is a
+    function that compiles them by calling them (``qp.compile_solver``).  A separate kernel of
+    that package (the solver's large parts, ``jit(separate=True)``) that this process then finds
+    missing from the cache waits for the helper and loads what it wrote
+    (``_KernelCache.load_overload``); if the helper failed, it is compiled here.  The package's
+    small kernels are compiled here, not waited for: the shield's batch allocates the solver's
+    work arrays with one at its construction, seconds before its first solve.
+
+    Nothing is started, and False returned, where the helper has nothing to add: ``probe`` is
+    compiled or loaded in this process or its cache entry exists already, or was considered
+    before; the kernels are not cached (no writable folder, or ``NUMBA_DISABLE_JIT``); the
+    process has one core; or ``GEOCBF_COMPILE_HELPER`` is "0" (the helpers run with it, and
+    ``geocbf compile``'s workers, which schedule the solver themselves)."""
+    module, function = entry.split(":")
+    package = probe.py_func.__module__.rpartition(".")[0] if hasattr(probe, "py_func") else ""
+    if not package or package in _considered or os.environ.get(HELPER_VARIABLE) == "0":
+        return False
+    _considered.add(package)
+    cache = getattr(probe, "_cache", None)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if not sys.executable or cores < 2 or not isinstance(cache, _KernelCache) or probe.overloads:
+        return False
+    if cache._cache_file._load_index():  # entries of this code: nothing to compile
+        return False
+    root = os.path.dirname(os.path.dirname(os.path.abspath(sys.modules[__name__.partition(".")[0]].__file__)))
+    path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
+    environment = os.environ | {HELPER_VARIABLE: "0", "PYTHONPATH": path}
+    if numba.config.CACHE_DIR:  # the same cache folder as this process, however it was set
+        environment["NUMBA_CACHE_DIR"] = numba.config.CACHE_DIR
+    command = [sys.executable, "-c", f"import {module}; {module}.{function}()"]
+    try:
+        helper = subprocess.Popen(
+            command, env=environment, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+    except OSError as error:  # no process could be started: this process compiles everything
+        _log.debug("no compile helper for %s: %s", package, error)
+        return False
+    _helpers[package] = helper
+    _say(f"geocbf_gym: compiling {package}'s kernels in a helper process beside this one ({HELPER_VARIABLE}=0: not)")
+    return True
+
+
+def _wait_for_helper(module: str) -> bool:
+    """If a helper of :func:`compile_beside` compiles ``module``'s package, wait until it is done
+    (at most ``_HELPER_SECONDS``, then stop it) and return True: its kernels are in the cache
+    now, unless it failed."""
+    package = next((p for p in _helpers if module == p or module.startswith(p + ".")), None)
+    if package is None:
+        return False
+    helper = _helpers.pop(package)
+    try:
+        helper.wait(timeout=_HELPER_SECONDS)
+    except subprocess.TimeoutExpired:
+        helper.kill()
+        helper.wait()
+    return True

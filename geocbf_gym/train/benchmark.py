@@ -26,8 +26,10 @@ machines are noisy; absolute times move with the load).  Sections:
 8. **Start-up**: a fresh Python process imports the package, makes a shielded env and takes its
    first step: each env alone with an empty numba cache (``NUMBA_CACHE_DIR`` set to an empty
    folder: every kernel it needs compiles), all four envs with their vector shields on one
-   empty cache, and one env again on that filled cache; with the compile seconds of the
-   slowest kernels (``benchmarks/compile_times.py`` lists them all).
+   empty cache, and one env again on that filled cache (the median of three starts); with the
+   compile seconds of the slowest kernels (``benchmarks/compile_times.py`` lists them all).  On
+   an empty cache the QP solver compiles in a helper process beside the first shield's
+   (``systems.compilation.compile_beside``), as it does for a user.
 
 ``--quick`` shrinks every size and times only the filled-cache start (a smoke run; its numbers
 are not the budget's).
@@ -712,6 +714,18 @@ def first_steps(env_ids, cache: str | None, vector: bool = False) -> dict:
     return report
 
 
+# Fresh processes timed on a filled cache: a start takes about a second, and one start can take
+# half as long again in a slow phase of a shared machine.
+STARTS = 3
+
+
+def _median_start(env_ids, cache: str | None) -> dict:
+    """:func:`first_steps` ``STARTS`` times on a filled cache: the report of the median start,
+    with ``walls``, every start's seconds as text."""
+    reports = sorted((first_steps(env_ids, cache) for _ in range(STARTS)), key=lambda report: report["wall"])
+    return reports[STARTS // 2] | {"walls": ", ".join(f"{report['wall']:.2f}" for report in reports)}
+
+
 def startup_section(cold: bool = True) -> tuple[list[str], dict[str, float]]:
     """Seconds from starting a Python process to its first shielded step: each env alone on an
     empty numba cache, all four with their vector shields on one empty cache, and then on that
@@ -737,13 +751,13 @@ def startup_section(cold: bool = True) -> tuple[list[str], dict[str, float]]:
             lines.append(f"| empty | {env_id} | {report['wall']:.1f} | {kernels} |")
         with tempfile.TemporaryDirectory() as cache:
             together = first_steps(ids, cache, vector=True)
-            warm = first_steps(ids[:1], cache)
+            warm = _median_start(ids[:1], cache)
         lines.append(f"| empty | all four, with their vector shields | {together['wall']:.1f} | |")
         numbers |= {"startup_cold_s": max(alone), "startup_all_s": together["wall"]}
     else:
         first_steps(ids[:1], None)  # fills the default cache, if it was not
-        warm = first_steps(ids[:1], None)
-    lines.append(f"| filled | {ids[0]} | {warm['wall']:.2f} | |")
+        warm = _median_start(ids[:1], None)
+    lines.append(f"| filled | {ids[0]} | {warm['wall']:.2f} (median of {STARTS}: {warm['walls']}) | |")
     return lines, numbers | {"startup_warm_s": warm["wall"]}
 
 
@@ -849,7 +863,7 @@ def _targets(numbers: dict[str, float]) -> list[str]:
             else []
         ),
         row(
-            "import + make + first shielded step of a fresh process, filled cache",
+            "import + make + first shielded step of a fresh process, filled cache (median of 3)",
             "≤ 1.5 s",
             numbers["startup_warm_s"],
             numbers["startup_warm_s"] <= 1.5,

@@ -21,20 +21,13 @@ import time
 from collections.abc import Callable, Iterable
 
 import gymnasium as gym
-import numpy as np
 
 import geocbf_gym
 from geocbf_gym.control import CBFCLFQP, Adversarial, CLFMinNorm, GeometricPD, qp
 from geocbf_gym.shields import CBFShield, VectorCBFShield
-from geocbf_gym.systems.compilation import cache_directory
+from geocbf_gym.systems.compilation import HELPER_VARIABLE, cache_directory
 
 __all__ = ["compile_envs"]
-
-
-def _system_independent() -> None:
-    """One QP solved through ``qp.solve`` (the solver every shield calls)."""
-    problem = qp.QPProblem(u_proposed=np.ones(3), cbf_a=np.eye(3)[:1], cbf_b=np.array([-5.0]), limit=np.full(3, 2.0))
-    qp.solve(problem)
 
 
 def _unshielded(env_id: str) -> None:
@@ -70,6 +63,12 @@ def _shielded(env_id: str) -> None:
     envs.close()
 
 
+def _without_helpers() -> None:
+    """A worker's set-up: its shields start no helper process (``compilation.compile_beside``),
+    since the solver is one of the parts scheduled here."""
+    os.environ[HELPER_VARIABLE] = "0"
+
+
 def _timed(part: Callable, *arguments) -> float:
     """``part(*arguments)`` (in a worker process); its seconds."""
     start = time.perf_counter()
@@ -91,7 +90,7 @@ def compile_envs(
         if env_id not in geocbf_gym.ENV_IDS:
             raise ValueError(f"unknown env id {env_id!r}, expected one of {list(geocbf_gym.ENV_IDS)}")
     # (part, its arguments) in the order of the module docstring; an env is ready once both its parts are.
-    parts = [(_system_independent, ()), *((_unshielded, (e,)) for e in env_ids), *((_shielded, (e,)) for e in env_ids)]
+    parts = [(qp.compile_solver, ()), *((_unshielded, (e,)) for e in env_ids), *((_shielded, (e,)) for e in env_ids)]
     workers = min(len(parts), workers or os.cpu_count() or 1)
     seconds = dict.fromkeys(env_ids, 0.0)
 
@@ -106,7 +105,7 @@ def compile_envs(
             done(part, arguments, _timed(part, *arguments), "")
     else:
         context = multiprocessing.get_context("spawn")  # a fresh process: nothing compiled, nothing inherited
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_without_helpers) as pool:
             futures = {pool.submit(_timed, part, *arguments): (part, arguments) for part, arguments in parts}
             for future in concurrent.futures.as_completed(futures):
                 done(*futures[future], future.result(), " (in worker processes)")

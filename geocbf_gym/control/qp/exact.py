@@ -1068,3 +1068,12 @@ def solve_batch(batch: QPBatch) -> BatchQPResult:
             parts |= {"clf_a": clf_a[bad], "clf_b": clf_b[bad]}
         _raise_for(int(status[i]), f" (instances {bad.tolist()})", parts)
     return BatchQPResult(u, slack, status == 1, active, labels, residual, iterations)
+
+
+def compile_solver() -> None:
+    """Compile the solver (or load it from the cache): one QP through :func:`solve`, which reaches
+    every kernel the shields' and controllers' QPs run, for the types they call them with (the
+    kernels are compiled for read-only arrays, whoever calls them: ``jit``'s ``reads``).  What
+    ``geocbf compile`` and the helper process of ``SafetyFilter`` run
+    (``systems.compilation.compile_beside``)."""
+    solve(QPProblem(u_proposed=np.ones(3), cbf_a=np.eye(3)[:1], cbf_b=np.array([-5.0]), limit=np.full(3, 2.0)))
