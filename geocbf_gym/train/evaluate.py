@@ -7,6 +7,8 @@ them, grouped by ``<variant>``.  Its label says what the agent is and how it act
 * the algorithm (``PPO``, ``SAC``, ``PPO-Lagrangian``: PPO with a learned multiplier on the
   episode cost, the constrained-RL baseline, ``train/lagrangian.py``);
 * ``residual`` — it learned a correction to the CLF controller (``train/residual.py``);
+* ``on safe actions`` — its rollouts held the actions the shield let through, not those it
+  proposed (``train/safe_action.py``);
 * ``+ shield`` — it was trained, and acts, through ``CBFShield``; without it, it acts alone.
 
 The baselines are the geometric CLF-tracking controller alone (**CLF min-norm**) and with its
@@ -105,6 +107,7 @@ def _clf_actor() -> Policy:
 
 def _label(config: TrainConfig) -> str:
     label = _ALGORITHM_LABELS[config.algorithm] + (" residual" if config.residual_scale else "")
+    label += " on safe actions" if config.learn_from == "safe" else ""  # train/safe_action.py
     return label + (" + shield" if config.shielded else "")
 
 

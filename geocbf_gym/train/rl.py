@@ -1,9 +1,10 @@
 """Shielded reinforcement learning with stable-baselines3: configuration, env factory, training.
 
-**Which action the learner learns from.**  The learner is trained on the action it *proposed*;
-the shield is part of the environment it acts in (its transition maps the proposal to the safe
-input).  This keeps on-policy PPO exact (its log-probabilities are those of the actions it
-sampled) and needs no change to SB3.  The learner does not see the correction directly, so an
+**Which action the learner learns from.**  By default the learner is trained on the action it
+*proposed*; the shield is part of the environment it acts in (its transition maps the proposal
+to the safe input).  This keeps on-policy PPO exact (its log-probabilities are those of the
+actions it sampled) and needs no change to SB3.  ``learn_from="safe"`` trains PPO on the safe
+action instead (``train/safe_action.py``).  The learner does not see the correction directly, so an
 optional *intervention penalty* −c·|u_safe − u_proposed|²/ū² per step (``intervention_penalty``
 c ≥ 0, default 0) can be added to the reward to teach it to propose safe actions itself.  With
 ``residual_scale`` s > 0 the learner's action is a correction to the CLF min-norm controller
@@ -67,6 +68,7 @@ from geocbf_gym.train.residual import ResidualAction, ResidualPolicy
 
 ALGORITHMS = ("ppo", "sac", "ppo-lagrangian")
 ON_POLICY = ("ppo", "ppo-lagrangian")  # these train on n_envs envs; SAC on one
+LEARN_FROM = ("proposal", "safe")  # TrainConfig.learn_from
 VECTORIZATIONS = ("auto", "native", "dummy")
 NATIVE_FROM_ENVS = 16  # "auto": the native vector env from this many envs on (module docstring)
 NORMALIZATION_FILE = "normalization.json"  # observation statistics the policy was trained with (plain data)
@@ -101,6 +103,11 @@ class TrainConfig:
     intervention_penalty: float = 0.0
     """c ≥ 0 of the reward term −c·|u_safe − u_proposed|²/ū², which teaches the learner to
     propose safe actions itself."""
+    learn_from: str = "proposal"
+    """Which action a shielded PPO learner's rollout holds: "proposal" (the action it sampled; the
+    shield is part of the environment) or "safe" (the action the shield let through, in the
+    learner's units, with its log-probability: ``train/safe_action.py``; measured to stop plain
+    PPO learning, and to change residual PPO within the noise: docs/guides/training.md)."""
     net_arch: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of the policy (and value / Q) networks."""
     learning_rate: float = 3e-4
@@ -140,6 +147,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if not (math.isfinite(self.intervention_penalty) and self.intervention_penalty >= 0):
             raise ValueError(f"intervention_penalty must be a finite number >= 0, got {self.intervention_penalty}")
+        if self.learn_from not in LEARN_FROM:
+            raise ValueError(f"learn_from must be one of {LEARN_FROM}, got {self.learn_from!r}")
+        if self.learn_from == "safe" and not (self.shielded and self.algorithm in ON_POLICY):
+            raise ValueError("learn_from='safe' needs a shielded PPO run (the safe action replaces the rollout's)")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -240,6 +251,7 @@ def make_vec_env(
     intervention_penalty: float = 0.0,
     residual_scale: float = 0.0,
     monitor_file: str | None = None,
+    record_corrections: bool = False,
     **env_kwargs,
 ):
     """The SB3 ``VecEnv`` a run trains in (module docstring): ``n_envs`` envs, either the
@@ -248,7 +260,8 @@ def make_vec_env(
     single envs each under :class:`~geocbf_gym.shields.CBFShield` (and, with ``residual_scale``
     > 0, :class:`~geocbf_gym.train.residual.ResidualAction` over it); then, for both, the safety
     statistics (:class:`~geocbf_gym.train.sb3_vector.VecSafetyStatistics`, with the optional
-    intervention penalty) and ``VecMonitor`` with the safety columns (one monitor file)."""
+    intervention penalty, and with ``record_corrections`` the shield's corrections in the infos)
+    and ``VecMonitor`` with the safety columns (one monitor file)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     from geocbf_gym.train.sb3_vector import GymnasiumVecEnv, VecSafetyStatistics
@@ -277,7 +290,8 @@ def make_vec_env(
             return ResidualAction(env, residual_scale) if residual_scale else env
 
         venv = DummyVecEnv([single_env] * n_envs)
-    return VecMonitor(VecSafetyStatistics(venv, intervention_penalty), monitor_file, info_keywords=EPISODE_KEYS)
+    statistics = VecSafetyStatistics(venv, intervention_penalty, record_corrections)
+    return VecMonitor(statistics, monitor_file, info_keywords=EPISODE_KEYS)
 
 
 def _shield_logger_class():
@@ -350,6 +364,7 @@ def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = Fals
         intervention_penalty=config.intervention_penalty,
         residual_scale=config.residual_scale,
         monitor_file=str(run_dir / MONITOR_FILE),
+        record_corrections=config.learn_from == "safe",
     )
     venv.seed(config.seed)
     multiplier = None
@@ -378,6 +393,10 @@ def train(config: TrainConfig, progress_bar: bool = True, overwrite: bool = Fals
         model = SAC("MlpPolicy", venv, learning_starts=1000, **common)
     logger = _shield_logger_class()()
     callbacks = [logger]
+    if config.learn_from == "safe":
+        from geocbf_gym.train.safe_action import SafeActionLearning
+
+        callbacks.append(SafeActionLearning(config.residual_scale))
     if multiplier is not None:
         from geocbf_gym.train.lagrangian import LagrangianCallback
 

@@ -30,7 +30,11 @@ from typing_extensions import override
 
 from geocbf_gym.shields.core import report_rows
 
-__all__ = ["GymnasiumVecEnv", "VecSafetyStatistics"]
+#: The info key of the shield's correction in action units, (u_safe − u_proposed)/ū
+#: (:class:`VecSafetyStatistics` with ``record_corrections``).
+CORRECTION_KEY = "action_correction"
+
+__all__ = ["CORRECTION_KEY", "GymnasiumVecEnv", "VecSafetyStatistics"]
 
 _PER_ENV_SKIP = ("final_obs", "final_info")
 
@@ -147,12 +151,16 @@ class GymnasiumVecEnv(VecEnv):
 class VecSafetyStatistics(VecEnvWrapper):
     """Per-episode safety columns (``EPISODE_KEYS`` of ``train/rl.py``: violating steps,
     interventions, infeasible QPs, min g) in the info of each episode's last step, for
-    ``VecMonitor``; and the optional intervention penalty
-    −c·(|u_safe − u_proposed| / ū)² on the reward (module docstring of ``train/rl.py``)."""
+    ``VecMonitor``; the optional intervention penalty
+    −c·(|u_safe − u_proposed| / ū)² on the reward (module docstring of ``train/rl.py``); and,
+    with ``record_corrections``, the shield's correction (u_safe − u_proposed)/ū in each step's
+    info (``CORRECTION_KEY``, for ``train/safe_action.py``), with the bound of the episode that took
+    the step."""
 
-    def __init__(self, venv: VecEnv, intervention_penalty: float = 0.0) -> None:
+    def __init__(self, venv: VecEnv, intervention_penalty: float = 0.0, record_corrections: bool = False) -> None:
         super().__init__(venv)
         self.intervention_penalty = float(intervention_penalty)
+        self.record_corrections = bool(record_corrections)
         n = self.num_envs
         self._limits = np.full(n, np.nan)  # read at reset: a random scenario's limit exists only then
         # The episodes' running counts as Python lists: they change by one env's number at a
@@ -193,10 +201,12 @@ class VecSafetyStatistics(VecEnvWrapper):
             if shield is not None:
                 self._interventions[i] += shield["intervened"]
                 self._infeasible[i] += not shield["feasible"]
-                if self.intervention_penalty:
-                    # |(u_safe − u_proposed)/ū|², input by input (ū one number, or one per input).
+                if self.intervention_penalty or self.record_corrections:
+                    # (u_safe − u_proposed)/ū, input by input (ū one number, or one per input).
                     relative = (shield["u_safe"] - shield["u_proposed"]) / self._limits[i]
                     reward[i] -= self.intervention_penalty * float(np.dot(relative, relative))
+                    if self.record_corrections:
+                        info[CORRECTION_KEY] = relative
         ended = np.flatnonzero(dones).tolist()
         for i in ended:
             infos[i].update(

@@ -63,7 +63,8 @@ def grid(
     for env_id, algorithm, shielded, seed in itertools.product(env_ids, algorithms, SHIELD_OPTIONS[shield], seeds):
         system = str(env_id).split("/")[-1].removesuffix("-v0")
         residual = "-residual" if base.residual_scale else ""
-        name = f"{system}-{algorithm}{residual}-{'shielded' if shielded else 'unshielded'}-s{seed}"
+        safe = "-safe-action" if base.learn_from == "safe" else ""
+        name = f"{system}-{algorithm}{residual}{safe}-{'shielded' if shielded else 'unshielded'}-s{seed}"
         config = dataclasses.replace(
             base, env_id=env_id, algorithm=algorithm, shielded=shielded, seed=seed, name=name, output=""
         )
