@@ -734,7 +734,8 @@ def startup_section(cold: bool = True) -> tuple[list[str], dict[str, float]]:
     ids = list(geocbf_gym.ENV_IDS)
     lines = [
         "Fresh processes: import geocbf_gym, make a shielded env, reset, one step (numba cache folder "
-        "as named; its own compile seconds for the slowest kernels).",
+        "as named; its own compile seconds for the slowest kernels, where the kernel that first calls the QP "
+        "solver counts the wait for the helper process compiling it, systems.compilation.compile_beside).",
         "",
         "| numba cache | env(s) | seconds to the first shielded step | slowest kernels to compile (s) |",
         "|---|---|---|---|",
