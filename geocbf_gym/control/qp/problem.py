@@ -92,12 +92,16 @@ def answer_jacobians(active: np.ndarray, cbf_a: np.ndarray, clf_a, H, slack_weig
 
 def input_bounds(limit, m: int) -> np.ndarray:
     """The bounds ū (m,) as a float array from ``limit``: one number for every input, or one per
-    input (m,).  A ValueError names a wrong shape; the solver flags non-positive bounds."""
+    input (m,), for the solver to read.  A writable contiguous float array (m,) is returned as
+    it is (a copy cost 0.15 µs of a 4.6 µs ``solve``, and no caller writes to the bounds); any
+    other array is copied into one, so that the kernels always see one array type.  A ValueError
+    names a wrong shape; the solver flags non-positive bounds."""
     bounds = np.asarray(limit, dtype=float)
-    if bounds.shape not in ((), (m,)):
-        raise ValueError(f"the input bound must be a number or one per input ({m},), got shape {bounds.shape}")
     if bounds.ndim:
-        return bounds.copy()
+        if bounds.shape != (m,):
+            raise ValueError(f"the input bound must be a number or one per input ({m},), got shape {bounds.shape}")
+        flags = bounds.flags
+        return bounds if flags.c_contiguous and flags.writeable else bounds.copy()
     # A controller calls this every step: fill (0.25 µs) where np.full costs 0.6-0.8 µs, and
     # never np.broadcast_to (a read-only view of another type).
     out = np.empty(m)
