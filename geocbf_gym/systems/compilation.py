@@ -728,7 +728,9 @@ def compile_beside(entry: str, probe) -> bool:
         return False
     if cache._cache_file._load_index():  # entries of this code: nothing to compile
         return False
-    root = os.path.dirname(os.path.dirname(os.path.abspath(sys.modules[__name__.partition(".")[0]].__file__)))
+    # The folder holding the package (geocbf_gym/systems/ is two below it), first on the
+    # helper's path: it imports the same code as this process, however this one found it.
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
     environment = os.environ | {HELPER_VARIABLE: "0", "PYTHONPATH": path}
     if numba.config.CACHE_DIR:  # the same cache folder as this process, however it was set
