@@ -391,49 +391,63 @@ def _rotate(frame, x0, x1, x2, out):
 # The curve helpers take the part of a row, and of the outputs, they work on as slices: each
 # reads its own entries from 0, whichever kind or pose part it serves.
 @jit(always_inline=True, borrows=True)
-def _sample_part(row, t, value, rate, accel):
+def _sample_part(row, t, value, rate, accel, derivatives):
     """Sample the curve of every kind but a pose whose row is ``row`` (from its kind code), into
-    ``value``, ``rate`` and ``accel`` (from their first entries)."""
+    ``value``, and with ``derivatives`` into ``rate`` and ``accel`` too (from their first entries).
+
+    Without them nothing is written to ``rate`` and ``accel``, and the sine or cosine only the
+    derivatives need is not computed: every caller passes the flag as a constant and the
+    function is inlined, so LLVM drops that code (the env's substep checks need the value alone,
+    ``_constraint``)."""
     kind = int(row[0])
     if kind == SCALAR:
-        value[0], rate[0], accel[0] = sample_scalar(row[1:6], t)
+        x, x_d, x_dd = sample_scalar(row[1:6], t)
+        value[0] = x
+        if derivatives:
+            rate[0], accel[0] = x_d, x_dd
     elif kind == HARMONIC:
         # c_k(t) = offset_k + amplitude_k sin(frequency_k t + phase_k), one scalar row per axis.
         for k in range(3):
-            value[k], rate[k], accel[k] = sample_scalar(row[1 + 5 * k : 6 + 5 * k], t)
+            x, x_d, x_dd = sample_scalar(row[1 + 5 * k : 6 + 5 * k], t)
+            value[k] = x
+            if derivatives:
+                rate[k], accel[k] = x_d, x_dd
     elif kind == MODULATED:
         # c_k(t) = A_k(t) B_k(t), two scalar rows per axis: c̈ = Ä B + 2 Ȧ Ḃ + A B̈.
         for k in range(3):
             a, a_d, a_dd = sample_scalar(row[1 + 10 * k : 6 + 10 * k], t)
             b, b_d, b_dd = sample_scalar(row[6 + 10 * k : 11 + 10 * k], t)
             value[k] = a * b
-            rate[k] = a_d * b + a * b_d
-            accel[k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
+            if derivatives:
+                rate[k] = a_d * b + a * b_d
+                accel[k] = a_dd * b + 2.0 * a_d * b_d + a * b_dd
     elif kind == SPHERICAL:
         # frame · [sin θ cos φ, sin θ sin φ, cos θ] with θ = polar(t), φ = azimuth(t).
         th, th_d, th_dd = sample_scalar(row[1:6], t)
         ph, ph_d, ph_dd = sample_scalar(row[6:11], t)
         st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
-        a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
         frame = row[11:20]
         _rotate(frame, st * cp, st * sp, ct, value)
-        _rotate(frame, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate)
-        _rotate(
-            frame,
-            -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
-            -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
-            -ct * c - st * th_dd,
-            accel,
-        )
+        if derivatives:
+            a, b, c = th_d * th_d + ph_d * ph_d, 2.0 * th_d * ph_d, th_d * th_d
+            _rotate(frame, ct * cp * th_d - st * sp * ph_d, ct * sp * th_d + st * cp * ph_d, -st * th_d, rate)
+            _rotate(
+                frame,
+                -st * cp * a - ct * sp * b + ct * cp * th_dd - st * sp * ph_dd,
+                -st * sp * a + ct * cp * b + ct * sp * th_dd + st * cp * ph_dd,
+                -ct * c - st * th_dd,
+                accel,
+            )
     else:
         # R0 exp(θ hat(n)) = R0 + sin θ R0K + (1 − cos θ) R0K² (Rodrigues), Ω = θ̇ n, Ω̇ = θ̈ n.
         th, th_d, th_dd = sample_scalar(row[1:6], t)
         s, c1 = math.sin(th), 1.0 - math.cos(th)
         for k in range(9):
             value[k] = row[6 + k] + s * row[15 + k] + c1 * row[24 + k]
-        for k in range(3):
-            rate[k] = th_d * row[33 + k]
-            accel[k] = th_dd * row[33 + k]
+        if derivatives:
+            for k in range(3):
+                rate[k] = th_d * row[33 + k]
+                accel[k] = th_dd * row[33 + k]
 
 
 @jit(always_inline=True, borrows=True)
@@ -443,13 +457,19 @@ def sample_curve(row, t, value, rate, accel):
     Scalars write one entry of each; points of R³ and S² three (ambient derivatives); rotations
     R_c row-major (nine) with the body rate Ω_c and Ω̇_c (three each); poses of SE(3) the 4×4
     matrix [[R, p], [0, 1]] row-major (sixteen) with (ṗ, Ω) and (p̈, Ω̇) (six each)."""
+    _sample(row, t, value, rate, accel, True)
+
+
+@jit(always_inline=True, borrows=True)
+def _sample(row, t, value, rate, accel, derivatives):
+    """:func:`sample_curve`, with the derivatives only if ``derivatives`` (``_sample_part``)."""
     if int(row[0]) != POSE:
-        _sample_part(row, t, value, rate, accel)
+        _sample_part(row, t, value, rate, accel, derivatives)
         return
     # The rotation into value[0:9] and the point into value[12:15], then moved into place
     # back to front (every entry moves to an index at least its own).
-    _sample_part(row[1 + _PART_ROW :], t, value, rate[3:], accel[3:])
-    _sample_part(row[1:], t, value[12:], rate, accel)
+    _sample_part(row[1 + _PART_ROW :], t, value, rate[3:], accel[3:], derivatives)
+    _sample_part(row[1:], t, value[12:], rate, accel, derivatives)
     p0, p1, p2 = value[12], value[13], value[14]
     for k in range(2, -1, -1):
         for j in range(2, -1, -1):
@@ -530,12 +550,13 @@ def substep_count(system, x, u, p, period, minimum):
 
 
 @jit(always_inline=True, borrows=True)
-def _constraint(system, x, region, t, p, value, rate, accel):
+def _constraint(system, x, region, t, p, value, rate, accel, derivatives):
     """The constraint g = s (b(t) − Ψ(q, c(t))) of one region row (+inf for an unused slot);
-    the centre's sample at t is left in ``value``, ``rate``, ``accel``."""
+    the centre's sample at t is left in ``value``, and with ``derivatives`` its rate and second
+    derivative in ``rate``, ``accel`` (``_sample_part``: the substep checks need none)."""
     if region[REGION_ACTIVE] == 0.0:
         return np.inf
-    region_centre(region, t, value, rate, accel)
+    _sample(region[REGION_CENTRE:REGION_RADIUS], t, value, rate, accel, derivatives)
     b = region_radius(region, t)[0]
     return region[REGION_SIGN] * (b - system.region_psi(int(region[REGION_KIND]), x, value, p))
 
@@ -626,7 +647,7 @@ def advance(system, env, period, minimum):
             rk4_step(system, x, w, p, dt, k1, k2, k3, k4, stage)
             t = t0 + j * dt if j < n else t_next
             for k in range(n_regions):
-                g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel))
+                g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel, False))
         # A NaN compares False with everything, so a lost state would read as "no violation":
         # one sum propagates any NaN or inf of the state or of an active g.
         total = 0.0
@@ -702,7 +723,7 @@ def observe(system, env):
                 row[at : at + nc + nv + 5] = 0.0
                 at += nc + nv + 5
                 continue
-            g_k = _constraint(system, x, region, t, p, value, rate, accel)  # leaves c(t), ċ(t) in value, rate
+            g_k = _constraint(system, x, region, t, p, value, rate, accel, True)  # leaves c(t), ċ(t) in value, rate
             b, b_rate, _ = region_radius(region, t)
             g[i, k] = g_k
             at = _write_point(row, at, value, rate, curve_sizes(region), nc, nv)
