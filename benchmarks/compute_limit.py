@@ -7,7 +7,8 @@ sample takes sines and cosines), the observation of the same layout and the rewa
 the system, the curve kind and the layout in advance, so it has no dispatch, no generic curve
 sampling and no calls.  It is checked to give the env's own states, observations, g and rewards
 (to rounding), then timed against the env's step kernel (``EnvKernels.step``) and the whole
-vector step (``envs.step``), N = 1024 sub-envs, µs per sub-env, best of seven::
+vector step (``envs.step``), N = 1024 sub-envs, µs per sub-env, the best of seven rounds that
+time the three in turn::
 
     python benchmarks/compute_limit.py
 
@@ -138,19 +139,22 @@ def main() -> None:
     assert max(gaps.values()) < 1e-12, gaps
     print("the limit kernel gives the env's numbers:", ", ".join(f"{k} {v:.1e}" for k, v in gaps.items()))
 
-    def best(call, repeats=300) -> float:
-        times = []
-        for _ in range(7):
-            env.X[:], env.steps[:], X[:], my_steps[:] = state, steps, state, steps
-            start = time.perf_counter()
-            for _ in range(repeats):
-                call()
-            times.append((time.perf_counter() - start) / repeats / N)
-        return min(times) * 1e6
+    def seconds(call, repeats=300) -> float:
+        env.X[:], env.steps[:], X[:], my_steps[:] = state, steps, state, steps
+        start = time.perf_counter()
+        for _ in range(repeats):
+            call()
+        return (time.perf_counter() - start) / repeats / N
 
-    limit = best(lambda: limit_step(*arguments))
-    kernel = best(lambda: env.step(period, substeps))
-    whole = best(lambda: envs.step(actions))
+    calls = {
+        "limit": lambda: limit_step(*arguments),
+        "kernel": lambda: env.step(period, substeps),
+        "whole": lambda: envs.step(actions),
+    }
+    # Seven rounds, each timing the three in turn, so that the machine's drift over the run
+    # reaches all three alike; the best round of each.
+    rounds = [{name: seconds(call) for name, call in calls.items()} for _ in range(7)]
+    limit, kernel, whole = (min(r[name] for r in rounds) * 1e6 for name in calls)
     print(f"µs per sub-env step (N = {N}): compute limit {limit:.3f}, the env's step kernel {kernel:.3f} "
           f"({kernel / limit:.2f}x), the whole vector step {whole:.3f} ({whole / limit:.2f}x)")  # fmt: skip
 

@@ -141,7 +141,6 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         self._episode_steps = np.ones(n, dtype=np.int64)
         # The family bounds every input alike (one number) or each input (the free flyer).
         self._limit_per_input = np.ndim(template.scenario_action_limit) > 0
-        self._active = np.zeros((n, self._slots), dtype=bool)
         self._scenarios: list[Scenario | None] = [None] * n
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._ended = np.zeros(n, dtype=bool)  # episode ended at the last step (autoreset pending)
@@ -288,21 +287,28 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         all_stepping = not resetting.any()
         g_min = self._integrate(actions, a, stepping)
         u = self._core.U.copy()  # the inputs applied (a shield's answers under its step)
-        violation = np.min(g_min, axis=1) < 0.0
-        for i in np.flatnonzero(resetting):
-            self._reset_one(int(i), None, None)
+        violation = _least_per_row(g_min) < 0.0
+        if not all_stepping:
+            for i in np.flatnonzero(resetting):
+                self._reset_one(int(i), None, None)
         obs, g = self._observe()
         core = self._core
         kernels.rewards(core.tracking, core.A, TRACKING_WEIGHTS, self.control_period, core.reward)
-        reward = np.where(stepping, core.reward, 0.0)
+        reward = core.reward.copy() if all_stepping else np.where(stepping, core.reward, 0.0)
         terminated = stepping & violation & self.terminate_on_violation
         truncated = stepping & (self._core.steps >= self._episode_steps)
         ended = terminated | truncated
 
-        info = self._reset_info(g, np.ones(self.num_envs, dtype=bool))
-        if stepping.any():
+        # g is a new array with +inf in the unused slots already (kernels.observe): every sub-env reports it.
+        info = {
+            "g": g,
+            "t": self.time,
+            "_g": np.ones(self.num_envs, dtype=bool),
+            "_t": np.ones(self.num_envs, dtype=bool),
+        }
+        if all_stepping or stepping.any():
             step_info = {
-                "g_min": self._public_g(g_min),
+                "g_min": g_min,
                 "violation": violation,
                 "cost": violation.astype(float),
                 "u": u,
@@ -395,7 +401,6 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         q, v = (scenario.initial_configuration, scenario.initial_velocity) if state is None else state
         self._core.load(i, scenario, q, v)
         self._episode_steps[i] = max(1, round(scenario.horizon / self.control_period))
-        self._active[i] = [slot < len(scenario.regions) for slot in range(self._slots)]
         self._scenarios[i] = scenario
         if self.disturbance is not None:
             self._core.D[i] = self.disturbance.at_reset(self._disturbance_bound, self._disturbance_rngs[i])
@@ -464,18 +469,25 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         core.observe(self.control_period)
         return core.obs.copy(), core.g.copy()
 
-    def _public_g(self, g: np.ndarray) -> np.ndarray:
-        return np.where(self._active, g, np.inf)  # unused slots: +inf, as the single env (envs/base.py)
-
     def _reset_info(self, g: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
-        """``g`` and ``t`` for the sub-envs in ``mask``, with their masks."""
-        info = {"g": np.where(mask[:, None], self._public_g(g), 0.0), "t": np.where(mask, self.time, 0.0)}
+        """``g`` and ``t`` for the sub-envs in ``mask``, with their masks (g holds +inf in the
+        unused slots, as the single env's: ``kernels.observe`` writes it there)."""
+        info = {"g": np.where(mask[:, None], g, 0.0), "t": np.where(mask, self.time, 0.0)}
         return {**info, "_g": mask.copy(), "_t": mask.copy()}
 
 
 def _is_seed(seed) -> bool:
     """A seed gymnasium accepts: a non-negative int (numpy ints too, not bools)."""
     return isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
+
+
+def _least_per_row(values: np.ndarray) -> np.ndarray:
+    """The least entry of each row of ``values`` (N, K), column by column: numpy's own
+    ``min(axis=1)`` over K = 3 or 4 columns took 40 µs at N = 1024, this 3.5 µs."""
+    least = values[:, 0].copy()
+    for k in range(1, values.shape[1]):
+        np.minimum(least, values[:, k], out=least)
+    return least
 
 
 def _column(mask: np.ndarray, value: np.ndarray) -> np.ndarray:

@@ -57,7 +57,11 @@ hard rows, its own least-violation rule), so the cap costs one more solve only w
 **One kernel.**  :func:`solve_instance` is the whole solver for one instance, on arrays; the
 batch kernel :func:`solve_many` calls it for every instance, and :func:`solve` calls it through
 :func:`solve_alone`, so :func:`solve` and :func:`solve_batch` give the same bits.  Nothing in it assumes three
-inputs.  ``solve`` also reports each problem to the hooks in :data:`problem_hooks` (the
+inputs.  It is a screen inlined into its callers (the data finite, the bounds positive, and
+whether the proposal satisfies every row, so that it is the answer: most of a shield's QPs),
+then a call of the solver proper for the rest.  Measured on 20,480 QPs of shielded random
+vector-env steps per system, batched: 0.02–0.04 µs for a screened QP against 0.55–0.84 µs for
+one that is solved.  ``solve`` also reports each problem to the hooks in :data:`problem_hooks` (the
 benchmark records the shield's instances that way).
 
 **No allocation.**  Every array the solver works on is in a :class:`QPWork` that its caller
@@ -619,7 +623,43 @@ def _least_violation(u_p, cbf_a, cbf_b, present, limit, T, identity, work, u_sta
 
 
 # ----------------------------------------------------------------------------- one instance
-@jit(borrows=True, separate=True, reads=(0, 1, 2, 3, 4, 6, 8))
+# What :func:`_screen` finds beside the status codes: the proposal breaks a row, so the QP is solved.
+_TO_SOLVE = 0
+
+
+@jit(always_inline=True, borrows=True)
+def _screen(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b):
+    """What the data of one QP need before any solve: ``STATUS_NONFINITE`` (a NaN or inf in them),
+    ``STATUS_BAD_LIMIT`` (a bound not positive), 1 where the proposal satisfies every row and
+    bound, so it is the optimum (the shield's common case), else ``_TO_SOLVE``."""
+    m = u_p.shape[0]
+    k = cbf_b.shape[0]
+    # One sum finds any NaN or inf in the data.
+    total = clf_b + _dot(clf_a, clf_a, m) if use_clf else 0.0
+    for j in range(m):
+        total += u_p[j] + limit[j]
+    for i in range(k):
+        if present[i]:
+            total += cbf_b[i]
+            for j in range(m):
+                total += cbf_a[i, j]
+    if not math.isfinite(total):
+        return STATUS_NONFINITE
+    for j in range(m):
+        if not limit[j] > 0.0:
+            return STATUS_BAD_LIMIT
+    for j in range(m):
+        if not (-limit[j] <= u_p[j] <= limit[j]):
+            return _TO_SOLVE
+    if use_clf and _dot(clf_a, u_p, m) + clf_b > 0.0:
+        return _TO_SOLVE
+    for i in range(k):
+        if present[i] and _dot(cbf_a[i], u_p, m) + cbf_b[i] < 0.0:
+            return _TO_SOLVE
+    return 1
+
+
+@jit(always_inline=True, borrows=True, reads=(0, 1, 2, 3, 4, 6, 8))
 def solve_instance(
     u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, clf_limit, u_out, active, work
 ):
@@ -639,9 +679,43 @@ def solve_instance(
     multiplier λδ exceeds ρ, the answer is that of the QP without the CLF row for the proposal
     u_p − ρH⁻¹ψ0, and the slack is the CLF row's violation there; "clf" is then not active (the
     row pushes with the constant force ρ, and no longer constrains)."""
-    m = u_p.shape[0]
-    if work.E.shape[0] < cbf_b.shape[0] or work.pinned.shape[0] < m:  # numba does not check indices
+    if work.E.shape[0] < cbf_b.shape[0] or work.pinned.shape[0] < u_p.shape[0]:  # numba does not check indices
         return STATUS_SMALL_WORKSPACE, 0.0, 0.0, 0
+    # The screen, inlined into every caller (the shield's loop over states, the batch's over
+    # instances): most of a shield's QPs end here, without the call of the solver, whose
+    # arguments (a workspace of 17 arrays among them) cost more than the check.
+    status = _screen(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b)
+    if status != _TO_SOLVE:
+        for i in range(active.shape[0]):
+            active[i] = False
+        if status == 1:
+            copy_into(u_p, u_out)
+        return status, 0.0, 0.0, 0
+    return _solve_instance(
+        u_p,
+        cbf_a,
+        cbf_b,
+        present,
+        limit,
+        use_clf,
+        clf_a,
+        clf_b,
+        T,
+        identity,
+        slack_weight,
+        clf_limit,
+        u_out,
+        active,
+        work,
+    )
+
+
+@jit(borrows=True, separate=True, reads=(0, 1, 2, 3, 4, 6, 8))
+def _solve_instance(
+    u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b, T, identity, slack_weight, clf_limit, u_out, active, work
+):
+    """:func:`solve_instance` for data that passed the screen with a proposal that breaks a row."""
+    m = u_p.shape[0]
     # Both solves read the proposal from the workspace: one argument type, so the body compiles once.
     proposal = work.point[5, :m]
     copy_into(u_p, proposal)
@@ -706,35 +780,12 @@ def _solve_rows(
     k = cbf_b.shape[0]
     for i in range(active.shape[0]):
         active[i] = False
-    # One sum finds any NaN or inf in the data.
-    total = clf_b + _dot(clf_a, clf_a, m) if use_clf else 0.0
-    for j in range(m):
-        total += u_p[j] + limit[j]
-    for i in range(k):
-        if present[i]:
-            total += cbf_b[i]
-            for j in range(m):
-                total += cbf_a[i, j]
-    if not math.isfinite(total):
-        return STATUS_NONFINITE, 0.0, 0.0, 0
-    for j in range(m):
-        if not limit[j] > 0.0:
-            return STATUS_BAD_LIMIT, 0.0, 0.0, 0
-    # The common case of a shield: the proposal satisfies every row, so it is the optimum.
-    optimal = True
-    for j in range(m):
-        if not (-limit[j] <= u_p[j] <= limit[j]):
-            optimal = False
-    if optimal and use_clf and _dot(clf_a, u_p, m) + clf_b > 0.0:
-        optimal = False
-    if optimal:
-        for i in range(k):
-            if present[i] and _dot(cbf_a[i], u_p, m) + cbf_b[i] < 0.0:
-                optimal = False
-                break
-    if optimal:
-        copy_into(u_p, u_out)
-        return 1, 0.0, 0.0, 0
+    # The second solve of a capped CLF row comes here with a moved proposal, which may hold.
+    status = _screen(u_p, cbf_a, cbf_b, present, limit, use_clf, clf_a, clf_b)
+    if status != _TO_SOLVE:
+        if status == 1:
+            copy_into(u_p, u_out)
+        return status, 0.0, 0.0, 0
     # Unit rows in the scaled variables z = (w, δ'): min ½|z|² s.t. A z ≤ b.
     nz = m + 1 if use_clf else m
     # The work arrays (QPWork): the unit rows, the point and multipliers, and the method's own.
@@ -885,7 +936,57 @@ def solve_many(
     residual = np.empty(n)
     iterations = np.empty(n, dtype=np.int64)
     work = workspace(cbf_b.shape[1], m)
-    for i in range(n):
+    _solve_each(
+        u_p,
+        cbf_a,
+        cbf_b,
+        present,
+        limit,
+        use_clf,
+        clf_a,
+        clf_b,
+        T,
+        identity,
+        slack_weight,
+        clf_limit,
+        u,
+        active,
+        work,
+        status,
+        slack,
+        residual,
+        iterations,
+    )
+    return status, slack, residual, iterations
+
+
+@jit(borrows=True)
+def _solve_each(
+    u_p,
+    cbf_a,
+    cbf_b,
+    present,
+    limit,
+    use_clf,
+    clf_a,
+    clf_b,
+    T,
+    identity,
+    slack_weight,
+    clf_limit,
+    u,
+    active,
+    work,
+    status,
+    slack,
+    residual,
+    iterations,
+):
+    """:func:`solve_many`'s loop, on the arrays it made: borrowing them (``compilation.jit``), it
+    passes each instance's rows to the solver without numba counting a reference to each (nine
+    atomic increments and decrements per instance: 0.12 against 0.02 µs for a QP whose proposal
+    is its answer)."""
+    for i in range(u_p.shape[0]):
         status[i], slack[i], residual[i], iterations[i] = solve_instance(
             u_p[i],
             cbf_a[i],
@@ -903,7 +1004,6 @@ def solve_many(
             active[i],
             work,
         )
-    return status, slack, residual, iterations
 
 
 @jit
