@@ -55,9 +55,27 @@ def _ball(row, t, x):
 @numba.njit
 def limit_step(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights):
     """One step of every sub-env: the point mass, harmonic centres, constant radii, 3 regions."""
+    limit_rows(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights,
+               0, X.shape[0])  # fmt: skip
+
+
+@numba.njit(parallel=True)
+def limit_step_threads(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights):
+    """:func:`limit_step` with the sub-envs split between the threads (``prange``), each with its
+    own work arrays."""
+    envs, chunks = X.shape[0], numba.get_num_threads()
+    for c in numba.prange(chunks):
+        limit_rows(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights,
+                   c * envs // chunks, (c + 1) * envs // chunks)  # fmt: skip
+
+
+@numba.njit
+def limit_rows(X, U, A, regions, references, steps, horizon, obs, g_min, g, reward, period, n, mass, weights, first,
+               last):  # fmt: skip
+    """The step of sub-envs first, ..., last − 1."""
     stage, k1, k2, k3, k4, x = np.empty(6), np.empty(6), np.empty(6), np.empty(6), np.empty(6), np.empty(6)
     dt = period / n
-    for i in range(X.shape[0]):
+    for i in range(first, last):
         for j in range(6):
             x[j] = X[i, j]
         a0, a1, a2 = U[i, 0] / mass, U[i, 1] / mass, U[i, 2] / mass
@@ -117,9 +135,11 @@ def limit_step(X, U, A, regions, references, steps, horizon, obs, g_min, g, rewa
         reward[i] = -(weights[0] * psi + weights[1] * speed + weights[2] * effort) * period
 
 
-def main() -> None:
+def measure(n_envs: int) -> dict[str, float]:
+    """µs per sub-env step of the limit kernel (serial and over the threads), the env's step
+    kernel and the whole vector step, N = ``n_envs``; the limit checked to give the env's numbers."""
     envs = gym.make_vec(
-        "geocbf/PointMass3D-v0", num_envs=N, vectorization_mode="vector_entry_point", scenario="paper-moving"
+        "geocbf/PointMass3D-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="paper-moving"
     )
     envs.reset(seed=0)
     env = envs.unwrapped.kernels
@@ -133,30 +153,44 @@ def main() -> None:
     X, my_steps = state.copy(), steps.copy()
     arguments = (X, env.U, env.A, env.regions, env.references, my_steps, env.horizon, mine["obs"], mine["g_min"],
                  mine["g"], mine["reward"], period, substeps, 2.5, TRACKING_WEIGHTS)  # fmt: skip
-    limit_step(*arguments)
     env.step(period, substeps)
-    gaps = {"state": np.abs(X - env.X).max(), **{k: np.abs(v - getattr(env, k)).max() for k, v in mine.items()}}
-    assert max(gaps.values()) < 1e-12, gaps
-    print("the limit kernel gives the env's numbers:", ", ".join(f"{k} {v:.1e}" for k, v in gaps.items()))
+    for kernel in (limit_step, limit_step_threads):
+        X[:], my_steps[:] = state, steps
+        kernel(*arguments)
+        gaps = {"state": np.abs(X - env.X).max(), **{k: np.abs(v - getattr(env, k)).max() for k, v in mine.items()}}
+        assert max(gaps.values()) < 1e-12, gaps
+    agreement = ", ".join(f"{k} {v:.1e}" for k, v in gaps.items())
+    print(f"N = {n_envs}: the limit kernels give the env's numbers: {agreement}")
 
-    def seconds(call, repeats=300) -> float:
+    repeats = max(20, 300_000 // n_envs)
+
+    def seconds(call) -> float:
         env.X[:], env.steps[:], X[:], my_steps[:] = state, steps, state, steps
         start = time.perf_counter()
         for _ in range(repeats):
             call()
-        return (time.perf_counter() - start) / repeats / N
+        return (time.perf_counter() - start) / repeats / n_envs
 
     calls = {
         "limit": lambda: limit_step(*arguments),
+        "limit, threads": lambda: limit_step_threads(*arguments),
         "kernel": lambda: env.step(period, substeps),
         "whole": lambda: envs.step(actions),
     }
-    # Seven rounds, each timing the three in turn, so that the machine's drift over the run
-    # reaches all three alike; the best round of each.
+    # Seven rounds, each timing the calls in turn, so that the machine's drift over the run
+    # reaches all alike; the best round of each.
     rounds = [{name: seconds(call) for name, call in calls.items()} for _ in range(7)]
-    limit, kernel, whole = (min(r[name] for r in rounds) * 1e6 for name in calls)
-    print(f"µs per sub-env step (N = {N}): compute limit {limit:.3f}, the env's step kernel {kernel:.3f} "
-          f"({kernel / limit:.2f}x), the whole vector step {whole:.3f} ({whole / limit:.2f}x)")  # fmt: skip
+    return {name: min(r[name] for r in rounds) * 1e6 for name in calls}
+
+
+def main() -> None:
+    for n_envs in (N, 64):
+        t = measure(n_envs)
+        limit = t["limit"]
+        print(f"µs per sub-env step (N = {n_envs}): compute limit {limit:.3f} ({t['limit, threads']:.3f} over "
+              f"{numba.get_num_threads()} threads, {limit / t['limit, threads']:.2f}x faster), the env's step kernel "
+              f"{t['kernel']:.3f} ({t['kernel'] / limit:.2f}x the limit), the whole vector step {t['whole']:.3f} "
+              f"({t['whole'] / limit:.2f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":

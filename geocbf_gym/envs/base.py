@@ -119,12 +119,12 @@ def validated_action_array(action, shape: tuple[int, ...], what: str = "action")
     """``action`` as a float array of ``shape``, finite, from a real numeric (integer or float) input.
 
     Complex (the imaginary part would be dropped), boolean, string and object inputs are rejected."""
-    if isinstance(action, np.ndarray) and action.dtype.kind == "f" and action.shape == shape and action.ndim == 1:
-        # The common case (a policy's float vector), checked in one Python sum: a NaN or inf makes
-        # it non-finite, and so may an overflow of large finite entries, which the full check
-        # below then accepts.
+    if isinstance(action, np.ndarray) and action.dtype.kind == "f" and action.shape == shape:
+        # The common case (a policy's float actions), checked in one sum (Python's for a vector,
+        # numpy's for a batch): a NaN or inf makes it non-finite, and so may an overflow of large
+        # finite entries, which the full check below then accepts.
         a = action.astype(float)
-        if math.isfinite(sum(a.tolist())):
+        if math.isfinite(sum(a.tolist()) if a.ndim == 1 else a.sum()):
             return a
     try:
         if action is None:  # np.asarray would make an object array

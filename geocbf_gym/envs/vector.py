@@ -286,13 +286,13 @@ class ManifoldSafetyVectorEnv(VectorEnv):
         stepping = ~resetting
         all_stepping = not resetting.any()
         g_min = self._integrate(actions, a, stepping)
-        u = self._core.U.copy()  # the inputs applied (a shield's answers under its step)
+        core = self._core
+        u = core.U.copy()  # the inputs applied (a shield's answers under its step)
         violation = _least_per_row(g_min) < 0.0
         if not all_stepping:
             for i in np.flatnonzero(resetting):
                 self._reset_one(int(i), None, None)
         obs, g = self._observe()
-        core = self._core
         kernels.rewards(core.tracking, core.A, TRACKING_WEIGHTS, self.control_period, core.reward)
         reward = core.reward.copy() if all_stepping else np.where(stepping, core.reward, 0.0)
         terminated = stepping & violation & self.terminate_on_violation
@@ -361,8 +361,10 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             raise ResetNeeded("call reset() before step() or reading the model")
 
     def _validated_actions(self, actions) -> np.ndarray:
-        a = validated_action_array(actions, self.action_space.shape, "actions")
-        return np.minimum(np.maximum(a, -1.0), 1.0)  # as the single env: finite actions outside [-1, 1] are clipped
+        a = validated_action_array(actions, self.action_space.shape, "actions")  # a new array: clipped in place
+        return np.minimum(
+            np.maximum(a, -1.0, out=a), 1.0, out=a
+        )  # as the single env: finite actions outside [-1, 1] are clipped
 
     def _validated_states(self, state, mask):
         if state is None:
@@ -423,7 +425,8 @@ class ManifoldSafetyVectorEnv(VectorEnv):
             core.advance(self.control_period, self.substeps)
         else:
             core.driver.step_envs(core, actions, self.control_period, self.substeps, False)
-        failed = np.flatnonzero(stepping & (core.status != kernels.STEP_OK))
+        # The kernel sets every status, STEP_OK (0) for the sub-envs it did not step.
+        failed = np.flatnonzero(core.status) if core.status.any() else ()
         if len(failed):
             core.X[:] = before
             if held is not None:  # the disturbances and their generators as they were
@@ -448,7 +451,7 @@ class ManifoldSafetyVectorEnv(VectorEnv):
                 "no sub-env changed",
                 bad,
             )
-        core.steps[stepping] += 1
+        core.steps += stepping
         return core.g_min.copy()
 
     def _draw_disturbances(self, stepping: np.ndarray) -> tuple[np.ndarray | None, list | None]:
