@@ -413,7 +413,8 @@ def test_a_caller_compiled_beside_a_cached_kernel_keeps_that_kernel_s_link_to_it
 
 def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy():
     # The QP solver, the shield's per-state kernels and the env's step parts are compiled once
-    # (the solver once for every system) and called; a caller's machine code holds no copy.
+    # (the solver once for every system) and called; a caller's machine code holds no copy (the
+    # solver's screen, solve_instance, is inlined into its callers by design: most QPs end there).
     import gymnasium as gym
 
     from geocbf_gym.control import qp, safety_filter
@@ -423,6 +424,11 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
     env = CBFShield(gym.make("geocbf/PointMass3D-v0"))
     env.reset(seed=0)
     env.step(env.action_space.sample())
+    plain = gym.make("geocbf/PointMass3D-v0")  # the unshielded step runs kernels.step
+    plain.reset(seed=0)
+    plain.step(plain.action_space.sample())
+    # A QP whose proposal breaks its row: past the screen, the solver proper runs (and is loaded).
+    qp.solve(qp.QPProblem(u_proposed=np.ones(3), cbf_a=np.eye(3)[:1], cbf_b=np.array([-5.0]), limit=np.full(3, 2.0)))
 
     def defined(kernel) -> list[str]:
         """The functions the machine code of the kernel's first signature in this process defines."""
@@ -430,15 +436,16 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
         return [f.name for f in result.library._get_module_for_linking().functions if not f.is_declaration]
 
     for caller, callees in (
-        (safety_filter.shielded_step, ("_rows", "_solve", "solve_instance", "advance", "observe")),
+        (safety_filter.shielded_step, ("_rows", "_solve_instance", "_verify_holds", "advance", "observe")),
         (kernels.step, ("advance", "observe")),
-        (safety_filter._solve, ("solve_instance", "_min_norm_point", "_least_violation")),
-        (exact.solve_instance, ("_min_norm_point", "_least_violation")),
+        (safety_filter._solve, ("_solve_instance", "_min_norm_point", "_least_violation")),
+        (exact._solve_instance, ("_min_norm_point", "_least_violation")),
     ):
         names = defined(caller)
         assert names and not [n for n in names for callee in callees if callee in n], (caller, names)
     for kernel in (
-        exact.solve_instance,
+        exact._solve_instance,
+        safety_filter._verify_holds,
         exact._least_violation,
         exact._min_norm_point,
         safety_filter._rows,
@@ -451,7 +458,7 @@ def test_the_library_s_large_kernels_are_separate_and_their_callers_hold_no_copy
     # The shield (writable rows, read-only bounds) and qp.solve (the other way round) share one
     # compiled solver: its inputs are typed read-only whoever calls it (jit's reads).
     qp.solve(qp.QPProblem(u_proposed=np.ones(3), cbf_a=np.eye(3)[:1], cbf_b=np.array([-5.0]), limit=np.full(3, 2.0)))
-    assert len(exact.solve_instance.overloads) == 1, list(exact.solve_instance.overloads)
+    assert len(exact._solve_instance.overloads) == 1, list(exact._solve_instance.overloads)
     # Called by symbol or compiled into each caller is part of the machine code: in the key.
     digest = compilation.code_digest
     assert digest([compilation.jit(separate=True)(_add)]) != digest([compilation.jit(_add)])

@@ -24,7 +24,13 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import geocbf_gym
 from geocbf_gym.control.qp import QPBatch, QPProblem, solve, solve_batch
-from geocbf_gym.shields import MAX_CONTROL_PERIOD, CBFShield, ShieldBypassError, VectorCBFShield
+from geocbf_gym.shields import (
+    MAX_CONTROL_PERIOD,
+    MAX_ROBUST_CONTROL_PERIOD,
+    CBFShield,
+    ShieldBypassError,
+    VectorCBFShield,
+)
 from geocbf_gym.systems import MAX_SUBSTEPS, IntegrationError
 from geocbf_gym.train import cli
 from geocbf_gym.train.rl import NORMALIZATION_FILE, load_agent, load_normalization
@@ -384,7 +390,7 @@ def test_rejected_vector_reset_with_a_bad_seed_resets_no_sub_env():
 # ----------------------------------------------------------------------------- 8. sampled-data safety
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
-    for period in (0.025, 0.05, 0.1):
+    for period in (MAX_CONTROL_PERIOD + 0.005, 0.1):
         with pytest.raises(ValueError, match=f"up to {MAX_CONTROL_PERIOD * 1e3:g} ms"):
             CBFShield(gym.make(env_id, control_period=period))
         with pytest.raises(ValueError, match="MAX_CONTROL_PERIOD"):
@@ -392,6 +398,11 @@ def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
                 gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", control_period=period)
             )
     CBFShield(gym.make(env_id, control_period=MAX_CONTROL_PERIOD))  # the limit itself is accepted
+    # A shield robust to a declared plant error has the robust rows' measured limit.
+    longer = MAX_ROBUST_CONTROL_PERIOD + 0.005
+    with pytest.raises(ValueError, match="MAX_ROBUST_CONTROL_PERIOD"):
+        CBFShield(gym.make(env_id, control_period=longer), model_scale=(0.8, 1.25))
+    CBFShield(gym.make(env_id, control_period=longer))
 
 
 # The SO(3) pendulum's case (8 s, its substeps at 5 ms) is in the slow checks.
@@ -403,18 +414,19 @@ def test_the_shield_refuses_periods_it_does_not_support_by_name(env_id):
     ],
 )
 def test_zero_violations_at_short_periods_and_violations_past_the_limit(env_id):
-    # Accepted periods: safe under the adversarial policy (5 ms and 10 ms; 20 ms is the default
-    # that tests/test_shield.py covers with 52 episodes per env and policy).
-    for period in (0.005, 0.01):
+    # Accepted periods, the longest included: safe under the adversarial policy (20 ms is the
+    # default that tests/test_shield.py covers with 52 episodes per env and policy).
+    for period in (0.005, 0.01, MAX_CONTROL_PERIOD):
         for scenario, seed in (("paper-moving", 0), ("random", 1)):
             result = run_episode(env_id, scenario, seed, "adversarial", True, control_period=period)
             assert result.violations == 0 and result.g_min >= 0.0, (period, scenario, result)
+    if env_id == "geocbf/PointMass3D-v0":
+        return  # the point mass holds at 100 ms too (results/shield/): the limit is the other systems'
     # Past the limit (measured with it lifted) the same shield does violate: the refusal is needed.
-    scenarios = [("paper-static", 0), ("paper-moving", 0)] + [("random", seed) for seed in range(3)]
+    scenarios = [("paper-static", 0), ("paper-moving", 0)] + [("random", seed) for seed in range(6)]
     violations = sum(
-        run_episode(env_id, sc, seed, policy, True, beyond_limit=True, control_period=0.1).violations
+        run_episode(env_id, sc, seed, "adversarial", True, beyond_limit=True, control_period=0.1).violations
         for sc, seed in scenarios
-        for policy in ("random", "adversarial")
     )
     assert violations > 0
 

@@ -94,8 +94,10 @@ def test_shield_with_clf_and_proposal_uff_is_the_papers_qp():
 
 @pytest.mark.parametrize("env_id", geocbf_gym.ENV_IDS)
 def test_options_weaker_than_the_measured_ones_are_refused_and_do_void_the_guarantee(env_id):
-    # A margin of 0 is refused by name; accepted with unsafe_ok=True, every report says guaranteed=False, and the
-    # adversarial policy then violates in the same episode in which the default shield does not.
+    # A margin of 0 is refused by name; accepted with unsafe_ok=True, every report says
+    # guaranteed=False.  Without the verified hold the adversarial policy then violates in the
+    # same episode in which the default shield does not; with it (the rule of
+    # docs/theory/sampled-data.md), the zero margin is still safe there.
     from geocbf_gym.shields import VectorCBFShield
     from geocbf_gym.train.rollout import rollout
 
@@ -106,18 +108,28 @@ def test_options_weaker_than_the_measured_ones_are_refused_and_do_void_the_guara
         VectorCBFShield(envs, energy_limit=math.inf)
     with pytest.raises(ValueError, match=r"linear_rate=0\.0 \(below the default"):
         CBFShield(gym.make(env_id, scenario="random"), linear_rate=0.0)
+    with pytest.raises(ValueError, match=r"verify_hold=False \(the held input is not verified"):
+        CBFShield(gym.make(env_id, scenario="random"), verify_hold=False)
     stricter = CBFShield(gym.make(env_id, scenario="random"), margin=0.05, linear_rate=30.0)
     stricter.reset(seed=1)
     assert stricter.step(stricter.action_space.sample())[4]["shield"]["guaranteed"] is True
 
-    violations = {}
-    for unsafe in (False, True):
-        env = CBFShield(gym.make(env_id, scenario="random"), margin=0.0 if unsafe else None, unsafe_ok=unsafe)
+    violations, tightened = {}, {}
+    for case, options in {
+        "default": {},
+        "no margin": {"margin": 0.0, "unsafe_ok": True},
+        "no margin, no verified hold": {"margin": 0.0, "verify_hold": False, "unsafe_ok": True},
+    }.items():
+        env = CBFShield(gym.make(env_id, scenario="random"), **options)
         reports = []
         episode = rollout(env, Adversarial(1), 1, observe=lambda env, info, reports=reports: reports.append(info))
-        assert {info["shield"]["guaranteed"] for info in reports[1:]} == {not unsafe}
-        violations[unsafe] = episode.violations
-    assert violations == {False: 0, True: violations[True]} and violations[True] > 100, violations
+        assert {info["shield"]["guaranteed"] for info in reports[1:]} == {not options}
+        violations[case] = episode.violations
+        tightened[case] = sum(info["shield"]["tightened"] for info in reports[1:])
+    assert violations["default"] == violations["no margin"] == 0, violations
+    assert violations["no margin, no verified hold"] > 100, violations
+    # The zero margin is held by the verified hold's re-solves, which the unverified shield has none of.
+    assert tightened["no margin"] > 0 and tightened["no margin, no verified hold"] == 0, tightened
 
 
 def test_cvxpy_backend_agrees_with_the_exact_solver():
@@ -169,9 +181,17 @@ def test_cvxpy_backend_solves_the_free_flyers_qps_and_never_calls_a_failure_infe
     assert envs[1].total_backend_failures == 0
     capped = [problem for problem in problems if problem.clf_multiplier_limit < np.inf]
     assert len(capped) == (len(problems) if cap else 0)
-    # At the tightest tolerance alone Clarabel fails on some of the paper's QPs: the retry is needed.
-    monkeypatch.setattr(reference_backend, "CVXPY_TOLERANCES", reference_backend.CVXPY_TOLERANCES[:1])
-    assert cap or sum(qp.solve_cvxpy(problem)[0] is None for problem in problems) > 0
+    # At the tightest tolerance alone Clarabel fails on some of the paper's QPs (those of the
+    # CBF-CLF-QP controller, whose class-K term is not capped at the held-input rate as the
+    # shield's is: its rows reach larger offsets): the retry is needed.
+    if not cap:
+        paper = gym.make("geocbf/FreeFlyer-v0")
+        paper.reset(seed=3)
+        controller, problems = CBFCLFQP(clf_multiplier_limit=None), []
+        for _ in range(60):
+            paper.step(controller(paper.unwrapped))
+        monkeypatch.setattr(reference_backend, "CVXPY_TOLERANCES", reference_backend.CVXPY_TOLERANCES[:1])
+        assert sum(qp.solve_cvxpy(problem)[0] is None for problem in problems) > 0
     monkeypatch.undo()
     # A numerical failure of Clarabel (forced here) keeps the exact answer with its own verdict.
     monkeypatch.setattr(qp, "solve_cvxpy", lambda problem, **options: (None, "error: SolverError"))
@@ -255,3 +275,28 @@ def test_sync_vector_env_of_shielded_random_envs_batches_the_reports():
     assert min(counts) < 3  # the batch mixes draws with different numbers of regions
     for i, k in enumerate(counts):
         assert np.all(np.isfinite(info["shield"]["h"][i, :k])) and np.all(info["shield"]["h"][i, k:] == np.inf)
+
+
+def test_at_the_longest_period_the_verified_hold_keeps_episodes_safe_that_violate_without_it():
+    # MAX_CONTROL_PERIOD rests on the sampled-data rule (docs/theory/sampled-data.md): the same
+    # greedy-adversarial free-flyer episodes at that period, with the verified hold and without
+    # it (which violates in 15 of the 21 episodes of results/shield/'s table).
+    from geocbf_gym.control import GreedyAdversarial
+    from geocbf_gym.shields import MAX_CONTROL_PERIOD
+    from geocbf_gym.train.rollout import rollout
+
+    violations, tightened = {}, {}
+    for verify in (True, False):
+        violations[verify] = tightened[verify] = 0
+        for seed in (1, 2):
+            env = CBFShield(
+                gym.make("geocbf/FreeFlyer-v0", scenario="random", control_period=MAX_CONTROL_PERIOD),
+                verify_hold=verify,
+                unsafe_ok=not verify,
+            )
+            reports = []
+            episode = rollout(env, GreedyAdversarial(), seed, observe=lambda env, info, r=reports: r.append(info))
+            violations[verify] += episode.violations
+            tightened[verify] += sum(info["shield"]["tightened"] for info in reports[1:])
+    assert violations[True] == 0 and tightened[True] > 0, (violations, tightened)
+    assert violations[False] > 0 and tightened[False] == 0, (violations, tightened)

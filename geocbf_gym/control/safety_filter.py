@@ -64,6 +64,7 @@ from geocbf_gym.control.certificates import barrier_row, energy_row, lyapunov_ro
 from geocbf_gym.control.qp.exact import QPWork, solve_instance, workspace
 from geocbf_gym.systems import ManifoldSystem, MovingPoint, SafetyRegion, kernels
 from geocbf_gym.systems.compilation import compile_beside, jit
+from geocbf_gym.systems.kernels import copy_into
 from geocbf_gym.systems.regions import region_rows
 
 __all__ = [
@@ -89,7 +90,7 @@ BACKENDS = ("active-set", "cvxpy")
 INTERVENTION_TOLERANCE = 1e-12
 
 # Entries of the settings array the kernel reads.
-_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA, _GAIN_ERROR, _CLF_CAP = range(12)
+_GAMMA, _MU, _KAPPA, _MARGIN, _A_PSI, _A_C, _ETA, _E_MAX, _E_RATE, _LAMBDA, _GAIN_ERROR, _CLF_CAP, _RATE_CAP = range(13)
 
 
 class FilterSettings(NamedTuple):
@@ -104,6 +105,7 @@ class FilterSettings(NamedTuple):
     use_energy: bool
     T: np.ndarray  #: (m, m) T = L⁻ᵀ for the QP's cost H = L Lᵀ, and whether H is the identity
     identity: bool
+    verify_hold: bool  #: the shielded step verifies the held input over the period (:func:`_verify_holds`)
 
 
 class FilterInputs(NamedTuple):
@@ -139,6 +141,9 @@ class FilterOutputs(NamedTuple):
     correction: np.ndarray  #: (N,) |u − u_p|
     intervened: np.ndarray  #: (N,) bool: the correction is more than rounding
     feasible: np.ndarray  #: (N,) bool: status 1, the QP's answer (not the least-violation rule's)
+    tightened: np.ndarray  #: (N,) int: re-solves of the verified hold in the last step (:func:`_verify_holds`)
+    start: np.ndarray  #: (N, nx) the states the last shielded step started from
+    hold_work: np.ndarray  #: (2, m) the verified hold's work: the best answer, a saved disturbance
 
 
 class ShieldArrays(NamedTuple):
@@ -195,7 +200,9 @@ def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
         _, _, h_i, phi1 = barrier_row(system, x, p, region, t, gamma, margin, out, work, row, value, rate, accel)
         present[i, slot] = True
         h[i, slot] = h_i
-        cbf_b[i, slot] = phi1 + mu * h_i * h_i * h_i + kappa * h_i - _robust_tightening(row, settings, inputs, i)
+        cbf_b[i, slot] = (
+            phi1 + _class_k(h_i, mu, kappa, values[_RATE_CAP]) - _robust_tightening(row, settings, inputs, i)
+        )
     present[i, k] = settings.use_energy
     if settings.use_energy:
         # Ė ≤ κ_E(E_max − E)  ⇔  −(BᵀMv)·u + κ_E(E_max − E) − vᵀM f ≥ 0.
@@ -232,6 +239,18 @@ def _state_rows(system, settings, inputs, outputs, scratch, i, need_reference):
         feedforward[i] = np.nan
         clf_a[i] = 0.0
         clf_b[i] = 0.0
+
+
+@jit(always_inline=True, borrows=True)
+def _class_k(h, mu, kappa, rate_cap):
+    """The CBF row's class-K term α(h) = μh³ + κh, its rate |α(h)/h| capped at ``rate_cap`` (the
+    held-input limit 1/Δ of a shield, ``barrier_rate_limit``; inf for none): α(h) = h·rate_cap
+    where μh² + κ exceeds it.  Still class-K (the least of two), and over one held period of Δ
+    it asks h to fall by at most what it has, never to overshoot to −h."""
+    alpha = mu * h * h * h + kappa * h
+    if abs(alpha) > rate_cap * abs(h):
+        return rate_cap * h
+    return alpha
 
 
 @jit(always_inline=True, borrows=True)
@@ -325,7 +344,7 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
     Its kernels are given the packs, as in :func:`shield_kernel`.
 
     Returns False, stepping no env, if some QP had no answer (non-finite data: status < 0)."""
-    limit, u, u_p, U, A = arrays.inputs.limit, arrays.outputs.u, arrays.outputs.u_p, env.U, env.A
+    limit, u, u_p, A = arrays.inputs.limit, arrays.outputs.u, arrays.outputs.u_p, env.A
     n, m = u.shape
     if solve:
         _rows(system, arrays, False)
@@ -334,16 +353,142 @@ def shielded_step(system, arrays, env, period, minimum, observe, solve):
                 u_p[i, j] = A[i, j] * limit[i, j]
         if not _solve(arrays):
             return False
+    verify = arrays.settings.verify_hold
     for i in range(n):
-        for j in range(m):
-            U[i, j] = u[i, j]
-            # u is within the bounds up to rounding; the clip keeps the action in the box exactly.
-            A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)
+        _hold(arrays, env, i)
+        if verify:
+            kernels.copy_into(env.X[i], arrays.outputs.start[i])
+    kernels.advance(system, env, period, minimum)
+    if verify:
+        _verify_holds(system, arrays, env, period, minimum)
     if observe:
-        kernels.step(system, env, period, minimum)
-    else:
-        kernels.advance(system, env, period, minimum)
+        kernels.conclude(system, env, period)
     return True
+
+
+@jit(always_inline=True, borrows=True)
+def _hold(arrays, env, i):
+    """The answer u[i] as env i's held input U[i], and its action A[i] = U[i] / ū (for the reward)."""
+    limit, u, U, A = arrays.inputs.limit, arrays.outputs.u, env.U, env.A
+    for j in range(u.shape[1]):
+        U[i, j] = u[i, j]
+        # u is within the bounds up to rounding; the clip keeps the action in the box exactly.
+        A[i, j] = min(max(u[i, j] / limit[i, j], -1.0), 1.0)
+
+
+#: How many times the verified hold tightens the rows of one env in one step before it gives up.
+MAX_TIGHTENINGS = 8
+
+
+@jit(borrows=True)
+def _least_g(env, i):
+    """The least g over env i's regions and the substeps of its last period (+inf for none)."""
+    least = np.inf
+    for k in range(env.g_min.shape[1]):
+        least = min(least, env.g_min[i, k])
+    return least
+
+
+@jit(borrows=True, separate=True)
+def _verify_holds(system, arrays, env, period, minimum):
+    """The verified hold (docs/theory/sampled-data.md): every env whose held answer took one of
+    its regions below g = 0 at a substep of the period just integrated (the env's own
+    integration, which for the model's plant is the model's) is stepped again from its start
+    with the rows of those regions tightened, until its period keeps every g ≥ 0, at most
+    ``MAX_TIGHTENINGS`` times; the env then keeps the answer whose period reached the highest
+    least g.  ``outputs.tightened[i]`` counts env i's re-solves (the QP's other outputs are
+    those of its last solve, and the correction that of the answer kept).
+
+    The tightening asks each such region's row for what its deficit d = m − g_min needs: the
+    row is an acceleration of g (ḣ = γġ + g̈), and g̈ raised by 2d/Δ² over the period raises g at
+    its end by d.  That is added to the row's value at the last answer, so that the row binds,
+    and doubled at every further try.  A plant that is not the model (an input disturbance, a
+    mass scale: ``envs/base.py``) is verified on the model, integrated apart, and then stepped
+    under the answer kept: the shield never reads the plant's error."""
+    settings, inputs, outputs, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.qp
+    X, D, gain, g_min, status = env.X, env.D, env.gain, env.g_min, env.status
+    regions, cbf_a, cbf_b, u, u_p = inputs.regions, outputs.cbf_a, outputs.cbf_b, outputs.u, outputs.u_p
+    start, best = outputs.start, outputs.hold_work[0]
+    margin = settings.values[_MARGIN]
+    m = u.shape[1]
+    k = regions.shape[1]
+    for i in range(X.shape[0]):
+        outputs.tightened[i] = 0
+        if not env.stepping[i] or status[i] != kernels.STEP_OK:
+            continue
+        model = gain[i] == 1.0
+        for j in range(m):
+            model = model and D[i, j] == 0.0
+        if not model:  # the period just integrated was the plant's: integrate the model's
+            _advance_model(system, arrays, env, i, period, minimum)
+        least = _least_g(env, i)
+        if not least < 0.0:
+            if not model:
+                _advance_plant(system, arrays, env, i, period, minimum)
+            continue
+        best_least = least
+        copy_into(u[i], best)
+        scale = 1.0
+        tries = 0
+        while tries < MAX_TIGHTENINGS and least < 0.0:
+            tries += 1
+            for slot in range(k):
+                if regions[i, slot, kernels.REGION_ACTIVE] != 0.0 and g_min[i, slot] < margin:
+                    value = cbf_b[i, slot]
+                    for j in range(m):
+                        value += cbf_a[i, slot, j] * u[i, j]
+                    need = scale * 2.0 * (margin - g_min[i, slot]) / (period * period)
+                    cbf_b[i, slot] -= max(value, 0.0) + need
+            scale *= 2.0
+            _solve_state(settings, inputs, outputs, work, i)
+            if outputs.status[i] < 0:
+                break
+            _hold(arrays, env, i)
+            if model:
+                copy_into(start[i], X[i])
+                kernels.advance_env(system, env, i, period, minimum)
+            else:
+                _advance_model(system, arrays, env, i, period, minimum)
+            if status[i] != kernels.STEP_OK:
+                break
+            least = _least_g(env, i)
+            if least > best_least:
+                best_least = least
+                copy_into(u[i], best)
+        outputs.tightened[i] = tries
+        if not (least == best_least and status[i] == kernels.STEP_OK and outputs.status[i] >= 0):
+            copy_into(best, u[i])  # the last try is not the best: the plant is stepped under the best
+            squared = 0.0
+            for j in range(m):
+                squared += (u[i, j] - u_p[i, j]) ** 2
+            outputs.correction[i] = math.sqrt(squared)
+            model = False
+        _hold(arrays, env, i)
+        if not model:
+            _advance_plant(system, arrays, env, i, period, minimum)
+
+
+@jit(borrows=True)
+def _advance_model(system, arrays, env, i, period, minimum):
+    """Env i's period from its start under its held input, integrated for the model (no
+    disturbance, gain 1) rather than its plant; the plant's disturbance and gain are put back."""
+    saved, D, gain = arrays.outputs.hold_work[1], env.D, env.gain
+    copy_into(D[i], saved)
+    plant_gain = gain[i]
+    for j in range(D.shape[1]):
+        D[i, j] = 0.0
+    gain[i] = 1.0
+    copy_into(arrays.outputs.start[i], env.X[i])
+    kernels.advance_env(system, env, i, period, minimum)
+    copy_into(saved, D[i])
+    gain[i] = plant_gain
+
+
+@jit(borrows=True)
+def _advance_plant(system, arrays, env, i, period, minimum):
+    """Env i's period from its start under its held input, for its plant (what the env steps)."""
+    copy_into(arrays.outputs.start[i], env.X[i])
+    kernels.advance_env(system, env, i, period, minimum)
 
 
 class FilterBatch:
@@ -389,6 +534,9 @@ class FilterBatch:
         self.correction = np.zeros(n)
         self.intervened = np.zeros(n, dtype=np.bool_)
         self.feasible = np.zeros(n, dtype=np.bool_)
+        self.tightened = np.zeros(n, dtype=np.int64)
+        self.start = np.zeros((n, system.state_size))
+        self.hold_work = np.zeros((2, m))
         self.scratch = kernels.scratch(system.state_size, system.velocity_dim, m)
         self.qp_work = workspace(rows, m)
         # The arrays packed for the kernels, the compiled kernels bound to them (SafetyFilter.run,
@@ -557,8 +705,16 @@ class SafetyFilter:
         disturbance_bound=None,
         model_scale=None,
         clf_multiplier_limit: float | None = None,
+        verify_hold: bool = True,
+        barrier_rate_limit: float = math.inf,
     ) -> None:
         self.system = system
+        if not barrier_rate_limit > 0:
+            raise ValueError(f"barrier_rate_limit must be positive (inf for none), got {barrier_rate_limit!r}")
+        self.barrier_rate_limit = float(barrier_rate_limit)
+        if not isinstance(verify_hold, (bool, np.bool_)):
+            raise TypeError(f"verify_hold must be a bool, got {verify_hold!r}")
+        self.verify_hold = bool(verify_hold)
         self.gamma = _positive("gamma", gamma)
         self.mu = _positive("mu", mu)
         self.alpha = _positive("alpha", alpha)
@@ -624,6 +780,7 @@ class SafetyFilter:
                 self.slack_weight,
                 gain_error,
                 math.inf if self.clf_multiplier_limit is None else self.clf_multiplier_limit,
+                self.barrier_rate_limit,
             ]
         )
         self._metric = qp.metric_arrays(self.H, system.input_dim)
@@ -700,6 +857,7 @@ class SafetyFilter:
             self.energy_limit is not None,
             read_only(T),
             identity,
+            self.verify_hold,
         )
         inputs = FilterInputs(*(kernels.read_only(getattr(batch, name)) for name in FilterInputs._fields))
         outputs = FilterOutputs(*(getattr(batch, name) for name in FilterOutputs._fields))

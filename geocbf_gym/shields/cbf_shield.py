@@ -18,23 +18,30 @@ documented choices make that safe in practice (``control/safety_filter.py``):
   curved boundary until the bounded input cannot hold it and the QP turns infeasible.
 
 Weaker options void that: a smaller margin, a smaller κ, a higher or no energy cap than the
-system declares (``shield_margin``, ``shield_energy_limit``; κ = ``DEFAULT_LINEAR_RATE``) are a
-ValueError naming them, unless ``unsafe_ok=True`` (for experiments), and every report of such a
-shield has ``guaranteed`` False.  Measured under the adversarial policy in 4 random scenarios
-per env, 1,000 steps each: with the defaults no violating step; with ``margin=0`` 400–905
-violating steps in 15 of the 16 episodes, every QP feasible; with ``linear_rate=0`` up to 857 on
-S², SO(3) and SE(3); with no energy cap up to 943, with infeasible QPs (``tests/test_shield.py``).
-Stricter options are accepted.
+system declares (``shield_margin``, ``shield_energy_limit``; κ = ``DEFAULT_LINEAR_RATE``), or the
+verified hold off (``verify_hold=False``, below) are a ValueError naming them, unless
+``unsafe_ok=True`` (for experiments), and every report of such a shield has ``guaranteed`` False.
+Measured under the adversarial policy in 4 random scenarios per env, 1,000 steps each, at 20 ms:
+with the defaults no violating step; with ``margin=0`` and the verified hold off 391–905
+violating steps in 15 of the 16 episodes, every QP feasible (with the verified hold on, none);
+before the verified hold, ``linear_rate=0`` gave up to 857 on S², SO(3) and SE(3), and no energy
+cap up to 943, with infeasible QPs (``tests/test_shield.py``).  Stricter options are accepted.
 
 The defaults were chosen by measurement: at Δ = 20 ms they give zero violations at substep
 resolution and zero infeasible QPs under random and adversarial policies in every paper
 scenario and 50 random ones per env (``geocbf safety``, results/shield/; ``tests/test_shield.py``
-keeps it so), and so do the shorter periods measured (5 and 10 ms).  Longer periods lose it: at
-40 ms the adversarial policy drives some random R³ scenarios into violations and infeasible QPs,
-at 100 ms all three envs violate — the hold error grows like Δ² and the fixed margin no longer
-covers it.  So the shield **refuses control periods above** ``MAX_CONTROL_PERIOD`` = 20 ms at
-construction, naming the limit, rather than accept a period at which its guarantee is not
-measured to hold (results/shield/ has the table for 5–100 ms).
+keeps it so).  Alone they do not carry to longer periods (the hold error grows like Δ²); the
+**sampled-data rule** does (docs/theory/sampled-data.md, ``control/safety_filter.py``): the
+class-K term's rate is capped at 1/Δ, so that one held period never asks h to fall by more than
+it has, and the step **verifies the held input**: it integrates the period under the QP's answer
+with the env's own kernel and, where a region's g went below 0 at a substep, solves again with
+that region's row tightened (``info["shield"]["tightened"]`` counts the re-solves).  For the
+model's plant a verified period is free of violations by construction; that a verified input
+exists at every sample is measured, and holds up to 40 ms on every shipped system.  So the
+shield **refuses control periods above** ``MAX_CONTROL_PERIOD`` = 40 ms at construction, naming
+the limit (results/shield/ has the table for 5–100 ms), and a shield robust to a declared plant
+error (below) those above ``MAX_ROBUST_CONTROL_PERIOD`` = 20 ms.  ``verify_hold=False`` turns
+the verified hold off (a weaker option: it needs ``unsafe_ok=True``).
 
 **The env applies the shield's input by construction.**  A shielded step is one compiled call:
 the shield's step passes the action down the wrappers under it as any step does, and the env,
@@ -64,8 +71,9 @@ counter ``infeasible`` grows; the proposed action is never passed through silent
 ``info["shield"]`` holds ``u_proposed`` and ``u_safe`` (physical inputs), ``intervened``,
 ``correction`` (|u_safe − u_proposed|), ``slack`` (the CLF slack δ), ``feasible``, ``active``
 (labels of the active rows: "clf", "cbf:i", "u_max:j", "u_min:j"), ``h`` (the CBF values at the
-sample, one per region slot as ``info["g"]``), ``kkt_residual`` and ``guaranteed`` (whether the
-sampled-data options are the measured ones or stricter).  The report is a function of
+sample, one per region slot as ``info["g"]``), ``kkt_residual``, ``guaranteed`` (whether the
+sampled-data options are the measured ones or stricter) and ``tightened`` (the verified hold's
+re-solves in this step; 0 from :meth:`CBFShield.shield`, which holds no period).  The report is a function of
 the state and the action alone (gymnasium's and SB3's ``check_env`` compare infos of identical
 steps): wall-clock time is kept on the wrapper instead, in ``total_solve_seconds`` (the shield's
 compiled calls: in a step, the QP with the env's integration under its answer).
@@ -83,6 +91,7 @@ from geocbf_gym.envs.base import validated_action_array
 from geocbf_gym.shields.core import (
     DEFAULT_LINEAR_RATE,
     MAX_CONTROL_PERIOD,
+    MAX_ROBUST_CONTROL_PERIOD,
     ShieldBypassError,
     ShieldCore,
     report_row,
@@ -91,7 +100,7 @@ from geocbf_gym.shields.core import (
     require_unit_box,
 )
 
-__all__ = ["DEFAULT_LINEAR_RATE", "MAX_CONTROL_PERIOD", "CBFShield", "ShieldBypassError"]
+__all__ = ["DEFAULT_LINEAR_RATE", "MAX_CONTROL_PERIOD", "MAX_ROBUST_CONTROL_PERIOD", "CBFShield", "ShieldBypassError"]
 
 _MODEL_ATTRIBUTES = ("system", "scenario", "scenario_gains", "state", "time", "action_limit", "kernels")
 
@@ -119,6 +128,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         disturbance_bound, model_scale: the plant error to be robust to (module docstring):
             an input disturbance |d_j| ≤ d̄_j (one number or one per input, the input's units)
             and a mass and inertia scale s, or a range (s_min, s_max); None: the nominal model.
+        verify_hold: verify the held input over each period and tighten the rows where it
+            would leave a region (module docstring); False is a weaker option (``unsafe_ok``).
         clf_multiplier_limit: with ``use_clf``, the cap ρ on the CLF row's multiplier:
             ``"held-input"`` (default) derives it from the control period (so that the CLF row
             does not make the held input chatter: ``control.safety_filter.held_input_clf_limit``), None
@@ -149,6 +160,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         disturbance_bound=None,
         model_scale=None,
         clf_multiplier_limit: float | str | None = "held-input",
+        verify_hold: bool = True,
     ) -> None:
         options = dict(
             gamma=gamma,
@@ -165,6 +177,7 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             disturbance_bound=disturbance_bound,
             model_scale=model_scale,
             clf_multiplier_limit=clf_multiplier_limit,
+            verify_hold=verify_hold,
         )
         gym.utils.RecordConstructorArgs.__init__(self, use_clf=use_clf, backend=backend, **options)
         gym.Wrapper.__init__(self, env)
@@ -177,7 +190,8 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # The wrappers first: ClipAction or RescaleAction under the shield also change the space.
         require_no_action_wrappers(env, "CBFShield")
         require_unit_box(env.action_space, "CBFShield", model.system.input_dim)
-        require_supported_period(model.control_period, "CBFShield", self.max_control_period)
+        robust = disturbance_bound is not None or model_scale is not None
+        require_supported_period(model.control_period, "CBFShield", self.max_control_period, robust)
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,
@@ -224,7 +238,10 @@ class CBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def shield(self, action) -> tuple[np.ndarray, dict[str, Any]]:
         """The safe action for ``action`` at the env's current state, and the shield's report,
-        without stepping (the step solves the same QP: ``step`` applies this action)."""
+        without stepping.  The step solves the same QP and applies this action, unless holding
+        it over the period would take a region below g = 0: then the step's verified hold
+        tightens the rows and applies the answer it verified (module docstring; its report's
+        ``tightened`` > 0)."""
         self._require_reset()
         a = validated_action_array(action, self.env.action_space.shape, "proposed action")
         safe_actions = self._core.solve(np.minimum(np.maximum(a, -1.0), 1.0)[None])

@@ -23,9 +23,11 @@ step into (``train/sb3_vector.py``).
 Report keys (``shields/cbf_shield.py``): ``u_proposed``, ``u_safe`` (physical inputs),
 ``intervened``, ``correction`` = |u_safe − u_proposed|, ``slack``, ``feasible``, ``active``,
 ``h``, ``kkt_residual``, ``guaranteed`` (the sampled-data options are those the system's
-guarantee rests on, ``weakened_options``); batched, ``active`` is an (N, rows) bool array over ``labels``, the
-row names as an (N, rows) string array (the same row in every env: every entry of a vector
-env's info is batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib require).
+guarantee rests on, ``weakened_options``), ``tightened`` (the verified hold's re-solves in the
+step, ``control/safety_filter.py``: 0 where the QP's answer kept every region over the
+period); batched, ``active`` is an (N, rows) bool array over ``labels``, the row names as
+an (N, rows) string array (the same row in every env: every entry of a vector env's info is
+batched by sub-env, as gymnasium's ``DictInfoToList`` and RLlib require).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from geocbf_gym.envs.base import validated_flag
 __all__ = [
     "DEFAULT_LINEAR_RATE",
     "MAX_CONTROL_PERIOD",
+    "MAX_ROBUST_CONTROL_PERIOD",
     "ShieldBypassError",
     "ShieldCore",
     "filter_overrides",
@@ -57,9 +60,13 @@ __all__ = [
 
 # κ of the linear class-K term added to μh³ (control/safety_filter.py), in 1/s.
 DEFAULT_LINEAR_RATE = 20.0
-# Longest control period (s) at which the defaults are measured to keep every episode safe
-# (``shields/cbf_shield.py``); the shields refuse longer ones.
-MAX_CONTROL_PERIOD = 0.02
+# Longest control period (s) the shields accept: the sampled-data rule (a class-K rate the
+# hold can follow and the verified hold, docs/theory/sampled-data.md) is shown to keep every
+# episode safe up to it (``shields/cbf_shield.py``); the shields refuse longer ones.
+MAX_CONTROL_PERIOD = 0.04
+# Longest control period (s) of a shield robust to a declared plant error (its hold is
+# verified on the model; the robust rows are measured up to it).
+MAX_ROBUST_CONTROL_PERIOD = 0.02
 
 
 # The system constants a shield's guarantee rests on (``weakened_options``).
@@ -75,12 +82,22 @@ class ShieldBypassError(RuntimeError):
 
 
 def filter_overrides(
-    system, *, H, margin, energy_limit, linear_rate, disturbance_bound=None, model_scale=None, **gains
+    system,
+    *,
+    H,
+    margin,
+    energy_limit,
+    linear_rate,
+    disturbance_bound=None,
+    model_scale=None,
+    verify_hold=True,
+    **gains,
 ) -> dict:
     """The :class:`~geocbf_gym.control.SafetyFilter` keywords a shield sets over the scenario's
     gains: the gains given (not None), H, the sampled-data choices, by default the system's
-    own (``shield_margin``, ``shield_energy_limit``; ``shields/cbf_shield.py``), and the
-    declared plant error the rows are made robust to (None: the nominal rows)."""
+    own (``shield_margin``, ``shield_energy_limit``; ``shields/cbf_shield.py``), whether the
+    step verifies the held input (``verify_hold``), and the declared plant error the rows are
+    made robust to (None: the nominal rows)."""
 
     def default(name: str, given):
         if given is not None:
@@ -98,6 +115,7 @@ def filter_overrides(
         "linear_rate": DEFAULT_LINEAR_RATE if linear_rate is None else linear_rate,
         "disturbance_bound": disturbance_bound,
         "model_scale": model_scale,
+        "verify_hold": validated_flag("verify_hold", verify_hold),
     }
 
 
@@ -121,15 +139,27 @@ def weakened_options(system, overrides: dict) -> list[str]:
     given = overrides["linear_rate"]
     if number(given) and given < DEFAULT_LINEAR_RATE:
         weaker.append(f"linear_rate={given!r} (below the default {DEFAULT_LINEAR_RATE!r})")
+    if not overrides.get("verify_hold", True):
+        weaker.append("verify_hold=False (the held input is not verified over the period)")
     return weaker
 
 
-def require_supported_period(control_period: float, shield: str, limit: float = MAX_CONTROL_PERIOD) -> None:
-    """ValueError for a control period longer than the shield supports (``shields/cbf_shield.py``)."""
+def require_supported_period(
+    control_period: float, shield: str, limit: float = MAX_CONTROL_PERIOD, robust: bool = False
+) -> None:
+    """ValueError for a control period longer than the shield supports (``shields/cbf_shield.py``):
+    ``limit``, and for a shield robust to a declared plant error at most
+    ``MAX_ROBUST_CONTROL_PERIOD`` (its hold is verified on the model only)."""
     if control_period > limit:
         raise ValueError(
             f"{shield} supports control periods up to {limit * 1e3:g} ms (MAX_CONTROL_PERIOD), got "
-            f"{control_period * 1e3:g} ms: beyond it the sampled-data margin is not measured to keep the env safe"
+            f"{control_period * 1e3:g} ms: beyond it the sampled-data rule is not shown to keep the env safe"
+        )
+    if robust and control_period > min(limit, MAX_ROBUST_CONTROL_PERIOD):
+        raise ValueError(
+            f"{shield} with a declared disturbance_bound or model_scale supports control periods up to "
+            f"{MAX_ROBUST_CONTROL_PERIOD * 1e3:g} ms (MAX_ROBUST_CONTROL_PERIOD), got {control_period * 1e3:g} ms: "
+            "its held input is verified on the model, and its robust rows are measured at those periods only"
         )
 
 
@@ -190,6 +220,8 @@ class ShieldCore:
         unsafe_ok = validated_flag("unsafe_ok", options.pop("unsafe_ok", False))
         cap = options.pop("clf_multiplier_limit", "held-input")
         self.overrides = filter_overrides(system, **options) | {"backend": backend}
+        # The class-K term's rate capped at the held-input limit 1/Δ (control/safety_filter.py).
+        self.overrides["barrier_rate_limit"] = 1.0 / control_period
         if self.use_clf:  # the cap is the CLF row's: without the row there is nothing to cap
             self.overrides["clf_multiplier_limit"] = clf_limit_for(system, cap, control_period, self.overrides["H"])
         weaker = weakened_options(system, self.overrides)
@@ -248,6 +280,7 @@ class ShieldCore:
             "h": batch.h,
             "kkt_residual": batch.residual,
             "guaranteed": self._guaranteed,
+            "tightened": batch.tightened,
         }
         self.gains = gains
         return True
@@ -259,6 +292,7 @@ class ShieldCore:
         batch = self.batch
         np.multiply(a, batch.limit, out=batch.u_proposed)
         self.total_solve_seconds += self.filter.run(batch)
+        batch.tightened[:] = 0  # no period was held: nothing was verified
         return np.minimum(np.maximum(batch.u / batch.limit, -1.0), 1.0)
 
     def drive(self, step, action):
@@ -389,6 +423,7 @@ def report_row(report: dict[str, Any], i: int, labels: tuple[str, ...] | None = 
         report["h"][i].copy(),
         report["kkt_residual"].item(i),
         report["guaranteed"].item(i),
+        report["tightened"].item(i),
     )
 
 
@@ -408,6 +443,7 @@ def report_rows(report: dict[str, Any], labels: tuple[str, ...] | None = None) -
         report["h"].copy(),
         report["kkt_residual"].tolist(),
         report["guaranteed"].tolist(),
+        report["tightened"].tolist(),
     )
     return [_report(*entries) for entries in columns]
 
@@ -420,7 +456,9 @@ def _active_names(flags: list[bool], report: dict[str, Any], labels: tuple[str, 
     return qp.active_names(report["labels"][0].tolist() if labels is None else labels, flags)
 
 
-def _report(u_proposed, u_safe, intervened, correction, slack, feasible, active, h, kkt_residual, guaranteed):
+def _report(
+    u_proposed, u_safe, intervened, correction, slack, feasible, active, h, kkt_residual, guaranteed, tightened
+):
     """One env's report in the single shield's form (module docstring): its keys, in their order."""
     return {
         "u_proposed": u_proposed,
@@ -433,4 +471,5 @@ def _report(u_proposed, u_safe, intervened, correction, slack, feasible, active,
         "h": h,
         "kkt_residual": kkt_residual,
         "guaranteed": guaranteed,
+        "tightened": tightened,
     }

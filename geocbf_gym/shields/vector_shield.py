@@ -3,14 +3,16 @@
 It is :class:`~geocbf_gym.shields.CBFShield` applied to every sub-env of a
 :class:`~geocbf_gym.envs.ManifoldSafetyVectorEnv`: the same rows (margin, linear class-K term,
 kinetic-energy cap, optional CLF row; see ``shields/cbf_shield.py`` for why they make the
-sampled-data hold safe), and the same step: one compiled call solves every sub-env's QP and advances the
-sub-envs under the answers (``shields/core.py``), the kernel the single shield runs on a batch of
-one (``tests/test_vector_shield.py`` holds sub-env i to the single shield with the same seed).
+sampled-data hold safe, and for the sampled-data rule: the class-K rate capped at 1/Δ and the
+verified hold), and the same step: one compiled call solves every sub-env's QP, advances the
+sub-envs under the answers and verifies each sub-env's period (``shields/core.py``), the kernel
+the single shield runs on a batch of one (``tests/test_vector_shield.py`` holds sub-env i to the
+single shield with the same seed).
 
 ``info["shield"]`` holds the single shield's keys batched, with the mask ``info["_shield"]`` of
 the sub-envs whose action was shielded (with NEXT_STEP autoreset, a sub-env that is being reset
 ignores its action and is masked out): ``u_proposed``, ``u_safe`` (N, m), ``intervened``,
-``correction``, ``slack``, ``feasible``, ``kkt_residual`` (N,), ``h`` (N, K; +inf in unused
+``correction``, ``slack``, ``feasible``, ``kkt_residual``, ``tightened`` (N,), ``h`` (N, K; +inf in unused
 region slots), ``active`` (N, rows) bool over the row names ``labels`` (N, rows), the same in
 every row: like every entry of the info, batched by sub-env, so gymnasium's ``DictInfoToList``
 (and RLlib, which uses it) splits the info into one dict per sub-env.
@@ -73,6 +75,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         disturbance_bound=None,
         model_scale=None,
         clf_multiplier_limit: float | str | None = "held-input",
+        verify_hold: bool = True,
     ) -> None:
         super().__init__(env)
         model = env.unwrapped
@@ -84,11 +87,13 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             )
         require_no_action_wrappers(env, "VectorCBFShield")
         require_unit_box(env.single_action_space, "VectorCBFShield", model.system.input_dim)
-        require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period)
+        robust = disturbance_bound is not None or model_scale is not None
+        require_supported_period(model.control_period, "VectorCBFShield", self.max_control_period, robust)
         options = dict(gamma=gamma, mu=mu, alpha=alpha, epsilon=epsilon, eta=eta, slack_weight=slack_weight)
         options |= dict(H=H, margin=margin, energy_limit=energy_limit, linear_rate=linear_rate, unsafe_ok=unsafe_ok)
         options |= dict(disturbance_bound=disturbance_bound, model_scale=model_scale)
         options["clf_multiplier_limit"] = clf_multiplier_limit
+        options["verify_hold"] = verify_hold
         self._core = ShieldCore(
             model.system,
             model.scenario_gains,

@@ -102,7 +102,9 @@ __all__ = [
     "Scratch",
     "SystemToken",
     "advance",
+    "advance_env",
     "bind",
+    "conclude",
     "copy_into",
     "curve_sizes",
     "errors_size",
@@ -612,59 +614,65 @@ def advance(system, env, period, minimum):
     """One control period for every env i with ``env.stepping[i]`` (:class:`EnvArrays`): X[i]
     advanced in place under the held input U[i] (the plant receives (U[i] + D[i]) gain[i]: its
     disturbance and its mass scale, ``envs/base.py``), g_min[i] the least g of each region over the
-    substeps, status[i] a ``STEP_*`` code.  An env that cannot be integrated (too fast, the state or g became
-    non-finite, or a state entry passed ``STATE_BOUND``) keeps its row: X[i] is written only
-    when the whole period succeeded.
+    substeps, status[i] a ``STEP_*`` code (:func:`advance_env`)."""
+    for i in range(env.X.shape[0]):
+        advance_env(system, env, i, period, minimum)
+
+
+@jit(borrows=True)
+def advance_env(system, env, i, period, minimum):
+    """:func:`advance` for env i alone (the shield's verified hold integrates one env again,
+    ``control/safety_filter.py``).  An env that cannot be integrated (too fast, the state or g
+    became non-finite, or a state entry passed ``STATE_BOUND``) keeps its row: X[i] is written
+    only when the whole period succeeded.
 
     The substeps of env i are Δ/n_i with n_i from :func:`substep_count`; substep j ends at
     t0 + jΔ/n_i, the last one exactly at the next control instant (steps[i] + 1)Δ."""
     X, U, p, regions, steps, g_min, status = env.X, env.U, env.p, env.regions, env.steps, env.g_min, env.status
-    stepping = env.stepping
     nx = X.shape[1]
     stages = env.scratch.stages
     k1, k2, k3, k4, stage, x = stages[0], stages[1], stages[2], stages[3], stages[4], stages[5]
     value, rate, accel, w = env.scratch.value, env.scratch.rate, env.scratch.accel, env.scratch.applied
     D, gain = env.D, env.gain
     n_regions = regions.shape[1]
-    for i in range(X.shape[0]):
-        status[i] = STEP_OK
-        if not stepping[i]:
-            continue
-        for j in range(w.shape[0]):
-            # Exact for the model's plant (D = 0, gain = 1): u + 0 and u * 1 keep u's bits.
-            w[j] = (U[i, j] + D[i, j]) * gain[i]
-        n = substep_count(system, X[i], w, p, period, minimum)
-        if n < 0:
-            status[i] = STEP_TOO_FAST
-            continue
-        copy_into(X[i], x)
-        dt = period / n
-        t0 = steps[i] * period
-        t_next = (steps[i] + 1) * period
+    status[i] = STEP_OK
+    if not env.stepping[i]:
+        return
+    for j in range(w.shape[0]):
+        # Exact for the model's plant (D = 0, gain = 1): u + 0 and u * 1 keep u's bits.
+        w[j] = (U[i, j] + D[i, j]) * gain[i]
+    n = substep_count(system, X[i], w, p, period, minimum)
+    if n < 0:
+        status[i] = STEP_TOO_FAST
+        return
+    copy_into(X[i], x)
+    dt = period / n
+    t0 = steps[i] * period
+    t_next = (steps[i] + 1) * period
+    for k in range(n_regions):
+        g_min[i, k] = np.inf
+    for j in range(1, n + 1):
+        rk4_step(system, x, w, p, dt, k1, k2, k3, k4, stage)
+        t = t0 + j * dt if j < n else t_next
         for k in range(n_regions):
-            g_min[i, k] = np.inf
-        for j in range(1, n + 1):
-            rk4_step(system, x, w, p, dt, k1, k2, k3, k4, stage)
-            t = t0 + j * dt if j < n else t_next
-            for k in range(n_regions):
-                g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel, False))
-        # A NaN compares False with everything, so a lost state would read as "no violation":
-        # one sum propagates any NaN or inf of the state or of an active g.
-        total = 0.0
-        largest = 0.0
-        for j in range(nx):
-            total += x[j]
-            largest = max(largest, abs(x[j]))
-        for k in range(n_regions):
-            if regions[i, k, REGION_ACTIVE] != 0.0:
-                total += g_min[i, k]
-        if not math.isfinite(total):
-            status[i] = STEP_NONFINITE
-            continue
-        if largest > STATE_BOUND:
-            status[i] = STEP_OUT_OF_RANGE
-            continue
-        copy_into(x, X[i])
+            g_min[i, k] = min(g_min[i, k], _constraint(system, x, regions[i, k], t, p, value, rate, accel, False))
+    # A NaN compares False with everything, so a lost state would read as "no violation":
+    # one sum propagates any NaN or inf of the state or of an active g.
+    total = 0.0
+    largest = 0.0
+    for j in range(nx):
+        total += x[j]
+        largest = max(largest, abs(x[j]))
+    for k in range(n_regions):
+        if regions[i, k, REGION_ACTIVE] != 0.0:
+            total += g_min[i, k]
+    if not math.isfinite(total):
+        status[i] = STEP_NONFINITE
+        return
+    if largest > STATE_BOUND:
+        status[i] = STEP_OUT_OF_RANGE
+        return
+    copy_into(x, X[i])
 
 
 @jit(borrows=True)
@@ -745,10 +753,15 @@ def rewards(tracking, A, weights, period, out):
 
 @jit(borrows=True, separate=True)
 def step(system, env, period, minimum):
-    """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then
-    :func:`observe` at the new times and :func:`rewards` (an env that did not step is observed
-    at its old time)."""
+    """A whole env step for every env (:class:`EnvArrays`): :func:`advance`, then :func:`conclude`."""
     advance(system, env, period, minimum)
+    conclude(system, env, period)
+
+
+@jit(borrows=True)
+def conclude(system, env, period):
+    """What follows :func:`advance` in a step: :func:`observe` at the new times and
+    :func:`rewards` (an env that did not step is observed at its old time)."""
     for i in range(env.X.shape[0]):
         env.times[i] = (env.steps[i] + (1 if env.stepping[i] and env.status[i] == STEP_OK else 0)) * period
     observe(system, env)
