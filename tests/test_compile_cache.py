@@ -766,7 +766,9 @@ generic = (
 )
 for name, kernel in generic:
     stats[name] = [sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.values())]
-solver = safety_filter.solve_instance  # compiled by the helper process on an empty cache
+from geocbf_gym.control.qp import exact
+
+solver = exact._solve_instance  # the solver past its screen: compiled by the helper process on an empty cache
 stats["solver"] = [sum(solver.stats.cache_hits.values()), sum(solver.stats.cache_misses.values())]
 print(json.dumps(stats))
 """

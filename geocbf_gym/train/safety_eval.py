@@ -212,7 +212,8 @@ the one whose held input brings the least g lowest one period ahead, predicted t
 `control.GreedyAdversarial`).  A violation is g_i < 0 at any physics substep.
 Shield defaults: margin {margins}, energy cap {energy_limits} (on ½vᵀMv; the free flyer's on
 ½vᵀWv, which caps speed and spin apart), linear class-K rate κ = {DEFAULT_LINEAR_RATE}/s
-(how they achieve sampled-data safety: `geocbf_gym/shields/cbf_shield.py`).
+and the sampled-data rule: the class-K rate capped at 1/Δ and the held input verified over
+each period (docs/theory/sampled-data.md, `geocbf_gym/shields/cbf_shield.py`).
 
 {chr(10).join(rows)}
 
