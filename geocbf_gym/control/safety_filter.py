@@ -304,6 +304,15 @@ def _solve_state(settings, inputs, outputs, work, i):
         outputs.active[i],
         work,
     )
+    _measure_correction(inputs, outputs, i)
+    outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
+
+
+@jit(always_inline=True, borrows=True)
+def _measure_correction(inputs, outputs, i):
+    """State i's distance |u − u_p| of its answer from the proposal, and whether that is an
+    intervention (more than ``INTERVENTION_TOLERANCE`` times the largest input bound)."""
+    limit, u, u_p = inputs.limit, outputs.u, outputs.u_p
     squared = 0.0
     largest = 0.0
     for j in range(u.shape[1]):
@@ -311,7 +320,6 @@ def _solve_state(settings, inputs, outputs, work, i):
         largest = max(largest, limit[i, j])
     outputs.correction[i] = math.sqrt(squared)
     outputs.intervened[i] = outputs.correction[i] > INTERVENTION_TOLERANCE * largest
-    outputs.feasible[i] = outputs.status[i] == 1  # 0: the least-violation rule answered
 
 
 @jit(borrows=True)
@@ -380,15 +388,6 @@ def _hold(arrays, env, i):
 MAX_TIGHTENINGS = 8
 
 
-@jit(borrows=True)
-def _least_g(env, i):
-    """The least g over env i's regions and the substeps of its last period (+inf for none)."""
-    least = np.inf
-    for k in range(env.g_min.shape[1]):
-        least = min(least, env.g_min[i, k])
-    return least
-
-
 @jit(borrows=True, separate=True)
 def _verify_holds(system, arrays, env, period, minimum):
     """The verified hold (docs/theory/sampled-data.md): every env whose held answer took one of
@@ -407,8 +406,8 @@ def _verify_holds(system, arrays, env, period, minimum):
     under the answer kept: the shield never reads the plant's error."""
     settings, inputs, outputs, work = arrays.settings, arrays.inputs, arrays.outputs, arrays.qp
     X, D, gain, g_min, status = env.X, env.D, env.gain, env.g_min, env.status
-    regions, cbf_a, cbf_b, u, u_p = inputs.regions, outputs.cbf_a, outputs.cbf_b, outputs.u, outputs.u_p
-    start, best = outputs.start, outputs.hold_work[0]
+    regions, cbf_a, cbf_b, u = inputs.regions, outputs.cbf_a, outputs.cbf_b, outputs.u
+    best = outputs.hold_work[0]
     margin = settings.values[_MARGIN]
     m = u.shape[1]
     k = regions.shape[1]
@@ -419,12 +418,15 @@ def _verify_holds(system, arrays, env, period, minimum):
         model = gain[i] == 1.0
         for j in range(m):
             model = model and D[i, j] == 0.0
-        if not model:  # the period just integrated was the plant's: integrate the model's
-            _advance_model(system, arrays, env, i, period, minimum)
-        least = _least_g(env, i)
+        if model:  # the period just integrated, the plant's, was the model's
+            least = np.inf
+            for slot in range(k):
+                least = min(least, g_min[i, slot])
+        else:
+            least = _period_from_start(system, arrays, env, i, period, minimum, False)
         if not least < 0.0:
             if not model:
-                _advance_plant(system, arrays, env, i, period, minimum)
+                _period_from_start(system, arrays, env, i, period, minimum, True)
             continue
         best_least = least
         copy_into(u[i], best)
@@ -444,51 +446,43 @@ def _verify_holds(system, arrays, env, period, minimum):
             if outputs.status[i] < 0:
                 break
             _hold(arrays, env, i)
-            if model:
-                copy_into(start[i], X[i])
-                kernels.advance_env(system, env, i, period, minimum)
-            else:
-                _advance_model(system, arrays, env, i, period, minimum)
+            least = _period_from_start(system, arrays, env, i, period, minimum, model)
             if status[i] != kernels.STEP_OK:
                 break
-            least = _least_g(env, i)
             if least > best_least:
                 best_least = least
                 copy_into(u[i], best)
         outputs.tightened[i] = tries
         if not (least == best_least and status[i] == kernels.STEP_OK and outputs.status[i] >= 0):
             copy_into(best, u[i])  # the last try is not the best: the plant is stepped under the best
-            squared = 0.0
-            for j in range(m):
-                squared += (u[i, j] - u_p[i, j]) ** 2
-            outputs.correction[i] = math.sqrt(squared)
+            _measure_correction(inputs, outputs, i)
             model = False
         _hold(arrays, env, i)
         if not model:
-            _advance_plant(system, arrays, env, i, period, minimum)
+            _period_from_start(system, arrays, env, i, period, minimum, True)
 
 
 @jit(borrows=True)
-def _advance_model(system, arrays, env, i, period, minimum):
-    """Env i's period from its start under its held input, integrated for the model (no
-    disturbance, gain 1) rather than its plant; the plant's disturbance and gain are put back."""
-    saved, D, gain = arrays.outputs.hold_work[1], env.D, env.gain
-    copy_into(D[i], saved)
-    plant_gain = gain[i]
-    for j in range(D.shape[1]):
-        D[i, j] = 0.0
-    gain[i] = 1.0
+def _period_from_start(system, arrays, env, i, period, minimum, plant):
+    """Env i's period again from its start (``outputs.start[i]``) under its held input: for its
+    plant (what the env steps) with ``plant``, else for the model (no disturbance, gain 1; the
+    plant's put back after); the least g of its regions over the period (+inf for none)."""
+    D, gain, g_min = env.D, env.gain, env.g_min
+    saved, plant_gain = arrays.outputs.hold_work[1], gain[i]
+    if not plant:
+        copy_into(D[i], saved)
+        for j in range(D.shape[1]):
+            D[i, j] = 0.0
+        gain[i] = 1.0
     copy_into(arrays.outputs.start[i], env.X[i])
     kernels.advance_env(system, env, i, period, minimum)
-    copy_into(saved, D[i])
-    gain[i] = plant_gain
-
-
-@jit(borrows=True)
-def _advance_plant(system, arrays, env, i, period, minimum):
-    """Env i's period from its start under its held input, for its plant (what the env steps)."""
-    copy_into(arrays.outputs.start[i], env.X[i])
-    kernels.advance_env(system, env, i, period, minimum)
+    if not plant:
+        copy_into(saved, D[i])
+        gain[i] = plant_gain
+    least = np.inf
+    for slot in range(g_min.shape[1]):
+        least = min(least, g_min[i, slot])
+    return least
 
 
 class FilterBatch:

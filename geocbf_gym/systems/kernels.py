@@ -619,7 +619,7 @@ def advance(system, env, period, minimum):
         advance_env(system, env, i, period, minimum)
 
 
-@jit(borrows=True)
+@jit(borrows=True, separate=True)
 def advance_env(system, env, i, period, minimum):
     """:func:`advance` for env i alone (the shield's verified hold integrates one env again,
     ``control/safety_filter.py``).  An env that cannot be integrated (too fast, the state or g
