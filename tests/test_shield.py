@@ -280,7 +280,7 @@ def test_sync_vector_env_of_shielded_random_envs_batches_the_reports():
 def test_at_the_longest_period_the_verified_hold_keeps_episodes_safe_that_violate_without_it():
     # MAX_CONTROL_PERIOD rests on the sampled-data rule (docs/theory/sampled-data.md): the same
     # greedy-adversarial free-flyer episodes at that period, with the verified hold and without
-    # it (which violates in 15 of the 21 episodes of results/shield/'s table).
+    # it (which violated in 15 of 21 such episodes, the paper's inspection and 20 random ones).
     from geocbf_gym.control import GreedyAdversarial
     from geocbf_gym.shields import MAX_CONTROL_PERIOD
     from geocbf_gym.train.rollout import rollout

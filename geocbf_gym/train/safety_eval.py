@@ -167,7 +167,7 @@ substep.  The shield runs with its defaults, the constants the system declares.
     return table
 
 
-def main(output: Path, random_seeds: int = 50, period_seeds: int = 20, progress=None) -> str:
+def main(output: Path, random_seeds: int = 50, period_seeds: int = 50, progress=None) -> str:
     """Write ``output/README.md``: hostile policies with and without the shield, and min g
     against the control period."""
     output.mkdir(parents=True, exist_ok=True)
