@@ -223,3 +223,35 @@ def test_a_step_that_cannot_be_integrated_puts_the_disturbance_and_its_generator
         env.step(np.zeros(3))
     np.testing.assert_array_equal(env.kernels.D, held)
     assert env._disturbance_rng.bit_generator.state == generator
+
+
+def test_the_verified_hold_checks_the_model_and_never_reads_the_plant_s_error():
+    # A nominal shield at the longest period on a free flyer with a constant input disturbance:
+    # at every step its answer (and its re-solves) equal those of an exact copy of the env whose
+    # plant is the model, so the verified hold integrated the model, not the plant it steps.
+    import copy
+
+    from geocbf_gym.control import GreedyAdversarial
+    from geocbf_gym.shields import MAX_CONTROL_PERIOD
+
+    env = CBFShield(
+        gym.make(
+            "geocbf/FreeFlyer-v0",
+            scenario="random",
+            control_period=MAX_CONTROL_PERIOD,
+            disturbance=Disturbance(np.array([3.0, 3.0, 3.0, 0.4, 0.4, 0.4]), "constant"),
+        )
+    )
+    env.reset(seed=6)
+    assert np.all(env.unwrapped.kernels.D != 0.0)
+    policy, tightened = GreedyAdversarial(), 0
+    for _ in range(120):
+        action = policy(env)
+        twin = copy.deepcopy(env)
+        twin.unwrapped.kernels.D[:] = 0.0  # the twin's plant is the model
+        *_, info = env.step(action)
+        *_, twin_info = twin.step(action)
+        np.testing.assert_array_equal(info["shield"]["u_safe"], twin_info["shield"]["u_safe"])
+        assert info["shield"]["tightened"] == twin_info["shield"]["tightened"]
+        tightened += info["shield"]["tightened"]
+    assert tightened > 0  # the hold re-solved on the way: the case the claim is about
